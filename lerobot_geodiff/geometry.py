@@ -1,0 +1,617 @@
+"""Geometric representation of the workspace (paper Sec. III-A) and its signed distance field.
+
+Pipeline for one decision (all positions in the world frame, metres):
+
+1. :func:`cluster_point_cloud` drops non-finite points and the points within
+   ``ee_exclusion_radius`` of the end-effector (so the gripper never merges with the object it
+   touches), then runs DBSCAN (Sec. III-D) and computes each cluster's centroid, eq. (1).
+2. :func:`select_target` picks the target cluster from geometry only (never simulator state).
+3. :func:`geometric_feature_vector` packs c_target, T_r, d = ||c_target - T_r|| (eq. 2) and a
+   bounded set of K other centroids into a fixed-size float32 vector; the policy unpacks it with
+   :func:`split_geometric_features`.
+4. :class:`PointCloudSDF` turns obstacle points (:func:`obstacle_mask`) into the signed distance
+   field D(.) used by the collision indicator (eq. 10) and the collision loss (eq. 17).
+
+Feature-vector layout (``D = geometric_feature_dim(K) = 9 + 5K``), raw metres, float32::
+
+    [0:3]            c_target        target centroid, eq. (1)
+    [3:6]            T_r             end-effector translation
+    [6]              d               ||c_target - T_r||, eq. (2)
+    [7]              target_radius   max distance of a target point from c_target
+    [8]              target_valid    1.0 if a cluster was selected, 0.0 on fallback
+    [9 : 9+3K]       centroids       K other (non-target) centroids, nearest to T_r first
+    [9+3K : 9+4K]    radii           their radii (same definition as target_radius)
+    [9+4K : 9+5K]    mask            1.0 for a real cluster, 0.0 for padding
+
+Padding slots are all zeros. The output never contains NaN/inf, whatever the input cloud.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import time
+
+import numpy as np
+import torch
+from sklearn.cluster import DBSCAN
+
+logger = logging.getLogger(__name__)
+
+# Number of times each fallback reason occurred in this process (module-level, never reset by
+# this module): "empty_cloud", "non_finite_points", "no_cluster", "no_target_candidate".
+FALLBACK_COUNTS: collections.Counter[str] = collections.Counter()
+# A warning per reason is logged at most once per this many seconds (the control loop runs at
+# tens of Hz; an unthrottled warning would flood the log).
+WARNING_INTERVAL_S = 30.0
+_last_warning_time: dict[str, float] = {}
+
+# Signed distance returned where there is no obstacle at all (empty / fully masked cloud): far
+# larger than any workspace distance, so eq. (10) never flags and eq. (17) is exactly zero.
+EMPTY_SDF_DISTANCE = 1e3
+
+# Offsets of the fixed part of the feature vector (see module docstring).
+_TARGET = slice(0, 3)
+_EE = slice(3, 6)
+_DIST = 6
+_TARGET_RADIUS = 7
+_TARGET_VALID = 8
+_FIXED_DIM = 9
+
+
+def _record_fallback(reason: str, detail: str = "") -> None:
+    """Count a fallback and log it, rate-limited per reason."""
+    FALLBACK_COUNTS[reason] += 1
+    now = time.monotonic()
+    if now - _last_warning_time.get(reason, -np.inf) >= WARNING_INTERVAL_S:
+        _last_warning_time[reason] = now
+        logger.warning(
+            "geometry fallback %r (%d so far)%s", reason, FALLBACK_COUNTS[reason], f": {detail}" if detail else ""
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometryParams:
+    """Parameters of clustering (eq. 1) and target selection.
+
+    Attributes:
+        eps: DBSCAN neighbourhood radius (m). Two points closer than this are neighbours.
+        min_samples: DBSCAN core-point threshold (points, the point itself included).
+        ee_exclusion_radius: points within this distance (m) of the end-effector are removed
+            before clustering so the gripper fingers do not merge with the object they touch
+            (the Meta-World Sawyer fingertips reach about 5 cm from the reported hand position).
+        max_clusters: K, the number of non-target centroids stored in the feature vector.
+        max_target_radius: clusters whose radius (max point distance from the centroid, m)
+            exceeds this are fixtures (walls, shelves, machines) or the arm, never the target.
+        arm_contact_margin: a cluster with a point within ``ee_exclusion_radius +
+            arm_contact_margin`` of the end-effector *and* a point higher than
+            ``ee_z + arm_height_margin`` continues the arm above the exclusion sphere: it is
+            treated as the robot, not a target.
+        arm_height_margin: see ``arm_contact_margin`` (m).
+        table_z: height of the table surface in the world frame (m); Meta-World's table top is
+            at z = 0.
+        max_target_height: target candidates must have their centroid below
+            ``table_z + max_target_height`` (m); objects rest on, or are lifted a little above,
+            the table, while arm links hang high.
+    """
+
+    eps: float = 0.02
+    min_samples: int = 3
+    ee_exclusion_radius: float = 0.06
+    max_clusters: int = 4
+    max_target_radius: float = 0.08
+    arm_contact_margin: float = 0.02
+    arm_height_margin: float = 0.05
+    table_z: float = 0.0
+    max_target_height: float = 0.30
+
+    def __post_init__(self) -> None:
+        positive = ("eps", "max_target_radius", "max_target_height")
+        for name in positive:
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"GeometryParams.{name} must be a finite number > 0, got {value!r}")
+        non_negative = ("ee_exclusion_radius", "arm_contact_margin", "arm_height_margin")
+        for name in non_negative:
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"GeometryParams.{name} must be a finite number >= 0, got {value!r}")
+        if not np.isfinite(self.table_z):
+            raise ValueError(f"GeometryParams.table_z must be finite, got {self.table_z!r}")
+        for name in ("min_samples", "max_clusters"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"GeometryParams.{name} must be an int, got {value!r}")
+        if self.min_samples < 1:
+            raise ValueError(f"GeometryParams.min_samples must be >= 1, got {self.min_samples}")
+        if self.max_clusters < 0:
+            raise ValueError(f"GeometryParams.max_clusters must be >= 0, got {self.max_clusters}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Clusters:
+    """DBSCAN clusters of one cloud (noise and excluded points dropped).
+
+    Attributes:
+        centroids: (N, 3) cluster centroids, eq. (1).
+        counts: (N,) number of points per cluster.
+        radii: (N,) max distance of a cluster point from its centroid.
+        extents: (N, 3) half side lengths of each cluster's axis-aligned bounding box.
+        mins: (N, 3) and maxs: (N, 3) bounding-box corners.
+        labels: (P,) cluster index per input point, -1 for noise, excluded or non-finite points.
+        min_ee_distance: (N,) distance from the end-effector to the cluster's nearest point
+            (inf when no end-effector was given).
+    """
+
+    centroids: np.ndarray
+    counts: np.ndarray
+    radii: np.ndarray
+    extents: np.ndarray
+    mins: np.ndarray
+    maxs: np.ndarray
+    labels: np.ndarray
+    min_ee_distance: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.centroids.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometricFeatures:
+    """Result of :func:`geometric_feature_vector`.
+
+    Attributes:
+        vector: (D,) float32 feature vector, layout in the module docstring.
+        clusters: the clusters it was built from.
+        target_index: index into ``clusters`` of the target, -1 on fallback.
+        fallback: True when the target is a fallback (``vector[8] == 0``).
+        warnings: fallback reasons met while building it (keys of :data:`FALLBACK_COUNTS`).
+    """
+
+    vector: np.ndarray
+    clusters: Clusters
+    target_index: int
+    fallback: bool
+    warnings: tuple[str, ...]
+
+
+def geometric_feature_dim(max_clusters: int) -> int:
+    """Size D of the feature vector for K = ``max_clusters`` (``9 + 5K``, module docstring)."""
+    if isinstance(max_clusters, bool) or not isinstance(max_clusters, (int, np.integer)) or max_clusters < 0:
+        raise ValueError(f"max_clusters must be an int >= 0, got {max_clusters!r}")
+    return _FIXED_DIM + 5 * int(max_clusters)
+
+
+def _check_points(points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (P, 3), got {tuple(points.shape)}")
+    return points
+
+
+def _check_ee(ee_position: np.ndarray | None) -> np.ndarray | None:
+    if ee_position is None:
+        return None
+    ee = np.asarray(ee_position, dtype=np.float64)
+    if ee.shape != (3,):
+        raise ValueError(f"ee_position must have shape (3,), got {tuple(ee.shape)}")
+    return ee
+
+
+def _empty_clusters(num_points: int) -> Clusters:
+    return Clusters(
+        centroids=np.zeros((0, 3)),
+        counts=np.zeros((0,), dtype=np.int64),
+        radii=np.zeros((0,)),
+        extents=np.zeros((0, 3)),
+        mins=np.zeros((0, 3)),
+        maxs=np.zeros((0, 3)),
+        labels=np.full((num_points,), -1, dtype=np.int64),
+        min_ee_distance=np.zeros((0,)),
+    )
+
+
+def cluster_point_cloud(
+    points: np.ndarray, params: GeometryParams, ee_position: np.ndarray | None = None
+) -> Clusters:
+    """Segment a cloud into object instances with DBSCAN and compute centroids, eq. (1).
+
+    Non-finite points are ignored; points within ``params.ee_exclusion_radius`` of
+    ``ee_position`` are removed before clustering (label -1). Noise is dropped.
+
+    Args:
+        points: (P, 3) world-frame points (m).
+        params: clustering parameters.
+        ee_position: (3,) end-effector position, or None to skip the exclusion.
+
+    Returns:
+        :class:`Clusters` (possibly empty). Raises ValueError only for wrong shapes.
+    """
+    points = _check_points(points)
+    ee = _check_ee(ee_position)
+    num_points = points.shape[0]
+    keep = np.isfinite(points).all(axis=1)
+    if ee is not None and np.isfinite(ee).all() and params.ee_exclusion_radius > 0:
+        keep &= np.linalg.norm(points - ee, axis=1) > params.ee_exclusion_radius
+    kept_index = np.flatnonzero(keep)
+    if kept_index.size < params.min_samples:
+        return _empty_clusters(num_points)
+
+    kept_points = points[kept_index]
+    kept_labels = DBSCAN(eps=params.eps, min_samples=params.min_samples).fit_predict(kept_points)
+    labels = np.full((num_points,), -1, dtype=np.int64)
+    labels[kept_index] = kept_labels
+    num_clusters = int(kept_labels.max()) + 1 if kept_labels.size else 0
+    if num_clusters == 0:
+        return _empty_clusters(num_points)
+
+    in_cluster = kept_labels >= 0
+    cluster_points = kept_points[in_cluster]
+    cluster_of_point = kept_labels[in_cluster]
+    counts = np.bincount(cluster_of_point, minlength=num_clusters)
+    sums = np.zeros((num_clusters, 3))
+    np.add.at(sums, cluster_of_point, cluster_points)
+    centroids = sums / counts[:, None]
+    point_radius = np.linalg.norm(cluster_points - centroids[cluster_of_point], axis=1)
+    radii = np.zeros(num_clusters)
+    np.maximum.at(radii, cluster_of_point, point_radius)
+    mins = np.full((num_clusters, 3), np.inf)
+    maxs = np.full((num_clusters, 3), -np.inf)
+    np.minimum.at(mins, cluster_of_point, cluster_points)
+    np.maximum.at(maxs, cluster_of_point, cluster_points)
+    min_ee_distance = np.full(num_clusters, np.inf)
+    if ee is not None and np.isfinite(ee).all():
+        np.minimum.at(min_ee_distance, cluster_of_point, np.linalg.norm(cluster_points - ee, axis=1))
+    return Clusters(
+        centroids=centroids,
+        counts=counts.astype(np.int64),
+        radii=radii,
+        extents=(maxs - mins) / 2,
+        mins=mins,
+        maxs=maxs,
+        labels=labels,
+        min_ee_distance=min_ee_distance,
+    )
+
+
+def robot_cluster_flags(clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams) -> np.ndarray:
+    """(N,) bool: clusters that continue the arm above the end-effector exclusion sphere.
+
+    A cluster is the robot when it touches the exclusion sphere (nearest point within
+    ``ee_exclusion_radius + arm_contact_margin`` of the end-effector) and rises above the
+    end-effector (top higher than ``ee_z + arm_height_margin``): the wrist and links start right
+    where the sphere cuts them, whereas an object held in, or touched by, the gripper stays at or
+    below the fingertips.
+    """
+    ee = _check_ee(ee_position)
+    if ee is None or len(clusters) == 0 or not np.isfinite(ee).all():
+        return np.zeros(len(clusters), dtype=bool)
+    touches = clusters.min_ee_distance <= params.ee_exclusion_radius + params.arm_contact_margin
+    rises = clusters.maxs[:, 2] > ee[2] + params.arm_height_margin
+    return touches & rises
+
+
+def target_candidate_flags(
+    clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams
+) -> np.ndarray:
+    """(N,) bool: clusters eligible as the target (compact, low, not the arm)."""
+    if len(clusters) == 0:
+        return np.zeros(0, dtype=bool)
+    compact = clusters.radii <= params.max_target_radius
+    low = clusters.centroids[:, 2] <= params.table_z + params.max_target_height
+    return compact & low & ~robot_cluster_flags(clusters, ee_position, params)
+
+
+def select_target(clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams) -> int:
+    """Index of the target cluster, or -1 when no cluster qualifies. Never reads simulator state.
+
+    Heuristic (documented choice; the paper does not specify one):
+
+    1. Candidates are compact (radius <= ``max_target_radius``), low (centroid below
+       ``table_z + max_target_height``) clusters that are not the arm
+       (:func:`robot_cluster_flags`). Walls, shelves, boxes and machine bodies are large; arm
+       links are attached to the gripper and high.
+    2. Among candidates, the one nearest to the end-effector (distance to its nearest point)
+       wins: in Meta-World the manipulated object is small and the gripper approaches it, and a
+       grasped object stays closest to the gripper.
+    """
+    flags = target_candidate_flags(clusters, ee_position, params)
+    if not flags.any():
+        return -1
+    ee = _check_ee(ee_position)
+    if ee is None or not np.isfinite(ee).all():
+        # No gripper reference: prefer the lowest compact cluster (objects rest on the table).
+        cost = clusters.centroids[:, 2].copy()
+    else:
+        cost = clusters.min_ee_distance.copy()
+    cost[~flags] = np.inf
+    return int(np.argmin(cost))
+
+
+def _fallback_target(points: np.ndarray, ee: np.ndarray, params: GeometryParams) -> np.ndarray:
+    """Nearest finite point to the end-effector outside the exclusion sphere (else any finite
+    point; else the end-effector itself)."""
+    finite = points[np.isfinite(points).all(axis=1)]
+    if finite.shape[0] == 0:
+        return ee.copy()
+    distances = np.linalg.norm(finite - ee, axis=1)
+    outside = distances > params.ee_exclusion_radius
+    if outside.any():
+        distances = np.where(outside, distances, np.inf)
+    return finite[int(np.argmin(distances))].copy()
+
+
+def geometric_feature_vector(
+    points: np.ndarray, ee_position: np.ndarray, params: GeometryParams
+) -> GeometricFeatures:
+    """Fixed-size geometric conditioning features of eq. (2) for one cloud.
+
+    Layout in the module docstring. Fallbacks (never raised, counted in
+    :data:`FALLBACK_COUNTS`, logged rate-limited):
+
+    - non-finite points are dropped ("non_finite_points");
+    - empty cloud ("empty_cloud"), no DBSCAN cluster ("no_cluster") or no eligible cluster
+      ("no_target_candidate"): c_target = nearest finite point to the end-effector outside the
+      exclusion sphere (any finite point if none is outside; the end-effector itself if the
+      cloud has no finite point), target_radius = 0, target_valid = 0;
+    - a non-finite ``ee_position`` is replaced by zeros (the state is then meaningless anyway,
+      but the vector stays finite).
+
+    Args:
+        points: (P, 3) world-frame points (m).
+        ee_position: (3,) end-effector translation T_r (m).
+        params: geometry parameters (K = ``params.max_clusters``).
+
+    Raises:
+        ValueError: only for wrong shapes.
+    """
+    points = _check_points(points)
+    ee = _check_ee(ee_position)
+    warnings: list[str] = []
+    if not np.isfinite(ee).all():
+        warnings.append("non_finite_ee")
+        _record_fallback("non_finite_ee", "end-effector position replaced by zeros")
+        ee = np.nan_to_num(ee, nan=0.0, posinf=0.0, neginf=0.0)
+    finite = np.isfinite(points).all(axis=1)
+    if points.shape[0] == 0:
+        warnings.append("empty_cloud")
+        _record_fallback("empty_cloud")
+    elif not finite.all():
+        warnings.append("non_finite_points")
+        _record_fallback("non_finite_points", f"{int((~finite).sum())} of {points.shape[0]} dropped")
+
+    clusters = cluster_point_cloud(points, params, ee)
+    target_index = select_target(clusters, ee, params)
+    num_slots = params.max_clusters
+    vector = np.zeros(geometric_feature_dim(num_slots), dtype=np.float64)
+
+    if target_index >= 0:
+        target = clusters.centroids[target_index]
+        target_radius = float(clusters.radii[target_index])
+        target_valid = 1.0
+    else:
+        if points.shape[0] > 0 and finite.any():
+            reason = "no_cluster" if len(clusters) == 0 else "no_target_candidate"
+            warnings.append(reason)
+            _record_fallback(reason)
+        target = _fallback_target(points, ee, params)
+        target_radius = 0.0
+        target_valid = 0.0
+
+    vector[_TARGET] = target
+    vector[_EE] = ee
+    vector[_DIST] = np.linalg.norm(target - ee)
+    vector[_TARGET_RADIUS] = target_radius
+    vector[_TARGET_VALID] = target_valid
+
+    # Other clusters, nearest to the end-effector first: the nearest ones matter for collisions.
+    others = np.array([i for i in range(len(clusters)) if i != target_index], dtype=np.int64)
+    if others.size and num_slots > 0:
+        order = np.argsort(np.linalg.norm(clusters.centroids[others] - ee, axis=1), kind="stable")
+        chosen = others[order[:num_slots]]
+        n = chosen.size
+        centroid_block = vector[_FIXED_DIM : _FIXED_DIM + 3 * num_slots].reshape(num_slots, 3)
+        centroid_block[:n] = clusters.centroids[chosen]
+        vector[_FIXED_DIM + 3 * num_slots : _FIXED_DIM + 3 * num_slots + n] = clusters.radii[chosen]
+        vector[_FIXED_DIM + 4 * num_slots : _FIXED_DIM + 4 * num_slots + n] = 1.0
+
+    return GeometricFeatures(
+        vector=vector.astype(np.float32),
+        clusters=clusters,
+        target_index=target_index,
+        fallback=target_valid == 0.0,
+        warnings=tuple(warnings),
+    )
+
+
+def split_geometric_features(vector: torch.Tensor, max_clusters: int) -> dict[str, torch.Tensor]:
+    """Named views into a (..., D) feature tensor (layout in the module docstring).
+
+    Returns a dict with ``target`` (..., 3), ``ee_position`` (..., 3), ``distance`` (..., 1),
+    ``target_radius`` (...,), ``target_valid`` (...,) (float 0/1), ``centroids`` (..., K, 3),
+    ``radii`` (..., K) and ``mask`` (..., K) (bool; a comparison, hence a copy, not a view).
+    """
+    dim = geometric_feature_dim(max_clusters)
+    if vector.shape[-1] != dim:
+        raise ValueError(
+            f"feature tensor last dim must be {dim} for max_clusters={max_clusters}, got shape {tuple(vector.shape)}"
+        )
+    k = int(max_clusters)
+    lead = vector.shape[:-1]
+    return {
+        "target": vector[..., _TARGET],
+        "ee_position": vector[..., _EE],
+        "distance": vector[..., _DIST : _DIST + 1],
+        "target_radius": vector[..., _TARGET_RADIUS],
+        "target_valid": vector[..., _TARGET_VALID],
+        "centroids": vector[..., _FIXED_DIM : _FIXED_DIM + 3 * k].reshape(*lead, k, 3),
+        "radii": vector[..., _FIXED_DIM + 3 * k : _FIXED_DIM + 4 * k],
+        "mask": vector[..., _FIXED_DIM + 4 * k : _FIXED_DIM + 5 * k] > 0.5,
+    }
+
+
+def geometric_features_batch(
+    points: torch.Tensor, ee_position: torch.Tensor, params: GeometryParams
+) -> torch.Tensor:
+    """Batched :func:`geometric_feature_vector`: (B, P, 3), (B, 3) -> (B, D) float32.
+
+    Loops over the batch on CPU with numpy (DBSCAN has no batched form); the result is put on
+    ``points.device``.
+    """
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (B, P, 3), got {tuple(points.shape)}")
+    if ee_position.ndim != 2 or ee_position.shape[-1] != 3 or ee_position.shape[0] != points.shape[0]:
+        raise ValueError(
+            f"ee_position must have shape (B, 3) with B={points.shape[0]}, got {tuple(ee_position.shape)}"
+        )
+    points_np = points.detach().to("cpu", torch.float64).numpy()
+    ee_np = ee_position.detach().to("cpu", torch.float64).numpy()
+    rows = [geometric_feature_vector(points_np[b], ee_np[b], params).vector for b in range(points_np.shape[0])]
+    dim = geometric_feature_dim(params.max_clusters)
+    out = np.stack(rows) if rows else np.zeros((0, dim), dtype=np.float32)
+    return torch.from_numpy(out).to(points.device)
+
+
+class PointCloudSDF:
+    """Signed distance field D(.) of a union of spheres (eqs. 10 and 17).
+
+    Each obstacle point is a solid ball of radius ``radius``; D(q) = min_m ||q - p_m|| - r,
+    positive outside, negative inside. With ``smoothing=0`` (default) the min is exact and D is
+    differentiable almost everywhere (the gradient is the unit vector from the nearest point);
+    with ``smoothing=tau > 0`` the min is replaced by the soft min -tau*logsumexp(-d/tau), which
+    spreads the gradient over near-tied points but under-estimates the distance by at most
+    tau*log(M). The same field serves scoring (eq. 10) and the loss (eq. 17).
+
+    Obstacle-free fields (no point, or every point masked out) return
+    :data:`EMPTY_SDF_DISTANCE` (+1e3 m) everywhere, with zero gradient.
+
+    An optional ``floor_z`` adds the half-space z < floor_z as an obstacle (D = min(D, q_z -
+    floor_z)); by default the table is *not* an obstacle (grasping touches it).
+
+    Args:
+        points: (M, 3) unbatched or (B, M, 3) batched obstacle points (m).
+        radius: sphere radius r (m), >= 0.
+        mask: optional (M,) / (B, M) bool, True = obstacle point (padding and excluded points
+            False). Non-finite points are always ignored.
+        smoothing: soft-min temperature tau (m); 0 = exact min.
+        floor_z: optional table height treated as a solid half-space below it.
+
+    Calling: unbatched fields take (..., 3) queries -> (...); batched fields take (B, ..., 3)
+    queries -> (B, ...). Memory is O(B * Q * M) floats for Q queries per sample (64 x 16 x 512 is
+    2 MB in float32).
+    """
+
+    def __init__(
+        self,
+        points: torch.Tensor,
+        radius: float,
+        mask: torch.Tensor | None = None,
+        *,
+        smoothing: float = 0.0,
+        floor_z: float | None = None,
+    ) -> None:
+        points = torch.as_tensor(points)
+        if not torch.is_floating_point(points):
+            points = points.to(torch.get_default_dtype())
+        if points.ndim == 2 and points.shape[-1] == 3:
+            self.batched = False
+            points = points.unsqueeze(0)
+            if mask is not None:
+                mask = torch.as_tensor(mask)
+                if mask.shape != points.shape[1:2]:
+                    raise ValueError(f"mask must have shape (M,) = {tuple(points.shape[1:2])}, got {tuple(mask.shape)}")
+                mask = mask.unsqueeze(0)
+        elif points.ndim == 3 and points.shape[-1] == 3:
+            self.batched = True
+            if mask is not None:
+                mask = torch.as_tensor(mask)
+                if mask.shape != points.shape[:2]:
+                    raise ValueError(f"mask must have shape (B, M) = {tuple(points.shape[:2])}, got {tuple(mask.shape)}")
+        else:
+            raise ValueError(f"obstacle points must have shape (M, 3) or (B, M, 3), got {tuple(points.shape)}")
+        if not (radius >= 0 and np.isfinite(radius)):
+            raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
+        if not (smoothing >= 0 and np.isfinite(smoothing)):
+            raise ValueError(f"smoothing must be a finite number >= 0, got {smoothing!r}")
+        valid = torch.isfinite(points).all(dim=-1)
+        if mask is not None:
+            valid = valid & mask.to(device=points.device, dtype=torch.bool)
+        # Park invalid points at the origin; they are excluded through `valid` in __call__ (a
+        # NaN point would otherwise poison the distances and their gradients).
+        self.points = torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points))
+        self.valid = valid  # (B, M)
+        self.has_obstacle = valid.any(dim=-1)  # (B,)
+        self.radius = float(radius)
+        self.smoothing = float(smoothing)
+        self.floor_z = None if floor_z is None else float(floor_z)
+
+    def __call__(self, queries: torch.Tensor) -> torch.Tensor:
+        """Signed distances at ``queries``: (..., 3) -> (...) or (B, ..., 3) -> (B, ...)."""
+        if queries.shape[-1] != 3:
+            raise ValueError(f"queries must end in 3 coordinates, got shape {tuple(queries.shape)}")
+        num_fields = self.points.shape[0]
+        if self.batched:
+            if queries.ndim < 2 or queries.shape[0] != num_fields:
+                raise ValueError(f"batched SDF with B={num_fields} needs queries (B, ..., 3), got {tuple(queries.shape)}")
+            out_shape = queries.shape[:-1]
+            flat = queries.reshape(num_fields, -1, 3)
+        else:
+            out_shape = queries.shape[:-1]
+            flat = queries.reshape(1, -1, 3)
+        points = self.points.to(device=flat.device, dtype=flat.dtype)
+        valid = self.valid.to(flat.device)
+        # Exact pairwise distances (the matmul shortcut loses ~0.2 mm near zero in float32).
+        distances = torch.cdist(flat, points, compute_mode="donot_use_mm_for_euclid_dist")  # (B, Q, M)
+        far = torch.finfo(distances.dtype).max / 4
+        distances = torch.where(valid.unsqueeze(1), distances, torch.full_like(distances, far))
+        if self.smoothing > 0:
+            # Soft min; masked points sit at `far`, so their weight underflows to exactly 0.
+            nearest = -self.smoothing * torch.logsumexp(-distances / self.smoothing, dim=-1)
+        else:
+            nearest = distances.min(dim=-1).values
+        signed = nearest - self.radius
+        has_obstacle = self.has_obstacle.to(flat.device).unsqueeze(1)
+        signed = torch.where(has_obstacle, signed, torch.full_like(signed, EMPTY_SDF_DISTANCE))
+        if self.floor_z is not None:
+            signed = torch.minimum(signed, flat[..., 2] - self.floor_z)
+        return signed.reshape(out_shape)
+
+
+def obstacle_mask(
+    points: torch.Tensor,
+    target_centroid: torch.Tensor,
+    target_radius: torch.Tensor,
+    ee_position: torch.Tensor,
+    ee_radius: float,
+    target_margin: float,
+    target_valid: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """(B, P) bool, True = obstacle point for :class:`PointCloudSDF`.
+
+    Not obstacles: non-finite points; the target (points within ``target_radius +
+    target_margin`` of ``target_centroid``: the gripper must reach and touch it); the gripper
+    (points within ``ee_radius`` of ``ee_position``). Where ``target_valid`` (B,) is given and
+    False, no target region is removed (a fallback target is not an object).
+
+    The table is not in the cloud (the env removes it) and is not an obstacle here: demonstrations
+    grasp objects resting on it, so the fingertips legitimately reach table height. Pass
+    ``floor_z`` to :class:`PointCloudSDF` to treat it as a half-space obstacle instead.
+    """
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (B, P, 3), got {tuple(points.shape)}")
+    batch = points.shape[0]
+    for name, value, shape in (
+        ("target_centroid", target_centroid, (batch, 3)),
+        ("target_radius", target_radius, (batch,)),
+        ("ee_position", ee_position, (batch, 3)),
+    ):
+        if tuple(value.shape) != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {tuple(value.shape)}")
+    finite = torch.isfinite(points).all(dim=-1)
+    to_target = torch.linalg.vector_norm(points - target_centroid.unsqueeze(1), dim=-1)
+    in_target = to_target <= (target_radius + target_margin).unsqueeze(1)
+    if target_valid is not None:
+        in_target = in_target & target_valid.to(torch.bool).reshape(batch, 1)
+    in_gripper = torch.linalg.vector_norm(points - ee_position.unsqueeze(1), dim=-1) <= ee_radius
+    return finite & ~in_target & ~in_gripper

@@ -1,0 +1,357 @@
+"""Physics-aware trajectory scoring (paper Sec. III-B, eqs. 6-11) and losses (Sec. III-C, eqs. 14-17).
+
+Everything is batched torch over arbitrary leading dims and works on end-effector *positions*
+in metres, shape (..., T, 3). Actions become positions with :func:`actions_to_positions`
+(Meta-World actions are position deltas, :func:`delta_actions_to_positions`). The signed
+distance field D(.) is any callable mapping (..., 3) -> (...), normally
+:class:`lerobot_geodiff.geometry.PointCloudSDF`.
+
+Scoring (inference, no gradient needed) and losses (training, differentiable) use the same
+kappa (eq. 7) and the same D (eqs. 10, 17).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+logger = logging.getLogger(__name__)
+
+# Meta-World moves the mocap by action_scale = 1/100 m per unit of (clipped) action.
+METAWORLD_ACTION_SCALE = 0.01
+ACTION_SPACES = ("ee_delta", "ee_absolute")
+# Smallest sigma_s (eq. 8) returned from data (m): straight-line, constant-velocity experts have
+# kappa = 0, which would make S a step function; 1e-4 m is a second difference of 0.01 action
+# units at Meta-World's scale, far below any real jitter.
+SIGMA_S_FLOOR = 1e-4
+# Meta-World's usual hand workspace (most tasks' hand_low / hand_high), with the table at z=0:
+# the d_max (eq. 9) fallback is its diagonal (~1.25 m).
+METAWORLD_WORKSPACE_LOW = (-0.5, 0.40, 0.0)
+METAWORLD_WORKSPACE_HIGH = (0.5, 1.0, 0.5)
+
+SDFCallable = Callable[[torch.Tensor], torch.Tensor]
+
+
+def _check_positions(positions: torch.Tensor, min_steps: int = 1) -> None:
+    if positions.ndim < 2 or positions.shape[-1] != 3:
+        raise ValueError(f"positions must have shape (..., T, 3), got {tuple(positions.shape)}")
+    if positions.shape[-2] < min_steps:
+        raise ValueError(f"positions need T >= {min_steps} steps, got shape {tuple(positions.shape)}")
+
+
+# --------------------------------------------------------------------------- scoring (Sec. III-B)
+
+
+def kappa(positions: torch.Tensor) -> torch.Tensor:
+    """Mean second-difference norm, eq. (7): (..., T, 3) -> (...), T >= 3.
+
+    kappa = 1/(T-2) * sum_{t=2}^{T-1} ||p[t+1] - 2 p[t] + p[t-1]||  (metres per step^2).
+    The norm's gradient is undefined at exactly zero; torch returns 0 there (a subgradient).
+    """
+    _check_positions(positions, min_steps=3)
+    second_difference = positions[..., 2:, :] - 2 * positions[..., 1:-1, :] + positions[..., :-2, :]
+    return torch.linalg.vector_norm(second_difference, dim=-1).mean(dim=-1)
+
+
+def smoothness_score(positions: torch.Tensor, sigma_s: float) -> torch.Tensor:
+    """S(tau) = max(0, 1 - kappa/sigma_s), eq. (8): (..., T, 3) -> (...), in [0, 1]."""
+    if not sigma_s > 0:
+        raise ValueError(f"sigma_s must be > 0, got {sigma_s!r}")
+    return torch.clamp(1 - kappa(positions) / sigma_s, min=0.0)
+
+
+def goal_score(positions: torch.Tensor, target: torch.Tensor, d_max: float) -> torch.Tensor:
+    """G(tau) = 1 - ||p_T - c_target|| / D_max, eq. (9): (..., T, 3), (..., 3) -> (...).
+
+    Not clipped, as in eq. (9): an end point farther than D_max from the target gives G < 0.
+    """
+    _check_positions(positions)
+    if not d_max > 0:
+        raise ValueError(f"d_max must be > 0, got {d_max!r}")
+    return 1 - torch.linalg.vector_norm(positions[..., -1, :] - target, dim=-1) / d_max
+
+
+def collision_mask(sdf_values: torch.Tensor, margin: float) -> torch.Tensor:
+    """C(tau), eq. (10): (..., T) signed distances -> (...) bool, True = collides (any D < margin)."""
+    return (sdf_values < margin).any(dim=-1)
+
+
+class TrajectoryScores(NamedTuple):
+    """Eq. (6) and its terms, each (...): score J, smoothness S, goal G, collides C (bool),
+    kappa (eq. 7), and min_clearance = min_t D(p_t)."""
+
+    score: torch.Tensor
+    smoothness: torch.Tensor
+    goal: torch.Tensor
+    collides: torch.Tensor
+    kappa: torch.Tensor
+    min_clearance: torch.Tensor
+
+
+def trajectory_score(
+    positions: torch.Tensor,
+    target: torch.Tensor,
+    sdf: SDFCallable,
+    *,
+    alpha: float,
+    beta: float,
+    sigma_s: float,
+    d_max: float,
+    margin: float,
+) -> TrajectoryScores:
+    """J(tau) = alpha*S + beta*G if collision-free else exactly 0, eq. (6).
+
+    Args:
+        positions: (..., T, 3) end-effector positions of the candidates (m), T >= 3.
+        target: (..., 3) target centroid c_target, broadcast against positions[..., -1, :].
+        sdf: signed distance field, (..., T, 3) -> (..., T) (e.g. a batched PointCloudSDF
+            called on (B, N, T, 3)).
+        alpha, beta: weights of S and G.
+        sigma_s: eq. (8) scale (median expert kappa, see :func:`physics_stats_from_dataset`).
+        d_max: eq. (9) normaliser (m).
+        margin: safety margin epsilon of eq. (10) (m).
+
+    Returns:
+        :class:`TrajectoryScores`; ``.score`` is (...), 0 exactly where ``.collides``.
+    """
+    curvature = kappa(positions)
+    smoothness = torch.clamp(1 - curvature / sigma_s, min=0.0) if sigma_s > 0 else None
+    if smoothness is None:
+        raise ValueError(f"sigma_s must be > 0, got {sigma_s!r}")
+    goal = goal_score(positions, target, d_max)
+    sdf_values = sdf(positions)
+    if sdf_values.shape != positions.shape[:-1]:
+        raise ValueError(f"sdf must map {tuple(positions.shape)} to {tuple(positions.shape[:-1])}, got {tuple(sdf_values.shape)}")
+    collides = collision_mask(sdf_values, margin)
+    raw = alpha * smoothness + beta * goal
+    score = torch.where(collides, torch.zeros_like(raw), raw)
+    return TrajectoryScores(score, smoothness, goal, collides, curvature, sdf_values.min(dim=-1).values)
+
+
+def select_best(scores: torch.Tensor) -> torch.Tensor:
+    """Index of the best candidate, eq. (11): (..., N) -> (...) long (first one on ties).
+
+    When every candidate scores 0 (all collide) the paper re-samples; detect that with
+    ``(scores <= 0).all(-1)`` before trusting the index.
+    """
+    return torch.argmax(scores, dim=-1)
+
+
+# --------------------------------------------------------------------------- losses (Sec. III-C)
+
+
+def _weighted_batch_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    """Mean of (...) per-sample losses; with weight (...) (bool or float), sum(w*l)/sum(w).
+
+    A zero-weight sample contributes nothing, gradient included (NaN-safe: its loss is replaced
+    by 0 before weighting). All-zero weights give a 0 loss that keeps the graph.
+    """
+    if weight is None:
+        return per_sample.mean()
+    weight = weight.to(device=per_sample.device, dtype=per_sample.dtype)
+    if weight.shape != per_sample.shape:
+        weight = weight.reshape(weight.shape + (1,) * (per_sample.ndim - weight.ndim)).expand_as(per_sample)
+    per_sample = torch.where(weight > 0, per_sample, torch.zeros_like(per_sample))
+    return (weight * per_sample).sum() / weight.sum().clamp_min(1e-12)
+
+
+def continuity_loss(positions: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """L_cont = kappa(tau)^2, eq. (15), averaged over the batch: (..., T, 3) -> scalar.
+
+    ``weight`` (...) (e.g. (B,)): per-sample weights or a bool validity mask; the result is
+    sum(w * loss) / sum(w), so padded / invalid samples (w = 0) are excluded.
+    """
+    return _weighted_batch_mean(kappa(positions) ** 2, weight)
+
+
+def goal_loss(positions: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """L_goal = ||p_T - c_target||^2, eq. (16), batch mean (weighting as in :func:`continuity_loss`)."""
+    _check_positions(positions)
+    per_sample = ((positions[..., -1, :] - target) ** 2).sum(dim=-1)
+    return _weighted_batch_mean(per_sample, weight)
+
+
+def collision_loss(sdf_values: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """L_col = 1/T sum_t min(0, D(p_t))^2, eq. (17): (..., T) signed distances -> scalar batch mean.
+
+    Only penetration (D < 0) is penalised; its gradient pushes the point out along grad D.
+    Weighting as in :func:`continuity_loss`.
+    """
+    per_sample = (torch.clamp(sdf_values, max=0.0) ** 2).mean(dim=-1)
+    return _weighted_batch_mean(per_sample, weight)
+
+
+# --------------------------------------------------------------------------- actions -> positions
+
+
+def delta_actions_to_positions(
+    actions: torch.Tensor, start_position: torch.Tensor, scale: float = METAWORLD_ACTION_SCALE
+) -> torch.Tensor:
+    """End-effector positions reached by delta actions: (..., T, A), (..., 3) -> (..., T, 3).
+
+    positions[t] = start + scale * sum_{s<=t} clip(a[s, :3], -1, 1), i.e. the position *after*
+    each action (the start itself is not included). Mirrors Meta-World's ``set_xyz_action``
+    (clip to [-1, 1], times action_scale = 1/100 m); it ignores the mocap workspace clip and the
+    lag between mocap and hand, so it is the commanded, not the achieved, path.
+    """
+    if actions.ndim < 2 or actions.shape[-1] < 3:
+        raise ValueError(f"actions must have shape (..., T, A>=3), got {tuple(actions.shape)}")
+    if start_position.shape[-1] != 3:
+        raise ValueError(f"start_position must have shape (..., 3), got {tuple(start_position.shape)}")
+    deltas = scale * torch.clamp(actions[..., :3], -1.0, 1.0)
+    return start_position.unsqueeze(-2) + torch.cumsum(deltas, dim=-2)
+
+
+def absolute_actions_to_positions(
+    actions: torch.Tensor, start_position: torch.Tensor | None = None, scale: float = 1.0
+) -> torch.Tensor:
+    """Absolute end-effector position actions: the first 3 dims are the positions, (..., T, A) -> (..., T, 3).
+
+    ``start_position`` and ``scale`` are accepted for a uniform signature and ignored.
+    """
+    if actions.ndim < 2 or actions.shape[-1] < 3:
+        raise ValueError(f"actions must have shape (..., T, A>=3), got {tuple(actions.shape)}")
+    return actions[..., :3]
+
+
+def actions_to_positions(
+    actions: torch.Tensor,
+    start_position: torch.Tensor,
+    action_space: str = "ee_delta",
+    scale: float = METAWORLD_ACTION_SCALE,
+) -> torch.Tensor:
+    """Dispatch on ``action_space``: "ee_delta" (:func:`delta_actions_to_positions`) or
+    "ee_absolute" (:func:`absolute_actions_to_positions`); anything else raises ValueError."""
+    if action_space == "ee_delta":
+        return delta_actions_to_positions(actions, start_position, scale)
+    if action_space == "ee_absolute":
+        return absolute_actions_to_positions(actions, start_position)
+    raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
+
+
+# --------------------------------------------------------------------------- statistics from data
+
+
+def _kappa_np(positions: np.ndarray) -> float:
+    second_difference = positions[2:] - 2 * positions[1:-1] + positions[:-2]
+    return float(np.linalg.norm(second_difference, axis=-1).mean())
+
+
+def window_kappas(positions: np.ndarray, horizon: int) -> np.ndarray:
+    """Eq. (7) over every length-``horizon`` window (stride 1) of one (T, 3) path -> (T-horizon+1,).
+
+    A path shorter than ``horizon`` (but T >= 3) yields one value, its whole-path kappa.
+    """
+    if horizon < 3:
+        raise ValueError(f"horizon must be >= 3 for eq. (7), got {horizon}")
+    positions = np.asarray(positions, dtype=np.float64)
+    if positions.shape[0] < 3:
+        return np.zeros(0)
+    if positions.shape[0] <= horizon:
+        return np.array([_kappa_np(positions)])
+    step_norms = np.linalg.norm(positions[2:] - 2 * positions[1:-1] + positions[:-2], axis=-1)
+    # A window of H positions holds H-2 consecutive second differences: sliding mean via cumsum.
+    cumulative = np.concatenate([[0.0], np.cumsum(step_norms)])
+    per_window = horizon - 2
+    return (cumulative[per_window:] - cumulative[:-per_window]) / per_window
+
+
+def sigma_s_from_episodes(episode_positions: Sequence[np.ndarray], horizon: int | None = None) -> float:
+    """sigma_s of eq. (8): median expert kappa (eq. 7).
+
+    With ``horizon=None`` the median is over episodes (one whole-episode kappa each); with a
+    horizon it is over all length-``horizon`` windows of all episodes. Episodes with T < 3 are
+    skipped. A zero or undefined median (straight-line experts, no usable episode) falls back to
+    :data:`SIGMA_S_FLOOR` with a warning.
+    """
+    if horizon is None:
+        values = [_kappa_np(np.asarray(p, dtype=np.float64)) for p in episode_positions if len(p) >= 3]
+    else:
+        chunks = [window_kappas(p, horizon) for p in episode_positions]
+        values = np.concatenate(chunks).tolist() if chunks else []
+    median = float(np.median(values)) if len(values) else 0.0
+    if not (np.isfinite(median) and median >= SIGMA_S_FLOOR):
+        logger.warning("sigma_s median %r below floor; using SIGMA_S_FLOOR=%g", median, SIGMA_S_FLOOR)
+        return SIGMA_S_FLOOR
+    return median
+
+
+def _workspace_diagonal(low: Sequence[float], high: Sequence[float]) -> float:
+    return float(np.linalg.norm(np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)))
+
+
+def physics_stats_from_dataset(
+    dataset,
+    *,
+    action_space: str = "ee_delta",
+    scale: float = METAWORLD_ACTION_SCALE,
+    state_position_slice: slice = slice(0, 3),
+    horizon: int | None = None,
+    target_key: str = "label.target_position",
+    workspace_low: Sequence[float] = METAWORLD_WORKSPACE_LOW,
+    workspace_high: Sequence[float] = METAWORLD_WORKSPACE_HIGH,
+) -> dict:
+    """sigma_s (eq. 8) and D_max (eq. 9) from a LeRobotDataset's expert episodes.
+
+    Per episode, the end-effector path is rebuilt from the actions exactly as candidates are at
+    inference (:func:`actions_to_positions`, deltas integrated from the episode's first
+    ``observation.state[state_position_slice]``), so expert and candidate kappas are comparable.
+
+    sigma_s: with ``horizon`` given, the median kappa over all horizon-length windows (stride 1)
+    -- the candidates scored at inference are horizon-length chunks, and a whole-episode kappa
+    mixes long still phases with the busy ones; prefer this. With ``horizon=None``, the median of
+    whole-episode kappas (the paper's literal "median over demonstrations"). Both are returned.
+
+    d_max: max over episodes of ||first ee position - target|| when ``target_key`` is a dataset
+    feature (target taken at the episode's first frame); otherwise the diagonal of the workspace
+    box [workspace_low, workspace_high] (Meta-World's: ~1.25 m), the "maximum possible distance
+    within the workspace". A zero result also falls back to the diagonal.
+
+    Returns:
+        dict(sigma_s, sigma_s_episode, sigma_s_window (None without horizon), d_max,
+        d_max_source ("dataset" | "workspace"), n_episodes, horizon).
+    """
+    if action_space not in ACTION_SPACES:
+        raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
+    columns = ["episode_index", "action", "observation.state"]
+    has_target = target_key in dataset.features
+    if has_target:
+        columns.append(target_key)
+    table = dataset.hf_dataset.select_columns(columns).with_format("numpy")[:]
+    episode_index = np.asarray(table["episode_index"]).reshape(-1)
+    actions = np.asarray(table["action"], dtype=np.float64)
+    states = np.asarray(table["observation.state"], dtype=np.float64)
+    targets = np.asarray(table[target_key], dtype=np.float64) if has_target else None
+
+    episode_positions: list[np.ndarray] = []
+    start_to_target: list[float] = []
+    for episode in np.unique(episode_index):
+        rows = np.flatnonzero(episode_index == episode)  # frames are stored in time order
+        start = states[rows[0], state_position_slice]
+        positions = actions_to_positions(
+            torch.from_numpy(actions[rows]), torch.from_numpy(start), action_space, scale
+        ).numpy()
+        episode_positions.append(positions)
+        if targets is not None:
+            start_to_target.append(float(np.linalg.norm(start - targets[rows[0], :3])))
+
+    sigma_episode = sigma_s_from_episodes(episode_positions)
+    sigma_window = sigma_s_from_episodes(episode_positions, horizon) if horizon is not None else None
+    d_max, d_max_source = 0.0, "workspace"
+    if start_to_target:
+        d_max, d_max_source = float(max(start_to_target)), "dataset"
+    if not (np.isfinite(d_max) and d_max > 0):
+        d_max, d_max_source = _workspace_diagonal(workspace_low, workspace_high), "workspace"
+    return {
+        "sigma_s": sigma_window if sigma_window is not None else sigma_episode,
+        "sigma_s_episode": sigma_episode,
+        "sigma_s_window": sigma_window,
+        "d_max": d_max,
+        "d_max_source": d_max_source,
+        "n_episodes": len(episode_positions),
+        "horizon": horizon,
+    }
