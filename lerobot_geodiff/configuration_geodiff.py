@@ -1,0 +1,300 @@
+"""Configuration of the GeoDiff policy (paper Sec. III; ``../shared/paper/geodiff.txt``).
+
+``GeodiffConfig`` extends LeRobot's :class:`DiffusionConfig`, so every U-Net, scheduler and
+optimiser knob of Diffusion Policy keeps its name and meaning; GeoDiff adds the point-cloud
+encoder, the geometric features of Sec. III-A, the physics-aware selection of Sec. III-B
+(eqs. 6-11), the physical-consistency loss of Sec. III-C (eqs. 12-17) and a switch for each of
+the paper's ablations (Fig. 5, Table IV). Defaults are sized for a 2-core CPU; paper-scale
+settings live in ``configs/policy/``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+ACTION_SPACES = ("ee_delta", "ee_absolute")
+
+
+@PreTrainedConfig.register_subclass("geodiff")
+@dataclass
+class GeodiffConfig(DiffusionConfig):
+    """GeoDiff policy configuration.
+
+    Inherited from ``DiffusionConfig`` (only the defaults change):
+        n_obs_steps=2, horizon=16, n_action_steps=8, down_dims=(64, 128, 256) (4.9 M params,
+        CPU-sized; the paper uses LeRobot's 512-1024-2048), DDPM with ``num_train_timesteps=100``
+        for training, ``pretrained_backbone_weights=None`` (nothing is downloaded).
+
+    Inputs (feature keys are read from the dataset / env features):
+        pointcloud_key: observation key of the (P, 3) world-frame point cloud in metres.
+        geometry_key: observation key of the geometric feature vector of Sec. III-A
+            (``lerobot_geodiff.geometry.geometric_feature_vector``). Datasets store it per frame;
+            when an observation lacks it (live env), the preprocessor computes it from the cloud.
+        pointcloud_num_points: P, the number of points per cloud the encoder expects.
+        state_position_slice: ``(start, stop)`` of the end-effector xyz inside ``observation.state``.
+
+    Point-cloud encoder (DP3-style: per-point MLP with LayerNorm, max-pool, projection):
+        pointcloud_encoder_dims: widths of the per-point MLP layers.
+        pointcloud_feature_dim: size of the projected cloud embedding per observation step.
+
+    Task / sub-goal label l (eq. 2):
+        use_task_label: condition on an embedding of the task text.
+        task_embedding_buckets: hash buckets of the bag-of-words text embedding (words are
+            hashed, so unseen task strings still embed; no vocabulary file needs shipping).
+        task_embedding_dim: size of the task embedding.
+
+    Clustering and target selection (eq. 1, Sec. III-A), see ``geometry.GeometryParams``:
+        cluster_eps, cluster_min_samples: DBSCAN parameters (metres, points).
+        ee_exclusion_radius: points this close to the end-effector are removed before clustering.
+        max_clusters: K, the number of non-target centroids kept in the feature vector.
+
+    Physics-aware selection (eqs. 6-11):
+        num_candidates: N trajectories sampled in ONE batched denoising pass per decision.
+        alpha, beta: weights of the smoothness S (eq. 8) and goal G (eq. 9) terms of J (eq. 6).
+        collision_margin: epsilon of eq. 10 (metres).
+        sigma_s: scale of eq. 8, the median kappa of the expert demos. ``None``: read from the
+            dataset's ``meta/geodiff.json`` at policy creation (then stored in this config).
+        d_max: D_max of eq. 9 (metres). ``None``: read like ``sigma_s``.
+        max_resamples: extra batched passes when every candidate collides (J = 0); after them
+            the candidate with the largest minimum signed distance is executed (documented
+            fallback, counted in ``policy.selection_stats``).
+        sdf_point_radius: radius of the sphere around each obstacle point in the point-cloud SDF.
+        gripper_exclusion_radius: cloud points this close to the end-effector are not obstacles.
+        target_exclusion_margin: cloud points within target radius + this margin of c_target are
+            not obstacles (the target is meant to be touched).
+
+    Action space (physics runs on end-effector positions, eq. 3):
+        action_space: ``"ee_delta"`` (Meta-World: mocap moves ``action_position_scale`` metres
+            per unit action) or ``"ee_absolute"`` (actions are xyz positions).
+        action_position_scale: metres per unit delta action.
+
+    Physical-consistency loss (eqs. 12-17):
+        lambda_phys: lambda_1 of eq. 12.
+        lambda_smooth, lambda_goal, lambda_collision: lambda_s, lambda_g, lambda_c of eq. 14.
+
+    Ablations (Fig. 5, Table IV):
+        use_pointcloud: ``False`` is the paper's "proprio-only" (no P, no clusters).
+        use_clusters: ``False`` is "w/o Cluster": no geometric features in the conditioning
+            (physics scoring still derives its target and SDF from the cloud).
+        use_physics_selection: ``False`` is "w/o physics-aware evaluation": one candidate.
+        use_physics_loss: ``False`` is "w/o physics loss": L = L_recon.
+        The DP3-style baseline is ``use_clusters=False, use_physics_selection=False,
+        use_physics_loss=False, use_task_label=False`` (see ``configs/policy/dp3_style.json``).
+    """
+
+    # Inherited structure, CPU-sized defaults (paper: horizon 16, n_obs 2, n_action 8).
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    drop_n_last_frames: int = 7
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    pretrained_backbone_weights: str | None = None
+    noise_scheduler_type: str = "DDPM"
+    num_train_timesteps: int = 100
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            # LeRobot leaves ENV features unnormalized by default; normalize them like STATE.
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Inference sampler (the paper: DDIM with 10 steps; training keeps DDPM 100).
+    inference_scheduler_type: str = "DDIM"
+    num_inference_steps: int | None = 10
+
+    # Inputs.
+    pointcloud_key: str = "observation.pointcloud"
+    geometry_key: str = "observation.geometry"
+    pointcloud_num_points: int = 512
+    state_position_slice: tuple[int, int] = (0, 3)
+
+    # Point-cloud encoder.
+    pointcloud_encoder_dims: tuple[int, ...] = (64, 128, 256)
+    pointcloud_feature_dim: int = 64
+
+    # Task label.
+    use_task_label: bool = True
+    task_embedding_buckets: int = 1024
+    task_embedding_dim: int = 16
+
+    # Clustering.
+    cluster_eps: float = 0.02
+    cluster_min_samples: int = 3
+    ee_exclusion_radius: float = 0.06
+    max_clusters: int = 4
+
+    # Physics-aware selection.
+    num_candidates: int = 5
+    alpha: float = 0.5
+    beta: float = 0.5
+    collision_margin: float = 0.005
+    sigma_s: float | None = None
+    d_max: float | None = None
+    max_resamples: int = 2
+    sdf_point_radius: float = 0.01
+    gripper_exclusion_radius: float = 0.08
+    target_exclusion_margin: float = 0.02
+
+    # Action space.
+    action_space: str = "ee_delta"
+    action_position_scale: float = 0.01
+
+    # Physical-consistency loss.
+    lambda_phys: float = 1.0
+    lambda_smooth: float = 1.0
+    lambda_goal: float = 1.0
+    lambda_collision: float = 1.0
+
+    # Ablation switches.
+    use_pointcloud: bool = True
+    use_clusters: bool = True
+    use_physics_selection: bool = True
+    use_physics_loss: bool = True
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._validate_geodiff_fields()
+
+    def _validate_geodiff_fields(self) -> None:
+        def positive(name: str, allow_none: bool = False) -> None:
+            value = getattr(self, name)
+            if value is None and allow_none:
+                return
+            if value is None or not value > 0:
+                raise ValueError(f"`{name}` must be > 0, got {value!r}.")
+
+        def non_negative(name: str) -> None:
+            value = getattr(self, name)
+            if value is None or value < 0:
+                raise ValueError(f"`{name}` must be >= 0, got {value!r}.")
+
+        for name in ("pointcloud_num_points", "pointcloud_feature_dim", "task_embedding_buckets",
+                     "task_embedding_dim", "cluster_eps", "cluster_min_samples", "num_candidates",
+                     "sdf_point_radius", "action_position_scale"):
+            positive(name)
+        for name in ("sigma_s", "d_max"):
+            positive(name, allow_none=True)
+        for name in ("alpha", "beta", "collision_margin", "max_resamples", "ee_exclusion_radius",
+                     "max_clusters", "gripper_exclusion_radius", "target_exclusion_margin",
+                     "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision"):
+            non_negative(name)
+        if self.alpha + self.beta <= 0:
+            raise ValueError("`alpha + beta` must be > 0, or every candidate scores J = 0 (eq. 6).")
+        if not self.pointcloud_encoder_dims or any(d <= 0 for d in self.pointcloud_encoder_dims):
+            raise ValueError(
+                f"`pointcloud_encoder_dims` must be non-empty positive widths, got {self.pointcloud_encoder_dims}."
+            )
+        if self.action_space not in ACTION_SPACES:
+            raise ValueError(f"`action_space` must be one of {ACTION_SPACES}, got {self.action_space!r}.")
+        if self.inference_scheduler_type not in ("DDPM", "DDIM"):
+            raise ValueError(
+                f"`inference_scheduler_type` must be 'DDPM' or 'DDIM', got {self.inference_scheduler_type!r}."
+            )
+        start, stop = self.state_position_slice
+        if not (0 <= start and stop - start == 3):
+            raise ValueError(f"`state_position_slice` must span 3 entries (x, y, z), got {self.state_position_slice}.")
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                "`n_action_steps` must be <= horizon - n_obs_steps + 1, got "
+                f"{self.n_action_steps} > {self.horizon - self.n_obs_steps + 1}."
+            )
+        if self.horizon - self.n_obs_steps + 1 < 3:
+            raise ValueError("The future part of the horizon needs >= 3 steps for kappa (eq. 7).")
+        if not self.use_pointcloud and self.use_clusters:
+            # Proprio-only removes P and therefore the clusters computed from it.
+            raise ValueError("`use_clusters=True` needs `use_pointcloud=True` (set both False for proprio-only).")
+
+    # ---- derived quantities -------------------------------------------------------------------
+
+    @property
+    def needs_geometry(self) -> bool:
+        """Whether the geometric features (target, clusters) are computed at all."""
+        return self.use_pointcloud and (
+            self.use_clusters or self.physics_selection_active or self.physics_loss_active
+        )
+
+    @property
+    def physics_selection_active(self) -> bool:
+        return self.use_pointcloud and self.use_physics_selection and self.num_candidates > 1
+
+    @property
+    def physics_loss_active(self) -> bool:
+        return self.use_pointcloud and self.use_physics_loss and self.lambda_phys > 0
+
+    @property
+    def future_steps(self) -> int:
+        """Steps of the action chunk from the current observation on: horizon - n_obs_steps + 1."""
+        return self.horizon - self.n_obs_steps + 1
+
+    def geometry_params(self):
+        """The ``geometry.GeometryParams`` these fields describe."""
+        from lerobot_geodiff.geometry import GeometryParams
+
+        return GeometryParams(
+            eps=self.cluster_eps,
+            min_samples=self.cluster_min_samples,
+            ee_exclusion_radius=self.ee_exclusion_radius,
+            max_clusters=self.max_clusters,
+        )
+
+    @property
+    def pointcloud_feature(self):
+        return self.input_features.get(self.pointcloud_key) if self.input_features else None
+
+    @property
+    def geometry_feature(self):
+        return self.input_features.get(self.geometry_key) if self.input_features else None
+
+    def validate_features(self) -> None:
+        """GeoDiff needs a state and, unless proprio-only, a (P, 3) point cloud.
+
+        (``DiffusionConfig.validate_features`` demands an image or environment_state, which
+        GeoDiff does not use.)
+        """
+        if self.robot_state_feature is None:
+            raise ValueError("GeoDiff needs `observation.state` among the input features.")
+        state_dim = self.robot_state_feature.shape[0]
+        if self.state_position_slice[1] > state_dim:
+            raise ValueError(
+                f"`state_position_slice` {self.state_position_slice} exceeds the state size {state_dim}."
+            )
+        if self.action_feature is None:
+            raise ValueError("GeoDiff needs an `action` output feature.")
+        if self.action_feature.shape[0] < 3:
+            raise ValueError(f"Actions must start with 3 translational entries, got shape {self.action_feature.shape}.")
+        if self.use_pointcloud:
+            pc = self.pointcloud_feature
+            if pc is None:
+                raise ValueError(
+                    f"`use_pointcloud=True` but `{self.pointcloud_key}` is not an input feature; available: "
+                    f"{sorted(self.input_features)}. Set `use_pointcloud=false` for the proprio-only ablation."
+                )
+            if len(pc.shape) != 2 or pc.shape[1] != 3:
+                raise ValueError(f"`{self.pointcloud_key}` must have shape (P, 3), got {tuple(pc.shape)}.")
+            if pc.shape[0] != self.pointcloud_num_points:
+                raise ValueError(
+                    f"`{self.pointcloud_key}` has {pc.shape[0]} points but `pointcloud_num_points` is "
+                    f"{self.pointcloud_num_points}."
+                )
+        geo = self.geometry_feature
+        if geo is not None:
+            from lerobot_geodiff.geometry import geometric_feature_dim
+
+            expected = geometric_feature_dim(self.max_clusters)
+            if tuple(geo.shape) != (expected,):
+                raise ValueError(
+                    f"`{self.geometry_key}` has shape {tuple(geo.shape)} but max_clusters={self.max_clusters} "
+                    f"needs ({expected},): the dataset was built with other geometry parameters."
+                )
+
+    @property
+    def image_features(self) -> dict:
+        # GeoDiff conditions on geometry, not pixels: a dataset's optional RGB stream (kept for the
+        # image Diffusion Policy baseline) is ignored instead of building a ResNet.
+        return {}

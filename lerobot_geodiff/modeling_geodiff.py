@@ -1,0 +1,566 @@
+"""GeoDiff policy: LeRobot's conditional 1-D U-Net diffusion, conditioned on geometry, with
+physics-aware best-of-N selection (paper Sec. III, Algorithms 1-2).
+
+The thin :class:`GeodiffPolicy` wraps :class:`GeodiffModel`, a subclass of LeRobot's
+``DiffusionModel`` that reuses its U-Net (``DiffusionConditionalUnet1d``), its noise scheduler
+factory and its sampling loop (``conditional_sample``), and replaces only:
+
+- the conditioning ``F = f(c_target, s_r, d, P, l)`` (eq. 2): state, a DP3-style point-cloud
+  embedding, the geometric feature vector of ``geometry.py`` and a task-text embedding, over
+  ``n_obs_steps``;
+- the loss: ``L = L_recon + lambda1 * (ls*L_cont + lg*L_goal + lc*L_col)`` (eqs. 12-17), the
+  physics terms computed on the predicted clean trajectory in metres;
+- generation: N candidates per observation in one batched pass, scored with
+  ``physics.trajectory_score`` (eq. 6) and the best executed (eq. 11).
+
+Tensor shapes: B batch, S n_obs_steps, P points, H horizon, A action dim, N candidates,
+T future steps (H - S + 1), D geometric-feature dim, K max clusters.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import zlib
+from collections import Counter, deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from lerobot.configs import NormalizationMode
+from lerobot.policies.diffusion.modeling_diffusion import (
+    DiffusionConditionalUnet1d,
+    DiffusionModel,
+    DiffusionPolicy,
+    _make_noise_scheduler,
+)
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from lerobot_geodiff import geometry, physics
+from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+
+logger = logging.getLogger(__name__)
+
+GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoders
+# ---------------------------------------------------------------------------------------------
+
+
+class PointCloudEncoder(nn.Module):
+    """DP3-style encoder: per-point MLP (Linear, LayerNorm, ReLU), max-pool over points, projection.
+
+    (..., P, 3) normalized xyz -> (..., out_dim). Max-pooling makes it invariant to point order.
+    """
+
+    def __init__(self, hidden_dims: tuple[int, ...], out_dim: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_dim = 3
+        for width in hidden_dims:
+            layers += [nn.Linear(in_dim, width), nn.LayerNorm(width), nn.ReLU()]
+            in_dim = width
+        self.point_mlp = nn.Sequential(*layers)
+        self.projection = nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim))
+
+    def forward(self, points: Tensor) -> Tensor:
+        return self.projection(self.point_mlp(points).max(dim=-2).values)
+
+
+class HashedTextEmbedding(nn.Module):
+    """Bag-of-words embedding of the task / sub-goal text l (eq. 2), words hashed into buckets.
+
+    Hashing (crc32, stable across processes) needs no vocabulary file and embeds unseen strings;
+    a learned per-bucket vector is averaged over the words.
+    """
+
+    def __init__(self, num_buckets: int, dim: int):
+        super().__init__()
+        self.num_buckets = num_buckets
+        self.embedding = nn.EmbeddingBag(num_buckets, dim, mode="mean")
+        self._cache: dict[str, list[int]] = {}
+
+    def _bucket_ids(self, text: str) -> list[int]:
+        if text not in self._cache:
+            words = re.findall(r"[a-z0-9]+", text.lower()) or [""]
+            self._cache[text] = [zlib.crc32(w.encode()) % self.num_buckets for w in words]
+        return self._cache[text]
+
+    def forward(self, texts: list[str]) -> Tensor:
+        device = self.embedding.weight.device
+        ids = [self._bucket_ids(t) for t in texts]
+        flat = torch.tensor([i for row in ids for i in row], dtype=torch.long, device=device)
+        offsets = torch.tensor([0] + [len(r) for r in ids[:-1]], dtype=torch.long, device=device).cumsum(0)
+        return self.embedding(flat, offsets)
+
+
+# ---------------------------------------------------------------------------------------------
+# Model
+# ---------------------------------------------------------------------------------------------
+
+
+class GeodiffModel(DiffusionModel):
+    """LeRobot's ``DiffusionModel`` with GeoDiff conditioning, physics loss and best-of-N sampling.
+
+    Buffers (saved in the checkpoint, filled from dataset stats on creation):
+        pointcloud_low, pointcloud_high (3,): per-xyz bounds of the cloud (never per point index).
+        action_offset, action_scale (A,): raw action = normalized * scale + offset, so physics runs
+            in physical units whatever the ACTION normalization mode.
+    """
+
+    def __init__(self, config: GeodiffConfig):
+        # Not DiffusionModel.__init__: it sizes the U-Net conditioning for images/env state only.
+        nn.Module.__init__(self)
+        self.config = config
+        state_dim = config.robot_state_feature.shape[0]
+        action_dim = config.action_feature.shape[0]
+
+        per_step_dim = state_dim
+        if config.use_pointcloud:
+            self.pointcloud_encoder = PointCloudEncoder(config.pointcloud_encoder_dims, config.pointcloud_feature_dim)
+            per_step_dim += config.pointcloud_feature_dim
+        if config.use_clusters:
+            per_step_dim += self.geometry_condition_dim(config.max_clusters)
+        global_cond_dim = per_step_dim * config.n_obs_steps
+        if config.use_task_label:
+            self.task_embedding = HashedTextEmbedding(config.task_embedding_buckets, config.task_embedding_dim)
+            global_cond_dim += config.task_embedding_dim
+
+        self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=global_cond_dim)
+        if config.compile_model:
+            self.unet = torch.compile(self.unet, mode=config.compile_mode)
+
+        scheduler_kwargs = dict(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_start=config.beta_start,
+            beta_end=config.beta_end,
+            beta_schedule=config.beta_schedule,
+            clip_sample=config.clip_sample,
+            clip_sample_range=config.clip_sample_range,
+            prediction_type=config.prediction_type,
+        )
+        self.noise_scheduler = _make_noise_scheduler(config.noise_scheduler_type, **scheduler_kwargs)
+        # Trained with DDPM's forward process; sampled with DDIM (same betas, so the same eps-model).
+        self.inference_scheduler = _make_noise_scheduler(config.inference_scheduler_type, **scheduler_kwargs)
+        self.num_inference_steps = config.num_inference_steps or config.num_train_timesteps
+
+        self.register_buffer("pointcloud_low", torch.full((3,), -1.0))
+        self.register_buffer("pointcloud_high", torch.full((3,), 1.0))
+        self.register_buffer("action_offset", torch.zeros(action_dim))
+        self.register_buffer("action_scale", torch.ones(action_dim))
+        self.register_buffer(
+            "alphas_cumprod", torch.as_tensor(self.noise_scheduler.alphas_cumprod, dtype=torch.float32)
+        )
+
+    @staticmethod
+    def geometry_condition_dim(max_clusters: int) -> int:
+        # target xyz, d, target radius, target valid, K centroids xyz, K radii, K mask.
+        return 3 + 1 + 1 + 1 + max_clusters * 5
+
+    # ---- normalization helpers ---------------------------------------------------------------
+
+    def set_normalization_from_stats(self, dataset_stats: dict[str, dict[str, Any]] | None) -> None:
+        """Fill the buffers from LeRobot dataset stats (per-index stats are reduced per channel)."""
+        if not dataset_stats:
+            return
+        cfg = self.config
+        pc_stats = dataset_stats.get(cfg.pointcloud_key)
+        if pc_stats is not None and "min" in pc_stats:
+            low = torch.as_tensor(pc_stats["min"], dtype=torch.float32).reshape(-1, 3).amin(0)
+            high = torch.as_tensor(pc_stats["max"], dtype=torch.float32).reshape(-1, 3).amax(0)
+            self.pointcloud_low.copy_(low)
+            self.pointcloud_high.copy_(torch.maximum(high, low + 1e-3))
+        act_stats = dataset_stats.get(ACTION)
+        mode = cfg.normalization_mapping.get("ACTION", NormalizationMode.IDENTITY)
+        if act_stats is None or mode is NormalizationMode.IDENTITY:
+            return
+        if mode is NormalizationMode.MIN_MAX:
+            low = torch.as_tensor(act_stats["min"], dtype=torch.float32)
+            high = torch.as_tensor(act_stats["max"], dtype=torch.float32)
+            # LeRobot maps [min, max] -> [-1, 1] with denominator (max - min) clamped at eps.
+            self.action_scale.copy_((high - low).clamp_min(1e-8) / 2)
+            self.action_offset.copy_((high + low) / 2)
+        elif mode is NormalizationMode.MEAN_STD:
+            self.action_scale.copy_(torch.as_tensor(act_stats["std"], dtype=torch.float32).clamp_min(1e-8))
+            self.action_offset.copy_(torch.as_tensor(act_stats["mean"], dtype=torch.float32))
+        else:
+            raise ValueError(f"GeoDiff physics does not support ACTION normalization mode {mode}.")
+
+    def normalize_positions(self, xyz: Tensor) -> Tensor:
+        """(..., 3) metres -> [-1, 1] per channel using the cloud bounds."""
+        return (xyz - self.pointcloud_low) / (self.pointcloud_high - self.pointcloud_low) * 2 - 1
+
+    def unnormalize_actions(self, actions: Tensor) -> Tensor:
+        return actions * self.action_scale + self.action_offset
+
+    # ---- conditioning F (eq. 2) --------------------------------------------------------------
+
+    def _geometry_condition(self, geometry_vec: Tensor) -> Tensor:
+        """(B, S, D) raw geometric features -> (B, S, geometry_condition_dim) normalized."""
+        parts = geometry.split_geometric_features(geometry_vec, self.config.max_clusters)
+        extent = (self.pointcloud_high - self.pointcloud_low).norm()
+        mask = parts["mask"].to(geometry_vec.dtype)
+        centroids = self.normalize_positions(parts["centroids"]) * mask.unsqueeze(-1)
+        return torch.cat(
+            [
+                self.normalize_positions(parts["target"]),
+                parts["distance"] / extent,
+                (parts["target_radius"] / extent).unsqueeze(-1),
+                parts["target_valid"].to(geometry_vec.dtype).unsqueeze(-1),
+                centroids.flatten(-2),
+                (parts["radii"] / extent) * mask,
+                mask,
+            ],
+            dim=-1,
+        )
+
+    def _prepare_global_conditioning(self, batch: dict[str, Any]) -> Tensor:
+        """Encode F over the n_obs_steps observations -> (B, global_cond_dim)."""
+        cfg = self.config
+        features = [batch[OBS_STATE]]  # (B, S, state_dim), normalized by the preprocessor
+        if cfg.use_pointcloud:
+            features.append(self.pointcloud_encoder(self.normalize_positions(batch[cfg.pointcloud_key])))
+        if cfg.use_clusters:
+            features.append(self._geometry_condition(batch[cfg.geometry_key]))
+        cond = torch.cat(features, dim=-1).flatten(start_dim=1)
+        if cfg.use_task_label:
+            cond = torch.cat([cond, self.task_embedding(_task_texts(batch, cond.shape[0]))], dim=-1)
+        return cond
+
+    # ---- physics in metres -------------------------------------------------------------------
+
+    def _current(self, batch: dict[str, Any], key: str) -> Tensor:
+        return batch[key][:, self.config.n_obs_steps - 1]
+
+    def scene_physics(self, batch: dict[str, Any]) -> Scene:
+        """The current scene in metres: target, end-effector and the obstacle SDF.
+
+        Obstacles are the current cloud's points minus the target cluster and the gripper
+        (``geometry.obstacle_mask``).
+        """
+        cfg = self.config
+        parts = geometry.split_geometric_features(self._current(batch, cfg.geometry_key), cfg.max_clusters)
+        points = self._current(batch, cfg.pointcloud_key)
+        mask = geometry.obstacle_mask(
+            points,
+            parts["target"],
+            parts["target_radius"],
+            parts["ee_position"],
+            ee_radius=cfg.gripper_exclusion_radius,
+            target_margin=cfg.target_exclusion_margin,
+            target_valid=parts["target_valid"] > 0.5,
+        )
+        return Scene(parts["target"], parts["target_valid"] > 0.5, parts["ee_position"], points, mask, cfg.sdf_point_radius)
+
+    def future_positions(self, normalized_actions: Tensor, ee_position: Tensor) -> Tensor:
+        """(..., H, A) normalized actions -> (..., T, 3) end-effector positions in metres (eq. 3)."""
+        cfg = self.config
+        future = self.unnormalize_actions(normalized_actions[..., cfg.n_obs_steps - 1 :, :])
+        start = ee_position.reshape(ee_position.shape[:1] + (1,) * (future.ndim - 3) + (3,))
+        start = start.expand(future.shape[:-2] + (3,))
+        return physics.actions_to_positions(
+            future, start, action_space=cfg.action_space, scale=cfg.action_position_scale
+        )
+
+    # ---- training (Algorithm 2) --------------------------------------------------------------
+
+    def compute_loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        """L = L_recon + lambda1 * L_phys (eq. 12). Returns the loss and its logged terms."""
+        cfg = self.config
+        trajectory = batch[ACTION]  # (B, H, A)
+        bsize = trajectory.shape[0]
+        global_cond = self._prepare_global_conditioning(batch)
+
+        eps = torch.randn_like(trajectory)
+        timesteps = torch.randint(0, cfg.num_train_timesteps, (bsize,), device=trajectory.device).long()
+        noisy = self.noise_scheduler.add_noise(trajectory, eps, timesteps)  # eq. 4
+        pred = self.unet(noisy, timesteps, global_cond=global_cond)
+
+        target = eps if cfg.prediction_type == "epsilon" else trajectory
+        recon = F.mse_loss(pred, target, reduction="none")  # eq. 13
+        if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
+            valid = (~batch["action_is_pad"]).unsqueeze(-1).to(recon.dtype)
+            loss_recon = (recon * valid).sum() / (valid.sum() * recon.shape[-1]).clamp_min(1)
+        else:
+            loss_recon = recon.mean()
+
+        logs = {"loss_recon": loss_recon.item()}
+        if not cfg.physics_loss_active:
+            logs.update(loss_phys=0.0, loss_cont=0.0, loss_goal=0.0, loss_col=0.0)
+            return loss_recon, logs
+
+        # Predicted clean trajectory tau^(0) from the network output.
+        alpha_bar = self.alphas_cumprod.to(trajectory.device)[timesteps].view(-1, 1, 1)
+        if cfg.prediction_type == "epsilon":
+            clean = (noisy - (1 - alpha_bar).sqrt() * pred) / alpha_bar.sqrt()
+        else:
+            clean = pred
+        # Weight by alpha_bar_k: at high noise the clean estimate is meaningless and its
+        # 1/sqrt(alpha_bar) factor would blow up the gradient.
+        weight = alpha_bar.view(-1)
+        if "action_is_pad" in batch:
+            weight = weight * (~batch["action_is_pad"][:, cfg.n_obs_steps - 1 :].any(-1)).to(weight.dtype)
+        scene = self.scene_physics(batch)
+        positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
+
+        loss_cont = physics.continuity_loss(positions, weight=weight)  # eq. 15
+        goal_weight = weight * scene.target_valid.to(weight.dtype)
+        loss_goal = physics.goal_loss(positions, scene.target, weight=goal_weight)  # eq. 16
+        loss_col = physics.collision_loss(scene.sdf(positions), weight=weight)  # eq. 17
+        loss_phys = cfg.lambda_smooth * loss_cont + cfg.lambda_goal * loss_goal + cfg.lambda_collision * loss_col
+        loss = loss_recon + cfg.lambda_phys * loss_phys
+        logs.update(
+            loss_phys=loss_phys.item(), loss_cont=loss_cont.item(), loss_goal=loss_goal.item(), loss_col=loss_col.item()
+        )
+        return loss, logs
+
+    # ---- inference (Algorithm 1) -------------------------------------------------------------
+
+    def conditional_sample(self, batch_size, global_cond=None, generator=None, noise=None) -> Tensor:
+        """LeRobot's sampling loop, run with the inference scheduler (DDIM, 10 steps by default)."""
+        training_scheduler = self.noise_scheduler
+        self.noise_scheduler = self.inference_scheduler
+        try:
+            return super().conditional_sample(batch_size, global_cond=global_cond, generator=generator, noise=noise)
+        finally:
+            self.noise_scheduler = training_scheduler
+
+    def sample_candidates(self, global_cond: Tensor, num_candidates: int, noise: Tensor | None = None) -> Tensor:
+        """N candidates per observation in ONE batched denoising pass: (B, C) -> (B, N, H, A)."""
+        bsize = global_cond.shape[0]
+        cond = global_cond.repeat_interleave(num_candidates, dim=0)
+        if noise is not None:
+            noise = noise.reshape(bsize * num_candidates, *noise.shape[-2:])
+        samples = self.conditional_sample(bsize * num_candidates, global_cond=cond, noise=noise)
+        return samples.reshape(bsize, num_candidates, *samples.shape[1:])
+
+    def generate_actions(self, batch: dict[str, Any], noise: Tensor | None = None) -> tuple[Tensor, dict]:
+        """Sample, score (eq. 6) and select (eq. 11): returns (B, n_action_steps, A) and a report."""
+        cfg = self.config
+        global_cond = self._prepare_global_conditioning(batch)
+        bsize = global_cond.shape[0]
+        if not cfg.physics_selection_active:
+            actions = self.sample_candidates(global_cond, 1, noise=noise)[:, 0]
+            return self._executed_part(actions), {}
+
+        n = cfg.num_candidates
+        scene = self.scene_physics(batch)
+        candidates = self.sample_candidates(global_cond, n, noise=noise)  # (B, N, H, A)
+        report = self._score(candidates, scene)
+        resamples = torch.zeros(bsize, dtype=torch.long, device=global_cond.device)
+        for _ in range(cfg.max_resamples):
+            all_invalid = report["collides"].all(dim=1)  # (B,)
+            if not all_invalid.any():
+                break
+            rows = all_invalid.nonzero().squeeze(1)
+            fresh = self.sample_candidates(global_cond[rows], n)
+            fresh_report = self._score(fresh, scene.rows(rows))
+            candidates[rows] = fresh
+            for key, value in fresh_report.items():
+                report[key][rows] = value
+            resamples[rows] += 1
+
+        all_invalid = report["collides"].all(dim=1)
+        # J = 0 everywhere: execute the candidate that stays farthest from obstacles (fallback).
+        chosen = torch.where(all_invalid, report["min_clearance"].argmax(dim=1), report["score"].argmax(dim=1))
+        actions = candidates[torch.arange(bsize, device=candidates.device), chosen]
+        report.update(chosen=chosen, resamples=resamples, fallback=all_invalid, candidates=candidates)
+        return self._executed_part(actions), report
+
+    def _score(self, candidates: Tensor, scene: Scene) -> dict[str, Tensor]:
+        """Eq. 6 for (B, N, H, A) candidates -> dict of (B, N) tensors (+ positions (B, N, T, 3))."""
+        cfg = self.config
+        positions = self.future_positions(candidates, scene.ee_position)  # (B, N, T, 3)
+        result = physics.trajectory_score(
+            positions,
+            scene.target.unsqueeze(1),
+            scene.sdf,
+            alpha=cfg.alpha,
+            beta=cfg.beta * scene.target_valid.to(positions.dtype).unsqueeze(1),
+            sigma_s=cfg.sigma_s,
+            d_max=cfg.d_max,
+            margin=cfg.collision_margin,
+        )
+        return {
+            "score": result.score,
+            "smoothness": result.smoothness,
+            "goal": result.goal,
+            "collides": result.collides,
+            "min_clearance": result.min_clearance,
+            "positions": positions,
+        }
+
+    def _executed_part(self, actions: Tensor) -> Tensor:
+        start = self.config.n_obs_steps - 1
+        return actions[:, start : start + self.config.n_action_steps]
+
+
+@dataclass
+class Scene:
+    """Per-observation physics inputs in metres: target (B, 3), target_valid (B,), ee_position (B, 3),
+    cloud points (B, P, 3) and their obstacle mask (B, P)."""
+
+    target: Tensor
+    target_valid: Tensor
+    ee_position: Tensor
+    points: Tensor
+    obstacle_mask: Tensor
+    sdf_radius: float
+
+    def __post_init__(self):
+        self.sdf = geometry.PointCloudSDF(self.points, radius=self.sdf_radius, mask=self.obstacle_mask)
+
+    def rows(self, rows: Tensor) -> Scene:
+        return Scene(
+            self.target[rows], self.target_valid[rows], self.ee_position[rows],
+            self.points[rows], self.obstacle_mask[rows], self.sdf_radius,
+        )
+
+
+def _task_texts(batch: dict[str, Any], batch_size: int) -> list[str]:
+    """The task strings of a batch; a missing label embeds as "" (logged once)."""
+    task = batch.get("task")
+    if task is None:
+        if not getattr(_task_texts, "_warned", False):
+            logger.warning("GeoDiff: no 'task' in the batch; the task label l embeds as an empty string.")
+            _task_texts._warned = True
+        return [""] * batch_size
+    if isinstance(task, str):
+        return [task] * batch_size
+    task = list(task)
+    if len(task) == 1 and batch_size > 1:
+        return task * batch_size
+    if len(task) != batch_size:
+        raise ValueError(f"'task' has {len(task)} entries for a batch of {batch_size}.")
+    return task
+
+
+# ---------------------------------------------------------------------------------------------
+# Policy
+# ---------------------------------------------------------------------------------------------
+
+
+class GeodiffPolicy(DiffusionPolicy):
+    """GeoDiff (Algorithm 1 at inference, Algorithm 2 in training) as a LeRobot policy.
+
+    Inherits ``DiffusionPolicy``'s action queue, ``select_action`` and ``get_optim_params`` (every
+    parameter lives in ``self.diffusion``); adds queues for the cloud and geometric features.
+    After each decision ``self.last_selection`` holds the candidates, their scores and the choice.
+    """
+
+    config_class = GeodiffConfig
+    name = "geodiff"
+
+    def __init__(
+        self,
+        config: GeodiffConfig,
+        dataset_stats: dict[str, dict[str, Tensor]] | None = None,
+        dataset_meta: Any | None = None,
+        **kwargs,
+    ):
+        PreTrainedPolicy.__init__(self, config)
+        config.validate_features()
+        resolve_physics_constants(config, dataset_meta)
+        self.config = config
+        self._queues = None
+        self.diffusion = GeodiffModel(config)
+        self.diffusion.set_normalization_from_stats(dataset_stats)
+        self.last_selection: dict[str, Tensor] = {}
+        self.selection_stats: Counter = Counter()
+        self._task: list[str] | None = None
+        self.reset()
+
+    def reset(self):
+        super().reset()
+        for key in (self.config.pointcloud_key, self.config.geometry_key):
+            if key in self.config.input_features or key == self.config.geometry_key and self.config.needs_geometry:
+                self._queues[key] = deque(maxlen=self.config.n_obs_steps)
+        self._task = None
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Any], noise: Tensor | None = None) -> Tensor:
+        queues_populated = any(len(q) > 0 for q in self._queues.values())
+        if queues_populated:
+            stacked = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._queues if k != ACTION and self._queues[k]}
+        else:
+            stacked = dict(batch)
+        if "task" in batch:
+            stacked["task"] = batch["task"]
+        elif self._task is not None:
+            stacked["task"] = self._task
+        actions, report = self.diffusion.generate_actions(stacked, noise=noise)
+        if report:
+            self.last_selection = {k: v.detach().cpu() for k, v in report.items()}
+            self.selection_stats["decisions"] += report["chosen"].numel()
+            self.selection_stats["resampled"] += int((report["resamples"] > 0).sum())
+            self.selection_stats["fallback"] += int(report["fallback"].sum())
+        return actions
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Any], noise: Tensor | None = None) -> Tensor:
+        if "task" in batch:
+            self._task = batch["task"]
+        return super().select_action(batch, noise=noise)
+
+    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        """Training loss (eq. 12) and its terms for lerobot-train's logger (and wandb)."""
+        return self.diffusion.compute_loss(batch)
+
+
+def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -> None:
+    """Fill ``sigma_s`` (eq. 8) and ``d_max`` (eq. 9) from the dataset when the config leaves them None.
+
+    Source, in order: the config; the dataset's ``meta/geodiff.json`` (written by the demo
+    scripts); ``physics.physics_stats_from_dataset`` on the local dataset. The values are written
+    into the config, so they are saved with the checkpoint.
+    """
+    if config.sigma_s is not None and config.d_max is not None:
+        return
+    stats: dict[str, Any] = {}
+    root = getattr(dataset_meta, "root", None)
+    if root is not None and (Path(root) / GEODIFF_META_RELPATH).is_file():
+        stats = json.loads((Path(root) / GEODIFF_META_RELPATH).read_text())
+        _check_geometry_params(config, stats.get("geometry_params"))
+    elif root is not None and config.needs_geometry:
+        from lerobot.datasets import LeRobotDataset
+
+        logger.info("GeoDiff: %s missing, computing sigma_s and d_max from the dataset.", GEODIFF_META_RELPATH)
+        dataset = LeRobotDataset(dataset_meta.repo_id, root=root)
+        stats = physics.physics_stats_from_dataset(
+            dataset, action_space=config.action_space, scale=config.action_position_scale, horizon=config.future_steps
+        )
+    if config.sigma_s is None and stats.get("sigma_s") is not None:
+        config.sigma_s = float(stats["sigma_s"])
+    if config.d_max is None and stats.get("d_max") is not None:
+        config.d_max = float(stats["d_max"])
+    if config.physics_selection_active and (config.sigma_s is None or config.d_max is None):
+        raise ValueError(
+            "GeoDiff physics-aware selection needs `sigma_s` and `d_max` (eqs. 8-9): set "
+            "--policy.sigma_s/--policy.d_max or train on a dataset with meta/geodiff.json."
+        )
+
+
+def _check_geometry_params(config: GeodiffConfig, recorded: dict | None) -> None:
+    """The stored observation.geometry was computed with the dataset's clustering parameters."""
+    if not recorded or not config.use_clusters:
+        return
+    ours = {
+        "eps": config.cluster_eps,
+        "min_samples": config.cluster_min_samples,
+        "ee_exclusion_radius": config.ee_exclusion_radius,
+        "max_clusters": config.max_clusters,
+    }
+    mismatched = {k: (v, recorded[k]) for k, v in ours.items() if k in recorded and recorded[k] != v}
+    if mismatched:
+        raise ValueError(
+            "The dataset's observation.geometry was built with other clustering parameters "
+            f"(policy vs dataset): {mismatched}. Use the dataset's values or rebuild the dataset."
+        )

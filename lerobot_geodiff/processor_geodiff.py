@@ -1,0 +1,134 @@
+"""Pre/post-processor pipelines of the GeoDiff policy.
+
+Preprocessor: rename -> add batch dim -> geometric features (computed from the cloud when the
+observation lacks them, i.e. in a live env; datasets store them) -> device -> normalize.
+Postprocessor: unnormalize -> cpu.
+
+The point cloud and the geometric features are excluded from LeRobot's normalizer on purpose:
+its stats for a (P, 3) cloud are per point *index*, which is meaningless for an unordered set,
+and the physics terms need metres. The model normalizes them per xyz channel itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from lerobot.configs import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType
+from lerobot.processor import (
+    NormalizerProcessorStep,
+    ObservationProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStepRegistry,
+)
+from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from lerobot.utils.constants import OBS_STATE
+
+from lerobot_geodiff import geometry
+from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+
+
+@ProcessorStepRegistry.register(name="geodiff_geometric_features")
+@dataclass
+class GeometricFeaturesProcessorStep(ObservationProcessorStep):
+    """Adds ``geometry_key`` = ``geometry.geometric_features_batch(cloud, ee xyz)`` when absent.
+
+    Runs before normalization, so the cloud and the state are in metres. Clustering runs on the
+    CPU (scikit-learn DBSCAN); the cloud is (B, P, 3) from a vector env or (B, S, P, 3).
+    """
+
+    pointcloud_key: str = "observation.pointcloud"
+    geometry_key: str = "observation.geometry"
+    state_position_slice: tuple[int, int] = (0, 3)
+    eps: float = 0.02
+    min_samples: int = 3
+    ee_exclusion_radius: float = 0.06
+    max_clusters: int = 4
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self.geometry_key in observation:
+            return observation
+        if self.pointcloud_key not in observation:
+            raise KeyError(
+                f"GeoDiff needs `{self.pointcloud_key}` to compute `{self.geometry_key}`; observation keys: "
+                f"{sorted(k for k in observation if isinstance(k, str))}."
+            )
+        if OBS_STATE not in observation:
+            raise KeyError(f"GeoDiff needs `{OBS_STATE}` (end-effector position) to compute `{self.geometry_key}`.")
+        cloud = torch.as_tensor(observation[self.pointcloud_key])
+        state = torch.as_tensor(observation[OBS_STATE])
+        start, stop = self.state_position_slice
+        lead_shape = cloud.shape[:-2]
+        flat_cloud = cloud.reshape(-1, *cloud.shape[-2:])
+        flat_ee = state[..., start:stop].reshape(-1, 3)
+        features = geometry.geometric_features_batch(flat_cloud, flat_ee, self._params())
+        observation = dict(observation)
+        observation[self.geometry_key] = features.reshape(*lead_shape, -1).to(cloud.device)
+        return observation
+
+    def _params(self) -> geometry.GeometryParams:
+        if not hasattr(self, "_cached_params"):
+            self._cached_params = geometry.GeometryParams(
+                eps=self.eps,
+                min_samples=self.min_samples,
+                ee_exclusion_radius=self.ee_exclusion_radius,
+                max_clusters=self.max_clusters,
+            )
+        return self._cached_params
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "pointcloud_key": self.pointcloud_key,
+            "geometry_key": self.geometry_key,
+            "state_position_slice": list(self.state_position_slice),
+            "eps": self.eps,
+            "min_samples": self.min_samples,
+            "ee_exclusion_radius": self.ee_exclusion_radius,
+            "max_clusters": self.max_clusters,
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        obs = features.get(PipelineFeatureType.OBSERVATION, {})
+        if self.pointcloud_key in obs and self.geometry_key not in obs:
+            obs[self.geometry_key] = PolicyFeature(
+                type=FeatureType.STATE, shape=(geometry.geometric_feature_dim(self.max_clusters),)
+            )
+        return features
+
+
+def make_geodiff_pre_post_processors(
+    config: GeodiffConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """Builds GeoDiff's pipelines (see the module docstring for the step order)."""
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    metric_keys = {config.pointcloud_key, config.geometry_key}
+    steps.normalize = NormalizerProcessorStep(
+        features={k: v for k, v in {**config.input_features, **config.output_features}.items() if k not in metric_keys},
+        norm_map=config.normalization_mapping,
+        stats=dataset_stats,
+    )
+    input_steps = [steps.rename_observations, steps.add_batch_dim]
+    if config.needs_geometry:
+        input_steps.append(
+            GeometricFeaturesProcessorStep(
+                pointcloud_key=config.pointcloud_key,
+                geometry_key=config.geometry_key,
+                state_position_slice=tuple(config.state_position_slice),
+                eps=config.cluster_eps,
+                min_samples=config.cluster_min_samples,
+                ee_exclusion_radius=config.ee_exclusion_radius,
+                max_clusters=config.max_clusters,
+            )
+        )
+    input_steps += [steps.to_device, steps.normalize]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu])
