@@ -1,0 +1,325 @@
+"""GeodiffConfig validation, ablation switches, best-of-N selection, save/load and plugin discovery."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot.configs import FeatureType, PolicyFeature
+
+from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.geometry import GeometryParams, geometric_feature_vector
+from lerobot_geodiff.modeling_geodiff import GeodiffPolicy, HashedTextEmbedding
+from lerobot_geodiff.processor_geodiff import make_geodiff_pre_post_processors
+
+from .conftest import make_config, make_stats, synthetic_scene
+
+
+def _batch(cfg: GeodiffConfig, rng: np.random.Generator, batch_size: int = 3, with_action: bool = True):
+    clouds, geos, states = [], [], []
+    for _ in range(batch_size):
+        cloud, _ = synthetic_scene(rng, cfg.pointcloud_num_points)
+        ee = np.array([0.0, 0.6, 0.2], np.float32)
+        geo = geometric_feature_vector(cloud, ee, cfg.geometry_params()).vector
+        clouds.append(np.stack([cloud] * cfg.n_obs_steps))
+        geos.append(np.stack([geo] * cfg.n_obs_steps))
+        states.append(np.stack([np.r_[ee, 0.5]] * cfg.n_obs_steps))
+    batch = {
+        "observation.pointcloud": torch.tensor(np.stack(clouds)),
+        "observation.geometry": torch.tensor(np.stack(geos)),
+        "observation.state": torch.tensor(np.stack(states), dtype=torch.float32),
+        "task": ["pick the puck and place it"] * batch_size,
+    }
+    if with_action:
+        batch["action"] = torch.rand(batch_size, cfg.horizon, 4) * 2 - 1
+        batch["action_is_pad"] = torch.zeros(batch_size, cfg.horizon, dtype=torch.bool)
+    return batch
+
+
+def _observation(batch: dict, step: int = -1) -> dict:
+    """One env observation (B, ...) from a stacked (B, S, ...) batch."""
+    return {
+        "observation.pointcloud": batch["observation.pointcloud"][:, step],
+        "observation.state": batch["observation.state"][:, step],
+        "task": batch["task"],
+    }
+
+
+# ---- configuration -----------------------------------------------------------------------------
+
+
+def test_defaults_follow_the_paper_and_cpu_sizing():
+    cfg = GeodiffConfig()
+    assert (cfg.noise_scheduler_type, cfg.num_train_timesteps) == ("DDPM", 100)
+    assert (cfg.inference_scheduler_type, cfg.num_inference_steps) == ("DDIM", 10)
+    assert (cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps) == (16, 2, 8)
+    assert cfg.num_candidates == 5
+    assert cfg.down_dims == (64, 128, 256)
+    assert cfg.pretrained_backbone_weights is None
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("num_candidates", 0),
+        ("alpha", -1.0),
+        ("sigma_s", 0.0),
+        ("d_max", -0.1),
+        ("cluster_eps", 0.0),
+        ("max_resamples", -1),
+        ("lambda_phys", -0.5),
+        ("action_space", "joint_magic"),
+        ("inference_scheduler_type", "PNDM"),
+        ("pointcloud_encoder_dims", ()),
+        ("state_position_slice", (0, 2)),
+        ("n_action_steps", 20),
+    ],
+)
+def test_invalid_fields_are_rejected_by_name(field, value):
+    with pytest.raises(ValueError, match=field.split("_")[0]):
+        GeodiffConfig(**{field: value})
+
+
+def test_alpha_and_beta_cannot_both_be_zero():
+    with pytest.raises(ValueError, match="alpha \\+ beta"):
+        GeodiffConfig(alpha=0.0, beta=0.0)
+
+
+def test_clusters_without_pointcloud_is_rejected():
+    with pytest.raises(ValueError, match="use_pointcloud"):
+        GeodiffConfig(use_pointcloud=False, use_clusters=True)
+
+
+def test_feature_validation_names_the_problem():
+    cfg = make_config()
+    cfg.input_features["observation.pointcloud"] = PolicyFeature(FeatureType.STATE, (64, 4))
+    with pytest.raises(ValueError, match=r"shape \(P, 3\)"):
+        cfg.validate_features()
+    cfg = make_config()
+    del cfg.input_features["observation.pointcloud"]
+    with pytest.raises(ValueError, match="observation.pointcloud"):
+        cfg.validate_features()
+    cfg = make_config(max_clusters=2)
+    with pytest.raises(ValueError, match="other geometry parameters"):
+        cfg.validate_features()
+
+
+def test_physics_constants_required_for_selection():
+    cfg = make_config(sigma_s=None)
+    with pytest.raises(ValueError, match="sigma_s"):
+        GeodiffPolicy(cfg, dataset_stats=make_stats())
+
+
+def test_geometry_params_mirror_the_config():
+    cfg = make_config(cluster_eps=0.03, cluster_min_samples=4, ee_exclusion_radius=0.05)
+    assert cfg.geometry_params() == GeometryParams(eps=0.03, min_samples=4, ee_exclusion_radius=0.05, max_clusters=4)
+
+
+# ---- model -------------------------------------------------------------------------------------
+
+
+def test_training_loss_logs_each_term(rng):
+    cfg = make_config()
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    loss, logs = policy.forward(_batch(cfg, rng))
+    assert set(logs) == {"loss_recon", "loss_phys", "loss_cont", "loss_goal", "loss_col"}
+    assert all(isinstance(v, float) for v in logs.values())
+    expected = logs["loss_recon"] + cfg.lambda_phys * logs["loss_phys"]
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    loss.backward()
+    grads = [p.grad for p in policy.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def test_pointcloud_normalization_is_per_channel():
+    cfg = make_config()
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    assert policy.diffusion.pointcloud_low.tolist() == pytest.approx([-0.5, 0.4, 0.0])
+    assert policy.diffusion.pointcloud_high.tolist() == pytest.approx([0.5, 1.0, 0.5])
+    normalized = policy.diffusion.normalize_positions(torch.tensor([[0.5, 0.4, 0.25]]))
+    assert normalized[0].tolist() == pytest.approx([1.0, -1.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    "switches, active_terms",
+    [
+        (dict(), {"loss_cont", "loss_goal", "loss_col"}),
+        (dict(use_physics_loss=False), set()),
+        (dict(use_clusters=False), {"loss_cont", "loss_goal", "loss_col"}),
+        (dict(use_pointcloud=False, use_clusters=False), set()),
+        (dict(use_physics_selection=False), {"loss_cont", "loss_goal", "loss_col"}),
+    ],
+)
+def test_ablation_switches(switches, active_terms, rng):
+    cfg = make_config(**switches)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    model = policy.diffusion
+    assert hasattr(model, "pointcloud_encoder") == cfg.use_pointcloud
+    _, logs = policy.forward(_batch(cfg, rng))
+    if not active_terms:
+        assert logs["loss_phys"] == 0.0
+    else:
+        assert logs["loss_phys"] > 0.0
+    # Conditioning width follows the switches.
+    state_dim = 4
+    per_step = state_dim + (cfg.pointcloud_feature_dim if cfg.use_pointcloud else 0)
+    per_step += model.geometry_condition_dim(cfg.max_clusters) if cfg.use_clusters else 0
+    expected = per_step * cfg.n_obs_steps + cfg.task_embedding_dim
+    assert model._prepare_global_conditioning(_batch(cfg, rng)).shape[-1] == expected
+
+
+def test_proprio_only_runs_without_a_pointcloud(rng):
+    cfg = make_config(use_pointcloud=False, use_clusters=False)
+    del cfg.input_features["observation.pointcloud"]
+    del cfg.input_features["observation.geometry"]
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    batch = _batch(cfg, rng)
+    for key in ("observation.pointcloud", "observation.geometry"):
+        batch.pop(key)
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+    policy.eval()
+    action = policy.select_action({"observation.state": batch["observation.state"][:, -1], "task": batch["task"]})
+    assert action.shape == (3, 4)
+
+
+def test_task_embedding_is_stable_and_handles_unseen_text():
+    emb = HashedTextEmbedding(64, 8)
+    a, b, c = emb(["pick the puck", "Pick the PUCK", "open the drawer"])
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+
+
+# ---- inference: best of N (Algorithm 1) -------------------------------------------------------
+
+
+def test_n_candidates_in_one_batched_pass_and_argmax_is_executed(rng, monkeypatch):
+    cfg = make_config(num_candidates=5)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    model = policy.diffusion
+    calls = []
+    original = model.conditional_sample
+
+    def spy(batch_size, **kwargs):
+        calls.append(batch_size)
+        return original(batch_size, **kwargs)
+
+    monkeypatch.setattr(model, "conditional_sample", spy)
+    batch = _batch(cfg, rng, batch_size=2, with_action=False)
+    actions = policy.predict_action_chunk(batch)
+    assert calls == [2 * 5]  # ONE pass for all N candidates of both observations
+    report = policy.last_selection
+    assert report["score"].shape == (2, 5)
+    expected_choice = report["score"].argmax(dim=1)
+    assert torch.equal(report["chosen"], expected_choice)
+    start = cfg.n_obs_steps - 1
+    for row in range(2):
+        chosen = report["candidates"][row, expected_choice[row], start : start + cfg.n_action_steps]
+        assert torch.allclose(actions[row], chosen)
+    # Colliding candidates score exactly 0 (eq. 6).
+    assert torch.all(report["score"][report["collides"]] == 0)
+
+
+def test_resamples_when_every_candidate_collides_then_falls_back(rng, monkeypatch):
+    cfg = make_config(num_candidates=3, max_resamples=2, collision_margin=10.0)  # everything collides
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    calls = []
+    original = policy.diffusion.conditional_sample
+    monkeypatch.setattr(
+        policy.diffusion,
+        "conditional_sample",
+        lambda batch_size, **kw: calls.append(batch_size) or original(batch_size, **kw),
+    )
+    policy.predict_action_chunk(_batch(cfg, rng, batch_size=2, with_action=False))
+    assert calls == [6, 6, 6]  # first pass + 2 resamples, each batched over both rows
+    report = policy.last_selection
+    assert report["resamples"].tolist() == [2, 2]
+    assert report["fallback"].all()
+    assert torch.equal(report["chosen"], report["min_clearance"].argmax(dim=1))
+    assert policy.selection_stats["fallback"] == 2
+
+
+def test_without_physics_selection_one_candidate_is_drawn(rng, monkeypatch):
+    cfg = make_config(use_physics_selection=False)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    calls = []
+    original = policy.diffusion.conditional_sample
+    monkeypatch.setattr(
+        policy.diffusion, "conditional_sample", lambda bs, **kw: calls.append(bs) or original(bs, **kw)
+    )
+    policy.predict_action_chunk(_batch(cfg, rng, batch_size=2, with_action=False))
+    assert calls == [2]
+
+
+def test_select_action_computes_geometry_from_the_cloud(rng):
+    """In a live env the preprocessor computes observation.geometry from the cloud + state."""
+    cfg = make_config()
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    pre, post = make_geodiff_pre_post_processors(cfg, make_stats())
+    batch = _batch(cfg, rng, batch_size=2, with_action=False)
+    processed = pre(_observation(batch))
+    assert torch.allclose(processed["observation.geometry"], batch["observation.geometry"][:, -1])
+    for _ in range(cfg.n_action_steps + 1):
+        action = post(policy.select_action(pre(_observation(batch))))
+        assert action.shape == (2, 4) and torch.isfinite(action).all()
+
+
+# ---- save / load -------------------------------------------------------------------------------
+
+
+def test_save_load_round_trip_gives_identical_actions(tmp_path, rng):
+    cfg = make_config()
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    pre, post = make_geodiff_pre_post_processors(cfg, make_stats())
+    policy.save_pretrained(tmp_path)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+
+    loaded = GeodiffPolicy.from_pretrained(tmp_path)
+    assert loaded.config.sigma_s == cfg.sigma_s and loaded.config.d_max == cfg.d_max
+    assert torch.equal(loaded.diffusion.pointcloud_low, policy.diffusion.pointcloud_low)
+
+    from lerobot.policies.factory import make_pre_post_processors
+
+    pre2, post2 = make_pre_post_processors(loaded.config, pretrained_path=str(tmp_path))
+    assert any(type(s).__name__ == "GeometricFeaturesProcessorStep" for s in pre2.steps)
+
+    batch = _batch(cfg, rng, batch_size=2, with_action=False)
+    outputs = []
+    for pol, p, q in ((policy, pre, post), (loaded, pre2, post2)):
+        pol.eval()
+        pol.reset()
+        torch.manual_seed(123)
+        outputs.append(q(pol.select_action(p(_observation(batch)))))
+    assert torch.equal(outputs[0], outputs[1])
+
+
+# ---- plugin discovery --------------------------------------------------------------------------
+
+
+def test_plugin_discovery_registers_policy_and_env_like_lerobot_train():
+    code = textwrap.dedent(
+        """
+        from lerobot.configs import PreTrainedConfig
+        from lerobot.envs.configs import EnvConfig
+        from lerobot.utils.import_utils import register_third_party_plugins
+        assert "geodiff" not in PreTrainedConfig.get_known_choices()
+        register_third_party_plugins()
+        assert "geodiff" in PreTrainedConfig.get_known_choices()
+        from lerobot.policies.factory import get_policy_class
+        print(get_policy_class("geodiff").__name__)
+        print("metaworld_pc" in EnvConfig.get_known_choices())
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["GeodiffPolicy", "True"]
