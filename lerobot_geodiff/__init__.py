@@ -7,8 +7,9 @@ Importing this package registers with LeRobot's draccus registries:
 """
 
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.processor_geodiff import GeometricFeaturesProcessorStep, make_geodiff_pre_post_processors
 
-__all__ = ["GeodiffConfig"]
+__all__ = ["GeodiffConfig", "GeometricFeaturesProcessorStep", "make_geodiff_pre_post_processors"]
 
 # Env configs register themselves on import; keep this import last so the policy half of the
 # package works even where an env's simulator is broken (the error surfaces at env creation).
