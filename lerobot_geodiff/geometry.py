@@ -537,6 +537,10 @@ class PointCloudSDF:
         valid = torch.isfinite(points).all(dim=-1)
         if mask is not None:
             valid = valid & mask.to(device=points.device, dtype=torch.bool)
+        if points.shape[1] == 0:
+            # One invalid placeholder keeps the min over M well defined for an empty set.
+            points = points.new_zeros(points.shape[0], 1, 3)
+            valid = valid.new_zeros(points.shape[0], 1)
         # Park invalid points at the origin; they are excluded through `valid` in __call__ (a
         # NaN point would otherwise poison the distances and their gradients).
         self.points = torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points))
@@ -563,10 +567,11 @@ class PointCloudSDF:
         valid = self.valid.to(flat.device)
         # Exact pairwise distances (the matmul shortcut loses ~0.2 mm near zero in float32).
         distances = torch.cdist(flat, points, compute_mode="donot_use_mm_for_euclid_dist")  # (B, Q, M)
-        far = torch.finfo(distances.dtype).max / 4
+        # Masked points sit far away (finite, so soft-min gradients stay finite).
+        far = 1e6
         distances = torch.where(valid.unsqueeze(1), distances, torch.full_like(distances, far))
         if self.smoothing > 0:
-            # Soft min; masked points sit at `far`, so their weight underflows to exactly 0.
+            # Soft min; the weight of a masked point underflows to exactly 0.
             nearest = -self.smoothing * torch.logsumexp(-distances / self.smoothing, dim=-1)
         else:
             nearest = distances.min(dim=-1).values

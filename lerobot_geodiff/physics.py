@@ -144,43 +144,69 @@ def select_best(scores: torch.Tensor) -> torch.Tensor:
 # --------------------------------------------------------------------------- losses (Sec. III-C)
 
 
-def _weighted_batch_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
-    """Mean of (...) per-sample losses; with weight (...) (bool or float), sum(w*l)/sum(w).
+def _sample_weight(weight: torch.Tensor | None, batch_shape: torch.Size, like: torch.Tensor) -> torch.Tensor | None:
+    """Per-sample weight broadcast to ``batch_shape`` (bool masks become 0/1 floats)."""
+    if weight is None:
+        return None
+    weight = weight.to(device=like.device, dtype=like.dtype)
+    if weight.shape != batch_shape:
+        weight = weight.reshape(weight.shape + (1,) * (len(batch_shape) - weight.ndim)).expand(batch_shape)
+    return weight
 
-    A zero-weight sample contributes nothing, gradient included (NaN-safe: its loss is replaced
-    by 0 before weighting). All-zero weights give a 0 loss that keeps the graph.
-    """
+
+def _zero_excluded(values: torch.Tensor, weight: torch.Tensor | None, trailing_dims: int) -> torch.Tensor:
+    """Replace the zero-weight samples of ``values`` (..., *trailing) by zeros *before* any
+    arithmetic, so NaN/inf padding cannot reach the loss or its gradient (0 * NaN = NaN)."""
+    if weight is None:
+        return values
+    keep = (weight > 0).reshape(weight.shape + (1,) * trailing_dims)
+    return torch.where(keep, values, torch.zeros_like(values))
+
+
+def _weighted_batch_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    """Mean of (...) per-sample losses; with a weight, sum(w * l) / sum(w) (all-zero weights
+    give a 0 loss that keeps the graph)."""
     if weight is None:
         return per_sample.mean()
-    weight = weight.to(device=per_sample.device, dtype=per_sample.dtype)
-    if weight.shape != per_sample.shape:
-        weight = weight.reshape(weight.shape + (1,) * (per_sample.ndim - weight.ndim)).expand_as(per_sample)
-    per_sample = torch.where(weight > 0, per_sample, torch.zeros_like(per_sample))
     return (weight * per_sample).sum() / weight.sum().clamp_min(1e-12)
 
 
 def continuity_loss(positions: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
     """L_cont = kappa(tau)^2, eq. (15), averaged over the batch: (..., T, 3) -> scalar.
 
-    ``weight`` (...) (e.g. (B,)): per-sample weights or a bool validity mask; the result is
-    sum(w * loss) / sum(w), so padded / invalid samples (w = 0) are excluded.
+    ``weight`` (...) (e.g. (B,)): per-sample float weights or a bool validity mask; the result
+    is sum(w * loss) / sum(w), so padded / invalid samples (w = 0) are excluded, and their
+    values are zeroed first, so even NaN padding gives a finite loss and gradient.
     """
+    _check_positions(positions, min_steps=3)
+    weight = _sample_weight(weight, positions.shape[:-2], positions)
+    positions = _zero_excluded(positions, weight, trailing_dims=2)
     return _weighted_batch_mean(kappa(positions) ** 2, weight)
 
 
 def goal_loss(positions: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
-    """L_goal = ||p_T - c_target||^2, eq. (16), batch mean (weighting as in :func:`continuity_loss`)."""
+    """L_goal = ||p_T - c_target||^2, eq. (16): (..., T, 3), (..., 3) -> scalar batch mean.
+
+    Weighting as in :func:`continuity_loss`.
+    """
     _check_positions(positions)
-    per_sample = ((positions[..., -1, :] - target) ** 2).sum(dim=-1)
-    return _weighted_batch_mean(per_sample, weight)
+    end_error = positions[..., -1, :] - target
+    weight = _sample_weight(weight, end_error.shape[:-1], positions)
+    end_error = _zero_excluded(end_error, weight, trailing_dims=1)
+    return _weighted_batch_mean((end_error**2).sum(dim=-1), weight)
 
 
 def collision_loss(sdf_values: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
     """L_col = 1/T sum_t min(0, D(p_t))^2, eq. (17): (..., T) signed distances -> scalar batch mean.
 
     Only penetration (D < 0) is penalised; its gradient pushes the point out along grad D.
-    Weighting as in :func:`continuity_loss`.
+    Weighting as in :func:`continuity_loss` (excluded rows of ``sdf_values`` are zeroed; if they
+    come from NaN positions, zero those positions before the SDF too).
     """
+    if sdf_values.ndim < 1:
+        raise ValueError(f"sdf_values must have shape (..., T), got {tuple(sdf_values.shape)}")
+    weight = _sample_weight(weight, sdf_values.shape[:-1], sdf_values)
+    sdf_values = _zero_excluded(sdf_values, weight, trailing_dims=1)
     per_sample = (torch.clamp(sdf_values, max=0.0) ** 2).mean(dim=-1)
     return _weighted_batch_mean(per_sample, weight)
 

@@ -1,0 +1,349 @@
+"""Exact tests of clustering (eq. 1), target selection, the feature vector (eq. 2), the point-cloud SDF
+(eqs. 10, 17) and the documented fallbacks."""
+
+import dataclasses
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_geodiff import geometry
+from lerobot_geodiff.geometry import (
+    EMPTY_SDF_DISTANCE,
+    FALLBACK_COUNTS,
+    GeometryParams,
+    PointCloudSDF,
+    cluster_point_cloud,
+    geometric_feature_dim,
+    geometric_feature_vector,
+    geometric_features_batch,
+    obstacle_mask,
+    robot_cluster_flags,
+    select_target,
+    split_geometric_features,
+)
+
+PARAMS = GeometryParams()
+FAR_EE = np.array([0.0, 0.0, 1.0])  # far above everything: no exclusion, no arm contact
+
+
+def blob(center, half_width=0.01, step=0.005):
+    """Symmetric cubic grid of points around `center` (its mean is exactly `center`)."""
+    axis = np.arange(-half_width, half_width + 1e-9, step)
+    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    return np.asarray(center, dtype=np.float64) + grid
+
+
+def slab(low, high, step=0.01):
+    """Dense box of points (a wall, a shelf board...)."""
+    axes = [np.arange(lo, hi + 1e-9, step) for lo, hi in zip(low, high, strict=True)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+CENTERS = [(0.0, 0.6, 0.02), (0.2, 0.7, 0.03), (-0.15, 0.8, 0.05)]
+
+
+# ---------------------------------------------------------------- params
+
+
+def test_params_validation_names_the_field():
+    for field, value in [
+        ("eps", 0.0),
+        ("eps", float("nan")),
+        ("min_samples", 0),
+        ("min_samples", 2.5),
+        ("ee_exclusion_radius", -0.01),
+        ("max_clusters", -1),
+        ("max_target_radius", 0.0),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            GeometryParams(**{field: value})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PARAMS.eps = 0.1
+
+
+# ---------------------------------------------------------------- clustering, eq. 1
+
+
+def test_three_blobs_give_three_centroids_within_1mm():
+    points = np.concatenate([blob(c) for c in CENTERS])
+    clusters = cluster_point_cloud(points, PARAMS, FAR_EE)
+    assert len(clusters) == 3
+    found = clusters.centroids[np.argsort(clusters.centroids[:, 0])]
+    expected = np.asarray(CENTERS)[np.argsort(np.asarray(CENTERS)[:, 0])]
+    assert np.abs(found - expected).max() < 1e-3
+    assert clusters.counts.tolist() == [125, 125, 125]
+    np.testing.assert_allclose(clusters.radii, np.sqrt(3) * 0.01)
+    np.testing.assert_allclose(clusters.extents, 0.01)
+    assert (clusters.labels >= 0).all()
+
+
+def test_noise_is_dropped():
+    points = np.concatenate([blob(CENTERS[0]), [[0.5, 0.5, 0.5]]])
+    clusters = cluster_point_cloud(points, PARAMS, FAR_EE)
+    assert len(clusters) == 1 and clusters.labels[-1] == -1
+
+
+def test_ee_exclusion_separates_gripper_from_touched_object():
+    obj = blob((0.0, 0.6, 0.02))
+    gripper = blob((0.0, 0.6, 0.055), half_width=0.01)  # fingers touching the object's top
+    points = np.concatenate([obj, gripper])
+    ee = np.array([0.0, 0.6, 0.075])
+    merged = cluster_point_cloud(points, dataclasses.replace(PARAMS, ee_exclusion_radius=0.0), ee)
+    assert len(merged) == 1  # without exclusion: gripper + object are one cluster
+    params = dataclasses.replace(PARAMS, ee_exclusion_radius=0.03)
+    clusters = cluster_point_cloud(points, params, ee)
+    near_ee = np.linalg.norm(points - ee, axis=1) <= 0.03
+    assert (clusters.labels[near_ee] == -1).all()
+    assert len(clusters) == 1
+    # The surviving object points' centroid stays on the object (only its top could be cut).
+    assert np.abs(clusters.centroids[0][:2] - obj.mean(0)[:2]).max() < 1e-3
+    assert clusters.centroids[0][2] < 0.04
+
+
+# ---------------------------------------------------------------- target selection
+
+
+def test_select_target_skips_arm_and_fixtures_and_prefers_nearest():
+    ee = np.array([0.0, 0.6, 0.2])
+    obj_near = blob((0.05, 0.62, 0.02))
+    obj_far = blob((-0.2, 0.85, 0.02))
+    wall = slab((-0.1, 0.75, 0.0), (0.1, 0.76, 0.25))  # tall fixture, radius > 8 cm
+    arm = slab((-0.01, 0.58, 0.265), (0.01, 0.6, 0.45))  # starts just outside the 6 cm sphere
+    points = np.concatenate([obj_near, obj_far, wall, arm])
+    clusters = cluster_point_cloud(points, PARAMS, ee)
+    assert len(clusters) == 4
+    robot = robot_cluster_flags(clusters, ee, PARAMS)
+    assert robot.sum() == 1 and clusters.centroids[robot][0, 2] > 0.3
+    chosen = select_target(clusters, ee, PARAMS)
+    np.testing.assert_allclose(clusters.centroids[chosen], obj_near.mean(0), atol=1e-9)
+    # Gripper moved over the far object: the far one wins.
+    ee_far = np.array([-0.2, 0.85, 0.15])
+    clusters = cluster_point_cloud(points, PARAMS, ee_far)
+    np.testing.assert_allclose(clusters.centroids[select_target(clusters, ee_far, PARAMS)], obj_far.mean(0), atol=1e-9)
+    # Only fixtures: no target.
+    clusters = cluster_point_cloud(np.concatenate([wall, arm]), PARAMS, ee)
+    assert select_target(clusters, ee, PARAMS) == -1
+
+
+def test_held_object_is_target_not_arm():
+    # Object lifted in the gripper: touches the exclusion sphere but stays below the hand.
+    ee = np.array([0.0, 0.6, 0.15])
+    held = blob((0.0, 0.6, 0.08))
+    params = dataclasses.replace(PARAMS, ee_exclusion_radius=0.05)
+    clusters = cluster_point_cloud(held, params, ee)
+    assert len(clusters) == 1 and not robot_cluster_flags(clusters, ee, params)[0]
+    assert select_target(clusters, ee, params) == 0
+
+
+# ---------------------------------------------------------------- feature vector, eq. 2
+
+
+def test_feature_vector_layout_round_trips():
+    k = 2
+    params = dataclasses.replace(PARAMS, max_clusters=k)
+    assert geometric_feature_dim(k) == 9 + 5 * k
+    points = np.concatenate([blob(c) for c in CENTERS])
+    ee = np.array([0.0, 0.55, 0.2])
+    features = geometric_feature_vector(points, ee, params)
+    vector = features.vector
+    assert vector.dtype == np.float32 and vector.shape == (geometric_feature_dim(k),)
+    assert not features.fallback and features.warnings == ()
+    parts = split_geometric_features(torch.from_numpy(vector), k)
+    target = np.asarray(CENTERS[0])  # nearest to the ee
+    np.testing.assert_allclose(parts["target"].numpy(), target, atol=1e-6)
+    np.testing.assert_allclose(parts["ee_position"].numpy(), ee, atol=1e-6)
+    assert parts["distance"].shape == (1,)
+    assert parts["distance"].item() == pytest.approx(np.linalg.norm(target - ee), abs=1e-6)
+    assert parts["target_radius"].item() == pytest.approx(np.sqrt(3) * 0.01, abs=1e-6)
+    assert parts["target_valid"].item() == 1.0
+    # Others nearest-to-ee first: CENTERS[1] (dist ~0.27) before CENTERS[2] (~0.33).
+    np.testing.assert_allclose(parts["centroids"].numpy(), np.asarray(CENTERS[1:]), atol=1e-6)
+    np.testing.assert_allclose(parts["radii"].numpy(), np.sqrt(3) * 0.01, atol=1e-6)
+    assert parts["mask"].dtype == torch.bool and parts["mask"].tolist() == [True, True]
+
+    # Padding and batched leading dims.
+    params4 = dataclasses.replace(PARAMS, max_clusters=4)
+    vector4 = geometric_feature_vector(points, ee, params4).vector
+    batch = torch.from_numpy(np.stack([vector4, vector4])).reshape(2, 1, -1)
+    parts4 = split_geometric_features(batch, 4)
+    assert parts4["centroids"].shape == (2, 1, 4, 3) and parts4["target_valid"].shape == (2, 1)
+    assert parts4["mask"][0, 0].tolist() == [True, True, False, False]
+    assert parts4["centroids"][0, 0, 2:].abs().max() == 0 and parts4["radii"][0, 0, 2:].abs().max() == 0
+    with pytest.raises(ValueError, match="last dim"):
+        split_geometric_features(batch, 3)
+
+
+def test_features_batch_matches_per_sample():
+    rng = np.random.default_rng(0)
+    clouds = [np.concatenate([blob(c) for c in CENTERS]), blob(CENTERS[1]), rng.uniform(-1, 1, (64, 3))]
+    size = max(len(c) for c in clouds)
+    padded = np.stack([np.concatenate([c, np.full((size - len(c), 3), np.nan)]) for c in clouds])
+    ees = np.array([[0.0, 0.55, 0.2], [0.2, 0.7, 0.3], [0.0, 0.0, 0.0]])
+    batch = geometric_features_batch(torch.tensor(padded, dtype=torch.float32), torch.tensor(ees), PARAMS)
+    assert batch.shape == (3, geometric_feature_dim(PARAMS.max_clusters)) and batch.dtype == torch.float32
+    for b, cloud in enumerate(clouds):
+        single = geometric_feature_vector(cloud.astype(np.float32), ees[b], PARAMS).vector
+        np.testing.assert_allclose(batch[b].numpy(), single, atol=1e-6)
+    with pytest.raises(ValueError, match=r"\(B, 3\)"):
+        geometric_features_batch(torch.zeros(2, 5, 3), torch.zeros(3, 3), PARAMS)
+
+
+# ---------------------------------------------------------------- bad inputs
+
+
+def _assert_fallback(features, expected_target, reason):
+    vector = features.vector
+    assert np.isfinite(vector).all()
+    assert features.fallback and features.target_index == -1
+    parts = split_geometric_features(torch.from_numpy(vector), PARAMS.max_clusters)
+    np.testing.assert_allclose(parts["target"].numpy(), expected_target, atol=1e-6)
+    assert parts["target_valid"].item() == 0.0 and parts["target_radius"].item() == 0.0
+    assert not parts["mask"].any()
+    assert reason in features.warnings
+
+
+def test_empty_cloud_falls_back_to_ee(caplog):
+    ee = np.array([0.1, 0.6, 0.2])
+    before = FALLBACK_COUNTS["empty_cloud"]
+    geometry._last_warning_time.clear()
+    with caplog.at_level(logging.WARNING, logger="lerobot_geodiff.geometry"):
+        for _ in range(3):
+            features = geometric_feature_vector(np.zeros((0, 3)), ee, PARAMS)
+    _assert_fallback(features, ee, "empty_cloud")
+    assert FALLBACK_COUNTS["empty_cloud"] == before + 3
+    assert sum("empty_cloud" in r.message for r in caplog.records) == 1  # rate-limited
+
+
+def test_nan_and_inf_points_are_dropped():
+    clean = np.concatenate([blob(c) for c in CENTERS])
+    dirty = clean.copy()
+    dirty[::7, 1] = np.nan
+    dirty[3::11, 2] = np.inf
+    dirty[5::13, 0] = -np.inf
+    ee = np.array([0.0, 0.55, 0.2])
+    features = geometric_feature_vector(dirty, ee, PARAMS)
+    expected = geometric_feature_vector(clean[np.isfinite(dirty).all(1)], ee, PARAMS)
+    np.testing.assert_array_equal(features.vector, expected.vector)
+    assert "non_finite_points" in features.warnings and not features.fallback
+    assert (features.clusters.labels[~np.isfinite(dirty).all(1)] == -1).all()
+
+
+def test_all_non_finite_cloud_falls_back_to_ee():
+    ee = np.array([0.1, 0.6, 0.2])
+    features = geometric_feature_vector(np.full((512, 3), np.nan), ee, PARAMS)
+    _assert_fallback(features, ee, "non_finite_points")
+
+
+def test_no_cluster_falls_back_to_nearest_point_outside_gripper():
+    ee = np.array([0.0, 0.6, 0.2])
+    sparse = np.array([[0.0, 0.6, 0.23], [0.3, 0.6, 0.2], [0.0, 0.9, 0.0], [-0.4, 0.4, 0.1]])  # 10+ cm apart
+    features = geometric_feature_vector(sparse, ee, PARAMS)
+    _assert_fallback(features, sparse[1], "no_cluster")  # sparse[0] is inside the 6 cm sphere
+    # Only fixtures: clusters exist, none eligible; the others are still reported.
+    wall = slab((-0.1, 0.75, 0.0), (0.1, 0.76, 0.25))
+    features = geometric_feature_vector(wall, ee, PARAMS)
+    assert features.fallback and "no_target_candidate" in features.warnings
+    parts = split_geometric_features(torch.from_numpy(features.vector), PARAMS.max_clusters)
+    assert parts["mask"].tolist() == [True, False, False, False]
+
+
+def test_non_finite_ee_gives_finite_vector():
+    features = geometric_feature_vector(blob(CENTERS[0]), np.array([np.nan, 0.0, 0.0]), PARAMS)
+    assert np.isfinite(features.vector).all() and "non_finite_ee" in features.warnings
+
+
+@pytest.mark.parametrize("shape", [(10, 2), (30,), (2, 5, 3)])
+def test_wrong_point_shapes_raise(shape):
+    with pytest.raises(ValueError, match=str(shape).replace("(", r"\(").replace(")", r"\)")):
+        geometric_feature_vector(np.zeros(shape), np.zeros(3), PARAMS)
+    with pytest.raises(ValueError, match="points"):
+        cluster_point_cloud(np.zeros(shape), PARAMS)
+
+
+def test_wrong_ee_shape_raises():
+    with pytest.raises(ValueError, match=r"ee_position.*\(4,\)"):
+        geometric_feature_vector(blob(CENTERS[0]), np.zeros(4), PARAMS)
+
+
+# ---------------------------------------------------------------- SDF and obstacle mask
+
+
+def test_batched_masked_sdf_equals_unbatched():
+    rng = np.random.default_rng(0)
+    points = torch.tensor(rng.uniform(-0.3, 0.3, (3, 40, 3)))
+    mask = torch.tensor(rng.uniform(size=(3, 40)) > 0.4)
+    mask[2] = False  # fully masked sample: no obstacle
+    queries = torch.tensor(rng.uniform(-0.4, 0.4, (3, 5, 16, 3)))  # (B, N, T, 3)
+    batched = PointCloudSDF(points, radius=0.02, mask=mask)(queries)
+    assert batched.shape == (3, 5, 16)
+    for b in range(2):
+        single = PointCloudSDF(points[b][mask[b]], radius=0.02)(queries[b])
+        torch.testing.assert_close(batched[b], single)
+        exact = torch.cdist(queries[b].reshape(-1, 3), points[b][mask[b]]).min(-1).values.reshape(5, 16) - 0.02
+        torch.testing.assert_close(batched[b], exact)
+    assert (batched[2] == EMPTY_SDF_DISTANCE).all()
+
+
+def test_empty_sdf_is_large_with_zero_gradient():
+    query = torch.zeros(4, 3, requires_grad=True)
+    values = PointCloudSDF(torch.zeros(0, 3), radius=0.01)(query)
+    assert (values == EMPTY_SDF_DISTANCE).all()
+    values.sum().backward()
+    assert query.grad.abs().max() == 0
+
+
+def test_sdf_ignores_nan_points_and_gradient_is_unit_normal():
+    points = torch.tensor([[0.0, 0.0, 0.0], [float("nan"), 0.0, 0.0]])
+    sdf = PointCloudSDF(points, radius=0.05)
+    query = torch.tensor([[0.03, 0.04, 0.0]], requires_grad=True)
+    value = sdf(query)
+    assert value.item() == pytest.approx(0.0, abs=1e-7)
+    value.sum().backward()
+    torch.testing.assert_close(query.grad[0], torch.tensor([0.6, 0.8, 0.0]))
+
+
+def test_soft_min_sdf_bounds():
+    rng = np.random.default_rng(1)
+    points = torch.tensor(rng.uniform(-0.2, 0.2, (50, 3)))
+    queries = torch.tensor(rng.uniform(-0.3, 0.3, (20, 3)))
+    exact = PointCloudSDF(points, radius=0.01)(queries)
+    tau = 0.002
+    soft = PointCloudSDF(points, radius=0.01, smoothing=tau)(queries)
+    assert (soft <= exact + 1e-12).all() and (exact - soft <= tau * np.log(50) + 1e-12).all()
+
+
+def test_sdf_floor_half_space_and_shape_errors():
+    sdf = PointCloudSDF(torch.zeros(0, 3), radius=0.01, floor_z=0.0)
+    assert sdf(torch.tensor([0.0, 0.0, -0.02])).item() == pytest.approx(-0.02)
+    with pytest.raises(ValueError, match=r"\(M, 3\) or \(B, M, 3\)"):
+        PointCloudSDF(torch.zeros(5, 2), radius=0.01)
+    with pytest.raises(ValueError, match="mask"):
+        PointCloudSDF(torch.zeros(2, 5, 3), radius=0.01, mask=torch.ones(2, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="B=2"):
+        PointCloudSDF(torch.zeros(2, 5, 3), radius=0.01)(torch.zeros(3, 4, 3))
+
+
+def test_obstacle_mask_removes_target_gripper_and_non_finite():
+    target = torch.tensor([[0.0, 0.6, 0.02]])
+    ee = torch.tensor([[0.0, 0.6, 0.2]])
+    points = torch.tensor(
+        [
+            [
+                [0.0, 0.6, 0.03],  # in target
+                [0.0, 0.6, 0.17],  # gripper
+                [0.2, 0.6, 0.02],  # obstacle
+                [float("nan"), 0.0, 0.0],  # invalid
+                [0.0, 0.6, 0.065],  # just outside target radius + margin (0.02 + 0.02)
+            ]
+        ]
+    )
+    mask = obstacle_mask(points, target, torch.tensor([0.02]), ee, ee_radius=0.06, target_margin=0.02)
+    assert mask.tolist() == [[False, False, True, False, True]]
+    no_target = obstacle_mask(
+        points, target, torch.tensor([0.02]), ee, 0.06, 0.02, target_valid=torch.tensor([False])
+    )
+    assert no_target.tolist() == [[True, False, True, False, True]]
+    with pytest.raises(ValueError, match="target_radius"):
+        obstacle_mask(points, target, torch.tensor([[0.02]]), ee, 0.06, 0.02)
