@@ -1,0 +1,9 @@
+"""Point-cloud environments registered as LeRobot env types.
+
+Importing this package registers ``--env.type=metaworld_pc``
+(:class:`~lerobot_geodiff.envs.metaworld_pc.MetaworldPointCloudEnvConfig`).
+"""
+
+from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnv, MetaworldPointCloudEnvConfig
+
+__all__ = ["MetaworldPointCloudEnv", "MetaworldPointCloudEnvConfig"]

@@ -1,0 +1,219 @@
+"""Depth image -> world-frame point cloud, for MuJoCo cameras.
+
+GeoDiff conditions on a point cloud of the workspace obtained from RGB-D perception (paper Sec. III-A
+and Fig. 1(a)). In simulation we get it the way a real depth camera would: render a metric depth
+image, unproject every pixel with the camera intrinsics (vertical field of view) and extrinsics
+(pose), crop to a workspace box, drop the table surface, and farthest-point sample a fixed number of
+points. Nothing here reads simulator geometry (body positions, meshes), so the cloud shows only what
+the camera sees, occlusions included.
+
+Conventions
+-----------
+- MuJoCo cameras look along their local -z axis with +y up and +x to the right; ``data.cam_xmat``
+  holds the camera-to-world rotation (columns are the camera axes in world coordinates) and
+  ``data.cam_xpos`` its position. ``mujoco.Renderer`` returns images top row first.
+- ``mujoco.Renderer`` in depth mode returns *planar* metric depth (distance along the optical axis,
+  not along the pixel ray), which is what the pinhole unprojection below expects.
+- Pixels are square, so the horizontal focal length equals the vertical one:
+  ``f = (H / 2) / tan(fovy / 2)``.
+
+Shapes are written like (H, W) for images and (N, 3) / (N, 6) for clouds (xyz, then optional rgb in
+[0, 1]).
+
+Fewer points than requested after cropping: the sampled indices are repeated (``np.resize``) until
+the cloud has the requested size, so every observation has a fixed shape (P, C). Duplicated points
+do not change a cloud's geometry (centroids of repeated points are biased toward the repeated ones,
+which only happens for nearly empty crops). An empty crop returns an all-zero cloud and logs a
+warning once per renderer instead of crashing; the zeros are finite, so nothing downstream sees NaN.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import fpsample
+import mujoco
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+# Height of fpsample's KD-tree: its docs suggest 5-7 for clouds of a few thousand points, which is the
+# size of a 128 x 128 crop of the Meta-World table.
+_FPS_KDTREE_HEIGHT = 5
+
+
+def depth_to_camera_points(depth: np.ndarray, fovy_degrees: float) -> np.ndarray:
+    """Unproject a planar metric depth image into camera-frame points.
+
+    Args:
+        depth: (H, W) float depth along the optical axis, metres (``mujoco.Renderer`` depth output).
+        fovy_degrees: vertical field of view of the camera (``model.cam_fovy``).
+
+    Returns:
+        (H * W, 3) float64 points in the MuJoCo camera frame (x right, y up, looking along -z), in
+        row-major pixel order.
+    """
+    height, width = depth.shape
+    focal = 0.5 * height / np.tan(np.deg2rad(fovy_degrees) / 2.0)
+    # Pixel centres, measured from the optical centre; image rows grow downward while camera +y is up.
+    cols = (np.arange(width) + 0.5 - width / 2.0) / focal
+    rows = -(np.arange(height) + 0.5 - height / 2.0) / focal
+    depth64 = depth.astype(np.float64)
+    x = depth64 * cols[None, :]
+    y = depth64 * rows[:, None]
+    z = -depth64
+    return np.stack([x, y, z], axis=-1).reshape(-1, 3)
+
+
+def camera_to_world(points_camera: np.ndarray, cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:
+    """Transform (N, 3) camera-frame points to the world frame.
+
+    Args:
+        points_camera: (N, 3) points in the camera frame.
+        cam_xpos: (3,) camera position in the world (``data.cam_xpos[cam_id]``).
+        cam_xmat: (9,) or (3, 3) camera-to-world rotation (``data.cam_xmat[cam_id]``), row-major.
+    """
+    rotation = np.asarray(cam_xmat, dtype=np.float64).reshape(3, 3)
+    return points_camera @ rotation.T + np.asarray(cam_xpos, dtype=np.float64)
+
+
+def workspace_mask(points_world: np.ndarray, low: Sequence[float], high: Sequence[float]) -> np.ndarray:
+    """(N,) bool mask of points strictly inside the axis-aligned box ``low < p < high``.
+
+    Non-finite points (which a depth image should not produce, but a broken camera could) are
+    rejected too, so no NaN can reach the sampled cloud.
+    """
+    low = np.asarray(low, dtype=np.float64)
+    high = np.asarray(high, dtype=np.float64)
+    finite = np.isfinite(points_world).all(axis=1)
+    inside = ((points_world > low) & (points_world < high)).all(axis=1)
+    return finite & inside
+
+
+def farthest_point_sample(points: np.ndarray, num_points: int) -> np.ndarray:
+    """Pick ``num_points`` rows of ``points`` by farthest-point sampling on their first 3 columns.
+
+    Uses fpsample's bucket KD-line FPS ("QuickFPS"), started at index 0 so the same input always
+    gives the same cloud. With fewer than ``num_points`` rows, every row is kept and the rows are
+    repeated cyclically up to ``num_points``; with none, returns zeros (see the module docstring).
+
+    Args:
+        points: (N, C) array, C >= 3, xyz first.
+        num_points: P, the number of rows to return.
+
+    Returns:
+        (P, C) float32 array.
+    """
+    num_available, channels = points.shape
+    if num_available == 0:
+        return np.zeros((num_points, channels), dtype=np.float32)
+    if num_available <= num_points:
+        indices = np.resize(np.arange(num_available), num_points)
+    else:
+        xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
+        indices = fpsample.bucket_fps_kdline_sampling(xyz, num_points, h=_FPS_KDTREE_HEIGHT, start_idx=0)
+    return points[indices].astype(np.float32)
+
+
+@dataclass
+class PointCloudCameraSpec:
+    """What a :class:`DepthPointCloudRenderer` renders and how it crops.
+
+    Attributes:
+        camera_names: MuJoCo camera names; clouds of several cameras are merged before sampling.
+        height, width: depth image resolution in pixels (per camera).
+        workspace_low, workspace_high: (3,) world-frame crop box, metres.
+        table_z: z of the table top, metres; points with z <= table_z + table_margin are removed.
+        table_margin: how far above the table top the surface cut sits, metres.
+        num_points: P, points per cloud after farthest-point sampling.
+        use_rgb: also render colour and append rgb in [0, 1] to each point, giving (P, 6).
+    """
+
+    camera_names: tuple[str, ...] = ("corner2",)
+    height: int = 128
+    width: int = 128
+    workspace_low: tuple[float, float, float] = (-0.7, 0.2, -0.1)
+    workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
+    table_z: float = 0.0
+    table_margin: float = 0.005
+    num_points: int = 512
+    use_rgb: bool = False
+
+    @property
+    def channels(self) -> int:
+        return 6 if self.use_rgb else 3
+
+
+class DepthPointCloudRenderer:
+    """Renders depth from MuJoCo cameras and turns it into a fixed-size world-frame point cloud.
+
+    One ``mujoco.Renderer`` (one GL context) is created per instance and reused for every frame and
+    camera: creating a context costs far more than rendering a 128 x 128 depth image.
+
+    Sites (Meta-World's goal markers, end-effector markers) are hidden through the scene options,
+    so they never show up in the depth image.
+    """
+
+    def __init__(self, model: mujoco.MjModel, spec: PointCloudCameraSpec):
+        self.model = model
+        self.spec = spec
+        self.camera_ids = []
+        for name in spec.camera_names:
+            camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+            if camera_id < 0:
+                known = [model.camera(i).name for i in range(model.ncam)]
+                raise ValueError(f"Unknown camera {name!r}; this model has cameras {known}.")
+            self.camera_ids.append(camera_id)
+        self._renderer = mujoco.Renderer(model, height=spec.height, width=spec.width)
+        self._scene_option = mujoco.MjvOption()
+        # Sites are visual markers only (goal positions, end-effector dots): a depth camera on a real
+        # robot would not see them.
+        self._scene_option.sitegroup[:] = 0
+        self._warned_empty = False
+
+    def world_points(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Unprojected (H * W, 3) world points of one camera, and (H * W, 3) rgb in [0, 1] or None."""
+        renderer = self._renderer
+        renderer.enable_depth_rendering()
+        renderer.update_scene(data, camera=camera_id, scene_option=self._scene_option)
+        depth = renderer.render()
+        renderer.disable_depth_rendering()
+        points_camera = depth_to_camera_points(depth, float(self.model.cam_fovy[camera_id]))
+        points_world = camera_to_world(points_camera, data.cam_xpos[camera_id], data.cam_xmat[camera_id])
+        colors = None
+        if self.spec.use_rgb:
+            renderer.update_scene(data, camera=camera_id, scene_option=self._scene_option)
+            colors = renderer.render().reshape(-1, 3).astype(np.float64) / 255.0
+        return points_world, colors
+
+    def cropped_points(self, data: mujoco.MjData) -> np.ndarray:
+        """All cameras' points inside the workspace box and above the table: (N, C), float64."""
+        low = np.array(self.spec.workspace_low, dtype=np.float64)
+        low[2] = max(low[2], self.spec.table_z + self.spec.table_margin)
+        kept = []
+        for camera_id in self.camera_ids:
+            points_world, colors = self.world_points(data, camera_id)
+            mask = workspace_mask(points_world, low, self.spec.workspace_high)
+            points = points_world[mask]
+            if colors is not None:
+                points = np.concatenate([points, colors[mask]], axis=1)
+            kept.append(points)
+        return np.concatenate(kept, axis=0)
+
+    def __call__(self, data: mujoco.MjData) -> np.ndarray:
+        """The (P, C) float32 point cloud of the current simulator state (C = 3, or 6 with rgb)."""
+        points = self.cropped_points(data)
+        if len(points) == 0 and not self._warned_empty:
+            logger.warning(
+                "Point cloud crop is empty (cameras %s, box %s..%s); returning zeros.",
+                self.spec.camera_names,
+                self.spec.workspace_low,
+                self.spec.workspace_high,
+            )
+            self._warned_empty = True
+        return farthest_point_sample(points, self.spec.num_points)
+
+    def close(self) -> None:
+        self._renderer.close()
