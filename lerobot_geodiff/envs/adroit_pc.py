@@ -1,0 +1,586 @@
+"""Adroit hand (Door, Hammer, Pen) with depth point clouds, as the LeRobot env type ``adroit_pc``.
+
+GeoDiff's second benchmark (paper Sec. IV, Table III) is Adroit: a 24-DoF Shadow-like hand (plus 2-4
+arm DoF) opening a door, hammering a nail and reorienting a pen. This module wraps
+gymnasium-robotics' ``AdroitHand{Door,Hammer,Pen}-v1`` in a gymnasium env whose observation is a
+fixed-size world-frame point cloud from a rendered depth image (the same pipeline as
+``metaworld_pc``, :mod:`lerobot_geodiff.envs.pointcloud`) plus proprioception, and registers an
+:class:`~lerobot.envs.configs.EnvConfig` subclass so that::
+
+    lerobot-eval  --env.type=adroit_pc --env.task=door --policy.path=...
+    lerobot-train --env.type=adroit_pc --env.task=hammer --env_eval_freq=...
+
+work unchanged.
+
+Tasks
+-----
+``task`` is ``door``, ``hammer`` or ``pen`` (an ``adroit-`` prefix, any case, and the
+gymnasium-robotics ids ``AdroitHandDoor-v1`` ... are accepted), the group ``all``, or a
+comma-separated list. ``create_envs`` returns ``{group: {task_id: vector_env}}`` like ``metaworld_pc``.
+The task text given to the policy is :data:`TASK_DESCRIPTIONS` (``lerobot-eval`` reads it with
+``env.call("task_description")`` and puts it in ``observation["task"]``).
+
+Observations (a gymnasium ``Dict``)
+-----------------------------------
+- ``pointcloud``: (P, 3) float32 world-frame xyz in metres (P = ``num_points``, default 512), or
+  (P, 6) with rgb in [0, 1] (``pointcloud_rgb``) -> ``observation.pointcloud``.
+- ``agent_pos``: (3 + A,) float32 proprioception -> ``observation.state``: ``[0:3]`` the palm
+  position (MuJoCo site ``S_grasp``, the point the Adroit rewards call "palm_pos"), then ``[3:3+A]``
+  the A actuated joint positions ``qpos[:A]`` (arm + wrist + fingers; actuator i drives joint i in all
+  three models). A = 28 (door), 26 (hammer), 24 (pen), so the state is 31 / 29 / 27-d. The palm
+  comes first so GeoDiff's default ``state_position_slice=(0, 3)`` is the end-effector. No object
+  state: the policy sees the object only through the cloud (the pen's goal orientation is the
+  translucent target pen, which is in the cloud).
+- ``pixels`` (only with ``use_pixels``): (H, W, 3) uint8 RGB from the first camera.
+
+``info["is_success"]`` is gymnasium-robotics' ``info["success"]`` (door: hinge >= 1.35 rad;
+hammer: nail within 1 cm of its goal; pen: within 7.5 cm of the goal position with orientation
+cosine > 0.95). An episode terminates at the first success (``terminate_on_success``, like
+``metaworld_pc``) and is truncated after ``episode_length`` steps (default 200, the gymnasium-robotics
+``max_episode_steps``). Actions are (A,) in [-1, 1]: gymnasium-robotics maps them to position-servo
+targets ``act_mean + a * act_rng`` (the actuator ``ctrlrange`` mid-point and half-range), see
+:mod:`lerobot_geodiff.adroit_kinematics`. Control runs at 100 Hz (``frame_skip`` 5 x 2 ms).
+
+Layouts and seeds
+-----------------
+``reset(seed=s)`` reseeds gymnasium-robotics' ``np_random``, which draws the layout in
+``reset_model``: door frame position (x, y, z), nail-board height, or pen goal orientation. The
+same seed always gives the same layout; ``reset()`` without a seed continues the RNG. The
+randomisation is written into the *model* (``body_pos`` / ``body_quat``), so a full snapshot of a
+scene is the seed (layout) plus :meth:`AdroitPointCloudEnv.get_physics_state` (MuJoCo's
+``mjSTATE_FULLPHYSICS``); the dataset generator replays episodes that way.
+
+Point clouds
+------------
+Depth only, 128 x 128, from the models' ``fixed`` camera (0, -0.7, 0.7), 45 degrees down over the
+hand toward the table, which sees the door handle, the hammer and nail, and both pens (DP3's Adroit
+clouds also come from one fixed camera). Sites are not rendered. Crop box x in (-0.5, 0.5),
+y in (-0.5, 0.6), z in (0.005, 0.9) m: the table (top at z = 0, half-size 0.45 m) with a 5 mm cut
+that removes its surface, the forearm clipped at the table edge. The hand is in the cloud (paper
+Fig. 3). Visibility of the task object at reset (some cloud point within 2 cm of the object's
+surface, :func:`distance_to_geoms`) is checked by ``tests/test_adroit_env.py`` for all three tasks.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
+from lerobot.envs.utils import _LazyAsyncVectorEnv
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
+
+from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
+
+logger = logging.getLogger(__name__)
+
+OBS_POINTCLOUD = f"{OBS_STR}.pointcloud"
+# gymnasium-robotics' MujocoEnv metadata: frame_skip 5 x timestep 2 ms.
+ADROIT_FPS = 100
+# gymnasium.spec("AdroitHand*-v1").max_episode_steps for all three tasks.
+ADROIT_MAX_EPISODE_STEPS = 200
+PALM_SITE = "S_grasp"
+FINGERTIP_SITES = ("S_fftip", "S_mftip", "S_rftip", "S_lftip", "S_thtip")
+
+
+@dataclass(frozen=True)
+class AdroitTaskSpec:
+    """Static facts about one Adroit task.
+
+    Attributes:
+        name: short name (``door`` / ``hammer`` / ``pen``).
+        gym_id: gymnasium-robotics id.
+        env_class: ``module:Class`` of the gymnasium-robotics env (built directly, without gym.make's
+            wrappers: this env does its own time limit and success handling).
+        action_dim: A, number of actuators (= actuated hand/arm joints, ``qpos[:A]``).
+        description: the task text given to the policy.
+        object_body: body whose geoms are "the object" for visibility checks.
+        object_geoms: names of those geoms (``None``: every geom of ``object_body``).
+        target_site: site whose position is ``label.target_position`` (diagnostics only).
+    """
+
+    name: str
+    gym_id: str
+    env_class: str
+    action_dim: int
+    description: str
+    object_body: str
+    object_geoms: tuple[int | str, ...] | None
+    target_site: str
+
+
+TASKS: dict[str, AdroitTaskSpec] = {
+    "door": AdroitTaskSpec(
+        name="door",
+        gym_id="AdroitHandDoor-v1",
+        env_class="gymnasium_robotics.envs.adroit_hand.adroit_door:AdroitHandDoorEnv",
+        action_dim=28,
+        description="Open the door: grasp the handle, turn it to unlatch the door and pull the door open",
+        object_body="latch",
+        # The latch body holds the lock cylinder, the handle bar (capsule r=2 cm, geom index 1 in the
+        # body) and the inner knob; the handle bar is what the hand grasps.
+        object_geoms=(1,),
+        target_site="S_handle",
+    ),
+    "hammer": AdroitTaskSpec(
+        name="hammer",
+        gym_id="AdroitHandHammer-v1",
+        env_class="gymnasium_robotics.envs.adroit_hand.adroit_hammer:AdroitHandHammerEnv",
+        action_dim=26,
+        description="Pick up the hammer and drive the nail into the board with the hammer head",
+        object_body="Object",
+        object_geoms=None,
+        target_site="S_target",  # the nail head
+    ),
+    "pen": AdroitTaskSpec(
+        name="pen",
+        gym_id="AdroitHandPen-v1",
+        env_class="gymnasium_robotics.envs.adroit_hand.adroit_pen:AdroitHandPenEnv",
+        action_dim=24,
+        description="Rotate the pen in the hand to match the orientation of the target pen",
+        object_body="Object",
+        object_geoms=None,
+        target_site="eps_ball",  # the pen's goal position (its goal orientation is shown by the target pen)
+    ),
+}
+ALL_TASKS: tuple[str, ...] = tuple(TASKS)
+TASK_GROUPS: dict[str, tuple[str, ...]] = {"all": ALL_TASKS}
+TASK_DESCRIPTIONS: dict[str, str] = {name: spec.description for name, spec in TASKS.items()}
+_GYM_ID_TO_TASK = {spec.gym_id.lower(): name for name, spec in TASKS.items()}
+
+
+# ---------------------------------------------------------------------------------------------------
+# task names
+
+
+def normalize_task_name(task: str) -> str:
+    """``"Adroit-Door"`` / ``"AdroitHandDoor-v1"`` / ``" door "`` -> ``"door"``; ValueError if unknown."""
+    name = task.strip().lower()
+    if name in _GYM_ID_TO_TASK:
+        return _GYM_ID_TO_TASK[name]
+    name = name.removeprefix("adroit-").removeprefix("adroit_")
+    if name not in TASKS:
+        raise ValueError(
+            f"Unknown Adroit task {task!r}. Valid tasks: {', '.join(ALL_TASKS)} (or their gymnasium-robotics "
+            f"ids {', '.join(s.gym_id for s in TASKS.values())}); or the group 'all'; or a comma-separated list."
+        )
+    return name
+
+
+def resolve_task_groups(task: str) -> dict[str, list[str]]:
+    """``"door,pen"`` -> ``{"door": ["door"], "pen": ["pen"]}``; ``"all"`` -> ``{"all": [door, hammer, pen]}``."""
+    groups = [part.strip() for part in task.split(",") if part.strip()]
+    if not groups:
+        raise ValueError("`task` must name at least one Adroit task (door, hammer, pen) or 'all'.")
+    resolved: dict[str, list[str]] = {}
+    for group in groups:
+        if group.lower() in TASK_GROUPS:
+            resolved[group] = list(TASK_GROUPS[group.lower()])
+        else:
+            resolved[group] = [normalize_task_name(group)]
+    return resolved
+
+
+def task_description(task: str) -> str:
+    """The natural-language task text of an Adroit task (the policy's ``task`` input)."""
+    return TASK_DESCRIPTIONS[normalize_task_name(task)]
+
+
+def make_adroit_simulator(task: str):
+    """A fresh gymnasium-robotics Adroit env (unwrapped MujocoEnv, dense reward, no renderer)."""
+    import importlib
+
+    spec = TASKS[normalize_task_name(task)]
+    module_name, class_name = spec.env_class.split(":")
+    return getattr(importlib.import_module(module_name), class_name)()
+
+
+# ---------------------------------------------------------------------------------------------------
+# geometry diagnostics
+
+
+def distance_to_geoms(points: np.ndarray, model: mujoco.MjModel, data: mujoco.MjData, geom_ids: Sequence[int]) -> np.ndarray:
+    """(N,) unsigned distance (m) from each world point to the nearest surface of the given geoms.
+
+    Analytic for the primitive types Adroit's objects use (sphere, capsule, cylinder, box), in each
+    geom's frame (``data.geom_xpos`` / ``geom_xmat``); points inside a geom get 0. Independent of the
+    renderer, so it checks the depth unprojection too. Meshes raise NotImplementedError.
+    """
+    points = np.asarray(points, dtype=np.float64)[:, :3]
+    best = np.full(points.shape[0], np.inf)
+    for geom_id in geom_ids:
+        local = (points - data.geom_xpos[geom_id]) @ data.geom_xmat[geom_id].reshape(3, 3)
+        size = model.geom_size[geom_id]
+        geom_type = model.geom_type[geom_id]
+        if geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
+            distance = np.linalg.norm(local, axis=1) - size[0]
+        elif geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            axial = np.clip(local[:, 2], -size[1], size[1])
+            distance = np.linalg.norm(local - np.stack([0 * axial, 0 * axial, axial], 1), axis=1) - size[0]
+        elif geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            radial = np.linalg.norm(local[:, :2], axis=1) - size[0]
+            axial = np.abs(local[:, 2]) - size[1]
+            outside = np.linalg.norm(np.stack([np.maximum(radial, 0), np.maximum(axial, 0)], 1), axis=1)
+            distance = outside + np.minimum(np.maximum(radial, axial), 0)
+        elif geom_type == mujoco.mjtGeom.mjGEOM_BOX:
+            excess = np.abs(local) - size[:3]
+            distance = np.linalg.norm(np.maximum(excess, 0), axis=1) + np.minimum(excess.max(axis=1), 0)
+        else:
+            raise NotImplementedError(f"distance_to_geoms: geom type {mujoco.mjtGeom(geom_type).name} not supported")
+        best = np.minimum(best, np.maximum(distance, 0.0))
+    return best
+
+
+# ---------------------------------------------------------------------------------------------------
+# the gymnasium env
+
+
+class AdroitPointCloudEnv(gym.Env):
+    """One Adroit task with depth point-cloud observations (see the module docstring).
+
+    The simulator and its GL renderers are created on first ``reset`` (not in ``__init__``), so that
+    AsyncVectorEnv workers each build their own GL context after they start.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": ADROIT_FPS}
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        num_points: int = 512,
+        camera_names: Sequence[str] | str = ("fixed",),
+        depth_height: int = 128,
+        depth_width: int = 128,
+        workspace_low: Sequence[float] = (-0.5, -0.5, -0.1),
+        workspace_high: Sequence[float] = (0.5, 0.6, 0.9),
+        table_margin: float = 0.005,
+        pointcloud_rgb: bool = False,
+        use_pixels: bool = False,
+        image_height: int = 84,
+        image_width: int = 84,
+        render_height: int = 256,
+        render_width: int = 256,
+        episode_length: int = ADROIT_MAX_EPISODE_STEPS,
+        terminate_on_success: bool = True,
+        render_mode: str = "rgb_array",
+    ):
+        super().__init__()
+        self.task = normalize_task_name(task)
+        self.spec_task = TASKS[self.task]
+        self.task_description = self.spec_task.description
+        if isinstance(camera_names, str):
+            camera_names = [name.strip() for name in camera_names.split(",") if name.strip()]
+        self.cloud_spec = PointCloudCameraSpec(
+            camera_names=tuple(camera_names),
+            height=depth_height,
+            width=depth_width,
+            workspace_low=tuple(float(v) for v in workspace_low),
+            workspace_high=tuple(float(v) for v in workspace_high),
+            table_z=0.0,
+            table_margin=table_margin,
+            num_points=num_points,
+            use_rgb=pointcloud_rgb,
+        )
+        self.use_pixels = use_pixels
+        self.image_size = (image_height, image_width)
+        self.render_size = (render_height, render_width)
+        if episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        # lerobot-eval reads this through env.call("_max_episode_steps") to bound its rollout loop.
+        self._max_episode_steps = episode_length
+        self.terminate_on_success = terminate_on_success
+        self.render_mode = render_mode
+        self.action_dim = self.spec_task.action_dim
+        self.state_dim = 3 + self.action_dim
+
+        observation_spaces = {
+            "pointcloud": spaces.Box(
+                low=-np.inf, high=np.inf, shape=(num_points, self.cloud_spec.channels), dtype=np.float32
+            ),
+            "agent_pos": spaces.Box(low=-np.inf, high=np.inf, shape=(self.state_dim,), dtype=np.float32),
+        }
+        if use_pixels:
+            observation_spaces["pixels"] = spaces.Box(
+                low=0, high=255, shape=(image_height, image_width, 3), dtype=np.uint8
+            )
+        self.observation_space = spaces.Dict(observation_spaces)
+        self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(self.action_dim,), dtype=np.float32)
+
+        self._env = None
+        self._cloud_renderer: DepthPointCloudRenderer | None = None
+        self._rgb_renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._scene_option = mujoco.MjvOption()
+        self._scene_option.sitegroup[:] = 0
+        self._raw_obs: np.ndarray | None = None
+        self._elapsed_steps = 0
+
+    # -- simulator -------------------------------------------------------------------------------
+
+    def _ensure_env(self) -> None:
+        if self._env is not None:
+            return
+        env = make_adroit_simulator(self.task)
+        if env.model.nu != self.action_dim:
+            raise RuntimeError(f"{self.spec_task.gym_id} has {env.model.nu} actuators, expected {self.action_dim}")
+        self._env = env
+        self._palm_site = env.model.site(PALM_SITE).id
+        self._target_site = env.model.site(self.spec_task.target_site).id
+        body_id = env.model.body(self.spec_task.object_body).id
+        body_geoms = [g for g in range(env.model.ngeom) if env.model.geom_bodyid[g] == body_id]
+        if self.spec_task.object_geoms is None:
+            self._object_geoms = body_geoms
+        else:
+            self._object_geoms = [body_geoms[i] if isinstance(i, int) else env.model.geom(i).id for i in self.spec_task.object_geoms]
+        self._cloud_renderer = DepthPointCloudRenderer(env.model, self.cloud_spec)
+
+    @property
+    def unwrapped_adroit(self):
+        """The underlying gymnasium-robotics ``AdroitHand*Env`` (built on first use)."""
+        self._ensure_env()
+        return self._env
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        self._ensure_env()
+        return self._env.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        self._ensure_env()
+        return self._env.data
+
+    @property
+    def raw_observation(self) -> np.ndarray:
+        """The last full gymnasium-robotics observation (39 / 46 / 45-d; diagnostics and experts only)."""
+        if self._raw_obs is None:
+            raise RuntimeError("Call reset() first.")
+        return self._raw_obs
+
+    def palm_position(self) -> np.ndarray:
+        """(3,) world position of the palm site ``S_grasp`` (= ``agent_pos[:3]``)."""
+        return self.data.site_xpos[self._palm_site].copy()
+
+    def target_position(self) -> np.ndarray:
+        """(3,) door handle / nail head / pen goal position, from the simulator (labels only)."""
+        return self.data.site_xpos[self._target_site].copy()
+
+    def object_geom_ids(self) -> list[int]:
+        """Geom ids of the task object (door handle bar, hammer, pen) for visibility checks."""
+        self._ensure_env()
+        return list(self._object_geoms)
+
+    def get_physics_state(self) -> np.ndarray:
+        """MuJoCo ``mjSTATE_FULLPHYSICS`` vector of the current state (time, qpos, qvel, act, ...)."""
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state
+
+    def set_physics_state(self, state: np.ndarray) -> None:
+        """Restore a :meth:`get_physics_state` vector (same layout/seed) and recompute derived quantities."""
+        mujoco.mj_setState(self.model, self.data, np.asarray(state, dtype=np.float64), mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_forward(self.model, self.data)
+
+    # -- observations ----------------------------------------------------------------------------
+
+    def _rgb(self, size: tuple[int, int], camera_name: str) -> np.ndarray:
+        renderer = self._rgb_renderers.get(size)
+        if renderer is None:
+            renderer = mujoco.Renderer(self._env.model, height=size[0], width=size[1])
+            self._rgb_renderers[size] = renderer
+        renderer.update_scene(self._env.data, camera=camera_name, scene_option=self._scene_option)
+        return renderer.render()
+
+    def point_cloud(self) -> np.ndarray:
+        """(P, C) float32 point cloud of the current state."""
+        self._ensure_env()
+        return self._cloud_renderer(self._env.data)
+
+    def agent_pos(self) -> np.ndarray:
+        """(3 + A,) float32: palm xyz, then the actuated joint positions ``qpos[:A]``."""
+        data = self.data
+        return np.concatenate([data.site_xpos[self._palm_site], data.qpos[: self.action_dim]]).astype(np.float32)
+
+    def observation(self) -> dict[str, np.ndarray]:
+        """The observation dict of the current simulator state (also after :meth:`set_physics_state`)."""
+        observation = {"pointcloud": self.point_cloud(), "agent_pos": self.agent_pos()}
+        if self.use_pixels:
+            observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
+        return observation
+
+    # -- gym API -----------------------------------------------------------------------------------
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Draw a new layout; ``seed`` (if given) fixes it (see "Layouts and seeds")."""
+        self._ensure_env()
+        super().reset(seed=seed)
+        raw_obs, _ = self._env.reset(seed=None if seed is None else int(seed))
+        self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
+        self._elapsed_steps = 0
+        return self.observation(), {"is_success": False, "task": self.task}
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        self._ensure_env()
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"Expected an action of shape ({self.action_dim},), got {action.shape}")
+        raw_obs, reward, _, _, adroit_info = self._env.step(np.clip(action, -1.0, 1.0))
+        self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
+        self._elapsed_steps += 1
+        is_success = bool(adroit_info.get("success", False))
+        terminated = is_success and self.terminate_on_success
+        truncated = self._elapsed_steps >= self._max_episode_steps and not terminated
+        info = dict(adroit_info)
+        info.update({"task": self.task, "is_success": is_success})
+        if terminated or truncated:
+            # lerobot-eval reads success from info["final_info"] when an episode ends.
+            info["final_info"] = {"task": self.task, "is_success": is_success}
+        return self.observation(), float(reward), terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        """(render_height, render_width, 3) uint8 RGB frame from the first camera (eval videos)."""
+        self._ensure_env()
+        return self._rgb(self.render_size, self.cloud_spec.camera_names[0])
+
+    def close(self) -> None:
+        if self._cloud_renderer is not None:
+            self._cloud_renderer.close()
+            self._cloud_renderer = None
+        for renderer in self._rgb_renderers.values():
+            renderer.close()
+        self._rgb_renderers.clear()
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+
+def create_adroit_pc_envs(
+    task: str,
+    n_envs: int,
+    gym_kwargs: dict[str, Any] | None = None,
+    env_cls: Callable[[Sequence[Callable[[], Any]]], Any] | None = None,
+) -> dict[str, dict[int, Any]]:
+    """``{group: {task_id: vector_env}}`` of ``n_envs`` copies per task (``metaworld_pc``'s layout)."""
+    if env_cls is None or not callable(env_cls):
+        raise ValueError("env_cls must be a callable that wraps a list of environment factory callables.")
+    if not isinstance(n_envs, int) or n_envs <= 0:
+        raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
+    gym_kwargs = dict(gym_kwargs or {})
+    is_async = env_cls is gym.vector.AsyncVectorEnv
+    out: dict[str, dict[int, Any]] = defaultdict(dict)
+    for group, tasks in resolve_task_groups(task).items():
+        for task_id, task_name in enumerate(tasks):
+            factories = [(lambda name=task_name: AdroitPointCloudEnv(task=name, **gym_kwargs)) for _ in range(n_envs)]
+            if is_async:
+                # Spaces differ per task (A = 28 / 26 / 24): no space caching across tasks.
+                out[group][task_id] = _LazyAsyncVectorEnv(factories)
+            else:
+                out[group][task_id] = env_cls(factories)
+    return {group: dict(task_map) for group, task_map in out.items()}
+
+
+# ---------------------------------------------------------------------------------------------------
+# the LeRobot env config
+
+
+@EnvConfig.register_subclass("adroit_pc")
+@dataclass
+class AdroitPointCloudEnvConfig(EnvConfig):
+    """``--env.type=adroit_pc``: Adroit Door / Hammer / Pen with depth point clouds (module docstring).
+
+    Attributes:
+        task: ``door``, ``hammer``, ``pen``, ``all`` or a comma-separated list (one action size per
+            run: features are sized from the first task).
+        fps: control rate (100 Hz).
+        episode_length: steps before truncation (200).
+        num_points: P, points per cloud.
+        camera_names: comma-separated MuJoCo camera names whose clouds are merged.
+        depth_height, depth_width: depth image size per camera, pixels.
+        workspace_low, workspace_high: world-frame crop box, metres.
+        table_margin: points less than this far above the table top (z = 0) are dropped, metres.
+        pointcloud_rgb: append rgb in [0, 1] to every point, (P, 6).
+        use_pixels: also return an RGB image ``pixels`` (-> ``observation.image``).
+        image_height, image_width: size of that image.
+        render_height, render_width: size of ``render()`` frames (lerobot-eval videos).
+        terminate_on_success: end the episode at the first success.
+    """
+
+    task: str = "door"
+    fps: int = ADROIT_FPS
+    episode_length: int = ADROIT_MAX_EPISODE_STEPS
+    num_points: int = 512
+    camera_names: str = "fixed"
+    depth_height: int = 128
+    depth_width: int = 128
+    workspace_low: tuple[float, float, float] = (-0.5, -0.5, -0.1)
+    workspace_high: tuple[float, float, float] = (0.5, 0.6, 0.9)
+    table_margin: float = 0.005
+    pointcloud_rgb: bool = False
+    use_pixels: bool = False
+    image_height: int = 84
+    image_width: int = 84
+    render_height: int = 256
+    render_width: int = 256
+    terminate_on_success: bool = True
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        groups = resolve_task_groups(self.task)  # fail at config time on an unknown task name
+        action_dims = {TASKS[name].action_dim for names in groups.values() for name in names}
+        if len(action_dims) > 1:
+            raise ValueError(
+                f"adroit_pc tasks {self.task!r} have different action sizes {sorted(action_dims)}: "
+                "one policy (and one env config) handles one action size; evaluate them separately."
+            )
+        action_dim = action_dims.pop()
+        channels = 6 if self.pointcloud_rgb else 3
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(3 + action_dim,)),
+            # LeRobot types every non-image "observation.*" key as STATE; the env says the same.
+            "pointcloud": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, channels)),
+        }
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "pointcloud": OBS_POINTCLOUD}
+        if self.use_pixels:
+            self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_height, self.image_width, 3))
+            self.features_map["pixels"] = OBS_IMAGE
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "num_points": self.num_points,
+            "camera_names": self.camera_names,
+            "depth_height": self.depth_height,
+            "depth_width": self.depth_width,
+            "workspace_low": tuple(self.workspace_low),
+            "workspace_high": tuple(self.workspace_high),
+            "table_margin": self.table_margin,
+            "pointcloud_rgb": self.pointcloud_rgb,
+            "use_pixels": self.use_pixels,
+            "image_height": self.image_height,
+            "image_width": self.image_width,
+            "render_height": self.render_height,
+            "render_width": self.render_width,
+            "episode_length": self.episode_length,
+            "terminate_on_success": self.terminate_on_success,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        return create_adroit_pc_envs(
+            task=self.task,
+            n_envs=n_envs,
+            gym_kwargs=self.gym_kwargs,
+            env_cls=_make_vec_env_cls(use_async_envs, n_envs),
+        )
