@@ -76,8 +76,13 @@ class GeometryParams:
     """Parameters of clustering (eq. 1) and target selection.
 
     Attributes:
-        eps: DBSCAN neighbourhood radius (m). Two points closer than this are neighbours.
-        min_samples: DBSCAN core-point threshold (points, the point itself included).
+        eps: DBSCAN neighbourhood radius (m). Two points closer than this are neighbours. It
+            must exceed the cloud's point spacing: the 512-point farthest-point-sampled
+            ``metaworld_pc`` clouds have a median nearest-neighbour distance of 2.6-4.4 cm, so
+            eps = 0.02 finds no cluster at all there; 0.05 was best of {0.03, 0.04, 0.05, 0.06}
+            on scripted Meta-World episodes (``benchmarks/bench_geometry.py``).
+        min_samples: DBSCAN core-point threshold (points, the point itself included). A
+            Meta-World object gets only 2-6 of the 512 points.
         ee_exclusion_radius: points within this distance (m) of the end-effector are removed
             before clustering so the gripper fingers do not merge with the object they touch
             (the Meta-World Sawyer fingertips reach about 5 cm from the reported hand position).
@@ -91,12 +96,20 @@ class GeometryParams:
         arm_height_margin: see ``arm_contact_margin`` (m).
         table_z: height of the table surface in the world frame (m); Meta-World's table top is
             at z = 0.
-        max_target_height: target candidates must have their centroid below
-            ``table_z + max_target_height`` (m); objects rest on, or are lifted a little above,
-            the table, while arm links hang high.
+        target_region_low, target_region_high: (3,) world-frame box (m) that target
+            centroids must lie in. The default is Meta-World's hand workspace (x in +-0.5,
+            y in [0.35, 0.95]) up to 0.30 m above the table: it keeps every object position seen
+            in the scripted episodes of the benchmark, and drops the table's rim (y = 0.2,
+            y = 0.98, x = -0.68, which a sparse cloud breaks into small fragments) and high arm
+            links.
+        grasp_offset: (3,) offset from the end-effector position to the grasp point between the
+            fingertips (m). Meta-World reports the hand body; its ``tcp_center`` is 4.5 cm
+            below. Target candidates are ranked by distance to this point, and it is the fallback
+            target when the gripper holds or touches the object (see
+            :func:`geometric_feature_vector`).
     """
 
-    eps: float = 0.02
+    eps: float = 0.05
     min_samples: int = 3
     ee_exclusion_radius: float = 0.06
     max_clusters: int = 4
@@ -104,10 +117,23 @@ class GeometryParams:
     arm_contact_margin: float = 0.02
     arm_height_margin: float = 0.05
     table_z: float = 0.0
-    max_target_height: float = 0.30
+    target_region_low: tuple[float, float, float] = (-0.5, 0.35, -0.05)
+    target_region_high: tuple[float, float, float] = (0.5, 0.95, 0.30)
+    grasp_offset: tuple[float, float, float] = (0.0, 0.0, -0.045)
 
     def __post_init__(self) -> None:
-        positive = ("eps", "max_target_radius", "max_target_height")
+        for name in ("grasp_offset", "target_region_low", "target_region_high"):
+            value = np.asarray(getattr(self, name), dtype=np.float64)
+            if value.shape != (3,) or not np.isfinite(value).all():
+                raise ValueError(f"GeometryParams.{name} must be 3 finite numbers, got {getattr(self, name)!r}")
+            # Stored as tuples of floats so the frozen dataclass stays hashable and comparable.
+            object.__setattr__(self, name, tuple(float(v) for v in value))
+        if not all(lo < hi for lo, hi in zip(self.target_region_low, self.target_region_high, strict=True)):
+            raise ValueError(
+                f"GeometryParams.target_region_low {self.target_region_low} must be below "
+                f"target_region_high {self.target_region_high} on every axis"
+            )
+        positive = ("eps", "max_target_radius")
         for name in positive:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
@@ -142,6 +168,7 @@ class Clusters:
         labels: (P,) cluster index per input point, -1 for noise, excluded or non-finite points.
         min_ee_distance: (N,) distance from the end-effector to the cluster's nearest point
             (inf when no end-effector was given).
+        min_grasp_distance: (N,) the same from the grasp point ``ee + params.grasp_offset``.
     """
 
     centroids: np.ndarray
@@ -152,6 +179,7 @@ class Clusters:
     maxs: np.ndarray
     labels: np.ndarray
     min_ee_distance: np.ndarray
+    min_grasp_distance: np.ndarray
 
     def __len__(self) -> int:
         return int(self.centroids.shape[0])
@@ -209,6 +237,7 @@ def _empty_clusters(num_points: int) -> Clusters:
         maxs=np.zeros((0, 3)),
         labels=np.full((num_points,), -1, dtype=np.int64),
         min_ee_distance=np.zeros((0,)),
+        min_grasp_distance=np.zeros((0,)),
     )
 
 
@@ -261,8 +290,11 @@ def cluster_point_cloud(
     np.minimum.at(mins, cluster_of_point, cluster_points)
     np.maximum.at(maxs, cluster_of_point, cluster_points)
     min_ee_distance = np.full(num_clusters, np.inf)
+    min_grasp_distance = np.full(num_clusters, np.inf)
     if ee is not None and np.isfinite(ee).all():
         np.minimum.at(min_ee_distance, cluster_of_point, np.linalg.norm(cluster_points - ee, axis=1))
+        grasp_point = ee + np.asarray(params.grasp_offset)
+        np.minimum.at(min_grasp_distance, cluster_of_point, np.linalg.norm(cluster_points - grasp_point, axis=1))
     return Clusters(
         centroids=centroids,
         counts=counts.astype(np.int64),
@@ -272,6 +304,7 @@ def cluster_point_cloud(
         maxs=maxs,
         labels=labels,
         min_ee_distance=min_ee_distance,
+        min_grasp_distance=min_grasp_distance,
     )
 
 
@@ -292,15 +325,49 @@ def robot_cluster_flags(clusters: Clusters, ee_position: np.ndarray | None, para
     return touches & rises
 
 
+def robot_point_mask(points: np.ndarray, ee_position: np.ndarray, params: GeometryParams) -> np.ndarray:
+    """(P,) bool: the robot's own points in one cloud -- the gripper (inside the exclusion
+    sphere) and the arm clusters attached to it (:func:`robot_cluster_flags`).
+
+    Meant for :func:`obstacle_mask`'s ``free_mask``: the arm moves with the end-effector, so its
+    current points are not obstacles for the end-effector's future path.
+    """
+    points = _check_points(points)
+    ee = _check_ee(ee_position)
+    if not np.isfinite(ee).all():
+        return np.zeros(points.shape[0], dtype=bool)
+    clusters = cluster_point_cloud(points, params, ee)
+    robot_clusters = np.flatnonzero(robot_cluster_flags(clusters, ee, params))
+    with np.errstate(invalid="ignore"):
+        in_sphere = np.linalg.norm(points - ee, axis=1) <= params.ee_exclusion_radius
+    return in_sphere | np.isin(clusters.labels, robot_clusters)
+
+
+def robot_point_mask_batch(points: torch.Tensor, ee_position: torch.Tensor, params: GeometryParams) -> torch.Tensor:
+    """Batched :func:`robot_point_mask`: (B, P, 3), (B, 3) -> (B, P) bool on ``points.device``
+    (CPU loop, one DBSCAN per sample: ~1.5 ms each)."""
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (B, P, 3), got {tuple(points.shape)}")
+    if tuple(ee_position.shape) != (points.shape[0], 3):
+        raise ValueError(f"ee_position must have shape (B, 3) with B={points.shape[0]}, got {tuple(ee_position.shape)}")
+    points_np = points.detach().to("cpu", torch.float64).numpy()
+    ee_np = ee_position.detach().to("cpu", torch.float64).numpy()
+    masks = np.stack([robot_point_mask(points_np[b], ee_np[b], params) for b in range(points_np.shape[0])]) if points_np.shape[0] else np.zeros((0, points.shape[1]), dtype=bool)
+    return torch.from_numpy(masks).to(points.device)
+
+
 def target_candidate_flags(
     clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams
 ) -> np.ndarray:
-    """(N,) bool: clusters eligible as the target (compact, low, not the arm)."""
+    """(N,) bool: clusters eligible as the target (compact, inside the target region, not the arm)."""
     if len(clusters) == 0:
         return np.zeros(0, dtype=bool)
     compact = clusters.radii <= params.max_target_radius
-    low = clusters.centroids[:, 2] <= params.table_z + params.max_target_height
-    return compact & low & ~robot_cluster_flags(clusters, ee_position, params)
+    in_region = (
+        (clusters.centroids >= np.asarray(params.target_region_low))
+        & (clusters.centroids <= np.asarray(params.target_region_high))
+    ).all(axis=1)
+    return compact & in_region & ~robot_cluster_flags(clusters, ee_position, params)
 
 
 def select_target(clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams) -> int:
@@ -308,13 +375,13 @@ def select_target(clusters: Clusters, ee_position: np.ndarray | None, params: Ge
 
     Heuristic (documented choice; the paper does not specify one):
 
-    1. Candidates are compact (radius <= ``max_target_radius``), low (centroid below
-       ``table_z + max_target_height``) clusters that are not the arm
+    1. Candidates are compact (radius <= ``max_target_radius``) clusters with their centroid
+       in the target region (``target_region_low/high``) that are not the arm
        (:func:`robot_cluster_flags`). Walls, shelves, boxes and machine bodies are large; arm
-       links are attached to the gripper and high.
-    2. Among candidates, the one nearest to the end-effector (distance to its nearest point)
-       wins: in Meta-World the manipulated object is small and the gripper approaches it, and a
-       grasped object stays closest to the gripper.
+       links are attached to the gripper and high; rim fragments lie outside the region.
+    2. Among candidates, the one whose nearest point is closest to the grasp point
+       (``ee + grasp_offset``, between the fingertips) wins: the manipulated object is small and
+       the fingertips approach it.
     """
     flags = target_candidate_flags(clusters, ee_position, params)
     if not flags.any():
@@ -324,21 +391,22 @@ def select_target(clusters: Clusters, ee_position: np.ndarray | None, params: Ge
         # No gripper reference: prefer the lowest compact cluster (objects rest on the table).
         cost = clusters.centroids[:, 2].copy()
     else:
-        cost = clusters.min_ee_distance.copy()
+        cost = clusters.min_grasp_distance.copy()
     cost[~flags] = np.inf
     return int(np.argmin(cost))
 
 
 def _fallback_target(points: np.ndarray, ee: np.ndarray, params: GeometryParams) -> np.ndarray:
-    """Nearest finite point to the end-effector outside the exclusion sphere (else any finite
-    point; else the end-effector itself)."""
+    """Target when no cluster qualifies (see :func:`geometric_feature_vector`)."""
     finite = points[np.isfinite(points).all(axis=1)]
     if finite.shape[0] == 0:
         return ee.copy()
     distances = np.linalg.norm(finite - ee, axis=1)
-    outside = distances > params.ee_exclusion_radius
-    if outside.any():
-        distances = np.where(outside, distances, np.inf)
+    inside = distances <= params.ee_exclusion_radius
+    if inside.any():
+        # Something is at the gripper: the object it holds or touches was removed with the
+        # fingers, and sits between the fingertips.
+        return ee + np.asarray(params.grasp_offset)
     return finite[int(np.argmin(distances))].copy()
 
 
@@ -352,9 +420,13 @@ def geometric_feature_vector(
 
     - non-finite points are dropped ("non_finite_points");
     - empty cloud ("empty_cloud"), no DBSCAN cluster ("no_cluster") or no eligible cluster
-      ("no_target_candidate"): c_target = nearest finite point to the end-effector outside the
-      exclusion sphere (any finite point if none is outside; the end-effector itself if the
-      cloud has no finite point), target_radius = 0, target_valid = 0;
+      ("no_target_candidate"): target_radius = 0, target_valid = 0 and c_target is
+      (a) the grasp point ``ee + grasp_offset`` if some cloud point lies inside the exclusion
+      sphere -- the gripper is visible, and an object it holds or touches was cut away with the
+      fingers (measured on Meta-World scripted episodes: when the hand is within 10 cm of the
+      object, the object centre is within 3 cm of this point in ~90% of frames);
+      (b) otherwise the nearest finite point to the end-effector;
+      (c) the end-effector itself if the cloud has no finite point;
     - a non-finite ``ee_position`` is replaced by zeros (the state is then meaningless anyway,
       but the vector stays finite).
 
@@ -591,13 +663,18 @@ def obstacle_mask(
     ee_radius: float,
     target_margin: float,
     target_valid: torch.Tensor | None = None,
+    free_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """(B, P) bool, True = obstacle point for :class:`PointCloudSDF`.
 
     Not obstacles: non-finite points; the target (points within ``target_radius +
     target_margin`` of ``target_centroid``: the gripper must reach and touch it); the gripper
     (points within ``ee_radius`` of ``ee_position``). Where ``target_valid`` (B,) is given and
-    False, no target region is removed (a fallback target is not an object).
+    False, no target region is removed (a fallback target is not an object). Where
+    ``free_mask`` (B, P) bool is given, its True points are not obstacles either -- e.g. the arm
+    from :func:`robot_point_mask_batch`: the arm moves with the end-effector, so its current
+    points would otherwise block any upward path (the ``ee_radius`` sphere covers only the
+    gripper, not the wrist ~15 cm above the Meta-World hand).
 
     The table is not in the cloud (the env removes it) and is not an obstacle here: demonstrations
     grasp objects resting on it, so the fingertips legitimately reach table height. Pass
@@ -619,4 +696,9 @@ def obstacle_mask(
     if target_valid is not None:
         in_target = in_target & target_valid.to(torch.bool).reshape(batch, 1)
     in_gripper = torch.linalg.vector_norm(points - ee_position.unsqueeze(1), dim=-1) <= ee_radius
-    return finite & ~in_target & ~in_gripper
+    obstacle = finite & ~in_target & ~in_gripper
+    if free_mask is not None:
+        if tuple(free_mask.shape) != tuple(points.shape[:2]):
+            raise ValueError(f"free_mask must have shape {tuple(points.shape[:2])}, got {tuple(free_mask.shape)}")
+        obstacle = obstacle & ~free_mask.to(device=points.device, dtype=torch.bool)
+    return obstacle

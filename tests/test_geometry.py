@@ -20,6 +20,8 @@ from lerobot_geodiff.geometry import (
     geometric_features_batch,
     obstacle_mask,
     robot_cluster_flags,
+    robot_point_mask,
+    robot_point_mask_batch,
     select_target,
     split_geometric_features,
 )
@@ -137,6 +139,31 @@ def test_held_object_is_target_not_arm():
     assert select_target(clusters, ee, params) == 0
 
 
+def test_target_region_drops_rim_fragments():
+    ee = np.array([0.0, 0.6, 0.2])
+    rim_fragment = blob((-0.58, 0.2, 0.05))  # front rim of the Meta-World table: outside the region
+    clusters = cluster_point_cloud(rim_fragment, PARAMS, ee)
+    assert len(clusters) == 1 and select_target(clusters, ee, PARAMS) == -1
+    inside = dataclasses.replace(PARAMS, target_region_low=(-1.0, 0.0, -0.1))
+    assert select_target(clusters, ee, inside) == 0
+    with pytest.raises(ValueError, match="target_region_low"):
+        GeometryParams(target_region_low=(0.0, 1.0, 0.0))
+    with pytest.raises(ValueError, match="grasp_offset"):
+        GeometryParams(grasp_offset=(0.0, 0.0))
+
+
+def test_robot_point_mask_marks_gripper_and_arm_only():
+    ee = np.array([0.0, 0.6, 0.2])
+    obj = blob((0.05, 0.62, 0.02))
+    gripper = blob((0.0, 0.6, 0.18))
+    arm = slab((-0.01, 0.58, 0.265), (0.01, 0.6, 0.45))
+    points = np.concatenate([obj, gripper, arm])
+    mask = robot_point_mask(points, ee, PARAMS)
+    assert not mask[: len(obj)].any() and mask[len(obj) :].all()
+    batch = robot_point_mask_batch(torch.tensor(points[None]), torch.tensor(ee[None]), PARAMS)
+    assert batch.shape == (1, len(points)) and torch.equal(batch[0], torch.from_numpy(mask))
+
+
 # ---------------------------------------------------------------- feature vector, eq. 2
 
 
@@ -236,11 +263,15 @@ def test_all_non_finite_cloud_falls_back_to_ee():
     _assert_fallback(features, ee, "non_finite_points")
 
 
-def test_no_cluster_falls_back_to_nearest_point_outside_gripper():
+def test_no_cluster_falls_back_to_grasp_point_or_nearest_point():
     ee = np.array([0.0, 0.6, 0.2])
-    sparse = np.array([[0.0, 0.6, 0.23], [0.3, 0.6, 0.2], [0.0, 0.9, 0.0], [-0.4, 0.4, 0.1]])  # 10+ cm apart
-    features = geometric_feature_vector(sparse, ee, PARAMS)
-    _assert_fallback(features, sparse[1], "no_cluster")  # sparse[0] is inside the 6 cm sphere
+    far_apart = np.array([[0.3, 0.6, 0.2], [0.0, 0.9, 0.0], [-0.4, 0.4, 0.1]])  # 20+ cm apart: noise
+    # Nothing at the gripper: the nearest finite point.
+    _assert_fallback(geometric_feature_vector(far_apart, ee, PARAMS), far_apart[0], "no_cluster")
+    # A point inside the exclusion sphere (gripper visible, object held/touched): grasp point.
+    with_gripper = np.concatenate([[[0.0, 0.6, 0.17]], far_apart])
+    grasp_point = ee + np.asarray(PARAMS.grasp_offset)
+    _assert_fallback(geometric_feature_vector(with_gripper, ee, PARAMS), grasp_point, "no_cluster")
     # Only fixtures: clusters exist, none eligible; the others are still reported.
     wall = slab((-0.1, 0.75, 0.0), (0.1, 0.76, 0.25))
     features = geometric_feature_vector(wall, ee, PARAMS)
@@ -345,5 +376,8 @@ def test_obstacle_mask_removes_target_gripper_and_non_finite():
         points, target, torch.tensor([0.02]), ee, 0.06, 0.02, target_valid=torch.tensor([False])
     )
     assert no_target.tolist() == [[True, False, True, False, True]]
+    free = torch.tensor([[False, False, True, False, False]])
+    with_free = obstacle_mask(points, target, torch.tensor([0.02]), ee, 0.06, 0.02, free_mask=free)
+    assert with_free.tolist() == [[False, False, False, False, True]]
     with pytest.raises(ValueError, match="target_radius"):
         obstacle_mask(points, target, torch.tensor([[0.02]]), ee, 0.06, 0.02)
