@@ -15,6 +15,10 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
+from lerobot_geodiff.geometry import GeometryParams
+
+# Clustering defaults come from geometry.py, where they were measured on metaworld_pc clouds.
+_GEOMETRY_DEFAULTS = GeometryParams()
 ACTION_SPACES = ("ee_delta", "ee_absolute")
 
 
@@ -124,10 +128,10 @@ class GeodiffConfig(DiffusionConfig):
     task_embedding_dim: int = 16
 
     # Clustering.
-    cluster_eps: float = 0.02
-    cluster_min_samples: int = 3
-    ee_exclusion_radius: float = 0.06
-    max_clusters: int = 4
+    cluster_eps: float = _GEOMETRY_DEFAULTS.eps
+    cluster_min_samples: int = _GEOMETRY_DEFAULTS.min_samples
+    ee_exclusion_radius: float = _GEOMETRY_DEFAULTS.ee_exclusion_radius
+    max_clusters: int = _GEOMETRY_DEFAULTS.max_clusters
 
     # Physics-aware selection.
     num_candidates: int = 5
@@ -232,10 +236,8 @@ class GeodiffConfig(DiffusionConfig):
         """Steps of the action chunk from the current observation on: horizon - n_obs_steps + 1."""
         return self.horizon - self.n_obs_steps + 1
 
-    def geometry_params(self):
-        """The ``geometry.GeometryParams`` these fields describe."""
-        from lerobot_geodiff.geometry import GeometryParams
-
+    def geometry_params(self) -> GeometryParams:
+        """The ``geometry.GeometryParams`` these fields describe (other fields at their defaults)."""
         return GeometryParams(
             eps=self.cluster_eps,
             min_samples=self.cluster_min_samples,

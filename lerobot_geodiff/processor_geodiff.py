@@ -44,10 +44,10 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
     pointcloud_key: str = "observation.pointcloud"
     geometry_key: str = "observation.geometry"
     state_position_slice: tuple[int, int] = (0, 3)
-    eps: float = 0.02
-    min_samples: int = 3
-    ee_exclusion_radius: float = 0.06
-    max_clusters: int = 4
+    eps: float = geometry.GeometryParams.eps
+    min_samples: int = geometry.GeometryParams.min_samples
+    ee_exclusion_radius: float = geometry.GeometryParams.ee_exclusion_radius
+    max_clusters: int = geometry.GeometryParams.max_clusters
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         if self.geometry_key in observation:
