@@ -77,15 +77,18 @@ class GeometryParams:
 
     Attributes:
         eps: DBSCAN neighbourhood radius (m). Two points closer than this are neighbours. It
-            must exceed the cloud's point spacing: the 512-point farthest-point-sampled
-            ``metaworld_pc`` clouds have a median nearest-neighbour distance of 2.6-4.4 cm, so
-            eps = 0.02 finds no cluster at all there; 0.05 was best of {0.03, 0.04, 0.05, 0.06}
-            on scripted Meta-World episodes (``benchmarks/bench_geometry.py``).
-        min_samples: DBSCAN core-point threshold (points, the point itself included). A
-            Meta-World object gets only 2-6 of the 512 points.
+            must clearly exceed the cloud's point spacing, or objects split into noise: the
+            512-point farthest-point-sampled ``metaworld_pc`` clouds have a median
+            nearest-neighbour distance of 1.3-1.9 cm. Of {0.02, 0.03, 0.04, 0.05} (and 0.06 on an
+            earlier, sparser cloud), 0.05 gave the best target selection on scripted Meta-World
+            episodes (``benchmarks/bench_geometry.py``); 0.02 found the object about half as often.
+        min_samples: DBSCAN core-point threshold (points, the point itself included). A small
+            Meta-World object gets only ~5-15 of the 512 points.
         ee_exclusion_radius: points within this distance (m) of the end-effector are removed
-            before clustering so the gripper fingers do not merge with the object they touch
-            (the Meta-World Sawyer fingertips reach about 5 cm from the reported hand position).
+            before clustering so the gripper fingers do not merge with the object they touch.
+            The open Meta-World fingertips reach ~6.7 cm from the reported hand position
+            (5 cm sideways, 4.5 cm down); 0.06 left fingertip fragments that were then chosen
+            as the target, 0.07 measured best.
         max_clusters: K, the number of non-target centroids stored in the feature vector.
         max_target_radius: clusters whose radius (max point distance from the centroid, m)
             exceeds this are fixtures (walls, shelves, machines) or the arm, never the target.
@@ -94,14 +97,12 @@ class GeometryParams:
             ``ee_z + arm_height_margin`` continues the arm above the exclusion sphere: it is
             treated as the robot, not a target.
         arm_height_margin: see ``arm_contact_margin`` (m).
-        table_z: height of the table surface in the world frame (m); Meta-World's table top is
-            at z = 0.
         target_region_low, target_region_high: (3,) world-frame box (m) that target
             centroids must lie in. The default is Meta-World's hand workspace (x in +-0.5,
-            y in [0.35, 0.95]) up to 0.30 m above the table: it keeps every object position seen
-            in the scripted episodes of the benchmark, and drops the table's rim (y = 0.2,
-            y = 0.98, x = -0.68, which a sparse cloud breaks into small fragments) and high arm
-            links.
+            y in [0.35, 0.95]) up to z = 0.30 m (table top at z = 0): it keeps every object
+            position seen in the scripted episodes of the benchmark, and drops high arm links and
+            the table's 12 cm rim (y = 0.2, y = 0.98, x = -0.68) in clouds that show it, where
+            the sparse sampling breaks it into small compact fragments.
         grasp_offset: (3,) offset from the end-effector position to the grasp point between the
             fingertips (m). Meta-World reports the hand body; its ``tcp_center`` is 4.5 cm
             below. Target candidates are ranked by distance to this point, and it is the fallback
@@ -111,12 +112,11 @@ class GeometryParams:
 
     eps: float = 0.05
     min_samples: int = 3
-    ee_exclusion_radius: float = 0.06
+    ee_exclusion_radius: float = 0.07
     max_clusters: int = 4
     max_target_radius: float = 0.08
     arm_contact_margin: float = 0.02
     arm_height_margin: float = 0.05
-    table_z: float = 0.0
     target_region_low: tuple[float, float, float] = (-0.5, 0.35, -0.05)
     target_region_high: tuple[float, float, float] = (0.5, 0.95, 0.30)
     grasp_offset: tuple[float, float, float] = (0.0, 0.0, -0.045)
@@ -143,8 +143,6 @@ class GeometryParams:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"GeometryParams.{name} must be a finite number >= 0, got {value!r}")
-        if not np.isfinite(self.table_z):
-            raise ValueError(f"GeometryParams.table_z must be finite, got {self.table_z!r}")
         for name in ("min_samples", "max_clusters"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
