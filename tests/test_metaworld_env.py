@@ -110,7 +110,8 @@ def test_cloud_shape_bounds_and_table_removed(pick_place_env):
     assert cloud.shape == (512, 3) and cloud.dtype == np.float32
     assert np.isfinite(cloud).all()
     spec = pick_place_env.cloud_spec
-    assert (cloud[:, 2] > spec.table_z + spec.table_margin).all()
+    assert abs(pick_place_env.table_height) < 1e-3  # estimated from depth; Meta-World's table top is z = 0
+    assert (cloud[:, 2] > pick_place_env.table_height + spec.table_margin).all()
     assert (cloud > np.array(spec.workspace_low)).all() and (cloud < np.array(spec.workspace_high)).all()
     assert observation["agent_pos"].shape == (4,)
     np.testing.assert_allclose(observation["agent_pos"], pick_place_env.raw_observation[:4], atol=1e-6)
@@ -164,6 +165,29 @@ def test_object_visible_at_reset_and_mid_episode(task):
             for _ in range(25):  # the scripted policy is then approaching / holding the object
                 observation, *_ = env.step(policy.get_action(env.raw_observation))
             assert nearest_cloud_distance(observation["pointcloud"], env.object_position()) < VISIBILITY_TOLERANCE
+    finally:
+        env.close()
+
+
+def test_raised_table_is_estimated_and_cut():
+    env = MetaworldPointCloudEnv("sweep-into-v3", num_points=256)
+    try:
+        observation, _ = env.reset(seed=0)
+        # sweep-into's table top (with the hole the puck goes into) is at z = 5 cm.
+        assert abs(env.table_height - 0.05) < 2e-3
+        dense = env._cloud_renderer.cropped_points(env.unwrapped_metaworld.data)
+        assert (dense[:, 2] > 0.05).all() and len(dense) < 3000  # the table plane itself is gone
+        assert nearest_cloud_distance(observation["pointcloud"], env.object_position()) < VISIBILITY_TOLERANCE
+    finally:
+        env.close()
+
+
+def test_pick_out_of_hole_hides_the_peg_at_reset():
+    """Documented in the env's module docstring: the peg sits below the raised table's surface cut."""
+    env = MetaworldPointCloudEnv("pick-out-of-hole-v3", num_points=256)
+    try:
+        observation, _ = env.reset(seed=0)
+        assert nearest_cloud_distance(observation["pointcloud"], env.object_position()) > 0.1
     finally:
         env.close()
 

@@ -29,7 +29,9 @@ Observations (a gymnasium ``Dict``)
 - ``agent_pos``: (4,) float32, Meta-World ``obs[:4]``: end-effector xyz and gripper opening
   (-> ``observation.state``).
 - ``pixels`` (only with ``use_pixels``): (H, W, 3) uint8 RGB from the first camera, e.g. 84 x 84, so
-  LeRobot's image ``diffusion`` policy runs on the same env (-> ``observation.image``).
+  LeRobot's image ``diffusion`` policy runs on the same env (-> ``observation.image``). Images (and
+  ``render()`` frames for eval videos) are drawn without shadows, reflections and multisampling:
+  with software EGL that is ~25 ms instead of ~200 ms a frame.
 
 ``info["is_success"]`` is Meta-World's ``info["success"]``; an episode terminates on success (like
 LeRobot's metaworld env) and is truncated after ``episode_length`` steps (default 500, Meta-World's
@@ -51,25 +53,30 @@ Point clouds
 ------------
 Depth only, 128 x 128, from Meta-World's ``corner2`` camera, moved by default to
 (0.75, 0.075, 0.7) as LeRobot's metaworld env (and DP3) do, which brings it closer to the table.
-Sites (goal markers) are not rendered; the crop box is x in (-0.7, 0.7), y in (0.2, 1.2),
-z in (0.005, 0.8) m, i.e. the table's area above its top (z = 0) with a 5 mm cut that removes the
-table surface, before farthest-point sampling. The robot arm is part of the cloud, as in the paper's
+Sites (goal markers) are not rendered, and neither is the table's 12 cm rim ("RetainingWall",
+moved to a hidden geom group; it would otherwise be about half of the cropped points and is static
+furniture, like the table top). The crop box is x in (-0.7, 0.7), y in (0.2, 1.2), z < 0.8 m and
+z > table top + 5 mm, a cut that removes the table surface, before farthest-point sampling. The
+table top is found from the first depth frame (the dominant horizontal plane, see
+:func:`~lerobot_geodiff.envs.pointcloud.estimate_table_height`): z = 0 for most tasks, 5 cm for
+hand-insert and sweep-into, 5.4 cm for pick-out-of-hole (tables with a hole); ``table_z`` fixes it. The robot arm is part of the cloud, as in the paper's
 Fig. 3.
 
 Object visibility from ``corner2`` (object = Meta-World ``obs[4:7]``, a reference point of the
-task's main object, test/diagnostics only). Nearest cloud point to it, 3 seeds per task, measured
-on all 50 tasks at reset and after 30/60/100 scripted-policy steps (``tests/test_metaworld_env.py``
-asserts it on pick-place, push and reach; ``benchmarks/bench_metaworld_data.py`` prints it for the
-ten Table III tasks):
+task's main object, test/diagnostics only): nearest cloud point to it, 3 seeds per task, measured
+on all 50 tasks at reset and every 10 scripted-policy steps (``tests/test_metaworld_env.py``
+asserts it on pick-place, push, reach and sweep-into; ``benchmarks/bench_metaworld_data.py``
+prints it for the ten Table III tasks):
 
-- no task hides its object at reset: the nearest point is within 3 cm for 46 tasks (2.0 cm for
-  the 2 cm-radius pucks of pick-place / push / reach / pick-out-of-hole / shelf-place, whose
-  centre cannot be closer than their radius to any surface point);
-- further than 3 cm at reset only where ``obs[4:7]`` is not on a visible surface: drawer-close
-  (4.3 cm, inside the drawer), peg-unplug-side (4.0-4.3 cm), handle-press-side (up to 3.5 cm)
-  and window-open (3.3 cm);
-- occluded mid-episode: soccer once the ball is in the goal (16 cm, behind the goal frame), and
-  window-close while the arm covers the handle (4-5 cm).
+- hidden at reset: **pick-out-of-hole** (16.8 cm): the peg starts inside the hole of the raised
+  table, below the table-surface cut; it enters the cloud once lifted out;
+- within 3 cm at reset for 44 other tasks (2.0 cm for the 2 cm-radius pucks of pick-place, push,
+  reach, sweep-into..., whose centre cannot be closer than their radius to any surface point);
+  3-5 cm where ``obs[4:7]`` is not on a visible surface: drawer-close (4.6-4.9 cm, inside the
+  drawer), peg-unplug-side (4.0-4.3 cm), window-open (3.4-3.5 cm), handle-press-side and door-open
+  (up to 3.5 cm);
+- occluded mid-episode: soccer once the ball is in the goal (16 cm, behind the goal frame),
+  hand-insert in a failed rollout (9 cm), window-close while the arm covers the handle (4-5 cm).
 
 Compatibility
 -------------
@@ -118,6 +125,11 @@ LEROBOT_CORNER2_POSITION = (0.75, 0.075, 0.7)
 # Meta-World's MT1 benchmark seed used by LeRobot's MetaworldEnv; only fixes the first task's data.
 MT1_BENCHMARK_SEED = 42
 ALL_TASKS: tuple[str, ...] = tuple(sorted(TASK_DESCRIPTIONS))
+# Meta-World's 12 cm rim around the table top (body "RetainingWall"). Its geoms are moved to this
+# geom group, which the depth camera does not render (MuJoCo shows groups 0-2 by default) but the
+# RGB images do.
+TABLE_WALL_BODY = "RetainingWall"
+HIDDEN_GEOM_GROUP = 5
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -203,6 +215,7 @@ class MetaworldPointCloudEnv(gym.Env):
         depth_width: int = 128,
         workspace_low: Sequence[float] = (-0.7, 0.2, -0.1),
         workspace_high: Sequence[float] = (0.7, 1.2, 0.8),
+        table_z: float | None = None,
         table_margin: float = 0.005,
         pointcloud_rgb: bool = False,
         use_pixels: bool = False,
@@ -212,6 +225,7 @@ class MetaworldPointCloudEnv(gym.Env):
         render_width: int = 256,
         episode_length: int = METAWORLD_MAX_PATH_LENGTH,
         lerobot_corner2_pose: bool = True,
+        hide_table_walls: bool = True,
         terminate_on_success: bool = True,
         render_mode: str = "rgb_array",
     ):
@@ -226,6 +240,7 @@ class MetaworldPointCloudEnv(gym.Env):
             width=depth_width,
             workspace_low=tuple(float(v) for v in workspace_low),
             workspace_high=tuple(float(v) for v in workspace_high),
+            table_z=table_z,
             table_margin=table_margin,
             num_points=num_points,
             use_rgb=pointcloud_rgb,
@@ -238,6 +253,7 @@ class MetaworldPointCloudEnv(gym.Env):
         # lerobot-eval reads this through env.call("_max_episode_steps") to bound its rollout loop.
         self._max_episode_steps = episode_length
         self.lerobot_corner2_pose = lerobot_corner2_pose
+        self.hide_table_walls = hide_table_walls
         self.terminate_on_success = terminate_on_success
         self.render_mode = render_mode
 
@@ -259,6 +275,7 @@ class MetaworldPointCloudEnv(gym.Env):
         self._rgb_renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._scene_option = mujoco.MjvOption()
         self._scene_option.sitegroup[:] = 0  # no goal / end-effector marker sites in images either
+        self._scene_option.geomgroup[HIDDEN_GEOM_GROUP] = 1  # images keep the table walls
         self._raw_obs: np.ndarray | None = None
 
     # -- simulator -------------------------------------------------------------------------------
@@ -276,6 +293,10 @@ class MetaworldPointCloudEnv(gym.Env):
         env.max_path_length = max(env.max_path_length, self._max_episode_steps)
         if self.lerobot_corner2_pose:
             env.model.cam_pos[env.model.camera("corner2").id] = LEROBOT_CORNER2_POSITION
+        if self.hide_table_walls:
+            wall_body = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, TABLE_WALL_BODY)
+            # Only the visual group changes: collisions (contype/conaffinity) are untouched.
+            env.model.geom_group[env.model.geom_bodyid == wall_body] = HIDDEN_GEOM_GROUP
         self._env = env
         self._cloud_renderer = DepthPointCloudRenderer(env.model, self.cloud_spec)
 
@@ -309,14 +330,27 @@ class MetaworldPointCloudEnv(gym.Env):
     def _rgb(self, size: tuple[int, int], camera_name: str) -> np.ndarray:
         renderer = self._rgb_renderers.get(size)
         if renderer is None:
-            renderer = mujoco.Renderer(self._env.model, height=size[0], width=size[1])
+            model = self._env.model
+            # No multisampling: with software (Mesa) EGL it dominates the cost of small images.
+            samples, model.vis.quality.offsamples = model.vis.quality.offsamples, 0
+            renderer = mujoco.Renderer(model, height=size[0], width=size[1])
+            model.vis.quality.offsamples = samples
             self._rgb_renderers[size] = renderer
         renderer.update_scene(self._env.data, camera=camera_name, scene_option=self._scene_option)
+        # Shadows and reflections cost ~200 ms a frame with software EGL (~25 ms without) and carry
+        # no information a policy needs.
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         image = renderer.render()
         if camera_name == "corner2":
             # corner2's orientation renders upside down; LeRobot's metaworld env flips it the same way.
             image = np.ascontiguousarray(np.flip(image, (0, 1)))
         return image
+
+    @property
+    def table_height(self) -> float | None:
+        """Table-top z used by the cloud's surface cut (estimated on the first frame unless fixed)."""
+        return None if self._cloud_renderer is None else self._cloud_renderer.table_z
 
     def point_cloud(self) -> np.ndarray:
         """(P, C) float32 point cloud of the current state."""
@@ -324,10 +358,9 @@ class MetaworldPointCloudEnv(gym.Env):
         return self._cloud_renderer(self._env.data)
 
     def _format_obs(self, raw_obs: np.ndarray) -> dict[str, np.ndarray]:
-        self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
         observation = {
             "pointcloud": self.point_cloud(),
-            "agent_pos": self._raw_obs[:AGENT_POS_DIM].astype(np.float32),
+            "agent_pos": np.asarray(raw_obs[:AGENT_POS_DIM], dtype=np.float32),
         }
         if self.use_pixels:
             observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
@@ -335,24 +368,29 @@ class MetaworldPointCloudEnv(gym.Env):
 
     # -- gym API -----------------------------------------------------------------------------------
 
-    def reset(
-        self, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Draw a new layout; ``seed`` (if given) fixes it (see "Layouts and seeds")."""
+    def simulate_reset(self, seed: int | None = None) -> np.ndarray:
+        """Reset the simulator only (no rendering) and return the raw (39,) Meta-World observation.
+
+        Same layout and state as :meth:`reset` with the same seed; used to roll out many candidate
+        demonstrations cheaply before rendering the chosen ones.
+        """
         self._ensure_env()
         super().reset(seed=seed)
         if seed is not None:
             self._env.seed(int(seed))
         raw_obs, _ = self._env.reset()
-        return self._format_obs(raw_obs), {"is_success": False, "task": self.task}
+        self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
+        return self._raw_obs
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+    def simulate_step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """:meth:`step` without rendering: (raw (39,) obs, reward, terminated, truncated, info)."""
         self._ensure_env()
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"Expected an action of shape ({ACTION_DIM},), got {action.shape}")
         action = np.clip(action, -1.0, 1.0)
         raw_obs, reward, _, _, metaworld_info = self._env.step(action)
+        self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
         is_success = bool(metaworld_info.get("success", 0.0))
         terminated = is_success and self.terminate_on_success
         truncated = self._env.curr_path_length >= self._max_episode_steps and not terminated
@@ -361,7 +399,19 @@ class MetaworldPointCloudEnv(gym.Env):
         if terminated or truncated:
             # lerobot-eval reads success from info["final_info"] when an episode ends.
             info["final_info"] = {"task": self.task, "is_success": is_success}
-        return self._format_obs(raw_obs), float(reward), terminated, truncated, info
+        return self._raw_obs, float(reward), terminated, truncated, info
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Draw a new layout; ``seed`` (if given) fixes it (see "Layouts and seeds")."""
+        raw_obs = self.simulate_reset(seed)
+        return self._format_obs(raw_obs), {"is_success": False, "task": self.task}
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Apply a (4,) action (clipped to [-1, 1]); the observation is rendered after the step."""
+        raw_obs, reward, terminated, truncated, info = self.simulate_step(action)
+        return self._format_obs(raw_obs), reward, terminated, truncated, info
 
     def render(self) -> np.ndarray:
         """(render_height, render_width, 3) uint8 RGB frame from the first camera (eval videos)."""
@@ -428,12 +478,14 @@ class MetaworldPointCloudEnvConfig(EnvConfig):
         camera_names: comma-separated MuJoCo camera names whose clouds are merged.
         depth_height, depth_width: depth image size per camera, pixels.
         workspace_low, workspace_high: world-frame crop box, metres.
-        table_margin: points less than this far above the table top (z = 0) are dropped, metres.
+        table_z: table-top height, metres; None estimates it from the first depth frame.
+        table_margin: points less than this far above the table top are dropped, metres.
         pointcloud_rgb: append rgb in [0, 1] to every point, (P, 6).
         use_pixels: also return an RGB image ``pixels`` (-> ``observation.image``).
         image_height, image_width: size of that image.
         render_height, render_width: size of ``render()`` frames (lerobot-eval videos).
         lerobot_corner2_pose: move ``corner2`` to (0.75, 0.075, 0.7) like LeRobot's metaworld env.
+        hide_table_walls: keep the table's 12 cm rim out of the point cloud (it stays in images).
         terminate_on_success: end the episode at the first success (LeRobot's metaworld behaviour).
     """
 
@@ -446,6 +498,7 @@ class MetaworldPointCloudEnvConfig(EnvConfig):
     depth_width: int = 128
     workspace_low: tuple[float, float, float] = (-0.7, 0.2, -0.1)
     workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
+    table_z: float | None = None
     table_margin: float = 0.005
     pointcloud_rgb: bool = False
     use_pixels: bool = False
@@ -454,6 +507,7 @@ class MetaworldPointCloudEnvConfig(EnvConfig):
     render_height: int = 256
     render_width: int = 256
     lerobot_corner2_pose: bool = True
+    hide_table_walls: bool = True
     terminate_on_success: bool = True
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -486,6 +540,7 @@ class MetaworldPointCloudEnvConfig(EnvConfig):
             "depth_width": self.depth_width,
             "workspace_low": tuple(self.workspace_low),
             "workspace_high": tuple(self.workspace_high),
+            "table_z": self.table_z,
             "table_margin": self.table_margin,
             "pointcloud_rgb": self.pointcloud_rgb,
             "use_pixels": self.use_pixels,
@@ -495,6 +550,7 @@ class MetaworldPointCloudEnvConfig(EnvConfig):
             "render_width": self.render_width,
             "episode_length": self.episode_length,
             "lerobot_corner2_pose": self.lerobot_corner2_pose,
+            "hide_table_walls": self.hide_table_walls,
             "terminate_on_success": self.terminate_on_success,
         }
 

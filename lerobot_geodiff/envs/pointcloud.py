@@ -117,6 +117,38 @@ def farthest_point_sample(points: np.ndarray, num_points: int) -> np.ndarray:
     return points[indices].astype(np.float32)
 
 
+def estimate_table_height(
+    points_world: np.ndarray,
+    low: Sequence[float],
+    high: Sequence[float],
+    search_range: tuple[float, float] = (-0.02, 0.15),
+    bin_size: float = 0.002,
+) -> float | None:
+    """Height of the dominant horizontal plane among the low points inside the crop's xy box.
+
+    The table top is by far the largest horizontal surface a tabletop camera sees (thousands of
+    pixels at 128 x 128), so the most populated ``bin_size`` z-bin within ``search_range`` is the
+    table; the median z of the points in that bin refines it. Returns None without any point.
+
+    Args:
+        points_world: (N, 3) unprojected points (uncropped).
+        low, high: (3,) crop box; only its x and y limits are used.
+    """
+    xy_inside = workspace_mask(
+        points_world,
+        (low[0], low[1], search_range[0]),
+        (high[0], high[1], search_range[1]),
+    )
+    z = points_world[xy_inside, 2]
+    if z.size == 0:
+        return None
+    edges = np.arange(search_range[0], search_range[1] + bin_size, bin_size)
+    counts, edges = np.histogram(z, bins=edges)
+    peak = int(np.argmax(counts))
+    in_peak = z[(z >= edges[peak]) & (z < edges[peak + 1])]
+    return float(np.median(in_peak))
+
+
 @dataclass
 class PointCloudCameraSpec:
     """What a :class:`DepthPointCloudRenderer` renders and how it crops.
@@ -126,6 +158,9 @@ class PointCloudCameraSpec:
         height, width: depth image resolution in pixels (per camera).
         workspace_low, workspace_high: (3,) world-frame crop box, metres.
         table_z: z of the table top, metres; points with z <= table_z + table_margin are removed.
+            ``None``: estimated once from the first depth frame (:func:`estimate_table_height`),
+            because Meta-World's table top is at z = 0 for most tasks but raised to 5 cm
+            (hand-insert, sweep-into) or 5.4 cm (pick-out-of-hole) where the table has a hole.
         table_margin: how far above the table top the surface cut sits, metres.
         num_points: P, points per cloud after farthest-point sampling.
         use_rgb: also render colour and append rgb in [0, 1] to each point, giving (P, 6).
@@ -136,7 +171,7 @@ class PointCloudCameraSpec:
     width: int = 128
     workspace_low: tuple[float, float, float] = (-0.7, 0.2, -0.1)
     workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
-    table_z: float = 0.0
+    table_z: float | None = None
     table_margin: float = 0.005
     num_points: int = 512
     use_rgb: bool = False
@@ -172,6 +207,7 @@ class DepthPointCloudRenderer:
         # robot would not see them.
         self._scene_option.sitegroup[:] = 0
         self._warned_empty = False
+        self.table_z: float | None = spec.table_z
 
     def world_points(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray | None]:
         """Unprojected (H * W, 3) world points of one camera, and (H * W, 3) rgb in [0, 1] or None."""
@@ -190,11 +226,16 @@ class DepthPointCloudRenderer:
 
     def cropped_points(self, data: mujoco.MjData) -> np.ndarray:
         """All cameras' points inside the workspace box and above the table: (N, C), float64."""
+        rendered = [self.world_points(data, camera_id) for camera_id in self.camera_ids]
+        if self.table_z is None:
+            # The table is static: estimate its height once and reuse it for every frame.
+            all_points = np.concatenate([points for points, _ in rendered], axis=0)
+            estimate = estimate_table_height(all_points, self.spec.workspace_low, self.spec.workspace_high)
+            self.table_z = 0.0 if estimate is None else estimate
         low = np.array(self.spec.workspace_low, dtype=np.float64)
-        low[2] = max(low[2], self.spec.table_z + self.spec.table_margin)
+        low[2] = max(low[2], self.table_z + self.spec.table_margin)
         kept = []
-        for camera_id in self.camera_ids:
-            points_world, colors = self.world_points(data, camera_id)
+        for points_world, colors in rendered:
             mask = workspace_mask(points_world, low, self.spec.workspace_high)
             points = points_world[mask]
             if colors is not None:

@@ -1,0 +1,29 @@
+"""Expert-demonstration datasets for GeoDiff (paper Sec. IV, Table I).
+
+- :mod:`lerobot_geodiff.data.metaworld_demos`: Meta-World scripted demos with point clouds, written
+  as a LeRobotDataset v3 with ``meta/geodiff.json`` (schema documented there).
+- :mod:`lerobot_geodiff.data.selection`: which N of the 5N rollouts to keep.
+"""
+
+from lerobot_geodiff.data.metaworld_demos import (
+    DatasetGenerationError,
+    DemoGenerationConfig,
+    GenerationReport,
+    dataset_features,
+    generate_metaworld_dataset,
+    load_geodiff_meta,
+    push_dataset_to_hub,
+)
+from lerobot_geodiff.data.selection import coverage_report, greedy_coverage_selection
+
+__all__ = [
+    "DatasetGenerationError",
+    "DemoGenerationConfig",
+    "GenerationReport",
+    "coverage_report",
+    "dataset_features",
+    "generate_metaworld_dataset",
+    "greedy_coverage_selection",
+    "load_geodiff_meta",
+    "push_dataset_to_hub",
+]
