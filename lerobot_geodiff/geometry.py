@@ -5,7 +5,11 @@ Pipeline for one decision (all positions in the world frame, metres):
 1. :func:`cluster_point_cloud` drops non-finite points and the points within
    ``ee_exclusion_radius`` of the end-effector (so the gripper never merges with the object it
    touches), then runs DBSCAN (Sec. III-D) and computes each cluster's centroid, eq. (1).
-2. :func:`select_target` picks the target cluster from geometry only (never simulator state).
+2. :func:`select_target` picks the target cluster from geometry only (never simulator state):
+   the compact cluster inside the target region, not attached to the arm, nearest to the grasp
+   point between the fingertips. When none qualifies (typically: the object is held or pushed
+   and was cut away with the fingers), c_target falls back to the grasp point, with
+   target_valid = 0 (see :func:`geometric_feature_vector`).
 3. :func:`geometric_feature_vector` packs c_target, T_r, d = ||c_target - T_r|| (eq. 2) and a
    bounded set of K other centroids into a fixed-size float32 vector; the policy unpacks it with
    :func:`split_geometric_features`.
@@ -40,7 +44,8 @@ from sklearn.cluster import DBSCAN
 logger = logging.getLogger(__name__)
 
 # Number of times each fallback reason occurred in this process (module-level, never reset by
-# this module): "empty_cloud", "non_finite_points", "no_cluster", "no_target_candidate".
+# this module): "empty_cloud", "non_finite_points", "non_finite_ee", "no_cluster",
+# "no_target_candidate" (logged, rate-limited) and "target_at_gripper" (counted only).
 FALLBACK_COUNTS: collections.Counter[str] = collections.Counter()
 # A warning per reason is logged at most once per this many seconds (the control loop runs at
 # tens of Hz; an unthrottled warning would flood the log).
@@ -394,18 +399,18 @@ def select_target(clusters: Clusters, ee_position: np.ndarray | None, params: Ge
     return int(np.argmin(cost))
 
 
-def _fallback_target(points: np.ndarray, ee: np.ndarray, params: GeometryParams) -> np.ndarray:
-    """Target when no cluster qualifies (see :func:`geometric_feature_vector`)."""
+def _fallback_target(points: np.ndarray, ee: np.ndarray, params: GeometryParams) -> tuple[np.ndarray, bool]:
+    """Target when no cluster qualifies (see :func:`geometric_feature_vector`), and whether it
+    is the grasp point."""
     finite = points[np.isfinite(points).all(axis=1)]
     if finite.shape[0] == 0:
-        return ee.copy()
+        return ee.copy(), False
     distances = np.linalg.norm(finite - ee, axis=1)
-    inside = distances <= params.ee_exclusion_radius
-    if inside.any():
+    if (distances <= params.ee_exclusion_radius).any():
         # Something is at the gripper: the object it holds or touches was removed with the
         # fingers, and sits between the fingertips.
-        return ee + np.asarray(params.grasp_offset)
-    return finite[int(np.argmin(distances))].copy()
+        return ee + np.asarray(params.grasp_offset), True
+    return finite[int(np.argmin(distances))].copy(), False
 
 
 def geometric_feature_vector(
@@ -421,8 +426,11 @@ def geometric_feature_vector(
       ("no_target_candidate"): target_radius = 0, target_valid = 0 and c_target is
       (a) the grasp point ``ee + grasp_offset`` if some cloud point lies inside the exclusion
       sphere -- the gripper is visible, and an object it holds or touches was cut away with the
-      fingers (measured on Meta-World scripted episodes: when the hand is within 10 cm of the
-      object, the object centre is within 3 cm of this point in ~90% of frames);
+      fingers. Measured on Meta-World scripted episodes: with the hand within 10 cm of the
+      object, the object centre is within 3 cm of this point in 86-97% of frames on 12 of 14
+      tasks (not soccer, where the ball is pushed ahead of the fingers, nor handle-pull). This
+      case, the normal state while holding an object, is also counted (and flagged in
+      ``warnings``) as "target_at_gripper" but not logged;
       (b) otherwise the nearest finite point to the end-effector;
       (c) the end-effector itself if the cloud has no finite point;
     - a non-finite ``ee_position`` is replaced by zeros (the state is then meaningless anyway,
@@ -461,11 +469,16 @@ def geometric_feature_vector(
         target_radius = float(clusters.radii[target_index])
         target_valid = 1.0
     else:
+        target, at_gripper = _fallback_target(points, ee, params)
         if points.shape[0] > 0 and finite.any():
             reason = "no_cluster" if len(clusters) == 0 else "no_target_candidate"
             warnings.append(reason)
-            _record_fallback(reason)
-        target = _fallback_target(points, ee, params)
+            if at_gripper:
+                # The normal state while holding or pushing an object: counted, not logged.
+                warnings.append("target_at_gripper")
+                FALLBACK_COUNTS["target_at_gripper"] += 1
+            else:
+                _record_fallback(reason)
         target_radius = 0.0
         target_valid = 0.0
 

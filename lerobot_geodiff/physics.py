@@ -118,10 +118,10 @@ def trajectory_score(
     Returns:
         :class:`TrajectoryScores`; ``.score`` is (...), 0 exactly where ``.collides``.
     """
-    curvature = kappa(positions)
-    smoothness = torch.clamp(1 - curvature / sigma_s, min=0.0) if sigma_s > 0 else None
-    if smoothness is None:
+    if not sigma_s > 0:
         raise ValueError(f"sigma_s must be > 0, got {sigma_s!r}")
+    curvature = kappa(positions)
+    smoothness = torch.clamp(1 - curvature / sigma_s, min=0.0)  # eq. (8)
     goal = goal_score(positions, target, d_max)
     sdf_values = sdf(positions)
     if sdf_values.shape != positions.shape[:-1]:
@@ -317,6 +317,7 @@ def physics_stats_from_dataset(
     scale: float = METAWORLD_ACTION_SCALE,
     state_position_slice: slice = slice(0, 3),
     horizon: int | None = None,
+    sigma_s_mode: str = "episode",
     target_key: str = "label.target_position",
     workspace_low: Sequence[float] = METAWORLD_WORKSPACE_LOW,
     workspace_high: Sequence[float] = METAWORLD_WORKSPACE_HIGH,
@@ -327,10 +328,20 @@ def physics_stats_from_dataset(
     inference (:func:`actions_to_positions`, deltas integrated from the episode's first
     ``observation.state[state_position_slice]``), so expert and candidate kappas are comparable.
 
-    sigma_s: with ``horizon`` given, the median kappa over all horizon-length windows (stride 1)
-    -- the candidates scored at inference are horizon-length chunks, and a whole-episode kappa
-    mixes long still phases with the busy ones; prefer this. With ``horizon=None``, the median of
-    whole-episode kappas (the paper's literal "median over demonstrations"). Both are returned.
+    sigma_s: both are computed and returned; ``sigma_s_mode`` picks ``sigma_s``.
+
+    - "episode" (default): the median over episodes of the whole-episode kappa -- the paper's
+      literal "median smoothness value measured from expert demonstration trajectories".
+    - "window" (needs ``horizon``): the median kappa over all horizon-length windows (stride 1),
+      the length of the chunks scored at inference.
+
+    Both are per-step averages, so either is on the scale of a candidate chunk's kappa. The
+    episode median is the default because the window median is dominated by the long steady
+    phases of long demonstrations (constant, often saturated, actions have kappa ~ 0): on
+    Meta-World scripted experts (5 episodes, horizon 16) window / episode medians were
+    shelf-place 1.0e-4 (the floor) / 2.9e-4 m, soccer 1.0e-4 / 6.9e-4 m, pick-place
+    1.05e-3 / 0.93e-3 m. With sigma_s at the floor, S (eq. 8) is 0 for almost every generated
+    candidate and stops ranking them.
 
     d_max: max over episodes of ||first ee position - target|| when ``target_key`` is a dataset
     feature (target taken at the episode's first frame); otherwise the diagonal of the workspace
@@ -338,11 +349,15 @@ def physics_stats_from_dataset(
     within the workspace". A zero result also falls back to the diagonal.
 
     Returns:
-        dict(sigma_s, sigma_s_episode, sigma_s_window (None without horizon), d_max,
-        d_max_source ("dataset" | "workspace"), n_episodes, horizon).
+        dict(sigma_s, sigma_s_mode, sigma_s_episode, sigma_s_window (None without horizon),
+        d_max, d_max_source ("dataset" | "workspace"), n_episodes, horizon).
     """
     if action_space not in ACTION_SPACES:
         raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
+    if sigma_s_mode not in ("episode", "window"):
+        raise ValueError(f"sigma_s_mode must be 'episode' or 'window', got {sigma_s_mode!r}")
+    if sigma_s_mode == "window" and horizon is None:
+        raise ValueError("sigma_s_mode='window' needs a horizon")
     columns = ["episode_index", "action", "observation.state"]
     has_target = target_key in dataset.features
     if has_target:
@@ -373,7 +388,8 @@ def physics_stats_from_dataset(
     if not (np.isfinite(d_max) and d_max > 0):
         d_max, d_max_source = _workspace_diagonal(workspace_low, workspace_high), "workspace"
     return {
-        "sigma_s": sigma_window if sigma_window is not None else sigma_episode,
+        "sigma_s": sigma_window if sigma_s_mode == "window" else sigma_episode,
+        "sigma_s_mode": sigma_s_mode,
         "sigma_s_episode": sigma_episode,
         "sigma_s_window": sigma_window,
         "d_max": d_max,

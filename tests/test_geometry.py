@@ -271,7 +271,9 @@ def test_no_cluster_falls_back_to_grasp_point_or_nearest_point():
     # A point inside the exclusion sphere (gripper visible, object held/touched): grasp point.
     with_gripper = np.concatenate([[[0.0, 0.6, 0.17]], far_apart])
     grasp_point = ee + np.asarray(PARAMS.grasp_offset)
-    _assert_fallback(geometric_feature_vector(with_gripper, ee, PARAMS), grasp_point, "no_cluster")
+    at_gripper = geometric_feature_vector(with_gripper, ee, PARAMS)
+    _assert_fallback(at_gripper, grasp_point, "target_at_gripper")
+    assert "no_cluster" in at_gripper.warnings
     # Only fixtures: clusters exist, none eligible; the others are still reported.
     wall = slab((-0.1, 0.75, 0.0), (0.1, 0.76, 0.25))
     features = geometric_feature_vector(wall, ee, PARAMS)

@@ -278,7 +278,11 @@ def test_physics_stats_from_lerobot_dataset(tmp_path):
     assert stats["n_episodes"] == 2
     assert stats["sigma_s_episode"] == pytest.approx(0.015, rel=1e-5)
     assert stats["sigma_s_window"] == pytest.approx(0.015, rel=1e-5)
-    assert stats["sigma_s"] == stats["sigma_s_window"]
+    assert stats["sigma_s"] == stats["sigma_s_episode"] and stats["sigma_s_mode"] == "episode"
+    windowed = physics_stats_from_dataset(dataset, horizon=4, sigma_s_mode="window")
+    assert windowed["sigma_s"] == windowed["sigma_s_window"]
+    with pytest.raises(ValueError, match="horizon"):
+        physics_stats_from_dataset(dataset, sigma_s_mode="window")
     assert stats["d_max_source"] == "dataset"
     assert stats["d_max"] == pytest.approx(max(np.linalg.norm(s - target) for s in starts), rel=1e-5)
     no_horizon = physics_stats_from_dataset(dataset)
