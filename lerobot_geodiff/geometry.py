@@ -339,7 +339,14 @@ def robot_point_mask(points: np.ndarray, ee_position: np.ndarray, params: Geomet
     ee = _check_ee(ee_position)
     if not np.isfinite(ee).all():
         return np.zeros(points.shape[0], dtype=bool)
-    clusters = cluster_point_cloud(points, params, ee)
+    return _robot_points_from_clusters(points, ee, cluster_point_cloud(points, params, ee), params)
+
+
+def _robot_points_from_clusters(
+    points: np.ndarray, ee: np.ndarray, clusters: Clusters, params: GeometryParams
+) -> np.ndarray:
+    if not np.isfinite(ee).all():
+        return np.zeros(points.shape[0], dtype=bool)
     robot_clusters = np.flatnonzero(robot_cluster_flags(clusters, ee, params))
     with np.errstate(invalid="ignore"):
         in_sphere = np.linalg.norm(points - ee, axis=1) <= params.ee_exclusion_radius
@@ -535,12 +542,13 @@ def split_geometric_features(vector: torch.Tensor, max_clusters: int) -> dict[st
 
 
 def geometric_features_batch(
-    points: torch.Tensor, ee_position: torch.Tensor, params: GeometryParams
-) -> torch.Tensor:
+    points: torch.Tensor, ee_position: torch.Tensor, params: GeometryParams, *, return_robot_mask: bool = False
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Batched :func:`geometric_feature_vector`: (B, P, 3), (B, 3) -> (B, D) float32.
 
     Loops over the batch on CPU with numpy (DBSCAN has no batched form); the result is put on
-    ``points.device``.
+    ``points.device``. With ``return_robot_mask`` it also returns the (B, P) bool
+    :func:`robot_point_mask` derived from the same clustering (one DBSCAN per cloud, not two).
     """
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (B, P, 3), got {tuple(points.shape)}")
@@ -550,10 +558,16 @@ def geometric_features_batch(
         )
     points_np = points.detach().to("cpu", torch.float64).numpy()
     ee_np = ee_position.detach().to("cpu", torch.float64).numpy()
-    rows = [geometric_feature_vector(points_np[b], ee_np[b], params).vector for b in range(points_np.shape[0])]
+    results = [geometric_feature_vector(points_np[b], ee_np[b], params) for b in range(points_np.shape[0])]
     dim = geometric_feature_dim(params.max_clusters)
-    out = np.stack(rows) if rows else np.zeros((0, dim), dtype=np.float32)
-    return torch.from_numpy(out).to(points.device)
+    out = np.stack([r.vector for r in results]) if results else np.zeros((0, dim), dtype=np.float32)
+    features = torch.from_numpy(out).to(points.device)
+    if not return_robot_mask:
+        return features
+    masks = np.zeros(points.shape[:2], dtype=bool)
+    for b, result in enumerate(results):
+        masks[b] = _robot_points_from_clusters(points_np[b], ee_np[b], result.clusters, params)
+    return features, torch.from_numpy(masks).to(points.device)
 
 
 class PointCloudSDF:

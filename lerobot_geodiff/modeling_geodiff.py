@@ -19,6 +19,7 @@ T future steps (H - S + 1), D geometric-feature dim, K max clusters.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
@@ -44,6 +45,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_geodiff import geometry, physics
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -243,12 +245,14 @@ class GeodiffModel(DiffusionModel):
     def scene_physics(self, batch: dict[str, Any]) -> Scene:
         """The current scene in metres: target, end-effector and the obstacle SDF.
 
-        Obstacles are the current cloud's points minus the target cluster and the gripper
-        (``geometry.obstacle_mask``).
+        Obstacles are the current cloud's points minus the target cluster, the gripper and, when
+        the preprocessor clustered the cloud live, the arm (``geometry.obstacle_mask``).
         """
         cfg = self.config
         parts = geometry.split_geometric_features(self._current(batch, cfg.geometry_key), cfg.max_clusters)
         points = self._current(batch, cfg.pointcloud_key)
+        # Arm/gripper points from the live clustering (inference); absent in dataset batches.
+        robot_points = self._current(batch, ROBOT_MASK_KEY) if ROBOT_MASK_KEY in batch else None
         mask = geometry.obstacle_mask(
             points,
             parts["target"],
@@ -257,6 +261,7 @@ class GeodiffModel(DiffusionModel):
             ee_radius=cfg.gripper_exclusion_radius,
             target_margin=cfg.target_exclusion_margin,
             target_valid=parts["target_valid"] > 0.5,
+            free_mask=robot_points,
         )
         return Scene(parts["target"], parts["target_valid"] > 0.5, parts["ee_position"], points, mask, cfg.sdf_point_radius)
 
@@ -480,8 +485,8 @@ class GeodiffPolicy(DiffusionPolicy):
 
     def reset(self):
         super().reset()
-        for key in (self.config.pointcloud_key, self.config.geometry_key):
-            if key in self.config.input_features or key == self.config.geometry_key and self.config.needs_geometry:
+        if self.config.use_pointcloud:
+            for key in (self.config.pointcloud_key, self.config.geometry_key, ROBOT_MASK_KEY):
                 self._queues[key] = deque(maxlen=self.config.n_obs_steps)
         self._task = None
 
@@ -552,12 +557,7 @@ def _check_geometry_params(config: GeodiffConfig, recorded: dict | None) -> None
     """The stored observation.geometry was computed with the dataset's clustering parameters."""
     if not recorded or not config.use_clusters:
         return
-    ours = {
-        "eps": config.cluster_eps,
-        "min_samples": config.cluster_min_samples,
-        "ee_exclusion_radius": config.ee_exclusion_radius,
-        "max_clusters": config.max_clusters,
-    }
+    ours = json.loads(json.dumps(dataclasses.asdict(config.geometry_params())))  # tuples -> lists
     mismatched = {k: (v, recorded[k]) for k, v in ours.items() if k in recorded and recorded[k] != v}
     if mismatched:
         raise ValueError(

@@ -31,6 +31,10 @@ from lerobot.utils.constants import OBS_STATE
 from lerobot_geodiff import geometry
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 
+# (B, P) bool, the robot's own points in the cloud; added with live geometric features so the
+# obstacle field at inference ignores the arm (it moves with the end-effector).
+ROBOT_MASK_KEY = "observation.pointcloud_robot_mask"
+
 
 @ProcessorStepRegistry.register(name="geodiff_geometric_features")
 @dataclass
@@ -38,7 +42,9 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
     """Adds ``geometry_key`` = ``geometry.geometric_features_batch(cloud, ee xyz)`` when absent.
 
     Runs before normalization, so the cloud and the state are in metres. Clustering runs on the
-    CPU (scikit-learn DBSCAN); the cloud is (B, P, 3) from a vector env or (B, S, P, 3).
+    CPU (scikit-learn DBSCAN); the cloud is (B, P, 3) from a vector env or (B, S, P, 3). The same
+    clustering also gives :data:`ROBOT_MASK_KEY` (B, [S,] P), the arm and gripper points.
+    Datasets store ``geometry_key`` per frame, so in training this step passes batches through.
     """
 
     pointcloud_key: str = "observation.pointcloud"
@@ -65,9 +71,12 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
         lead_shape = cloud.shape[:-2]
         flat_cloud = cloud.reshape(-1, *cloud.shape[-2:])
         flat_ee = state[..., start:stop].reshape(-1, 3)
-        features = geometry.geometric_features_batch(flat_cloud, flat_ee, self._params())
+        features, robot_mask = geometry.geometric_features_batch(
+            flat_cloud, flat_ee, self._params(), return_robot_mask=True
+        )
         observation = dict(observation)
         observation[self.geometry_key] = features.reshape(*lead_shape, -1).to(cloud.device)
+        observation[ROBOT_MASK_KEY] = robot_mask.reshape(*lead_shape, -1).to(cloud.device)
         return observation
 
     def _params(self) -> geometry.GeometryParams:

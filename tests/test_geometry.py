@@ -162,6 +162,12 @@ def test_robot_point_mask_marks_gripper_and_arm_only():
     assert not mask[: len(obj)].any() and mask[len(obj) :].all()
     batch = robot_point_mask_batch(torch.tensor(points[None]), torch.tensor(ee[None]), PARAMS)
     assert batch.shape == (1, len(points)) and torch.equal(batch[0], torch.from_numpy(mask))
+    # The features pass yields the same mask from its own clustering (one DBSCAN, not two).
+    features, from_features = geometric_features_batch(
+        torch.tensor(points[None]), torch.tensor(ee[None]), PARAMS, return_robot_mask=True
+    )
+    assert torch.equal(from_features[0], torch.from_numpy(mask))
+    assert features.shape == (1, geometric_feature_dim(PARAMS.max_clusters))
 
 
 # ---------------------------------------------------------------- feature vector, eq. 2

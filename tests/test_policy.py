@@ -15,7 +15,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.geometry import GeometryParams, geometric_feature_vector
 from lerobot_geodiff.modeling_geodiff import GeodiffPolicy, HashedTextEmbedding
-from lerobot_geodiff.processor_geodiff import make_geodiff_pre_post_processors
+from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY, make_geodiff_pre_post_processors
 
 from .conftest import make_config, make_stats, synthetic_scene
 
@@ -268,9 +268,23 @@ def test_select_action_computes_geometry_from_the_cloud(rng):
     batch = _batch(cfg, rng, batch_size=2, with_action=False)
     processed = pre(_observation(batch))
     assert torch.allclose(processed["observation.geometry"], batch["observation.geometry"][:, -1])
+    # The same clustering marks the robot's own points, which the obstacle field then ignores.
+    robot_mask = processed[ROBOT_MASK_KEY]
+    assert robot_mask.shape == (2, cfg.pointcloud_num_points) and robot_mask.dtype == torch.bool
     for _ in range(cfg.n_action_steps + 1):
         action = post(policy.select_action(pre(_observation(batch))))
         assert action.shape == (2, 4) and torch.isfinite(action).all()
+
+
+def test_robot_points_are_not_obstacles(rng):
+    cfg = make_config()
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    batch = _batch(cfg, rng, batch_size=1, with_action=False)
+    without = policy.diffusion.scene_physics(batch).obstacle_mask
+    robot = torch.zeros(1, cfg.n_obs_steps, cfg.pointcloud_num_points, dtype=torch.bool)
+    robot[:, -1, -5:] = True  # pretend the last 5 points are the arm
+    with_mask = policy.diffusion.scene_physics({**batch, ROBOT_MASK_KEY: robot}).obstacle_mask
+    assert torch.equal(with_mask, without & ~robot[:, -1])
 
 
 # ---- save / load -------------------------------------------------------------------------------
