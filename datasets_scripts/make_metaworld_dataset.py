@@ -41,7 +41,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--image", action="store_true", help="also store an RGB observation.image")
     parser.add_argument("--image-size", type=int, default=84)
     parser.add_argument("--sigma-s-horizon", type=int, default=15,
-                        help="window of the sigma_s median (policy horizon - n_obs_steps + 1); 0 = whole episodes")
+                        help="window of the extra windowed kappa median in meta/geodiff.json "
+                        "(policy horizon - n_obs_steps + 1); 0 = none. sigma_s is the per-episode median")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue / extend an existing output")
     mode.add_argument("--overwrite", action="store_true", help="delete an existing output first")

@@ -65,20 +65,24 @@ Read it with :func:`load_geodiff_meta`. Keys (all lengths in metres)::
 
     format_version       1
     generator            "lerobot_geodiff.data.metaworld_demos"
+    generation_signature the settings a --resume must repeat (episodes, seeds, cloud, geometry...)
     env                  {"type": "metaworld_pc", <MetaworldPointCloudEnv kwargs used>}
     num_points, camera   P and the camera name(s)
     fps                  80
     action_space         "ee_delta" (Meta-World moves the mocap by action * action_scale)
     action_scale         0.01
-    sigma_s, d_max       eq. 8 scale and eq. 9 D_max (what GeodiffConfig reads), from
-                         lerobot_geodiff.physics.physics_stats_from_dataset on the kept demos
-    physics              its full output (sigma_s_episode, sigma_s_window, horizon, d_max_source...)
+    sigma_s, d_max       eq. 8 scale (median kappa of the kept demos, per episode) and eq. 9 D_max
+                         (max start-to-object distance), what GeodiffConfig reads; from
+                         lerobot_geodiff.physics.physics_stats_from_dataset on the whole dataset
+    physics              its full output (sigma_s_mode, sigma_s_episode, sigma_s_window, horizon,
+                         d_max_source, n_episodes)
     geometry_params      dataclasses.asdict(GeometryParams) used for observation.geometry
     selection            {"rule", "candidate_factor", "tie_tolerance", "max_steps"}
     seeds                {"base_seed", "candidate_seed_range": [lo, hi) per task, "note"}
     tasks                {task: {"description", "table_z", "candidates", "successes",
-                                 "expert_success_rate", "kept", "kept_seeds", "failed_seeds",
-                                 "mean_length_successes", "mean_length_kept", "coverage",
+                                 "expert_success_rate", "kept", "kept_seeds", "selection_order",
+                                 "failed_seeds", "mean_length_successes", "mean_length_kept",
+                                 "kappa_median_kept", "coverage",
                                  "frames", "bytes_estimate", "candidate_rollout_s", "record_s"}}
                          (bytes_estimate = frames * the dataset's bytes per frame)
                          coverage: selection.coverage_report (ranges of all successes / kept /
@@ -163,8 +167,10 @@ class DemoGenerationConfig:
         with_image: also store an RGB ``observation.image`` of ``image_size`` x ``image_size``.
         geometry_params: GeometryParams for ``observation.geometry``; None = GeometryParams().
         tie_tolerance: relative distance slack of a near-tie in the coverage selection.
-        sigma_s_horizon: window length of the sigma_s median (the policy's future chunk length;
-            16 - 2 + 1 for GeodiffConfig's defaults); None = median over whole episodes.
+        sigma_s_horizon: window length of the additional windowed kappa median stored as
+            ``physics["sigma_s_window"]`` (the policy's future chunk length, 16 - 2 + 1 for
+            GeodiffConfig's defaults); ``sigma_s`` itself is physics_stats_from_dataset's default,
+            the per-episode median (paper eq. 8). None: no windowed median.
         resume / overwrite: see the module docstring.
         keep_work_dir: keep ``<output>.geodiff-work`` (episode files, progress) after success.
         show_progress: tqdm bars.
