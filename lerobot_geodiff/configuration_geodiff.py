@@ -41,8 +41,13 @@ class GeodiffConfig(DiffusionConfig):
         state_position_slice: ``(start, stop)`` of the end-effector xyz inside ``observation.state``.
 
     Point-cloud encoder (DP3-style: per-point MLP with LayerNorm, max-pool, projection):
-        pointcloud_encoder_dims: widths of the per-point MLP layers.
-        pointcloud_feature_dim: size of the projected cloud embedding per observation step.
+        pointcloud_encoder_dims: widths of the per-point MLP layers. CPU default (32, 64, 128);
+            DP3 and the paper-scale configs use (64, 128, 256), 2.7x the cost (measured, batch 64).
+        pointcloud_feature_dim: size of the projected cloud embedding per encoded step.
+        pointcloud_obs_steps: how many of the most recent observation steps' clouds are encoded
+            (1..n_obs_steps). The CPU default encodes the current cloud only: consecutive clouds
+            differ by a few millimetres and the state history carries the motion, while each
+            encoded cloud costs as much as the whole U-Net step. Paper-scale configs use n_obs_steps.
 
     Task / sub-goal label l (eq. 2):
         use_task_label: condition on an embedding of the task text.
@@ -119,8 +124,9 @@ class GeodiffConfig(DiffusionConfig):
     state_position_slice: tuple[int, int] = (0, 3)
 
     # Point-cloud encoder.
-    pointcloud_encoder_dims: tuple[int, ...] = (64, 128, 256)
+    pointcloud_encoder_dims: tuple[int, ...] = (32, 64, 128)
     pointcloud_feature_dim: int = 64
+    pointcloud_obs_steps: int = 1
 
     # Task label.
     use_task_label: bool = True
@@ -188,6 +194,10 @@ class GeodiffConfig(DiffusionConfig):
                      "max_clusters", "gripper_exclusion_radius", "target_exclusion_margin",
                      "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision"):
             non_negative(name)
+        if not 1 <= self.pointcloud_obs_steps <= self.n_obs_steps:
+            raise ValueError(
+                f"`pointcloud_obs_steps` must be in [1, n_obs_steps={self.n_obs_steps}], got {self.pointcloud_obs_steps}."
+            )
         if self.alpha + self.beta <= 0:
             raise ValueError("`alpha + beta` must be > 0, or every candidate scores J = 0 (eq. 6).")
         if not self.pointcloud_encoder_dims or any(d <= 0 for d in self.pointcloud_encoder_dims):

@@ -126,12 +126,12 @@ class GeodiffModel(DiffusionModel):
         action_dim = config.action_feature.shape[0]
 
         per_step_dim = state_dim
-        if config.use_pointcloud:
-            self.pointcloud_encoder = PointCloudEncoder(config.pointcloud_encoder_dims, config.pointcloud_feature_dim)
-            per_step_dim += config.pointcloud_feature_dim
         if config.use_clusters:
             per_step_dim += self.geometry_condition_dim(config.max_clusters)
         global_cond_dim = per_step_dim * config.n_obs_steps
+        if config.use_pointcloud:
+            self.pointcloud_encoder = PointCloudEncoder(config.pointcloud_encoder_dims, config.pointcloud_feature_dim)
+            global_cond_dim += config.pointcloud_feature_dim * config.pointcloud_obs_steps
         if config.use_task_label:
             self.task_embedding = HashedTextEmbedding(config.task_embedding_buckets, config.task_embedding_dim)
             global_cond_dim += config.task_embedding_dim
@@ -228,11 +228,13 @@ class GeodiffModel(DiffusionModel):
         """Encode F over the n_obs_steps observations -> (B, global_cond_dim)."""
         cfg = self.config
         features = [batch[OBS_STATE]]  # (B, S, state_dim), normalized by the preprocessor
-        if cfg.use_pointcloud:
-            features.append(self.pointcloud_encoder(self.normalize_positions(batch[cfg.pointcloud_key])))
         if cfg.use_clusters:
             features.append(self._geometry_condition(batch[cfg.geometry_key]))
         cond = torch.cat(features, dim=-1).flatten(start_dim=1)
+        if cfg.use_pointcloud:
+            clouds = batch[cfg.pointcloud_key][:, -cfg.pointcloud_obs_steps :]  # (B, k, P, 3)
+            encoded = self.pointcloud_encoder(self.normalize_positions(clouds))  # (B, k, E)
+            cond = torch.cat([cond, encoded.flatten(start_dim=1)], dim=-1)
         if cfg.use_task_label:
             cond = torch.cat([cond, self.task_embedding(_task_texts(batch, cond.shape[0]))], dim=-1)
         return cond

@@ -78,6 +78,7 @@ def test_defaults_follow_the_paper_and_cpu_sizing():
         ("pointcloud_encoder_dims", ()),
         ("state_position_slice", (0, 2)),
         ("n_action_steps", 20),
+        ("pointcloud_obs_steps", 3),
     ],
 )
 def test_invalid_fields_are_rejected_by_name(field, value):
@@ -153,6 +154,7 @@ def test_pointcloud_normalization_is_per_channel():
         (dict(use_clusters=False), {"loss_cont", "loss_goal", "loss_col"}),
         (dict(use_pointcloud=False, use_clusters=False), set()),
         (dict(use_physics_selection=False), {"loss_cont", "loss_goal", "loss_col"}),
+        (dict(pointcloud_obs_steps=2), {"loss_cont", "loss_goal", "loss_col"}),
     ],
 )
 def test_ablation_switches(switches, active_terms, rng):
@@ -167,9 +169,9 @@ def test_ablation_switches(switches, active_terms, rng):
         assert logs["loss_phys"] > 0.0
     # Conditioning width follows the switches.
     state_dim = 4
-    per_step = state_dim + (cfg.pointcloud_feature_dim if cfg.use_pointcloud else 0)
-    per_step += model.geometry_condition_dim(cfg.max_clusters) if cfg.use_clusters else 0
-    expected = per_step * cfg.n_obs_steps + cfg.task_embedding_dim
+    per_step = state_dim + (model.geometry_condition_dim(cfg.max_clusters) if cfg.use_clusters else 0)
+    clouds = cfg.pointcloud_feature_dim * cfg.pointcloud_obs_steps if cfg.use_pointcloud else 0
+    expected = per_step * cfg.n_obs_steps + clouds + cfg.task_embedding_dim
     assert model._prepare_global_conditioning(_batch(cfg, rng)).shape[-1] == expected
 
 
