@@ -122,9 +122,10 @@ def main() -> None:
     t_dp = time_it(train_step_fn(dp, dp_batch), args.repeats)
     rows.append(("train step: LeRobot diffusion (U-Net only)", t_dp))
 
-    encoder = PointCloudEncoder((64, 128, 256), 64)
+    defaults = GeodiffConfig()
+    encoder = PointCloudEncoder(defaults.pointcloud_encoder_dims, defaults.pointcloud_feature_dim)
     enc_opt = torch.optim.Adam(encoder.parameters())
-    clouds = batch["observation.pointcloud"]
+    clouds = batch["observation.pointcloud"][:, -defaults.pointcloud_obs_steps :]
 
     def encoder_step():
         loss = encoder(clouds).square().mean()
@@ -133,7 +134,7 @@ def main() -> None:
         enc_opt.step()
 
     t_enc = time_it(encoder_step, args.repeats)
-    rows.append(("train step: point-cloud encoder alone", t_enc))
+    rows.append((f"train step: point-cloud encoder alone {defaults.pointcloud_encoder_dims}", t_enc))
     for label, overrides in (("GeoDiff, no physics loss", dict(use_physics_loss=False)), ("GeoDiff (full)", {})):
         policy = GeodiffPolicy(geodiff_config(args.points, **overrides), dataset_stats=stats(args.points))
         t = time_it(train_step_fn(policy, batch), args.repeats)
