@@ -1,0 +1,791 @@
+"""Adroit (Door / Hammer / Pen) MPPI expert demonstrations with point clouds, as LeRobotDataset v3.
+
+Paper Sec. IV / Table I: Adroit demos come from VRL3 agents, 10 kept out of 5 x 10 generated per
+task. Here the expert is MPPI with the simulator as its model (:mod:`lerobot_geodiff.data.adroit_expert`;
+nothing can be downloaded). For one task this module
+
+1. runs the expert from ``candidate_factor * N`` layout seeds (``base_seed + i``), simulator only
+   (no rendering); a failed attempt is retried with a reseeded planner (``expert_retries`` times,
+   planner seed ``seed + 100003 * attempt``) and the best attempt is the candidate. Every finished
+   candidate is saved at once (actions + the full MuJoCo state before every action), so a killed
+   run loses at most the candidate in progress;
+2. keeps N of them (:func:`select_demos`): with ``require_success`` (default) only successes --
+   for Hammer only successes whose nail travel is credited to the hammer head
+   (:func:`~lerobot_geodiff.data.adroit_expert.hammer_strike_report`, ``require_head_strike``) --
+   chosen to cover the spread of initial layouts like the Meta-World generator
+   (:mod:`lerobot_geodiff.data.selection`: farthest-point in layout space, near-ties broken by
+   earlier success, then lower kappa); without it, the best failures (highest final progress)
+   fill up to N;
+3. records the kept episodes in :class:`~lerobot_geodiff.envs.adroit_pc.AdroitPointCloudEnv` (the env
+   ``lerobot-eval --env.type=adroit_pc`` evaluates) by restoring each saved state
+   (``mj_setState``) and rendering its observation, so frame t holds the observation the expert
+   chose action t from, exactly (no open-loop replay). Each restored step is also re-simulated and
+   compared with the next saved state (a determinism check).
+
+Different tasks have different action sizes (28 / 26 / 24), so every task is its own dataset.
+:func:`generate_adroit_datasets` builds several: ``<output>/<task>`` with repo id
+``repo_id.format(task=task)``.
+
+Features
+--------
+``observation.pointcloud`` float32 (P, 3) world-frame metres; ``observation.state`` float32
+(3 + A,) palm xyz (site ``S_grasp``) then the A actuated joint positions (names in the feature);
+``observation.geometry`` float32 (D,) = ``geometric_feature_vector(cloud, palm_xyz,
+adroit_geometry_params()).vector`` (eq. 2); optional ``observation.image`` uint8 (84, 84, 3)
+(dtype "image"); ``action`` float32 (A,) the executed (low-pass filtered) normalized joint-target
+action in [-1, 1] (names = actuator names); ``label.target_position`` float32 (3,) door handle /
+nail head / pen goal position from the simulator (diagnostics only); ``next.reward`` float32 (1,)
+gymnasium-robotics' dense reward; ``next.success`` bool (1,); ``next.done`` bool (1,); task text =
+:data:`lerobot_geodiff.envs.adroit_pc.TASK_DESCRIPTIONS`. fps = 100.
+
+Work directory, resume, overwrite: as the Meta-World generator (this module subclasses its
+generator for the directory logic and the report table): ``<output>.geodiff-work/`` holds
+``progress.json`` and per-episode ``.npz`` files written atomically; ``--resume`` continues, an
+existing output without ``--resume``/``--overwrite`` is an error.
+
+meta/geodiff.json
+-----------------
+The Meta-World schema (:mod:`lerobot_geodiff.data.metaworld_demos`) with these Adroit values::
+
+    generator        "lerobot_geodiff.data.adroit_dataset"
+    env              {"type": "adroit_pc", "task": task, <AdroitPointCloudEnv kwargs>}
+    fps              100
+    action_space     "joint" (normalized joint targets; positions by forward kinematics)
+    action_scale     null
+    kinematics       {"module", "class", "task", "site": "S_grasp", "action_to_joint_target"}
+    sigma_s, d_max   eq. 8 / eq. 9 constants: sigma_s = median kappa (eq. 7) of the kept demos'
+                     palm paths, the palm path being the FK of the executed actions (what the policy's
+                     candidates are scored on); over sigma_s_horizon-long windows (and whole
+                     episodes, both in "physics"); d_max = max over kept demos of
+                     ||palm_0 - target_0||, floored at D_MAX_FLOOR
+    physics          {sigma_s_window, sigma_s_episode, horizon, sigma_s_achieved_palm_window (the
+                     measured palm path, for comparison), d_max, d_max_source, n_episodes}
+    geometry_params  dataclasses.asdict(GeometryParams) used for observation.geometry
+    state_names      names of observation.state entries
+    expert           {"type": "mppi", "config": MPPIConfig, "costs": cost class attributes}
+    selection        {"rule", "candidate_factor", "tie_tolerance", "max_steps", "require_success",
+                      "require_head_strike", "expert_retries"}
+    seeds            {"base_seed", "candidate_seed_range", "expert_seed_rule", "note"}
+    tasks            {task: {"description", "candidates", "successes", "first_try_successes",
+                      "expert_success_rate", "first_try_success_rate", "attempts", "kept",
+                      "kept_seeds", "kept_failures", "failed_seeds", "mean_length_kept",
+                      "head_strikes" (hammer), "mppi_s_per_step", "frames", "bytes_estimate",
+                      "candidate_rollout_s", "record_s", "coverage", "selection_order"}}
+    episodes         [{"episode_index", "task", "seed", "length", "success", "first_success_step",
+                       "layout", "expert_seed", "hammer_strike"?}]
+    dataset          {"total_episodes", "total_frames", "bytes_on_disk", "bytes_per_frame"}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from lerobot_geodiff.data.adroit_expert import (
+    STATE_SPEC,
+    TASK_COSTS,
+    ExpertEpisode,
+    MPPIConfig,
+    run_expert_episode,
+)
+from lerobot_geodiff.data.metaworld_demos import (
+    GEODIFF_META_RELPATH,
+    WORK_SUFFIX,
+    DatasetGenerationError,
+    GenerationReport,
+    MetaworldDemoGenerator,
+    TaskReport,
+    _write_json_atomic,
+    directory_bytes,
+    load_geodiff_meta,
+)
+from lerobot_geodiff.data.selection import coverage_report, greedy_coverage_selection
+from lerobot_geodiff.envs.adroit_pc import (
+    ADROIT_FPS,
+    ADROIT_MAX_EPISODE_STEPS,
+    PALM_SITE,
+    TASKS,
+    AdroitPointCloudEnv,
+    normalize_task_name,
+    task_description,
+)
+
+logger = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+# d_max (eq. 9) floor, m: Pen's palm barely moves (only the wrist is actuated) and sits ~1 cm from
+# the pen's goal position, which would make G (eq. 9) swing by 1 per centimetre.
+D_MAX_FLOOR = 0.05
+RETRY_SEED_STRIDE = 100003
+SELECTION_RULE = (
+    "successes only (hammer: and head strike) when require_success; greedy farthest-point (k-center) "
+    "selection in layout space (door: frame xyz; hammer: nail-board xyz; pen: goal axis), near-ties "
+    "(within tie_tolerance) broken by earlier first success, then lower kappa (eq. 7, FK palm path); "
+    "without require_success the best failures (highest final progress) fill up to N"
+)
+_RESUME_SENSITIVE = (
+    "task",
+    "episodes_per_task",
+    "candidate_factor",
+    "base_seed",
+    "max_steps",
+    "expert_retries",
+    "num_points",
+    "camera_names",
+    "depth_size",
+    "with_image",
+    "image_size",
+    "tie_tolerance",
+    "require_success",
+    "require_head_strike",
+)
+
+# A test or a caller may replace the MPPI expert: (env, layout seed, attempt) -> ExpertEpisode.
+ExpertFn = Callable[[AdroitPointCloudEnv, int, int], ExpertEpisode]
+
+
+def adroit_geometry_params():
+    """GeometryParams for Adroit clouds (observation.geometry and the policy's clustering).
+
+    - eps 0.05 m, min_samples 3: the 512-point FPS clouds have median nearest-neighbour spacing
+      0.9 cm (pen), 1.2 cm (hammer), 2.2 cm (door: the biggest scene), so eps must clearly exceed
+      2.2 cm (the Meta-World value 0.05 works).
+    - ee_exclusion_radius 0.10 m: Adroit's palm point ``S_grasp`` is 9-11 cm from the fingertips
+      (Meta-World's 0.07 would leave the fingers in the cloud as "objects").
+    - max_target_radius 0.15 m: the hammer is 33 cm long (its cluster radius is ~0.15 m).
+    - target region: the Adroit table top (|x|, |y| < 0.45 m, the forearm enters at y = -0.45)
+      up to z = 0.45 m (door handle heights reach 0.33 m).
+    - grasp_offset 0: ``S_grasp`` already is the grasp point.
+
+    Fields this version of :class:`GeometryParams` does not have are skipped (logged).
+    """
+    from lerobot_geodiff.geometry import GeometryParams
+
+    wanted = {
+        "eps": 0.05,
+        "min_samples": 3,
+        "ee_exclusion_radius": 0.10,
+        "max_clusters": 4,
+        "max_target_radius": 0.15,
+        "target_region_low": (-0.45, -0.45, 0.0),
+        "target_region_high": (0.45, 0.45, 0.45),
+        "grasp_offset": (0.0, 0.0, 0.0),
+    }
+    known = {f.name for f in dataclasses.fields(GeometryParams)}
+    skipped = sorted(set(wanted) - known)
+    if skipped:
+        logger.info("adroit_geometry_params: GeometryParams has no %s; using its defaults there", skipped)
+    return GeometryParams(**{k: v for k, v in wanted.items() if k in known})
+
+
+# ---------------------------------------------------------------------------------------------------
+# configuration
+
+
+@dataclass
+class AdroitDemoConfig:
+    """One Adroit task's dataset (see the module docstring).
+
+    Attributes:
+        task: ``door`` / ``hammer`` / ``pen``.
+        output: dataset root directory.
+        repo_id: dataset id ``ORG/NAME`` (Hub push, dataset metadata).
+        episodes_per_task: N kept. candidate_factor: candidates per kept demo (paper: 5).
+        base_seed: candidate i uses layout seed ``base_seed + i``.
+        max_steps: episode cap (gymnasium-robotics: 200); an episode ends at its first success.
+        expert_retries: extra reseeded planner attempts for a failed candidate.
+        mppi: the planner's settings.
+        num_points, camera_names, depth_size, with_image, image_size: observation settings.
+        geometry_params: for observation.geometry (None: :func:`adroit_geometry_params`).
+        tie_tolerance: near-tie slack of the coverage selection.
+        sigma_s_horizon: window of the sigma_s median (policy horizon - n_obs_steps + 1); None =
+            whole episodes.
+        require_success: keep successes only (may keep fewer than N); False: fill with the best
+            failures (lets tiny test budgets produce a dataset).
+        require_head_strike: hammer successes must be head strikes to count.
+        expert: replaces the MPPI expert (tests); not part of the resume signature.
+        resume, overwrite, keep_work_dir, show_progress: as the Meta-World generator.
+    """
+
+    task: str
+    output: Path
+    repo_id: str = "local/adroit_pc_{task}"
+    episodes_per_task: int = 10
+    candidate_factor: int = 5
+    base_seed: int = 0
+    max_steps: int = ADROIT_MAX_EPISODE_STEPS
+    expert_retries: int = 2
+    mppi: MPPIConfig = field(default_factory=MPPIConfig)
+    num_points: int = 512
+    camera_names: str = "fixed"
+    depth_size: int = 128
+    with_image: bool = False
+    image_size: int = 84
+    geometry_params: Any = None
+    tie_tolerance: float = 0.1
+    sigma_s_horizon: int | None = 15
+    require_success: bool = True
+    require_head_strike: bool = True
+    expert: ExpertFn | None = None
+    resume: bool = False
+    overwrite: bool = False
+    keep_work_dir: bool = False
+    show_progress: bool = True
+
+    def __post_init__(self):
+        self.task = normalize_task_name(self.task)
+        self.output = Path(self.output).expanduser().absolute()
+        self.repo_id = self.repo_id.format(task=self.task)
+        if self.episodes_per_task < 1 or self.candidate_factor < 1:
+            raise ValueError("episodes_per_task and candidate_factor must be >= 1")
+        if self.max_steps < 2:
+            raise ValueError(f"max_steps must be >= 2, got {self.max_steps}")
+        if self.expert_retries < 0:
+            raise ValueError(f"expert_retries must be >= 0, got {self.expert_retries}")
+        if self.resume and self.overwrite:
+            raise ValueError("Pass either resume or overwrite, not both.")
+        if self.geometry_params is None:
+            self.geometry_params = adroit_geometry_params()
+
+    # The Meta-World generator's directory logic and run() loop read these.
+    @property
+    def tasks(self) -> list[str]:
+        return [self.task]
+
+    @property
+    def num_candidates(self) -> int:
+        return self.episodes_per_task * self.candidate_factor
+
+    @property
+    def work_dir(self) -> Path:
+        return self.output.with_name(self.output.name + WORK_SUFFIX)
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return {
+            "num_points": self.num_points,
+            "camera_names": self.camera_names,
+            "depth_height": self.depth_size,
+            "depth_width": self.depth_size,
+            "use_pixels": self.with_image,
+            "image_height": self.image_size,
+            "image_width": self.image_size,
+            "episode_length": self.max_steps,
+            "terminate_on_success": True,
+        }
+
+    def resume_signature(self) -> dict[str, Any]:
+        values = {name: getattr(self, name) for name in _RESUME_SENSITIVE}
+        values["geometry_params"] = dataclasses.asdict(self.geometry_params)
+        values["mppi"] = dataclasses.asdict(self.mppi)
+        values["expert"] = "mppi" if self.expert is None else "custom"
+        return json.loads(json.dumps(values))
+
+
+def dataset_features(config: AdroitDemoConfig, model: mujoco.MjModel) -> dict[str, dict]:
+    """LeRobot feature spec of one task's demonstrations (module docstring)."""
+    from lerobot_geodiff.geometry import geometric_feature_dim
+
+    action_dim = TASKS[config.task].action_dim
+    actuator_names = [model.actuator(i).name for i in range(action_dim)]
+    features = {
+        "observation.pointcloud": {"dtype": "float32", "shape": (config.num_points, 3), "names": None},
+        "observation.state": {"dtype": "float32", "shape": (3 + action_dim,), "names": state_names(model, action_dim)},
+        "observation.geometry": {
+            "dtype": "float32",
+            "shape": (geometric_feature_dim(config.geometry_params.max_clusters),),
+            "names": None,
+        },
+        "action": {"dtype": "float32", "shape": (action_dim,), "names": actuator_names},
+        "label.target_position": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    if config.with_image:
+        features["observation.image"] = {
+            "dtype": "image",
+            "shape": (config.image_size, config.image_size, 3),
+            "names": ["height", "width", "channels"],
+        }
+    return features
+
+
+def state_names(model: mujoco.MjModel, action_dim: int) -> list[str]:
+    """``observation.state`` names: palm xyz, then the actuated joints."""
+    joints = [model.joint(int(model.actuator_trnid[i, 0])).name for i in range(action_dim)]
+    return ["palm_x", "palm_y", "palm_z", *joints]
+
+
+def layout_vector(env: AdroitPointCloudEnv) -> tuple[np.ndarray, tuple[str, ...]]:
+    """(3,) what the seed randomised (after ``reset``): door frame xyz, nail board xyz, or the
+    pen goal's axis (unit vector), and its names (for the coverage selection)."""
+    model, data = env.model, env.data
+    if env.task == "door":
+        return model.body_pos[model.body("frame").id].copy(), ("frame_x", "frame_y", "frame_z")
+    if env.task == "hammer":
+        return model.body_pos[model.body("nail_board").id].copy(), ("board_x", "board_y", "board_z")
+    axis = data.site_xpos[model.site("target_top").id] - data.site_xpos[model.site("target_bottom").id]
+    return axis / np.linalg.norm(axis), ("goal_axis_x", "goal_axis_y", "goal_axis_z")
+
+
+def fk_palm_path(task: str, actions: np.ndarray, fk=None) -> np.ndarray:
+    """(T, A) normalized actions -> (T, 3) commanded palm path (:class:`AdroitForwardKinematics`)."""
+    from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+
+    fk = fk or AdroitForwardKinematics(task)
+    with torch.no_grad():
+        return fk.positions(torch.from_numpy(np.asarray(actions, dtype=np.float64))).numpy()
+
+
+def _kappa(positions: np.ndarray) -> float:
+    if len(positions) < 3:
+        return 0.0
+    return float(np.linalg.norm(positions[2:] - 2 * positions[1:-1] + positions[:-2], axis=-1).mean())
+
+
+# ---------------------------------------------------------------------------------------------------
+# selection
+
+
+def select_demos(
+    candidates: Sequence[dict], num_keep: int, tie_tolerance: float, require_success: bool, task: str,
+    require_head_strike: bool = True,
+) -> tuple[list[int], dict]:
+    """Seeds to keep (selection order) and the coverage report (rule: :data:`SELECTION_RULE`).
+
+    ``candidates`` are progress.json records (keys seed, success, first_success_step, length,
+    kappa, final_progress, layout, hammer_strike).
+    """
+
+    def eligible(c: dict) -> bool:
+        if not c["success"]:
+            return False
+        if task == "hammer" and require_head_strike:
+            return bool(c.get("hammer_strike", {}).get("head_strike", False))
+        return True
+
+    good = [c for c in candidates if eligible(c)]
+    chosen: list[int] = []
+    report: dict = {}
+    if good:
+        layouts = np.array([c["layout"] for c in good], dtype=np.float64)
+        quality = np.array([[c["first_success_step"], c["kappa"]] for c in good], dtype=np.float64)
+        picks = greedy_coverage_selection(layouts, quality, num_keep, tie_tolerance)
+        names = tuple(good[0].get("layout_names", [f"layout_{i}" for i in range(layouts.shape[1])]))
+        report = coverage_report(layouts, picks, quality[:, 0], names=names)
+        chosen = [good[i]["seed"] for i in picks]
+    if not require_success and len(chosen) < num_keep:
+        rest = [c for c in candidates if c["seed"] not in set(chosen)]
+        rest.sort(key=lambda c: (-c["final_progress"], c["length"]))
+        chosen += [c["seed"] for c in rest[: num_keep - len(chosen)]]
+    return chosen, report
+
+
+# ---------------------------------------------------------------------------------------------------
+# the generator
+
+
+class AdroitDemoGenerator(MetaworldDemoGenerator):
+    """Runs an :class:`AdroitDemoConfig`; the directory handling and ``run()`` are the Meta-World
+    generator's, the per-task work and the assembly are Adroit's."""
+
+    config: AdroitDemoConfig
+
+    def _candidate_path(self, task: str, seed: int) -> Path:
+        return self.episodes_dir / task / "candidates" / f"seed-{seed:06d}.npz"
+
+    def _expert(self, env: AdroitPointCloudEnv, seed: int, attempt: int) -> ExpertEpisode:
+        if self.config.expert is not None:
+            return self.config.expert(env, seed, attempt)
+        return run_expert_episode(
+            env, seed, self.config.mppi, expert_seed=seed + RETRY_SEED_STRIDE * attempt, max_steps=self.config.max_steps
+        )
+
+    def _run_candidate(self, task: str, env: AdroitPointCloudEnv, seed: int, fk) -> dict:
+        config = self.config
+        attempts: list[ExpertEpisode] = []
+        for attempt in range(1 + config.expert_retries):
+            episode = self._expert(env, seed, attempt)
+            attempts.append(episode)
+            if episode.success and (
+                task != "hammer" or not config.require_head_strike
+                or episode.extra.get("hammer_strike", {}).get("head_strike", False)
+            ):
+                break
+        best = max(attempts, key=lambda e: e.ranking_key())
+        env.reset(seed=seed)
+        layout, names = layout_vector(env)
+        path = self._candidate_path(task, seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(path.stem + ".tmp.npz")
+        np.savez(
+            partial,
+            actions=best.actions,
+            states=best.states,
+            successes=best.successes,
+            progress=best.progress,
+            rewards=best.extra.get("rewards", np.zeros(best.num_steps, dtype=np.float32)),
+        )
+        os.replace(partial, path)  # atomic: a candidate file is complete or absent
+        record = {
+            "seed": int(seed),
+            "success": bool(best.success),
+            "first_try_success": bool(attempts[0].success),
+            "attempts": len(attempts),
+            "expert_seed": int(best.expert_seed),
+            "length": best.num_steps,
+            "first_success_step": int(best.first_success_step) if best.success else best.num_steps,
+            "final_progress": float(best.progress[-1]) if best.num_steps else 0.0,
+            "kappa": _kappa(fk_palm_path(task, best.actions, fk)),
+            "layout": [float(v) for v in layout],
+            "layout_names": list(names),
+            "wall_s": float(sum(e.wall_time_s for e in attempts)),
+            "steps_planned": int(sum(e.num_steps for e in attempts)),
+        }
+        if "hammer_strike" in best.extra:
+            record["hammer_strike"] = best.extra["hammer_strike"]
+        return record
+
+    def _record_episode(self, task: str, env: AdroitPointCloudEnv, candidate: dict) -> tuple[int, float]:
+        """Render the kept candidate's frames from its saved states and save them; (frames, seconds)."""
+        from lerobot_geodiff.geometry import geometric_feature_vector
+
+        config, seed = self.config, candidate["seed"]
+        started = time.perf_counter()
+        with np.load(self._candidate_path(task, seed)) as saved:
+            actions, states = saved["actions"], saved["states"]
+            successes, rewards = saved["successes"], saved["rewards"]
+        env.reset(seed=seed)  # the layout lives in the model
+        features = dataset_features(config, env.model)
+        columns: dict[str, list] = {key: [] for key in features}
+        simulator = env.unwrapped_adroit
+        scratch = mujoco.MjData(env.model)
+        next_state = np.empty(mujoco.mj_stateSize(env.model, STATE_SPEC))
+        worst_drift = 0.0
+        for t in range(len(actions)):
+            env.set_physics_state(states[t])
+            observation = env.observation()
+            cloud = observation["pointcloud"]
+            columns["observation.pointcloud"].append(cloud)
+            columns["observation.state"].append(observation["agent_pos"])
+            columns["observation.geometry"].append(
+                geometric_feature_vector(cloud[:, :3], observation["agent_pos"][:3], config.geometry_params).vector
+            )
+            if config.with_image:
+                columns["observation.image"].append(observation["pixels"])
+            columns["action"].append(actions[t])
+            columns["label.target_position"].append(env.target_position().astype(np.float32))
+            columns["next.reward"].append(np.array([rewards[t]], dtype=np.float32))
+            columns["next.success"].append(np.array([successes[t]], dtype=bool))
+            columns["next.done"].append(np.array([t == len(actions) - 1], dtype=bool))
+            if t + 1 < len(actions):
+                # Determinism check: the saved next state is what this action produces.
+                mujoco.mj_setState(env.model, scratch, states[t], STATE_SPEC)
+                scratch.ctrl[:] = simulator.act_mean + np.clip(actions[t], -1.0, 1.0) * simulator.act_rng
+                mujoco.mj_step(env.model, scratch, nstep=simulator.frame_skip)
+                mujoco.mj_getState(env.model, scratch, next_state, STATE_SPEC)
+                worst_drift = max(worst_drift, float(np.abs(next_state[1:] - states[t + 1][1:]).max()))
+        if worst_drift > 1e-6:
+            raise RuntimeError(
+                f"{task} seed {seed}: re-simulating a saved step differs from the next saved state by "
+                f"{worst_drift:.3g}; the simulation is not deterministic here."
+            )
+        path = self._episode_path(task, seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(path.stem + ".tmp.npz")
+        np.savez(partial, **{key: np.stack(values) for key, values in columns.items()})
+        os.replace(partial, path)
+        return len(actions), time.perf_counter() - started
+
+    def _run_task(self, task: str, progress: dict, report: TaskReport) -> None:
+        from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+
+        config = self.config
+        task_progress = progress["tasks"].setdefault(task, {})
+        records = task_progress.setdefault("candidates", [])
+        env = AdroitPointCloudEnv(task, **config.env_kwargs())
+        try:
+            fk = AdroitForwardKinematics(task, model=env.model)
+            if "kept_seeds" not in task_progress:
+                done = {r["seed"] for r in records}
+                seeds = [config.base_seed + i for i in range(config.num_candidates)]
+                bar = tqdm(
+                    total=len(seeds), initial=len(done), desc=f"{task}: MPPI expert", unit="ep",
+                    leave=False, disable=not config.show_progress,
+                )
+                for seed in seeds:
+                    if seed in done:
+                        continue
+                    record = self._run_candidate(task, env, seed, fk)
+                    records.append(record)
+                    _write_json_atomic(self.progress_path, progress)
+                    bar.update()
+                    bar.set_postfix(success=f"{sum(r['success'] for r in records)}/{len(records)}")
+                bar.close()
+                kept, coverage = select_demos(
+                    records, config.episodes_per_task, config.tie_tolerance, config.require_success, task,
+                    config.require_head_strike,
+                )
+                task_progress.update(kept_seeds=kept, selection_order=kept, coverage=coverage)
+                _write_json_atomic(self.progress_path, progress)
+            candidates = {r["seed"]: r for r in records}
+            recorded = task_progress.setdefault("recorded", {})
+            pending = [s for s in task_progress["kept_seeds"] if not self._episode_path(task, s).is_file()]
+            bar = tqdm(
+                total=len(task_progress["kept_seeds"]), initial=len(task_progress["kept_seeds"]) - len(pending),
+                desc=f"{task}: recording", unit="ep", leave=False, disable=not config.show_progress,
+            )
+            for seed in pending:
+                frames, seconds = self._record_episode(task, env, candidates[seed])
+                recorded[str(seed)] = {"frames": frames, "seconds": seconds}
+                _write_json_atomic(self.progress_path, progress)
+                bar.update()
+            bar.close()
+        finally:
+            env.close()
+        report.candidates = len(records)
+        report.successes = sum(r["success"] for r in records)
+        report.candidate_rollout_s = float(sum(r["wall_s"] for r in records))
+        report.candidate_steps = int(sum(r["steps_planned"] for r in records))
+        report.kept = len(task_progress["kept_seeds"])
+        report.frames = sum(r["frames"] for r in recorded.values())
+        report.record_s = sum(r["seconds"] for r in recorded.values())
+
+    def _task_meta(self, task: str, task_progress: dict) -> dict:
+        records = task_progress["candidates"]
+        successes = [r for r in records if r["success"]]
+        kept = task_progress["kept_seeds"]
+        by_seed = {r["seed"]: r for r in records}
+        recorded = task_progress.get("recorded", {})
+        steps = sum(r["steps_planned"] for r in records)
+        meta = {
+            "description": task_description(task),
+            "candidates": len(records),
+            "successes": len(successes),
+            "first_try_successes": sum(r["first_try_success"] for r in records),
+            "expert_success_rate": len(successes) / len(records) if records else None,
+            "first_try_success_rate": sum(r["first_try_success"] for r in records) / len(records) if records else None,
+            "attempts": sum(r["attempts"] for r in records),
+            "kept": len(kept),
+            "kept_seeds": sorted(kept),
+            "kept_failures": sorted(s for s in kept if not by_seed[s]["success"]),
+            "selection_order": task_progress["selection_order"],
+            "failed_seeds": [r["seed"] for r in records if not r["success"]],
+            "mean_length_kept": float(np.mean([by_seed[s]["length"] for s in kept])) if kept else None,
+            "mppi_s_per_step": sum(r["wall_s"] for r in records) / steps if steps else None,
+            "coverage": task_progress["coverage"],
+            "frames": sum(r["frames"] for r in recorded.values()),
+            "candidate_rollout_s": float(sum(r["wall_s"] for r in records)),
+            "record_s": sum(r["seconds"] for r in recorded.values()),
+        }
+        if task == "hammer":
+            meta["head_strikes"] = sum(bool(r.get("hammer_strike", {}).get("head_strike")) for r in successes)
+        return meta
+
+    def _assemble(self, progress: dict, new_tasks: list[str]) -> None:
+        """Write the LeRobotDataset and meta/geodiff.json, then swap it in (as the Meta-World generator)."""
+        import shutil
+
+        from lerobot.datasets import LeRobotDataset
+
+        from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+        from lerobot_geodiff.physics import sigma_s_from_episodes
+
+        config, output = self.config, self.config.output
+        (task,) = new_tasks
+        task_progress = progress["tasks"][task]
+        if not task_progress["kept_seeds"]:
+            raise DatasetGenerationError(
+                f"{task}: no candidate qualifies ({sum(r['success'] for r in task_progress['candidates'])} successes of "
+                f"{len(task_progress['candidates'])}); the dataset would be empty. Raise --candidate-factor or "
+                "--expert-retries, or pass --allow-failures."
+            )
+        fk = AdroitForwardKinematics(task)
+        features = dataset_features(config, fk._model)
+        dataset = LeRobotDataset.create(
+            repo_id=config.repo_id,
+            fps=ADROIT_FPS,
+            features=features,
+            root=self.assemble_dir,
+            robot_type="adroit_hand",
+            use_videos=False,
+        )
+        candidates = {r["seed"]: r for r in task_progress["candidates"]}
+        description = task_description(task)
+        episodes_meta, commanded_paths, achieved_paths, start_to_target = [], [], [], []
+        bar = tqdm(total=len(task_progress["kept_seeds"]), desc="writing LeRobotDataset", unit="ep",
+                   leave=False, disable=not config.show_progress)
+        for seed in task_progress["kept_seeds"]:
+            with np.load(self._episode_path(task, seed)) as episode:
+                columns = {key: episode[key] for key in features}
+            for t in range(len(columns["action"])):
+                dataset.add_frame({**{key: columns[key][t] for key in features}, "task": description})
+            dataset.save_episode()
+            commanded_paths.append(fk_palm_path(task, columns["action"], fk))
+            achieved_paths.append(columns["observation.state"][:, :3].astype(np.float64))
+            start_to_target.append(
+                float(np.linalg.norm(columns["observation.state"][0, :3] - columns["label.target_position"][0]))
+            )
+            record = candidates[seed]
+            entry = {
+                "episode_index": len(episodes_meta),
+                "task": task,
+                "seed": seed,
+                "length": record["length"],
+                "success": record["success"],
+                "first_success_step": record["first_success_step"] if record["success"] else None,
+                "layout": record["layout"],
+                "expert_seed": record["expert_seed"],
+            }
+            if "hammer_strike" in record:
+                entry["hammer_strike"] = record["hammer_strike"]
+            episodes_meta.append(entry)
+            bar.update()
+        bar.close()
+        dataset.finalize()
+
+        dataset = LeRobotDataset(config.repo_id, root=self.assemble_dir)
+        horizon = config.sigma_s_horizon
+        sigma_window = sigma_s_from_episodes(commanded_paths, horizon) if horizon else None
+        sigma_episode = sigma_s_from_episodes(commanded_paths)
+        d_max = max(start_to_target)
+        d_max_source = "dataset"
+        if not (np.isfinite(d_max) and d_max >= D_MAX_FLOOR):
+            d_max, d_max_source = D_MAX_FLOOR, "floor"
+        physics = {
+            "sigma_s": sigma_window if sigma_window is not None else sigma_episode,
+            "sigma_s_window": sigma_window,
+            "sigma_s_episode": sigma_episode,
+            "sigma_s_achieved_palm_window": sigma_s_from_episodes(achieved_paths, horizon) if horizon else None,
+            "horizon": horizon,
+            "d_max": d_max,
+            "d_max_source": d_max_source,
+            "n_episodes": len(commanded_paths),
+            "positions": "AdroitForwardKinematics(task).positions(action): commanded palm (S_grasp) path",
+        }
+        tasks_meta = {task: self._task_meta(task, task_progress)}
+        total_frames = dataset.meta.total_frames
+        bytes_on_disk = directory_bytes(self.assemble_dir)
+        bytes_per_frame = bytes_on_disk / total_frames if total_frames else 0.0
+        tasks_meta[task]["bytes_estimate"] = int(round(tasks_meta[task]["frames"] * bytes_per_frame))
+        cost_cls = TASK_COSTS[task]
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "generator": __name__,
+            "generation_signature": config.resume_signature(),
+            "env": {"type": "adroit_pc", "task": task, **config.env_kwargs()},
+            "num_points": config.num_points,
+            "camera": config.camera_names,
+            "fps": ADROIT_FPS,
+            "action_space": "joint",
+            "action_scale": None,
+            "kinematics": {
+                "module": "lerobot_geodiff.adroit_kinematics",
+                "class": "AdroitForwardKinematics",
+                "task": task,
+                "site": PALM_SITE,
+                "action_to_joint_target": "clamp(act_mean + clip(a, -1, 1) * act_rng, jnt_range) (actuator ctrlrange)",
+            },
+            "sigma_s": physics["sigma_s"],
+            "d_max": physics["d_max"],
+            "physics": physics,
+            "geometry_params": dataclasses.asdict(config.geometry_params),
+            "state_names": features["observation.state"]["names"],
+            "expert": {
+                "type": "mppi",
+                "module": "lerobot_geodiff.data.adroit_expert",
+                "config": dataclasses.asdict(config.mppi) if config.expert is None else "custom expert",
+                "cost": cost_cls.__name__,
+                "cost_weights": {
+                    k: v for k, v in vars(cost_cls).items() if not k.startswith("_") and isinstance(v, (int, float))
+                },
+            },
+            "selection": {
+                "rule": SELECTION_RULE,
+                "candidate_factor": config.candidate_factor,
+                "tie_tolerance": config.tie_tolerance,
+                "max_steps": config.max_steps,
+                "require_success": config.require_success,
+                "require_head_strike": config.require_head_strike,
+                "expert_retries": config.expert_retries,
+            },
+            "seeds": {
+                "base_seed": config.base_seed,
+                "candidate_seed_range": [config.base_seed, config.base_seed + config.num_candidates],
+                "expert_seed_rule": f"planner seed = layout seed + {RETRY_SEED_STRIDE} * attempt",
+                "note": "evaluate on layout seeds outside candidate_seed_range "
+                "(lerobot-eval --seed=S uses S..S+n_episodes-1; its default S=1000)",
+            },
+            "tasks": tasks_meta,
+            "episodes": episodes_meta,
+            "dataset": {
+                "total_episodes": dataset.meta.total_episodes,
+                "total_frames": total_frames,
+                "bytes_on_disk": bytes_on_disk,
+                "bytes_per_frame": bytes_per_frame,
+            },
+        }
+        _write_json_atomic(self.assemble_dir / GEODIFF_META_RELPATH, meta)
+        if output.exists():
+            os.replace(output, self.previous_dir)
+        output.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(self.assemble_dir, output)
+        if self.previous_dir.exists():
+            shutil.rmtree(self.previous_dir)
+
+
+def generate_adroit_dataset(config: AdroitDemoConfig) -> GenerationReport:
+    """Generate (or resume) one Adroit task's dataset; see the module docstring."""
+    return AdroitDemoGenerator(config).run()
+
+
+def generate_adroit_datasets(
+    tasks: Sequence[str] | str, output: str | Path, repo_id: str = "local/adroit_pc_{task}", **kwargs
+) -> list[GenerationReport]:
+    """One dataset per task at ``<output>/<task>`` (action sizes differ), repo id ``repo_id.format(task=...)``."""
+    if isinstance(tasks, str):
+        tasks = [t for t in tasks.split(",") if t.strip()]
+    tasks = [normalize_task_name(t) for t in tasks]
+    if len(tasks) > 1 and "{task}" not in repo_id:
+        raise ValueError(f"repo_id {repo_id!r} needs a '{{task}}' placeholder for several tasks")
+    configs = [AdroitDemoConfig(task=t, output=Path(output) / t, repo_id=repo_id, **kwargs) for t in tasks]
+    return [generate_adroit_dataset(c) for c in configs]
+
+
+def push_adroit_dataset_to_hub(root: str | Path, repo_id: str, private: bool = False, tags: Sequence[str] = ()) -> None:
+    """Upload a generated dataset with LeRobot's ``LeRobotDataset.push_to_hub`` (dataset card included)."""
+    from lerobot.datasets import LeRobotDataset
+
+    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+        raise ValueError(f"--repo-id must look like ORG/NAME to push to the Hub, got {repo_id!r}")
+    meta = load_geodiff_meta(root)
+    dataset = LeRobotDataset(repo_id, root=root)
+    dataset.push_to_hub(
+        tags=["lerobot", "geodiff", "adroit", f"adroit-{meta['env']['task']}", "point-cloud", *tags],
+        private=private,
+    )
+
+
+__all__ = [
+    "AdroitDemoConfig",
+    "AdroitDemoGenerator",
+    "D_MAX_FLOOR",
+    "adroit_geometry_params",
+    "dataset_features",
+    "generate_adroit_dataset",
+    "generate_adroit_datasets",
+    "push_adroit_dataset_to_hub",
+    "select_demos",
+]

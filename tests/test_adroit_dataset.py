@@ -1,0 +1,328 @@
+"""Adroit MPPI expert and dataset generation: tiny real run round trip, the keep-only-successes rule
+(with an injected fake expert), resume after a kill, existing-output errors, the CLI, and the Hub
+push at the huggingface_hub boundary (no network).
+
+Budgets are tiny (MPPI horizon 4-8, 4-8 samples, episodes of 5-15 steps, 128-point clouds from
+64 x 64 depth) so the whole file runs in well under a minute; the real Door success test is
+marked slow.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+import pytest
+import torch
+
+import lerobot_geodiff  # noqa: F401
+from lerobot.datasets import LeRobotDataset
+from lerobot.utils.feature_utils import dataset_to_policy_features
+from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+from lerobot_geodiff.data import adroit_dataset
+from lerobot_geodiff.data.adroit_dataset import (
+    AdroitDemoConfig,
+    generate_adroit_dataset,
+    push_adroit_dataset_to_hub,
+    select_demos,
+)
+from lerobot_geodiff.data.adroit_expert import (
+    DoorCost,
+    ExpertEpisode,
+    MPPIConfig,
+    MPPIPlanner,
+    low_pass,
+    run_expert_episode,
+)
+from lerobot_geodiff.data.metaworld_demos import DatasetGenerationError, load_geodiff_meta
+from lerobot_geodiff.envs.adroit_pc import TASKS, AdroitPointCloudEnv
+from lerobot_geodiff.geometry import geometric_feature_dim, geometric_feature_vector
+
+SCRIPT = Path(__file__).resolve().parents[1] / "datasets_scripts" / "make_adroit_dataset.py"
+TINY_MPPI = MPPIConfig(horizon=4, num_samples=4, num_knots=2)
+
+
+def tiny_config(output: Path, **overrides) -> AdroitDemoConfig:
+    kwargs = dict(
+        task="door",
+        output=output,
+        repo_id="local/adroit_tiny_{task}",
+        episodes_per_task=2,
+        candidate_factor=2,
+        max_steps=8,
+        expert_retries=0,
+        mppi=TINY_MPPI,
+        num_points=128,
+        depth_size=64,
+        require_success=False,
+        show_progress=False,
+    )
+    kwargs.update(overrides)
+    return AdroitDemoConfig(**kwargs)
+
+
+def fake_expert(successful_seeds: set[int], steps: int = 5, calls: list | None = None):
+    """An expert that holds the hand still for ``steps`` steps (real states, so frames render) and
+    claims success on ``successful_seeds`` only."""
+
+    def expert(env: AdroitPointCloudEnv, seed: int, attempt: int) -> ExpertEpisode:
+        if calls is not None:
+            calls.append((seed, attempt))
+        env.reset(seed=seed)
+        hold = np.clip((env.data.qpos[: env.action_dim] - env.unwrapped_adroit.act_mean) / env.unwrapped_adroit.act_rng, -1, 1)
+        states, actions = [], []
+        for _ in range(steps):
+            states.append(env.get_physics_state())
+            actions.append(hold.astype(np.float32))
+            env.unwrapped_adroit.step(hold)
+        success = seed in successful_seeds
+        successes = np.zeros(steps, dtype=bool)
+        successes[-1] = success
+        return ExpertEpisode(
+            task=env.task, seed=seed, actions=np.stack(actions), states=np.stack(states), successes=successes,
+            progress=np.linspace(0, 1 if success else 0.5, steps), success=success,
+            first_success_step=steps - 1 if success else -1, wall_time_s=0.0, expert_seed=seed,
+            extra={"rewards": np.zeros(steps, dtype=np.float32)},
+        )
+
+    return expert
+
+
+# ------------------------------------------------------------------------------------------ expert
+
+
+def test_mppi_makes_measurable_progress_on_door_with_a_tiny_budget():
+    env = AdroitPointCloudEnv("door", num_points=64, depth_height=32, depth_width=32)
+    try:
+        env.reset(seed=0)
+        cost = DoorCost(env.model)
+        start = cost.measure(env.data)
+        planner = MPPIPlanner(env, MPPIConfig(horizon=8, num_samples=8, num_knots=3), seed=0)
+        planner.reset()
+        # The plan starts from the hold action: its servo targets are the current joint positions.
+        np.testing.assert_allclose(
+            env.unwrapped_adroit.act_mean + planner.plan[0] * env.unwrapped_adroit.act_rng, env.data.qpos[:28], atol=1e-9
+        )
+        for _ in range(20):
+            action, info = planner.act()
+            assert action.shape == (28,) and np.isfinite(action).all() and np.abs(action).max() <= 1
+            env.unwrapped_adroit.step(action)
+        planner.close()
+        end = cost.measure(env.data)
+        reach = lambda f: np.linalg.norm(f[0:3] - f[3:6])  # noqa: E731
+        assert reach(end) < 0.5 * reach(start)  # 0.34 m -> ~0.09 m measured
+        assert cost.cost(end) < cost.cost(start) - 1.0
+    finally:
+        env.close()
+
+
+def test_noise_is_zero_at_the_first_step_and_for_the_nominal_sample():
+    env = AdroitPointCloudEnv("pen", num_points=32, depth_height=16, depth_width=16)
+    try:
+        env.reset(seed=0)
+        planner = MPPIPlanner(env, MPPIConfig(horizon=9, num_samples=6, num_knots=3, noise_sigma=0.3), seed=1)
+        noise = planner._sample_noise()
+        planner.close()
+        assert noise.shape == (6, 9, 24)
+        assert np.all(noise[:, 0] == 0) and np.all(noise[0] == 0)
+        assert noise[1:, 1:].std() > 0.05
+        # Piecewise linear between knots at t = 0, 4, 8.
+        np.testing.assert_allclose(noise[:, 2], 0.5 * (noise[:, 0] + noise[:, 4]), atol=1e-12)
+    finally:
+        env.close()
+    filtered = low_pass(np.ones((1, 3, 2)), np.zeros(2), alpha=0.5)
+    np.testing.assert_allclose(filtered[0, :, 0], [0.5, 0.75, 0.875])
+
+
+@pytest.mark.slow
+def test_mppi_door_expert_succeeds():
+    env = AdroitPointCloudEnv("door")
+    try:
+        episode = run_expert_episode(env, seed=1, max_steps=150)  # measured: success at step 53, ~13 s
+        assert episode.success and episode.successes[episode.first_success_step]
+        assert episode.num_steps == episode.first_success_step + 1
+    finally:
+        env.close()
+
+
+# ------------------------------------------------------------------------------------------ dataset
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory) -> Path:
+    """A real (tiny-budget MPPI) door dataset: 2 kept of 4 candidates, no success required."""
+    root = tmp_path_factory.mktemp("adroit") / "door"
+    generate_adroit_dataset(tiny_config(root))
+    return root
+
+
+def test_tiny_dataset_round_trip(tiny_dataset):
+    dataset = LeRobotDataset("local/adroit_tiny_door", root=tiny_dataset)
+    assert dataset.meta.total_episodes == 2 and dataset.meta.total_frames == 16
+    assert dataset.fps == 100
+    shapes = {key: tuple(spec["shape"]) for key, spec in dataset.features.items()}
+    assert shapes["observation.pointcloud"] == (128, 3)
+    assert shapes["observation.state"] == (31,)
+    assert shapes["observation.geometry"] == (geometric_feature_dim(4),)
+    assert shapes["action"] == (28,) and shapes["label.target_position"] == (3,)
+    assert dataset.features["observation.state"]["names"][:4] == ["palm_x", "palm_y", "palm_z", "ARTz"]
+
+    meta = load_geodiff_meta(tiny_dataset)
+    frame = dataset[3]
+    assert frame["task"] == TASKS["door"].description
+    cloud, state = frame["observation.pointcloud"].numpy(), frame["observation.state"].numpy()
+    assert np.isfinite(cloud).all() and np.isfinite(state).all()
+    params = adroit_dataset.adroit_geometry_params()
+    np.testing.assert_allclose(
+        frame["observation.geometry"].numpy(), geometric_feature_vector(cloud, state[:3], params).vector, atol=1e-6
+    )
+    assert np.abs(frame["action"].numpy()).max() <= 1.0
+    # Frame t's observation is the state the expert chose action t in: the palm is the FK of the joints.
+    fk = AdroitForwardKinematics("door")
+    np.testing.assert_allclose(fk.positions(torch.from_numpy(state[3:].astype(np.float64)), normalized=False).numpy(),
+                               state[:3], atol=1e-4)
+
+    assert meta["action_space"] == "joint" and meta["fps"] == 100 and meta["env"]["type"] == "adroit_pc"
+    assert meta["sigma_s"] > 0 and meta["d_max"] >= adroit_dataset.D_MAX_FLOOR
+    assert meta["geometry_params"]["eps"] == params.eps
+    assert meta["kinematics"]["site"] == "S_grasp"
+    assert meta["seeds"]["candidate_seed_range"] == [0, 4]
+    assert meta["tasks"]["door"]["candidates"] == 4 and meta["tasks"]["door"]["kept"] == 2
+    assert [e["seed"] for e in meta["episodes"]] == meta["tasks"]["door"]["selection_order"]
+    # LeRobot types the cloud and the geometry as STATE features; labels are not policy inputs.
+    policy_features = dataset_to_policy_features(dataset.features)
+    assert "observation.pointcloud" in policy_features and "label.target_position" not in policy_features
+
+
+def test_only_successes_are_kept_when_required(tmp_path):
+    calls: list = []
+    config = tiny_config(tmp_path / "door", require_success=True, expert=fake_expert({1, 3}, calls=calls))
+    generate_adroit_dataset(config)
+    meta = load_geodiff_meta(config.output)
+    assert sorted(meta["tasks"]["door"]["kept_seeds"]) == [1, 3]
+    assert meta["tasks"]["door"]["successes"] == 2 and meta["tasks"]["door"]["kept_failures"] == []
+    assert all(e["success"] for e in meta["episodes"])
+
+    # Fewer successes than N: keep fewer; none: refuse to write an empty dataset. Retries reseed.
+    calls.clear()
+    few = tiny_config(tmp_path / "few", require_success=True, expert_retries=1, expert=fake_expert({2}, calls=calls))
+    generate_adroit_dataset(few)
+    assert load_geodiff_meta(few.output)["tasks"]["door"]["kept_seeds"] == [2]
+    assert sorted(calls) == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (3, 0), (3, 1)]
+    with pytest.raises(DatasetGenerationError, match="no candidate qualifies"):
+        generate_adroit_dataset(tiny_config(tmp_path / "none", require_success=True, expert=fake_expert(set())))
+
+
+def test_hammer_successes_must_strike_with_the_head():
+    def record(seed, success, head, step=10):
+        return {"seed": seed, "success": success, "first_success_step": step, "kappa": 0.01, "length": step + 1,
+                "final_progress": 1.0 if success else 0.2, "layout": [0.05, 0.0, 0.1 + seed / 100],
+                "hammer_strike": {"head_strike": head}}
+
+    candidates = [record(0, True, False), record(1, True, True), record(2, False, False), record(3, True, True)]
+    kept, _ = select_demos(candidates, 3, 0.1, require_success=True, task="hammer")
+    assert sorted(kept) == [1, 3]
+    kept, _ = select_demos(candidates, 3, 0.1, require_success=True, task="hammer", require_head_strike=False)
+    assert sorted(kept) == [0, 1, 3]
+    kept, _ = select_demos(candidates, 4, 0.1, require_success=False, task="hammer")
+    assert kept[:2] in ([1, 3], [3, 1]) and sorted(kept) == [0, 1, 2, 3]
+
+
+def test_resume_after_a_kill_continues_without_redoing_candidates(tmp_path, monkeypatch):
+    root = tmp_path / "door"
+    calls: list = []
+    expert = fake_expert({0, 1, 2, 3}, calls=calls)
+    real_run_candidate = adroit_dataset.AdroitDemoGenerator._run_candidate
+
+    def run_then_die(self, task, env, seed, fk):
+        if seed == 2:
+            raise KeyboardInterrupt  # killed while planning the third candidate
+        return real_run_candidate(self, task, env, seed, fk)
+
+    monkeypatch.setattr(adroit_dataset.AdroitDemoGenerator, "_run_candidate", run_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        generate_adroit_dataset(tiny_config(root, expert=expert))
+    monkeypatch.setattr(adroit_dataset.AdroitDemoGenerator, "_run_candidate", real_run_candidate)
+    progress = json.loads((Path(str(root) + ".geodiff-work") / "progress.json").read_text())
+    assert [c["seed"] for c in progress["tasks"]["door"]["candidates"]] == [0, 1]
+
+    with pytest.raises(DatasetGenerationError, match="already exist"):  # the work dir counts as output
+        generate_adroit_dataset(tiny_config(root, expert=expert))
+    with pytest.raises(DatasetGenerationError, match="differ"):  # resume with other settings
+        generate_adroit_dataset(tiny_config(root, expert=expert, resume=True, max_steps=9))
+    calls.clear()
+    generate_adroit_dataset(tiny_config(root, expert=expert, resume=True))
+    assert sorted(seed for seed, _ in calls) == [2, 3]  # finished candidates were not re-planned
+    meta = load_geodiff_meta(root)
+    assert meta["tasks"]["door"]["candidates"] == 4
+    assert LeRobotDataset("local/adroit_tiny_door", root=root).meta.total_episodes == 2
+    assert not Path(str(root) + ".geodiff-work").exists()
+    # Resuming a finished output is a no-op.
+    calls.clear()
+    generate_adroit_dataset(tiny_config(root, expert=expert, resume=True))
+    assert calls == []
+
+
+def test_existing_output_errors_overwrite_and_cli(tiny_dataset, tmp_path, capsys):
+    with pytest.raises(DatasetGenerationError, match="already exist"):
+        generate_adroit_dataset(tiny_config(tiny_dataset))
+    spec = importlib.util.spec_from_file_location("make_adroit_dataset", SCRIPT)
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    # The CLI writes OUTPUT/<task>: the tiny dataset's parent makes OUTPUT/door exist already.
+    argv = ["--tasks", "door", "--output", str(tiny_dataset.parent), "--repo-id", "local/adroit_tiny_{task}", "--no-progress"]
+    assert cli.main(argv) == 2
+    assert "already exist" in capsys.readouterr().err
+    assert cli.main(["--tasks", "relocate", "--output", str(tmp_path)]) == 2
+    assert cli.main(["--tasks", "door,pen", "--output", str(tmp_path), "--repo-id", "org/fixed"]) == 2
+    assert "placeholder" in capsys.readouterr().err
+
+    # --overwrite regenerates (fake expert through the config: the CLI has no injection point).
+    fresh = tmp_path / "door"
+    generate_adroit_dataset(tiny_config(fresh, expert=fake_expert({0})))
+    generate_adroit_dataset(tiny_config(fresh, expert=fake_expert({0, 1}), overwrite=True))
+    assert load_geodiff_meta(fresh)["tasks"]["door"]["successes"] == 2
+    not_a_dataset = tmp_path / "notes"
+    not_a_dataset.mkdir()
+    (not_a_dataset / "keep.txt").write_text("mine")
+    with pytest.raises(DatasetGenerationError, match="not a LeRobot dataset"):
+        generate_adroit_dataset(tiny_config(not_a_dataset, expert=fake_expert({0}), overwrite=True))
+    assert (not_a_dataset / "keep.txt").is_file()
+
+
+def test_push_to_hub_goes_through_lerobot_to_huggingface_hub(tiny_dataset, monkeypatch):
+    import huggingface_hub
+    import huggingface_hub.repocard
+
+    calls: dict[str, list] = {}
+
+    def recorder(name):
+        def method(*args, **kwargs):
+            calls.setdefault(name, []).append(kwargs)
+
+        return method
+
+    for name in ("create_repo", "upload_folder", "upload_large_folder", "create_tag", "delete_tag", "create_branch"):
+        monkeypatch.setattr(huggingface_hub.HfApi, name, recorder(name))
+    monkeypatch.setattr(huggingface_hub.repocard.RepoCard, "validate", lambda self, repo_type=None: None)
+    monkeypatch.setattr(
+        huggingface_hub.repocard,
+        "upload_file",
+        lambda **kwargs: calls.setdefault("card", []).append(Path(kwargs["path_or_fileobj"]).read_text()),
+    )
+
+    push_adroit_dataset_to_hub(tiny_dataset, "my-org/adroit-door")
+    assert calls["create_repo"][0]["repo_id"] == "my-org/adroit-door"
+    assert calls["create_repo"][0]["repo_type"] == "dataset"
+    assert Path(calls["upload_folder"][0]["folder_path"]) == tiny_dataset
+    card = calls["card"][0]
+    assert "LeRobot" in card and "adroit-door" in card and "point-cloud" in card
+    assert calls["create_tag"][0]["tag"].startswith("v3")
+    with pytest.raises(ValueError, match="ORG/NAME"):
+        push_adroit_dataset_to_hub(tiny_dataset, "no-slash")
