@@ -3,11 +3,21 @@
 Importing this package registers with LeRobot's draccus registries:
 - the policy config ``geodiff`` (:class:`GeodiffConfig`),
 - its custom processor steps (so checkpoints reload them),
-- the point-cloud env configs (``metaworld_pc``).
+- the point-cloud env configs (``metaworld_pc``, ``adroit_pc``).
+
+It also applies :mod:`lerobot_geodiff.lerobot_compat` (output-preserving LeRobot speed-ups).
 """
 
-from lerobot_geodiff.configuration_geodiff import GeodiffConfig
-from lerobot_geodiff.processor_geodiff import GeometricFeaturesProcessorStep, make_geodiff_pre_post_processors
+from lerobot_geodiff.lerobot_compat import patch_dataset_reader_column_queries
+
+# Output-preserving speed-up of LeRobot's dataset reads (10x for point-cloud datasets).
+patch_dataset_reader_column_queries()
+
+from lerobot_geodiff.configuration_geodiff import GeodiffConfig  # noqa: E402
+from lerobot_geodiff.processor_geodiff import (  # noqa: E402
+    GeometricFeaturesProcessorStep,
+    make_geodiff_pre_post_processors,
+)
 
 __all__ = ["GeodiffConfig", "GeometricFeaturesProcessorStep", "make_geodiff_pre_post_processors"]
 

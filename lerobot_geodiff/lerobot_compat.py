@@ -1,0 +1,74 @@
+"""Small, output-preserving fixes to LeRobot 0.6 internals, applied when the plugin is imported.
+
+``DatasetReader._query_hf_dataset`` (used by every ``LeRobotDataset.__getitem__`` with delta
+timestamps, i.e. every training batch) indexes ``hf_dataset[key][indices]``. With
+``datasets`` 4.x that formats *all* columns of the queried rows through LeRobot's
+``hf_transform_to_torch`` (Python lists -> tensors) and then keeps one: for a dataset with a
+(512, 3) point cloud, the 16-step action query alone converts 16 point clouds. Measured on the
+10-demo pick-place dataset (2 shared cores): 46 ms -> 3.6 ms per item for the four delta keys,
+identical tensors; unpatched, CPU training was data-bound at about 1 s per batch-64 step.
+
+The patch queries a cached single-column view (``hf_dataset.select_columns([key])``, same
+format transform) instead. Any failure falls back to LeRobot's original code. Set
+``GEODIFF_NO_LEROBOT_PATCHES=1`` to disable it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import torch
+
+logger = logging.getLogger(__name__)
+
+_PATCHED_ATTR = "_geodiff_column_query_patch"
+
+
+def _column_view(reader, key: str):
+    """A single-column view of ``reader.hf_dataset``, cached per (dataset object, key)."""
+    cache = reader.__dict__.setdefault("_geodiff_column_views", {})
+    dataset = reader.hf_dataset
+    entry = cache.get(key)
+    if entry is None or entry[0] is not dataset:
+        entry = (dataset, dataset.select_columns([key]))
+        cache[key] = entry
+    return entry[1]
+
+
+def patch_dataset_reader_column_queries() -> bool:
+    """Install the single-column query on ``lerobot.datasets.dataset_reader.DatasetReader``.
+
+    Returns True when the patch is active (idempotent), False when disabled or not applicable.
+    """
+    if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES"):
+        return False
+    try:
+        from lerobot.datasets.dataset_reader import DatasetReader
+    except ImportError:  # another LeRobot layout: nothing to patch
+        return False
+    original = DatasetReader._query_hf_dataset
+    if getattr(original, _PATCHED_ATTR, False):
+        return True
+
+    def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
+        try:
+            result: dict = {}
+            for key, q_idx in query_indices.items():
+                if key in self._meta.video_keys:
+                    continue
+                relative_indices = (
+                    q_idx
+                    if self._absolute_to_relative_idx is None
+                    else [self._absolute_to_relative_idx[idx] for idx in q_idx]
+                )
+                result[key] = torch.stack(_column_view(self, key)[relative_indices][key])
+            return result
+        except Exception:  # keep LeRobot's behaviour (and its errors) on anything unexpected
+            logger.debug("geodiff column-query patch fell back to LeRobot's query", exc_info=True)
+            return original(self, query_indices)
+
+    setattr(_query_hf_dataset, _PATCHED_ATTR, True)
+    _query_hf_dataset.__wrapped__ = original
+    DatasetReader._query_hf_dataset = _query_hf_dataset
+    return True
