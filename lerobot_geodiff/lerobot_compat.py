@@ -11,6 +11,10 @@ identical tensors; unpatched, CPU training was data-bound at about 1 s per batch
 The patch queries a cached single-column view (``hf_dataset.select_columns([key])``, same
 format transform) instead. Any failure falls back to LeRobot's original code. Set
 ``GEODIFF_NO_LEROBOT_PATCHES=1`` to disable it.
+
+lerobot-train's DataLoader workers are *spawned* (fresh interpreters that never import the
+plugin), so pickled datasets carry a marker whose unpickling imports this module and applies the
+patch in the worker too.
 """
 
 from __future__ import annotations
@@ -36,6 +40,36 @@ def _column_view(reader, key: str):
     return entry[1]
 
 
+class _PatchMarker:
+    """Travels inside pickled LeRobot datasets; unpickling it applies the patch (spawned workers)."""
+
+    def __reduce__(self):
+        return (_restore_marker, ())
+
+
+def _restore_marker() -> _PatchMarker:
+    patch_dataset_reader_column_queries()
+    return _PatchMarker()
+
+
+def _add_marker_to_pickles(cls) -> None:
+    if getattr(cls.__getstate__, _PATCHED_ATTR, False):
+        return
+    original_getstate = cls.__getstate__
+
+    def __getstate__(self):
+        state = original_getstate(self)
+        if not isinstance(state, dict):  # slots or custom state: leave LeRobot's pickling alone
+            return state
+        state = dict(state)
+        state.pop("_geodiff_column_views", None)  # rebuilt lazily where the object lands
+        state["_geodiff_patch_marker"] = _PatchMarker()
+        return state
+
+    setattr(__getstate__, _PATCHED_ATTR, True)
+    cls.__getstate__ = __getstate__
+
+
 def patch_dataset_reader_column_queries() -> bool:
     """Install the single-column query on ``lerobot.datasets.dataset_reader.DatasetReader``.
 
@@ -44,9 +78,12 @@ def patch_dataset_reader_column_queries() -> bool:
     if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES"):
         return False
     try:
+        from lerobot.datasets import LeRobotDataset
         from lerobot.datasets.dataset_reader import DatasetReader
     except ImportError:  # another LeRobot layout: nothing to patch
         return False
+    for cls in (LeRobotDataset, DatasetReader):
+        _add_marker_to_pickles(cls)
     original = DatasetReader._query_hf_dataset
     if getattr(original, _PATCHED_ATTR, False):
         return True

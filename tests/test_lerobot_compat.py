@@ -36,3 +36,26 @@ def test_patched_query_matches_lerobot(tmp_path, monkeypatch):
 def test_patch_can_be_disabled(monkeypatch):
     monkeypatch.setenv("GEODIFF_NO_LEROBOT_PATCHES", "1")
     assert patch_dataset_reader_column_queries() is False
+
+
+def test_spawned_worker_gets_the_patch(tmp_path):
+    """lerobot-train spawns DataLoader workers: unpickling a dataset there applies the patch."""
+    import pickle
+    import subprocess
+    import sys
+
+    make_synthetic_dataset(tmp_path / "ds", episodes=1, frames=8)
+    dataset = LeRobotDataset("local/geodiff_tiny", root=tmp_path / "ds", delta_timestamps={"action": [0, 1 / 80]})
+    dataset[0]  # create the reader and its column views in this process
+    (tmp_path / "ds.pkl").write_bytes(pickle.dumps(dataset))
+    code = (
+        "import pickle, sys\n"
+        "from lerobot.datasets.dataset_reader import DatasetReader\n"
+        "assert not getattr(DatasetReader._query_hf_dataset, '_geodiff_column_query_patch', False)\n"
+        f"ds = pickle.loads(open({str(tmp_path / 'ds.pkl')!r}, 'rb').read())\n"
+        "assert DatasetReader._query_hf_dataset._geodiff_column_query_patch\n"
+        "print(tuple(ds[0]['action'].shape))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "(2, 4)"
