@@ -57,6 +57,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--depth-size", type=int, default=128, help="depth image side, pixels")
     parser.add_argument("--image", action="store_true", help="also store an RGB observation.image")
     parser.add_argument("--image-size", type=int, default=84)
+    parser.add_argument("--geometry-preset", choices=("policy", "table"), default="policy",
+                        help="GeometryParams of observation.geometry (see adroit_dataset.adroit_geometry_params)")
     parser.add_argument("--sigma-s-horizon", type=int, default=15,
                         help="window of the sigma_s median (policy horizon - n_obs_steps + 1); 0 = whole episodes")
     mode = parser.add_mutually_exclusive_group()
@@ -105,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                 depth_size=args.depth_size,
                 with_image=args.image,
                 image_size=args.image_size,
+                geometry_preset=args.geometry_preset,
                 sigma_s_horizon=args.sigma_s_horizon or None,
                 require_success=not args.allow_failures,
                 require_head_strike=not args.no_head_strike_check,

@@ -9,6 +9,7 @@ marked slow.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -198,6 +199,20 @@ def test_tiny_dataset_round_trip(tiny_dataset):
     # LeRobot types the cloud and the geometry as STATE features; labels are not policy inputs.
     policy_features = dataset_to_policy_features(dataset.features)
     assert "observation.pointcloud" in policy_features and "label.target_position" not in policy_features
+
+
+def test_default_geometry_preset_is_accepted_by_the_policy(tiny_dataset):
+    """The "policy" preset differs from GeometryParams() only in fields GeodiffConfig exposes."""
+    from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+    from lerobot_geodiff.modeling_geodiff import _check_geometry_params
+
+    recorded = load_geodiff_meta(tiny_dataset)["geometry_params"]
+    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10), recorded)
+    with pytest.raises(ValueError, match="ee_exclusion_radius"):
+        _check_geometry_params(GeodiffConfig(), recorded)
+    table = json.loads(json.dumps(dataclasses.asdict(adroit_dataset.adroit_geometry_params("table"))))
+    with pytest.raises(ValueError, match="target_region"):
+        _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10), table)
 
 
 def test_only_successes_are_kept_when_required(tmp_path):

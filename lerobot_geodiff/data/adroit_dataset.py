@@ -31,8 +31,8 @@ Features
 ``observation.pointcloud`` float32 (P, 3) world-frame metres; ``observation.state`` float32
 (3 + A,) palm xyz (site ``S_grasp``) then the A actuated joint positions (names in the feature);
 ``observation.geometry`` float32 (D,) = ``geometric_feature_vector(cloud, palm_xyz,
-adroit_geometry_params()).vector`` (eq. 2); optional ``observation.image`` uint8 (84, 84, 3)
-(dtype "image"); ``action`` float32 (A,) the executed (low-pass filtered) normalized joint-target
+adroit_geometry_params(preset)).vector`` (eq. 2; presets documented there); optional
+``observation.image`` uint8 (84, 84, 3) (dtype "image"); ``action`` float32 (A,) the executed (low-pass filtered) normalized joint-target
 action in [-1, 1] (names = actuator names); ``label.target_position`` float32 (3,) door handle /
 nail head / pen goal position from the simulator (diagnostics only); ``next.reward`` float32 (1,)
 gymnasium-robotics' dense reward; ``next.success`` bool (1,); ``next.done`` bool (1,); task text =
@@ -156,33 +156,45 @@ _RESUME_SENSITIVE = (
 ExpertFn = Callable[[AdroitPointCloudEnv, int, int], ExpertEpisode]
 
 
-def adroit_geometry_params():
-    """GeometryParams for Adroit clouds (observation.geometry and the policy's clustering).
+GEOMETRY_PRESETS = ("policy", "table")
 
-    - eps 0.05 m, min_samples 3: the 512-point FPS clouds have median nearest-neighbour spacing
-      0.9 cm (pen), 1.2 cm (hammer), 2.2 cm (door: the biggest scene), so eps must clearly exceed
-      2.2 cm (the Meta-World value 0.05 works).
-    - ee_exclusion_radius 0.10 m: Adroit's palm point ``S_grasp`` is 9-11 cm from the fingertips
-      (Meta-World's 0.07 would leave the fingers in the cloud as "objects").
-    - max_target_radius 0.15 m: the hammer is 33 cm long (its cluster radius is ~0.15 m).
-    - target region: the Adroit table top (|x|, |y| < 0.45 m, the forearm enters at y = -0.45)
-      up to z = 0.45 m (door handle heights reach 0.33 m).
-    - grasp_offset 0: ``S_grasp`` already is the grasp point.
+
+def adroit_geometry_params(preset: str = "policy"):
+    """GeometryParams for Adroit clouds (``observation.geometry``; the policy must cluster alike).
+
+    Two presets, both with eps 0.05 m / min_samples 3 (the 512-point FPS clouds have median
+    nearest-neighbour spacing 0.9 cm (pen), 1.2 cm (hammer), 2.2 cm (door), so eps must clearly
+    exceed 2.2 cm) and ee_exclusion_radius 0.10 m (Adroit's palm point ``S_grasp`` is 9-11 cm from
+    the fingertips; Meta-World's 0.07 leaves finger fragments as "objects"):
+
+    - ``"policy"`` (default): every other field at ``GeometryParams()``'s default. GeodiffConfig
+      can only express eps / min_samples / ee_exclusion_radius / max_clusters, and
+      ``modeling_geodiff._check_geometry_params`` refuses a dataset whose other fields differ, so
+      this is the preset a policy can train on today (``--policy.ee_exclusion_radius=0.10``). Its
+      target region is Meta-World's hand workspace (y in [0.35, 0.95]), which no Adroit object is
+      in: c_target is always the grasp-point fallback (target_valid = 0) and the K other
+      centroids carry the scene.
+    - ``"table"``: target region = the Adroit table top (|x|, |y| < 0.45 m, z < 0.45 m),
+      max_target_radius 0.15 m (the hammer is 33 cm long), grasp_offset 0 (``S_grasp`` already is
+      the grasp point). Valid targets on 19-84 % of expert frames, but the selected cluster is
+      rarely the task object (the door handle merges with the door through the lock cylinder; the
+      pen and the held hammer fall inside the exclusion sphere): see benchmarks/bench_adroit.py.
+      Needs a policy config that carries all GeometryParams fields.
 
     Fields this version of :class:`GeometryParams` does not have are skipped (logged).
     """
     from lerobot_geodiff.geometry import GeometryParams
 
-    wanted = {
-        "eps": 0.05,
-        "min_samples": 3,
-        "ee_exclusion_radius": 0.10,
-        "max_clusters": 4,
-        "max_target_radius": 0.15,
-        "target_region_low": (-0.45, -0.45, 0.0),
-        "target_region_high": (0.45, 0.45, 0.45),
-        "grasp_offset": (0.0, 0.0, 0.0),
-    }
+    if preset not in GEOMETRY_PRESETS:
+        raise ValueError(f"geometry preset must be one of {GEOMETRY_PRESETS}, got {preset!r}")
+    wanted: dict[str, Any] = {"eps": 0.05, "min_samples": 3, "ee_exclusion_radius": 0.10, "max_clusters": 4}
+    if preset == "table":
+        wanted.update(
+            max_target_radius=0.15,
+            target_region_low=(-0.45, -0.45, 0.0),
+            target_region_high=(0.45, 0.45, 0.45),
+            grasp_offset=(0.0, 0.0, 0.0),
+        )
     known = {f.name for f in dataclasses.fields(GeometryParams)}
     skipped = sorted(set(wanted) - known)
     if skipped:
@@ -208,7 +220,8 @@ class AdroitDemoConfig:
         expert_retries: extra reseeded planner attempts for a failed candidate.
         mppi: the planner's settings.
         num_points, camera_names, depth_size, with_image, image_size: observation settings.
-        geometry_params: for observation.geometry (None: :func:`adroit_geometry_params`).
+        geometry_params: for observation.geometry (None: ``adroit_geometry_params(geometry_preset)``).
+        geometry_preset: ``"policy"`` (default) or ``"table"``, see :func:`adroit_geometry_params`.
         tie_tolerance: near-tie slack of the coverage selection.
         sigma_s_horizon: window of the sigma_s median (policy horizon - n_obs_steps + 1); None =
             whole episodes.
@@ -234,6 +247,7 @@ class AdroitDemoConfig:
     with_image: bool = False
     image_size: int = 84
     geometry_params: Any = None
+    geometry_preset: str = "policy"
     tie_tolerance: float = 0.1
     sigma_s_horizon: int | None = 15
     require_success: bool = True
@@ -257,7 +271,7 @@ class AdroitDemoConfig:
         if self.resume and self.overwrite:
             raise ValueError("Pass either resume or overwrite, not both.")
         if self.geometry_params is None:
-            self.geometry_params = adroit_geometry_params()
+            self.geometry_params = adroit_geometry_params(self.geometry_preset)
 
     # The Meta-World generator's directory logic and run() loop read these.
     @property
@@ -782,6 +796,7 @@ __all__ = [
     "AdroitDemoConfig",
     "AdroitDemoGenerator",
     "D_MAX_FLOOR",
+    "GEOMETRY_PRESETS",
     "adroit_geometry_params",
     "dataset_features",
     "generate_adroit_dataset",

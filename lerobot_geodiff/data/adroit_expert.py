@@ -31,9 +31,16 @@ The plan starts from the action that holds the current joint positions
 Costs are our own, not gymnasium-robotics' dense rewards: Door v1's dense reward pays
 +0.1 x palm-to-handle distance (it rewards moving *away* from the handle), and success needs
 more staging than its terms give. Door: reach the handle, turn the latch, swing the hinge. Hammer:
-grasp and lift the hammer, bring the head (site ``tool``) to the nail head, drive the nail; demos
-are checked afterwards to really strike with the head (:func:`hammer_strike_report`). Pen: match
-the goal orientation while keeping the pen at its goal position, penalise dropping it.
+grasp and lift the hammer, bring the head (site ``tool``) to the nail head, keep the neck off the
+nail, drive the nail; demos are checked afterwards to really strike with the head
+(:func:`hammer_strike_report`). Pen: match the goal orientation while keeping the pen within 5 cm of
+its goal position (steep penalty beyond), penalise dropping it.
+
+``mujoco.rollout`` vs a Python loop of ``mj_step``: equally fast here (32 x 16 x 5 steps of Door in
+~95 ms either way on one core; 2 rollout threads gave nothing on this shared 2-core machine), so the
+library path is used and ``MPPIConfig.nthread`` spreads the rollouts over threads on bigger machines.
+Costs need site positions, which rollouts do not return: each of the K x H end-of-step states is
+restored into a scratch ``MjData`` and ``mj_kinematics`` recomputes them (~2 ms per control step).
 
 Shapes: K samples, H horizon steps, A actuators, F measured features per state.
 """
@@ -152,7 +159,11 @@ class HammerCost(TaskCost):
     (success: nail head within 1 cm of ``nail_goal``; the nail's full travel is 9 cm).
 
     Features: palm (3), hammer handle (body ``Object``) (3), head site ``tool`` (3), nail head
-    ``S_target`` (3), nail-to-goal distance.
+    ``S_target`` (3), nail-to-goal distance, clearance between the nail head and the hammer's neck.
+
+    The neck term penalises the neck (the thin shaft between handle and head) coming within
+    ``neck_clearance`` of the nail head: without it a third of the successful trial runs drove the
+    nail by sweeping the neck across it (:func:`hammer_strike_report` credits the travel to the neck).
 
     Trials (layout 0, three planner seeds each, 150 steps) of variants of this cost: gating the
     head-to-nail term until the hammer is lifted, a finger-closure bonus near the handle, or a
@@ -161,12 +172,14 @@ class HammerCost(TaskCost):
     to the handle and keeps the palm away), so the cost is the plain sum below.
     """
 
-    feature_dim = 13
+    feature_dim = 14
     reach_weight = 2.0
     lift_weight = 2.0
     head_weight = 2.0
     nail_weight = 30.0
+    neck_weight = 20.0
     lift_height = 0.10
+    neck_clearance = 0.05  # m, neck axis to nail-head centre: nail-head radius 3.5 cm + neck radius 0.7 cm + 0.8 cm
 
     def __init__(self, model: mujoco.MjModel):
         super().__init__(model)
@@ -175,16 +188,22 @@ class HammerCost(TaskCost):
         self.head = model.site("tool").id
         self.nail = model.site("S_target").id
         self.goal = model.site("nail_goal").id
+        self.neck = model.geom("neck").id
+        self.neck_half_length = float(model.geom_size[self.neck][1])
 
     def measure(self, data: mujoco.MjData) -> np.ndarray:
         nail = data.site_xpos[self.nail]
+        # Distance from the nail head to the neck capsule's axis segment (geom frame z axis).
+        axis = data.geom_xmat[self.neck].reshape(3, 3)[:, 2]
+        along = np.clip(np.dot(nail - data.geom_xpos[self.neck], axis), -self.neck_half_length, self.neck_half_length)
+        neck_distance = np.linalg.norm(nail - data.geom_xpos[self.neck] - along * axis)
         return np.concatenate(
             [
                 data.site_xpos[self.palm],
                 data.xpos[self.hammer],
                 data.site_xpos[self.head],
                 nail,
-                [np.linalg.norm(nail - data.site_xpos[self.goal])],
+                [np.linalg.norm(nail - data.site_xpos[self.goal]), neck_distance],
             ]
         )
 
@@ -197,6 +216,7 @@ class HammerCost(TaskCost):
             + self.lift_weight * lift_gap
             + self.head_weight * head_to_nail
             + self.nail_weight * features[..., 12]
+            + self.neck_weight * np.clip(self.neck_clearance - features[..., 13], 0.0, None)
         )
 
     def progress(self, features: np.ndarray) -> float:
@@ -209,6 +229,11 @@ class PenCost(TaskCost):
     within 7.5 cm of ``eps_ball``; dropping it (z < 0.075 m) is penalised.
 
     Features: pen position (3), goal position (3), pen axis (3), goal axis (3).
+
+    The pen rests on the palm and slips out when rotated far: failed trial runs reached cosine
+    > 0.95 only after the pen had left the 7.5 cm ball. Hence a steep ``escape`` penalty beyond
+    ``position_margin`` (5 cm). (A pen-speed penalty, 64 samples, noise 0.4 or a stronger filter
+    did not rescue the two hardest trial layouts, which need ~120 degree turns.)
     """
 
     feature_dim = 12
@@ -240,8 +265,8 @@ class PenCost(TaskCost):
     def cost(self, features: np.ndarray) -> np.ndarray:
         distance = np.linalg.norm(features[..., 0:3] - features[..., 3:6], axis=-1)
         cosine = np.sum(features[..., 6:9] * features[..., 9:12], axis=-1)
-        dropped = features[..., 2] < 0.075
         escape = np.clip(distance - self.position_margin, 0.0, None)
+        dropped = features[..., 2] < 0.075
         return (
             self.orientation_weight * (1 - cosine)
             + self.position_weight * distance

@@ -1,0 +1,238 @@
+#!/usr/bin/env python
+"""Adroit benchmark: simulator speed, cloud extraction, MPPI expert cost and success, hammer head strikes,
+geometry target accuracy, and the (extrapolated) time to build the paper's 3 x 10-of-50 demo sets.
+
+Usage (one core is enough; results depend on machine load)::
+
+    MUJOCO_GL=egl python benchmarks/bench_adroit.py                 # 3 expert tries per task
+    MUJOCO_GL=egl python benchmarks/bench_adroit.py --tries 5 --tasks door
+
+Measured, per task:
+
+- simulator: env steps/s and MuJoCo steps/s of gymnasium-robotics' env with random actions (no
+  rendering), and of the raw ``mj_step`` loop;
+- cloud: ms per ``AdroitPointCloudEnv.point_cloud()`` (depth render, unproject, crop, FPS) and per
+  ``geometric_feature_vector`` (DBSCAN, eq. 1-2) with ``adroit_geometry_params()``;
+- forward kinematics: ms for a (64, 16, 16, A) batch of palm positions (a GeoDiff decision's
+  candidates x horizon);
+- expert: MPPI s per control step and s per episode, success over ``--tries`` layout seeds (first
+  planner attempt, no retries), first-success step; hammer: head-strike report of every success;
+- geometry: over every 5th expert frame, how often c_target (eq. 1, from the cloud only) is within
+  3 cm of the task object's surface, and how often it is a real cluster (target_valid), for the two
+  ``adroit_geometry_params`` presets;
+- build time for 10 kept of 50 candidates per task: measured candidate time x expected attempts
+  with ``expert_retries=2`` at the measured first-try success rate, plus recording 10 episodes
+  (frames rendered from saved states). It is an extrapolation from ``--tries`` episodes, not a
+  full build (say so when quoting it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+import torch
+
+
+def bench_simulator(task: str, steps: int = 500) -> dict:
+    from lerobot_geodiff.envs.adroit_pc import make_adroit_simulator
+
+    simulator = make_adroit_simulator(task)
+    simulator.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(steps, simulator.model.nu)).astype(np.float32)
+    start = time.perf_counter()
+    for action in actions:
+        simulator.step(action)
+    env_rate = steps / (time.perf_counter() - start)
+    model, data = simulator.model, simulator.data
+    start = time.perf_counter()
+    for _ in range(steps * simulator.frame_skip):
+        mujoco.mj_step(model, data)
+    raw_rate = steps * simulator.frame_skip / (time.perf_counter() - start)
+    simulator.close()
+    return {"env_steps_per_s": env_rate, "mj_steps_per_s_env": env_rate * simulator.frame_skip, "mj_steps_per_s_raw": raw_rate}
+
+
+def bench_cloud(task: str, repeats: int = 30) -> dict:
+    from lerobot_geodiff.data.adroit_dataset import adroit_geometry_params
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
+    from lerobot_geodiff.geometry import geometric_feature_vector
+
+    env = AdroitPointCloudEnv(task)
+    try:
+        observation, _ = env.reset(seed=0)  # geometry timed with the dataset's default preset
+        env.point_cloud()  # warm-up (GL context)
+        start = time.perf_counter()
+        for _ in range(repeats):
+            cloud = env.point_cloud()
+        cloud_ms = 1e3 * (time.perf_counter() - start) / repeats
+        params = adroit_geometry_params()
+        palm = observation["agent_pos"][:3]
+        start = time.perf_counter()
+        for _ in range(repeats):
+            geometric_feature_vector(cloud, palm, params)
+        geometry_ms = 1e3 * (time.perf_counter() - start) / repeats
+    finally:
+        env.close()
+    return {"cloud_ms": cloud_ms, "geometry_ms": geometry_ms}
+
+
+def bench_fk(task: str) -> float:
+    from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+
+    fk = AdroitForwardKinematics(task)
+    actions = torch.rand(64, 16, 16, fk.action_dim) * 2 - 1
+    fk.positions(actions)
+    start = time.perf_counter()
+    for _ in range(5):
+        fk.positions(actions)
+    return 1e3 * (time.perf_counter() - start) / 5
+
+
+def geometry_accuracy(task: str, episodes: list, stride: int = 5, tolerance: float = 0.03) -> dict:
+    """Fraction of (every ``stride``-th) expert frames whose c_target lies within ``tolerance`` of the
+    object's surface, and with target_valid = 1, for the two ``adroit_geometry_params`` presets
+    ("policy", the dataset default; "table") and for ``GeometryParams()``."""
+    from lerobot_geodiff.data.adroit_dataset import adroit_geometry_params
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv, distance_to_geoms
+    from lerobot_geodiff.geometry import GeometryParams, geometric_feature_vector
+
+    variants = {"policy": adroit_geometry_params("policy"), "table": adroit_geometry_params("table"), "default": GeometryParams()}
+    env = AdroitPointCloudEnv(task)
+    hits = dict.fromkeys(variants, 0)
+    valid = dict.fromkeys(variants, 0)
+    total = 0
+    try:
+        for episode in episodes:
+            env.reset(seed=episode.seed)
+            for t in range(0, episode.num_steps, stride):
+                env.set_physics_state(episode.states[t])
+                observation = env.observation()
+                total += 1
+                for name, params in variants.items():
+                    features = geometric_feature_vector(observation["pointcloud"], observation["agent_pos"][:3], params)
+                    distance = distance_to_geoms(features.vector[None, :3], env.model, env.data, env.object_geom_ids())[0]
+                    hits[name] += distance < tolerance
+                    valid[name] += not features.fallback
+    finally:
+        env.close()
+    out = {"frames": total}
+    for name in variants:
+        out[f"target_on_object_{name}"] = hits[name] / max(total, 1)
+        out[f"target_valid_{name}"] = valid[name] / max(total, 1)
+    return out
+
+
+def bench_expert(task: str, tries: int, max_steps: int) -> dict:
+    from lerobot_geodiff.data.adroit_expert import MPPIConfig, run_expert_episode
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
+
+    env = AdroitPointCloudEnv(task)
+    episodes = []
+    try:
+        for seed in range(tries):
+            episode = run_expert_episode(env, seed, MPPIConfig(), max_steps=max_steps)
+            episodes.append(episode)
+            strike = episode.extra.get("hammer_strike")
+            note = ""
+            if strike is not None:
+                note = (f" nail travel {100 * strike['nail_travel_m']:.1f} cm, head {100 * strike['head_fraction']:.0f}%, "
+                        f"hand {100 * strike['hand_fraction']:.0f}%, head strike {strike['head_strike']}")
+            print(f"  {task} seed {seed}: success {episode.success} (step {episode.first_success_step}), "
+                  f"{episode.num_steps} steps, {episode.wall_time_s:.1f} s, "
+                  f"{episode.wall_time_s / episode.num_steps:.3f} s/step{note}", flush=True)
+    finally:
+        env.close()
+    steps = sum(e.num_steps for e in episodes)
+    wall = sum(e.wall_time_s for e in episodes)
+    # Usable demos: successes, and for hammer only head strikes (what the generator keeps).
+    usable = [e.success and (task != "hammer" or e.extra["hammer_strike"]["head_strike"]) for e in episodes]
+    return {
+        "episodes": episodes,
+        "success_rate": float(np.mean([e.success for e in episodes])),
+        "usable_rate": float(np.mean(usable)),
+        "s_per_step": wall / steps,
+        "s_per_episode": wall / len(episodes),
+        "s_per_success_episode": float(np.mean([e.wall_time_s for e in episodes if e.success])) if any(e.success for e in episodes) else float("nan"),
+        "head_strikes": [e.extra["hammer_strike"]["head_strike"] for e in episodes if e.success and "hammer_strike" in e.extra],
+    }
+
+
+def record_seconds_per_frame(task: str, episode) -> float:
+    """Seconds per recorded frame (set state, render the cloud, geometry) for one episode."""
+    from lerobot_geodiff.data.adroit_dataset import adroit_geometry_params
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
+    from lerobot_geodiff.geometry import geometric_feature_vector
+
+    params = adroit_geometry_params()
+    env = AdroitPointCloudEnv(task)
+    try:
+        env.reset(seed=episode.seed)
+        start = time.perf_counter()
+        for state in episode.states:
+            env.set_physics_state(state)
+            observation = env.observation()
+            geometric_feature_vector(observation["pointcloud"], observation["agent_pos"][:3], params)
+        return (time.perf_counter() - start) / max(episode.num_steps, 1)
+    finally:
+        env.close()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tasks", default="door,hammer,pen")
+    parser.add_argument("--tries", type=int, default=3, help="expert episodes per task (layout seeds 0..tries-1)")
+    parser.add_argument("--max-steps", type=int, default=200)
+    parser.add_argument("--kept", type=int, default=10)
+    parser.add_argument("--candidate-factor", type=int, default=5)
+    parser.add_argument("--retries", type=int, default=2, help="expert_retries assumed in the build-time estimate")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+
+    rows = {}
+    for task in tasks:
+        print(f"== {task}", flush=True)
+        row = {**bench_simulator(task), **bench_cloud(task), "fk_ms": bench_fk(task)}
+        print(f"  simulator: {row['env_steps_per_s']:.0f} env steps/s ({row['mj_steps_per_s_env']:.0f} MuJoCo steps/s; "
+              f"raw mj_step {row['mj_steps_per_s_raw']:.0f}/s); cloud {row['cloud_ms']:.1f} ms; geometry "
+              f"{row['geometry_ms']:.1f} ms; FK of 64x16x16 actions {row['fk_ms']:.1f} ms", flush=True)
+        expert = bench_expert(task, args.tries, args.max_steps)
+        row.update({k: v for k, v in expert.items() if k != "episodes"})
+        row.update(geometry_accuracy(task, expert["episodes"]))
+        row["record_s_per_frame"] = record_seconds_per_frame(task, expert["episodes"][0])
+        successes = [e for e in expert["episodes"] if e.success]
+        mean_kept_length = np.mean([e.num_steps for e in successes]) if successes else args.max_steps
+        # Expected planner attempts per candidate with `retries` reseeded retries (independent tries).
+        p = max(row["usable_rate"], 1e-9)
+        attempts = sum((1 - p) ** k for k in range(args.retries + 1))
+        mean_attempt_s = row["s_per_episode"]
+        row["build_s"] = (args.kept * args.candidate_factor * attempts * mean_attempt_s
+                          + args.kept * mean_kept_length * row["record_s_per_frame"])
+        row["expected_success_after_retries"] = 1 - (1 - row["usable_rate"]) ** (args.retries + 1)
+        rows[task] = row
+
+    print("\n" + "task    env st/s  cloud ms  MPPI s/step  s/episode  success  head strikes  usable"
+          "  c_target on obj / valid (policy | table preset)  build (extrap.)")
+    for task, r in rows.items():
+        strikes = f"{sum(r['head_strikes'])}/{len(r['head_strikes'])}" if task == "hammer" else "-"
+        print(f"{task:<7} {r['env_steps_per_s']:>8.0f} {r['cloud_ms']:>9.1f} {r['s_per_step']:>12.3f} {r['s_per_episode']:>10.1f} "
+              f"{100 * r['success_rate']:>7.0f}% {strikes:>13} {100 * r['usable_rate']:>6.0f}%"
+              f"   {100 * r['target_on_object_policy']:>3.0f}% / {100 * r['target_valid_policy']:>3.0f}%"
+              f" | {100 * r['target_on_object_table']:>3.0f}% / {100 * r['target_valid_table']:>3.0f}%"
+              f" {r['build_s'] / 60:>15.1f} min")
+    total = sum(r["build_s"] for r in rows.values())
+    print(f"\nExtrapolated time to build {len(rows)} task(s) x {args.kept} kept of {args.kept * args.candidate_factor} "
+          f"(retries={args.retries}, one core): {total / 60:.1f} min ({total / 3600:.2f} h). "
+          f"Expected success per candidate after retries: "
+          + ", ".join(f"{t} {100 * r['expected_success_after_retries']:.0f}%" for t, r in rows.items()))
+
+
+if __name__ == "__main__":
+    main()
