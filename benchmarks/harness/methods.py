@@ -1,0 +1,123 @@
+"""The benchmarked methods: what each trains (``configs/policy/<file>.json`` through
+``lerobot-train --config_path``) and how it is evaluated.
+
+Every method shares the temporal structure (n_obs_steps 2, horizon 16, n_action_steps 8), the
+1-D U-Net widths (CPU size 64-128-256; the ``paper`` profile overrides them), 100 DDPM training
+steps and a 10-step DDIM sampler at inference, the dataset, the optimiser preset of LeRobot's
+``DiffusionConfig`` and the evaluation seeds. They differ only in what they condition on and in
+the GeoDiff switches:
+
+=====================  ==========================================================================
+key                    definition
+=====================  ==========================================================================
+geodiff                GeoDiff: state + DP3-style cloud encoder + geometric (cluster) features +
+                       task label; N = 5 candidates with physics-aware selection (eqs. 6-11);
+                       physics loss (eqs. 12-17).
+dp                     LeRobot's built-in ``diffusion`` policy on the env's 84x84 RGB image
+                       (``observation.image``, random 76x76 crop in training, centre crop at
+                       eval; ResNet-18 from scratch with GroupNorm, no download) + state.
+dp3                    DP3-style: the geodiff policy with use_clusters=false,
+                       use_physics_selection=false, use_physics_loss=false, use_task_label=false,
+                       num_candidates=1: point cloud + state, same U-Net, N = 1, L = L_recon.
+proprio_only           Fig. 5 "Proprio-only": use_pointcloud=false (hence no clusters, no physics
+                       selection or loss, which need the cloud): state + task label.
+wo_cluster             Fig. 5 "w/o Cluster": use_clusters=false (the cloud embedding stays;
+                       selection and loss still derive their target and SDF from the cloud).
+wo_physics_selection   Table IV "w/o" physics-aware evaluation: GeoDiff's own checkpoints
+                       evaluated with use_physics_selection=false (one candidate). The switch does
+                       not enter training (``GeodiffModel.compute_loss``), so this equals training
+                       with it off, and isolates the selection on identical weights.
+wo_physics_loss        "w/o physics loss": use_physics_loss=false (L = L_recon), selection kept.
+=====================  ==========================================================================
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+CONFIG_DIR = REPO_ROOT / "configs" / "policy"
+
+
+@dataclass(frozen=True)
+class Method:
+    """One benchmarked method.
+
+    Attributes:
+        key: identifier used in paths and JSON.
+        label: name in tables and plots.
+        config_file: ``configs/policy/`` file passed as ``lerobot-train --config_path``.
+        needs_pixels: evaluate with the env's RGB image (``--env.use_pixels=true``).
+        trained_as: evaluate the checkpoints of this other method instead of training (an
+            inference-time ablation); None = trained itself.
+        eval_overrides: policy config fields changed at evaluation (like ``lerobot-eval
+            --policy.<field>=...``).
+        paper_key: column of the paper's Tables II/III this method corresponds to.
+        group: "main" (Tables II-III, Fig. 4) or "ablation" (Fig. 5, Table IV).
+    """
+
+    key: str
+    label: str
+    config_file: str
+    needs_pixels: bool = False
+    trained_as: str | None = None
+    eval_overrides: dict[str, Any] = field(default_factory=dict)
+    paper_key: str | None = None
+    group: str = "ablation"
+
+    @property
+    def config_path(self) -> Path:
+        return CONFIG_DIR / self.config_file
+
+    def config(self) -> dict[str, Any]:
+        return json.loads(self.config_path.read_text())
+
+    @property
+    def policy_type(self) -> str:
+        return self.config()["policy"]["type"]
+
+    @property
+    def train_key(self) -> str:
+        """The method whose training run this method evaluates."""
+        return self.trained_as or self.key
+
+
+METHODS: dict[str, Method] = {
+    m.key: m
+    for m in (
+        Method("geodiff", "GeoDiff", "geodiff.json", paper_key="geodiff", group="main"),
+        Method("dp", "DP (image)", "dp_image.json", needs_pixels=True, paper_key="dp", group="main"),
+        Method("dp3", "DP3-style", "dp3_style.json", paper_key="dp3", group="main"),
+        Method("proprio_only", "Proprio-only", "geodiff_proprio_only.json"),
+        Method("wo_cluster", "w/o cluster", "geodiff_wo_cluster.json"),
+        Method(
+            "wo_physics_selection",
+            "w/o physics selection",
+            "geodiff_wo_physics_selection.json",
+            trained_as="geodiff",
+            eval_overrides={"use_physics_selection": False},
+        ),
+        Method("wo_physics_loss", "w/o physics loss", "geodiff_wo_physics_loss.json"),
+    )
+}
+MAIN_METHODS = ("dp", "dp3", "geodiff")
+ABLATION_METHODS = ("geodiff", "proprio_only", "wo_cluster", "wo_physics_selection", "wo_physics_loss", "dp3")
+
+
+def get_methods(keys) -> list[Method]:
+    unknown = [k for k in keys if k not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
+    return [METHODS[k] for k in keys]
+
+
+def trained_methods(methods: list[Method]) -> list[Method]:
+    """The methods that need a training run (derived variants bring in their base)."""
+    keys: list[str] = []
+    for m in methods:
+        if m.train_key not in keys:
+            keys.append(m.train_key)
+    return [METHODS[k] for k in keys]

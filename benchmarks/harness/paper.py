@@ -1,0 +1,48 @@
+"""The paper's reported numbers (``../shared/paper/geodiff.txt``), transcribed for the tables.
+
+Only numbers printed in the text are here; Fig. 4 (convergence) and Fig. 5 (ablation bars) are
+figures whose values the text gives only loosely (quoted in ``FIGURE_NOTES``).
+"""
+
+from __future__ import annotations
+
+# Table II: overall success rate (%). The Meta-World column averages all 50 tasks.
+TABLE_II = {
+    "dp": {"Meta-World(50)": 55.4, "Adroit": 36.67, "DexArt": 47.0, "Avg.": 53.82},
+    "dp3": {"Meta-World(50)": 72.5, "Adroit": 67.22, "DexArt": 63.5, "Avg.": 70.39},
+    "geodiff": {"Meta-World(50)": 88.65, "Adroit": 70.78, "DexArt": 71.08, "Avg.": 86.48},
+}
+
+# Table III, Meta-World rows: task -> (category, {method: SR %}).
+TABLE_III = {
+    "pick-place-v3": ("Placement", {"dp": 12.3, "dp3": 63.0, "geodiff": 85.33}),
+    "shelf-place-v3": ("Placement", {"dp": 5.0, "dp3": 43.33, "geodiff": 72.0}),
+    "pick-out-of-hole-v3": ("Placement", {"dp": 11.0, "dp3": 31.67, "geodiff": 66.67}),
+    "sweep-into-v3": ("Placement", {"dp": 10.0, "dp3": 25.0, "geodiff": 55.33}),
+    "handle-pull-v3": ("Push&Pull", {"dp": 8.33, "dp3": 29.33, "geodiff": 36.0}),
+    "push-wall-v3": ("Push&Pull", {"dp": 25.0, "dp3": 50.0, "geodiff": 60.67}),
+    "stick-pull-v3": ("Push&Pull", {"dp": 45.0, "dp3": 66.0, "geodiff": 72.0}),
+    "hand-insert-v3": ("Reaching", {"dp": 4.33, "dp3": 13.0, "geodiff": 40.0}),
+    "soccer-v3": ("Reaching", {"dp": 12.33, "dp3": 27.67, "geodiff": 56.67}),
+    "bin-picking-v3": ("Reaching", {"dp": 15.67, "dp3": 74.0, "geodiff": 80.0}),
+}
+
+# Table IV: S(tau) and collision rate CR (%), "w/o" physics-aware evaluation vs GeoDiff.
+TABLE_IV = {
+    "pick-out-of-hole-v3": {"S": (0.79, 0.97), "CR": (55.0, 20.0)},
+    "hand-insert-v3": {"S": (0.76, 0.96), "CR": (78.0, 55.0)},
+    "handle-pull-v3": {"S": (0.83, 0.98), "CR": (5.0, 5.0)},
+    "shelf-place-v3": {"S": (0.87, 0.96), "CR": (32.0, 8.0)},
+}
+
+FIGURE_NOTES = {
+    "fig4": "GeoDiff plateaus within 200-400 epochs, DP3 400-600, DP 1000-1200; on pick-place GeoDiff "
+    "reaches 80%+ SR within 400 epochs while DP3 stays below 60% and DP below 30%.",
+    "fig5": "Five Meta-World tasks; removing the cloud (proprio-only) or the clusters (w/o cluster) "
+    "degrades Placement and Reaching most; on Push&Pull (handle-pull, stick-pull) the gain comes "
+    "mainly from physics-aware evaluation.",
+}
+
+
+def table_iii_category(task: str) -> str:
+    return TABLE_III.get(task, ("-", {}))[0]

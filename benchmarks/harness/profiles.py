@@ -1,0 +1,242 @@
+"""Benchmark profiles: which tasks, methods, seeds, how long to train and how much to evaluate.
+
+``tiny``   the test suite's end-to-end run (1 task, a trained pair + one inference-time ablation,
+           2 training steps, 1 short episode per evaluation). Numbers are meaningless.
+``quick``  all methods on 2 tasks within 60 minutes on an idle 2-core CPU machine; a smoke-scale
+           run of the full protocol whose numbers are labelled as such (see ``QUICK`` for the
+           sizing, ``QUICK_SIZING``). Not comparable with the paper: ~20 epochs instead of 1000.
+``paper``  the paper's settings for a GPU machine: the ten Table III tasks, 10 demos (best 10 of
+           50), 1000 epochs at batch 128, the 512-1024-2048 U-Net, 3 training seeds, 50 held-out
+           episodes per task and seed, Meta-World's 500-step horizon.
+
+Every profile evaluates the final checkpoint on held-out layouts (seeds from ``eval_seed``, which
+no demo used: demos draw from ``[0, candidate_factor * demos)``) and on the demos' own layouts
+(the kept seeds in ``meta/geodiff.json``), and intermediate checkpoints (``checkpoints`` evenly
+spaced ones, the last being the final) on the first ``convergence_episodes`` held-out seeds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+TABLE_III_TASKS = (
+    "pick-place-v3",
+    "shelf-place-v3",
+    "pick-out-of-hole-v3",
+    "sweep-into-v3",
+    "handle-pull-v3",
+    "push-wall-v3",
+    "stick-pull-v3",
+    "hand-insert-v3",
+    "soccer-v3",
+    "bin-picking-v3",
+)
+ALL_METHODS = ("geodiff", "dp", "dp3", "proprio_only", "wo_cluster", "wo_physics_selection", "wo_physics_loss")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Benchmark settings (all methods get the same ones).
+
+    Attributes:
+        name, label: identifier and the caption printed above every table.
+        tasks, methods, train_seeds: what is run (``lerobot-train --seed``).
+        demos, candidate_factor, demo_max_steps, num_points: dataset generation
+            (``datasets_scripts/make_metaworld_dataset.py``: best ``demos`` of
+            ``candidate_factor * demos`` scripted rollouts, ``num_points`` per cloud).
+        batch_size: training batch.
+        steps / epochs: training length; ``epochs`` (passes over the dataset's frames) wins when
+            set, giving ``ceil(epochs * frames / batch_size)`` steps per task.
+        checkpoints: evenly spaced checkpoints (``lerobot-train --save_freq``), the last is final.
+        eval_seed: first held-out layout seed.
+        eval_episodes: held-out episodes of the final checkpoint per (method, task, seed).
+        demo_episodes: episodes on the demos' own layouts (at most ``demos``).
+        convergence_episodes: held-out episodes per intermediate checkpoint (a prefix of the
+            final evaluation's seeds, so the final point is read from it).
+        episode_length: env steps before truncation.
+        device: ``--policy.device`` for training and evaluation.
+        num_workers: ``lerobot-train --num_workers``.
+        eval_jobs: evaluation processes run in parallel.
+        warmup_steps: ``--policy.scheduler_warmup_steps`` (LeRobot's 500 exceeds short runs).
+        policy_overrides: ``--policy.*`` for every method; ``type_overrides``: per policy type.
+        sizing: how the profile was sized (measurements and arithmetic), copied into results.json.
+    """
+
+    name: str
+    label: str
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...] = ALL_METHODS
+    train_seeds: tuple[int, ...] = (0,)
+    demos: int = 10
+    candidate_factor: int = 5
+    demo_max_steps: int = 500
+    num_points: int = 512
+    batch_size: int = 64
+    steps: int | None = None
+    epochs: int | None = None
+    checkpoints: int = 4
+    eval_seed: int = 100_000
+    eval_episodes: int = 50
+    demo_episodes: int = 10
+    convergence_episodes: int = 20
+    episode_length: int = 500
+    device: str = "cpu"
+    num_workers: int = 2
+    eval_jobs: int = 1
+    warmup_steps: int = 500
+    log_freq: int = 100
+    policy_overrides: dict[str, Any] = field(default_factory=dict)
+    type_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    sizing: str = ""
+
+    def __post_init__(self):
+        if (self.steps is None) == (self.epochs is None):
+            raise ValueError(f"profile {self.name}: set exactly one of steps / epochs")
+        if not self.tasks or not self.methods or not self.train_seeds:
+            raise ValueError(f"profile {self.name}: tasks, methods and train_seeds must be non-empty")
+        if self.demo_episodes > self.demos:
+            raise ValueError(f"profile {self.name}: demo_episodes {self.demo_episodes} > demos {self.demos}")
+        if self.convergence_episodes > self.eval_episodes:
+            raise ValueError(f"profile {self.name}: convergence_episodes must be <= eval_episodes")
+        if self.checkpoints < 1:
+            raise ValueError(f"profile {self.name}: checkpoints must be >= 1")
+
+    def train_steps(self, num_frames: int) -> int:
+        if self.steps is not None:
+            return int(self.steps)
+        return max(1, math.ceil(self.epochs * num_frames / self.batch_size))
+
+    def save_freq(self, steps: int) -> int:
+        return max(1, math.ceil(steps / self.checkpoints))
+
+    def checkpoint_steps(self, steps: int) -> list[int]:
+        """The steps lerobot-train saves with ``save_freq`` (multiples, plus the last step)."""
+        freq = self.save_freq(steps)
+        out = list(range(freq, steps + 1, freq))
+        if not out or out[-1] != steps:
+            out.append(steps)
+        return out
+
+    def replace(self, **changes) -> Profile:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+TINY = Profile(
+    name="tiny",
+    label="tiny (test-suite smoke run: 2 training steps, 1 episode of 20 steps; numbers are meaningless)",
+    tasks=("pick-place-v3",),
+    methods=("geodiff", "dp", "wo_physics_selection"),
+    demos=2,
+    candidate_factor=2,
+    demo_max_steps=120,
+    num_points=64,
+    batch_size=4,
+    steps=2,
+    checkpoints=2,
+    eval_episodes=1,
+    demo_episodes=1,
+    convergence_episodes=1,
+    episode_length=20,
+    num_workers=0,
+    eval_jobs=2,
+    warmup_steps=1,
+    log_freq=1,
+    type_overrides={
+        "geodiff": {"down_dims": [16, 32], "diffusion_step_embed_dim": 16, "pointcloud_encoder_dims": [16, 32],
+                    "pointcloud_feature_dim": 16},
+        "diffusion": {"down_dims": [16, 32], "diffusion_step_embed_dim": 16},
+    },
+)
+
+QUICK_SIZING = """Sizing of ``quick`` (to fit 60 minutes on an idle 2-core CPU machine).
+
+Measured on the 2-core development machine while other jobs loaded it (load average 4-5, so wall
+times read slow; CPU seconds carry over), with the datasets these tasks produce (10 demos:
+pick-place 518 frames, shelf-place 893 frames):
+
+- data: 10 demos from 50 scripted rollouts, clouds + RGB: ~30 CPU-s (pick-place) to ~45 CPU-s
+  (shelf-place).
+- lerobot-train start-up: ~11 CPU-s per run (fork dataloader workers; spawn added ~20 CPU-s).
+- one training step at batch 32 (``num_workers=0`` so that every CPU second is counted; dataset
+  reads through ``lerobot_geodiff.lerobot_compat``'s cached column view): GeoDiff family
+  ~0.45 CPU-s (U-Net 64-128-256, cloud encoder, physics loss, ~6 ms of loading per sample),
+  LeRobot ``diffusion`` ~1.6 CPU-s (ResNet-18 on two 76x76 crops per sample). With 2 fork
+  workers on 2 idle cores: ~0.3 s and ~0.85 s wall per step.
+  -> 5 GeoDiff-family runs x 2 tasks x 300 steps x 0.3 s + 2 DP runs x 300 x 0.85 s
+     + 12 start-ups x 15 s ~ 1600 s (27 min).
+- evaluation: ~40 ms per env step all-in for the GeoDiff family (depth render + unproject +
+  512-point FPS, DBSCAN every step, a DDIM-10 N = 5 decision of ~170 ms every 8 steps; measured
+  2 x 100-step episodes in 9.6 s including loading), similar for DP (RGB render every step,
+  ResNet + DDIM-10 at decisions). An unsuccessful episode runs all 150 steps: ~6 s.
+  -> per (variant, task) 10 held-out + 5 demo-layout + 5 at the intermediate checkpoint = 20
+     episodes ~ 120 s + ~10 s job start; 7 variants (w/o physics selection needs no training)
+     x 2 tasks ~ 1800 CPU-s, ~15 min wall with ``eval_jobs=2``.
+- total ~45 min including data, leaving ~15 min for a slower machine or longer episodes.
+
+The episode cap of 150 steps is ~1.7x the longest expert demo of these tasks (shelf-place ~89
+steps, pick-place ~52; Meta-World's own horizon is 500).
+"""
+
+QUICK = Profile(
+    name="quick",
+    label=(
+        "quick (CPU smoke scale: 300 steps at batch 32, i.e. ~12-21 epochs instead of the paper's 1000; "
+        "10 held-out + 5 demo-layout episodes of at most 150 steps; 1 training seed) -- "
+        "NOT comparable with the paper's numbers"
+    ),
+    tasks=("pick-place-v3", "shelf-place-v3"),
+    methods=ALL_METHODS,
+    train_seeds=(0,),
+    demos=10,
+    batch_size=32,
+    steps=300,
+    checkpoints=2,
+    eval_episodes=10,
+    demo_episodes=5,
+    convergence_episodes=5,
+    episode_length=150,
+    num_workers=2,
+    eval_jobs=2,
+    warmup_steps=30,
+    log_freq=50,
+    sizing=QUICK_SIZING,
+)
+
+PAPER = Profile(
+    name="paper",
+    label=(
+        "paper (Table III tasks, 10 demos = best 10 of 50, 1000 epochs at batch 128, U-Net 512-1024-2048, "
+        "3 training seeds, 50 held-out + 10 demo-layout episodes, 500-step episodes)"
+    ),
+    tasks=TABLE_III_TASKS,
+    methods=ALL_METHODS,
+    train_seeds=(0, 1, 2),
+    demos=10,
+    batch_size=128,
+    epochs=1000,
+    checkpoints=10,
+    eval_episodes=50,
+    demo_episodes=10,
+    convergence_episodes=20,
+    episode_length=500,
+    device="cuda",
+    num_workers=8,
+    eval_jobs=4,
+    warmup_steps=500,
+    log_freq=200,
+    policy_overrides={"down_dims": [512, 1024, 2048]},
+)
+
+PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, QUICK, PAPER)}
+
+
+def get_profile(name: str) -> Profile:
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    return PROFILES[name]

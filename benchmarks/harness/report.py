@@ -1,0 +1,413 @@
+"""Aggregates the cached evaluations into ``results.json``, ``results.md`` (tables laid out like
+the paper's Tables II-IV and Figs. 4-5, with the paper's numbers beside ours) and the plots.
+
+Aggregation: for a (variant, task), the episodes of every training seed are pooled (same
+evaluation seeds per training seed), success is the pooled rate with a Wilson 95 % interval, and
+the per-seed rates are listed too. "Overall" rows average the per-task rates (the Table II
+convention) and give the Wilson interval of all pooled episodes. A convergence point at an
+intermediate checkpoint pools the first ``convergence_episodes`` held-out episodes of each seed;
+at the final checkpoint it is the same prefix of the final evaluation.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import subprocess
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.harness import paper
+from benchmarks.harness.methods import ABLATION_METHODS, MAIN_METHODS, METHODS, REPO_ROOT, Method
+from benchmarks.harness.profiles import Profile
+from lerobot_geodiff.evaluation import expert_chunk_smoothness, summarize, wilson_interval
+
+PROTOCOL = {
+    "success": "lerobot-eval's success (any step reporting is_success before the episode ends), one episode per "
+    "layout seed, same seeds for every method and training seed; rate with a Wilson score 95% interval.",
+    "heldout": "layout seeds eval_seed .. eval_seed+eval_episodes-1, disjoint from the demos' candidate seed range "
+    "(meta/geodiff.json seeds.candidate_seed_range).",
+    "demo": "the kept demonstrations' own layout seeds (meta/geodiff.json tasks[task].kept_seeds, sorted, first "
+    "demo_episodes).",
+    "checkpoint": "final checkpoint for every table; intermediate checkpoints only for the convergence curves.",
+    "smoothness": "S(tau) of eq. 8, max(0, 1 - kappa/sigma_s), kappa of eq. 7 on each executed chunk path (observed "
+    "end-effector at the decision + after each executed step of the chunk, n_action_steps + 1 points), sigma_s = the "
+    "dataset's meta/geodiff.json sigma_s; mean over chunks, then over episodes. The 'expert S' reference applies the "
+    "same chunking (8 steps) to the demos' observed end-effector paths.",
+    "collision": "an episode collides when any executed chunk path point p (after its decision) has D(p) < epsilon "
+    "(eq. 10, epsilon = 5 mm) for the point-cloud SDF (1 cm spheres) of the decision-time cloud with the perceived "
+    "target region (+2 cm), the gripper (8 cm around the end-effector) and the arm (robot clusters) removed -- "
+    "GeoDiff's own obstacle model, computed by the evaluator for every method (DP included); CR = share of colliding "
+    "episodes (Wilson 95%). 'colliding chunks' = share of decisions whose executed chunk collides.",
+    "time_per_decision": "wall ms from the raw observation to the env action (env/policy pre- and postprocessors, "
+    "select_action) on steps that sample a new chunk; ms/step averages every step. Machine- and load-dependent.",
+    "rollout": "lerobot_geodiff.evaluation.evaluate_checkpoint: lerobot-eval's rollout loop (make_env, make_policy, "
+    "make_pre_post_processors, make_env_pre_post_processors, preprocess_observation, select_action) with batch 1 and "
+    "set_seed(first seed); reproduces lerobot-eval --seed=S --eval.batch_size=1 episode for episode.",
+}
+
+
+def _pct(x: float | None, digits: int = 1) -> str:
+    return "-" if x is None else f"{100 * x:.{digits}f}"
+
+
+def _ci(ci: list[float] | None) -> str:
+    return "" if not ci else f" [{100 * ci[0]:.0f}-{100 * ci[1]:.0f}]"
+
+
+def _num(x: float | None, digits: int = 2) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def _short_task(task: str) -> str:
+    return task.removesuffix("-v3")
+
+
+def machine_info() -> dict[str, Any]:
+    import torch
+
+    info = {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "load_avg_at_report": os.getloadavg()[0],
+    }
+    try:
+        import lerobot
+
+        info["lerobot"] = getattr(lerobot, "__version__", None)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        if names:
+            info["cpu_model"] = names[0]
+    except OSError:
+        pass
+    return info
+
+
+def git_info() -> dict[str, Any]:
+    def git(*args):
+        try:
+            return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return None
+
+    return {"commit": git("rev-parse", "HEAD"), "dirty_files": len((git("status", "--porcelain") or "").splitlines())}
+
+
+def expert_reference(dataset, chunk_steps: int = 8) -> dict[str, Any]:
+    """S of the demos' observed end-effector paths with the policies' chunking."""
+    from lerobot.datasets import LeRobotDataset
+
+    ds = LeRobotDataset(dataset.repo_id, root=dataset.root)
+    table = ds.hf_dataset.select_columns(["episode_index", "observation.state"]).with_format("numpy")[:]
+    episodes = np.asarray(table["episode_index"]).reshape(-1)
+    states = np.asarray(table["observation.state"], dtype=np.float64)[:, :3]
+    paths = [states[episodes == e] for e in np.unique(episodes)]
+    return expert_chunk_smoothness(paths, chunk_steps, dataset.sigma_s)
+
+
+def _load_config(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def build_results(profile: Profile, output: Path, methods: list[Method], datasets: dict, records: dict,
+                  items: list, inv) -> dict[str, Any]:
+    evals: dict[tuple, dict] = {}
+    for item in items:
+        data = item.cached()
+        if data is not None:
+            evals[(item.variant, item.task, item.seed, item.step, item.split)] = data
+
+    results: dict[str, dict[str, Any]] = {}
+    for method in methods:
+        per_task = {}
+        for task in profile.tasks:
+            seeds_present = [s for s in profile.train_seeds if (method.train_key, task, s) in records]
+            if not seeds_present:
+                continue
+            heldout_eps, demo_eps, per_seed = [], [], []
+            conv: dict[int, list] = {}
+            for seed in seeds_present:
+                run, record = records[(method.train_key, task, seed)]
+                steps = record["checkpoints"]
+                final = steps[-1]
+                h = evals.get((method.key, task, seed, final, "heldout"))
+                d = evals.get((method.key, task, seed, final, "demo"))
+                if h:
+                    heldout_eps += h["episodes"]
+                    conv.setdefault(final, []).extend(h["episodes"][: profile.convergence_episodes])
+                if d:
+                    demo_eps += d["episodes"]
+                for step in steps[:-1]:
+                    c = evals.get((method.key, task, seed, step, "heldout"))
+                    if c:
+                        conv.setdefault(step, []).extend(c["episodes"])
+                per_seed.append({
+                    "seed": seed,
+                    "heldout_success_rate": h["summary"]["success_rate"] if h else None,
+                    "demo_success_rate": d["summary"]["success_rate"] if d else None,
+                    "train_steps": record["steps"],
+                    "train_wall_s": record.get("wall_s"),
+                    "train_cpu_s": record.get("cpu_s"),
+                    "eval_wall_s": sum(e.get("job_wall_s", 0) for e in (h, d) if e),
+                    "eval_cpu_s": sum(e.get("job_cpu_s", 0) for e in (h, d) if e),
+                })
+            frames = datasets[task].num_frames
+            convergence = []
+            for step in sorted(conv):
+                s = summarize(conv[step])
+                convergence.append({"step": step, "epochs": step * profile.batch_size / frames,
+                                    "n_episodes": s["n_episodes"], "success_rate": s["success_rate"],
+                                    "success_ci95": s["success_ci95"]})
+            per_task[task] = {
+                "heldout": summarize(heldout_eps) if heldout_eps else None,
+                "demo": summarize(demo_eps) if demo_eps else None,
+                "per_seed": per_seed,
+                "convergence": convergence,
+            }
+        results[method.key] = per_task
+
+    overall = {}
+    for method in methods:
+        rows = [r for r in results[method.key].values() if r["heldout"]]
+        if not rows:
+            continue
+
+        def mean_of(split, key):
+            vals = [r[split][key] for r in rows if r.get(split) and r[split].get(key) is not None]
+            return float(np.mean(vals)) if vals else None
+
+        wins = sum(r["heldout"]["successes"] for r in rows)
+        n = sum(r["heldout"]["n_episodes"] for r in rows)
+        dwins = sum(r["demo"]["successes"] for r in rows if r["demo"])
+        dn = sum(r["demo"]["n_episodes"] for r in rows if r["demo"])
+        overall[method.key] = {
+            "tasks": len(rows),
+            "heldout_success_rate": mean_of("heldout", "success_rate"),
+            "heldout_pooled_ci95": list(wilson_interval(wins, n)),
+            "demo_success_rate": mean_of("demo", "success_rate"),
+            "demo_pooled_ci95": list(wilson_interval(dwins, dn)),
+            "smoothness": mean_of("heldout", "smoothness"),
+            "collision_rate": mean_of("heldout", "collision_rate"),
+            "decision_ms_mean": mean_of("heldout", "decision_ms_mean"),
+            "step_ms_mean": mean_of("heldout", "step_ms_mean"),
+        }
+
+    runs = []
+    for (key, task, seed), (run, record) in sorted(records.items()):
+        final = run.checkpoint(record["steps"])
+        runs.append({
+            "method": key, "task": task, "seed": seed, "run_dir": str(run.run_dir), "train": record,
+            "policy_config": _load_config(final / "config.json"),
+            "train_config": _load_config(final / "train_config.json"),
+        })
+
+    evaluations = []
+    for (variant, task, seed, step, split), data in sorted(evals.items()):
+        evaluations.append({
+            "variant": variant, "task": task, "seed": seed, "step": step, "split": split,
+            "seeds": data["item"]["seeds"], "summary": data["summary"], "episodes": data["episodes"],
+            "policy_overrides": data.get("policy_overrides"), "env": data["item"]["env_kwargs"],
+            "criterion": data.get("criterion"), "sigma_s": data.get("sigma_s"),
+            "wall_s": data.get("job_wall_s"), "cpu_s": data.get("job_cpu_s"), "load_avg": data.get("load_avg"),
+        })
+
+    datasets_out = {}
+    for task, dataset in datasets.items():
+        datasets_out[task] = {**dataset.summary(), "expert_chunk_smoothness": expert_reference(dataset)}
+
+    eval_cpu = sum(e["cpu_s"] or 0 for e in evaluations)
+    eval_wall = sum(e["wall_s"] or 0 for e in evaluations)
+    train_cpu = sum((r["train"].get("cpu_s") or 0) for r in runs)
+    train_wall = sum((r["train"].get("wall_s") or 0) for r in runs)
+    return {
+        "format_version": 1,
+        "generated": _dt.datetime.now().isoformat(timespec="seconds"),
+        "profile": profile.to_dict(),
+        "label": profile.label,
+        "machine": machine_info(),
+        "git": git_info(),
+        "protocol": PROTOCOL,
+        "methods": {m.key: {"label": m.label, "config_file": str(m.config_path.relative_to(REPO_ROOT)),
+                            "config": m.config(), "trained_as": m.trained_as, "eval_overrides": m.eval_overrides,
+                            "needs_pixels": m.needs_pixels, "paper_key": m.paper_key} for m in methods},
+        "datasets": datasets_out,
+        "results": results,
+        "overall": overall,
+        "paper": {"table_ii": paper.TABLE_II, "table_iii": paper.TABLE_III, "table_iv": paper.TABLE_IV,
+                  "figures": paper.FIGURE_NOTES},
+        "runs": runs,
+        "evaluations": evaluations,
+        "cost": {
+            "this_invocation": inv.cost,
+            "all_runs": {"train_wall_s": train_wall, "train_cpu_s": train_cpu,
+                         "eval_job_wall_s": eval_wall, "eval_job_cpu_s": eval_cpu},
+        },
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Markdown
+
+
+def _cell(results, method, task, split="heldout", with_ci=True) -> str:
+    r = results.get(method, {}).get(task, {}).get(split)
+    if not r:
+        return "-"
+    return _pct(r["success_rate"], 0) + (_ci(r["success_ci95"]) if with_ci else "")
+
+
+def render_markdown(res: dict[str, Any]) -> str:
+    prof = res["profile"]
+    results, overall = res["results"], res["overall"]
+    tasks = [t for t in prof["tasks"] if any(t in results.get(m, {}) for m in results)]
+    present = [m for m in res["methods"]]
+    label = {k: v["label"] for k, v in res["methods"].items()}
+    mach = res["machine"]
+    lines = [
+        f"# GeoDiff benchmark: profile `{prof['name']}`",
+        "",
+        f"> {res['label']}",
+        "",
+        f"Generated {res['generated']} on {mach.get('cpu_model', mach['processor'])} ({mach['cpu_count']} cores"
+        + (f", {mach['cuda']}" if mach.get("cuda") else "") + f"), torch {mach['torch']}, lerobot {mach.get('lerobot')}, "
+        f"commit {str(res['git'].get('commit'))[:10]}. Success rates in %, Wilson 95% interval in brackets; "
+        f"held-out layouts = seeds {prof['eval_seed']}..{prof['eval_seed'] + prof['eval_episodes'] - 1} "
+        f"({prof['eval_episodes']} per training seed), demo layouts = the demos' own seeds "
+        f"({prof['demo_episodes']} per training seed); training seeds {list(prof['train_seeds'])}; final checkpoint; "
+        f"episodes of at most {prof['episode_length']} steps. Metric definitions: `results.json` -> `protocol`.",
+        "",
+    ]
+
+    # Table II
+    lines += ["## Overall success rate (Table II layout)", "",
+              "| Method | held-out SR | demo-layout SR | paper: Meta-World(50) |", "|---|---|---|---|"]
+    for m in MAIN_METHODS:
+        if m not in overall:
+            continue
+        o = overall[m]
+        lines.append(f"| {label[m]} | {_pct(o['heldout_success_rate'])}{_ci(o['heldout_pooled_ci95'])} | "
+                     f"{_pct(o['demo_success_rate'])}{_ci(o['demo_pooled_ci95'])} | "
+                     f"{paper.TABLE_II[m]['Meta-World(50)']} |")
+    lines += ["", f"Ours: mean over {len(tasks)} task(s) ({', '.join(_short_task(t) for t in tasks)}); the paper "
+              "averages all 50 Meta-World tasks.", ""]
+
+    # Table III
+    main = [m for m in MAIN_METHODS if m in results]
+    head = "| Category | Task | " + " | ".join(f"{label[m]} held-out | {label[m]} demo | {label[m]} paper" for m in main) + " |"
+    lines += ["## Per-task success rate (Table III layout)", "", head, "|" + "---|" * (2 + 3 * len(main))]
+    for t in tasks:
+        cells = []
+        for m in main:
+            p = paper.TABLE_III.get(t, ("", {}))[1].get(m)
+            cells += [_cell(results, m, t), _cell(results, m, t, "demo", with_ci=False), "-" if p is None else str(p)]
+        lines.append(f"| {paper.table_iii_category(t)} | {_short_task(t)} | " + " | ".join(cells) + " |")
+    lines.append("")
+
+    # Table IV
+    if "geodiff" in results or "wo_physics_selection" in results:
+        lines += ["## Smoothness and collisions, physics-aware selection on/off (Table IV layout)", "",
+                  "| Task | S w/o | S GeoDiff | paper S (w/o / ours) | CR % w/o | CR % GeoDiff | paper CR % (w/o / ours) "
+                  "| expert-demo S |", "|---|---|---|---|---|---|---|---|"]
+        for t in tasks:
+            wo = results.get("wo_physics_selection", {}).get(t, {}).get("heldout") or {}
+            ours = results.get("geodiff", {}).get(t, {}).get("heldout") or {}
+            p = paper.TABLE_IV.get(t)
+            ps = f"{p['S'][0]} / {p['S'][1]}" if p else "-"
+            pc = f"{p['CR'][0]} / {p['CR'][1]}" if p else "-"
+            expert = res["datasets"].get(t, {}).get("expert_chunk_smoothness", {}).get("smoothness")
+            lines.append(f"| {_short_task(t)} | {_num(wo.get('smoothness'))} | {_num(ours.get('smoothness'))} | {ps} | "
+                         f"{_pct(wo.get('collision_rate'), 0)}{_ci(wo.get('collision_ci95')) if wo else ''} | "
+                         f"{_pct(ours.get('collision_rate'), 0)}{_ci(ours.get('collision_ci95')) if ours else ''} | "
+                         f"{pc} | {_num(expert)} |")
+        lines += ["", "w/o = GeoDiff's checkpoint evaluated with use_physics_selection=false (N = 1).", ""]
+
+    # Fig. 5
+    abl = [m for m in ABLATION_METHODS if m in results]
+    if abl:
+        lines += ["## Ablations, held-out success rate (Fig. 5)", "",
+                  "| Task | " + " | ".join(label[m] for m in abl) + " |", "|---" * (len(abl) + 1) + "|"]
+        for t in tasks:
+            lines.append(f"| {_short_task(t)} | " + " | ".join(_cell(results, m, t) for m in abl) + " |")
+        lines.append("")
+
+    # All metrics
+    lines += ["## Every method: success, smoothness, collisions, time per decision", "",
+              "| Method | Task | held-out SR | demo SR | S | CR % | colliding chunks % | ms/decision (mean / median) "
+              "| ms/step | steps/episode |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for m in present:
+        for t in tasks:
+            h = results.get(m, {}).get(t, {}).get("heldout")
+            if not h:
+                continue
+            lines.append(
+                f"| {label[m]} | {_short_task(t)} | {_cell(results, m, t)} | {_cell(results, m, t, 'demo', False)} | "
+                f"{_num(h['smoothness'])} | {_pct(h['collision_rate'], 0)} | {_pct(h['colliding_chunk_share'])} | "
+                f"{_num(h['decision_ms_mean'], 0)} / {_num(h['decision_ms_median'], 0)} | {_num(h['step_ms_mean'], 0)} | "
+                f"{_num(h['mean_steps'], 0)} |")
+    lines.append("")
+
+    # Fig. 4
+    lines += ["## Convergence: held-out success rate at checkpoints (Fig. 4)", "",
+              "| Method | Task | " + "step (epochs): SR % [CI] ... |", "|---|---|---|"]
+    for m in present:
+        for t in tasks:
+            conv = results.get(m, {}).get(t, {}).get("convergence") or []
+            if conv:
+                pts = ", ".join(f"{c['step']} ({c['epochs']:.0f}): {_pct(c['success_rate'], 0)}{_ci(c['success_ci95'])}"
+                                for c in conv)
+                lines.append(f"| {label[m]} | {_short_task(t)} | {pts} |")
+    lines += ["", f"Paper (Fig. 4): {paper.FIGURE_NOTES['fig4']}", ""]
+
+    # Training cost
+    lines += ["## Training runs", "", "| Method | Task | seed | steps | epochs | wall s | CPU s |", "|---|---|---|---|---|---|---|"]
+    for r in res["runs"]:
+        frames = res["datasets"].get(r["task"], {}).get("frames") or 1
+        tr = r["train"]
+        lines.append(f"| {label.get(r['method'], r['method'])} | {_short_task(r['task'])} | {r['seed']} | {tr['steps']} | "
+                     f"{tr['steps'] * prof['batch_size'] / frames:.0f} | {_num(tr.get('wall_s'), 0)} | {_num(tr.get('cpu_s'), 0)} |")
+    cost = res["cost"]["all_runs"]
+    lines += ["", f"All cached runs: training {cost['train_wall_s'] / 60:.1f} min wall ({cost['train_cpu_s'] / 60:.1f} CPU-min), "
+              f"evaluation jobs {cost['eval_job_wall_s'] / 60:.1f} min wall ({cost['eval_job_cpu_s'] / 60:.1f} CPU-min; "
+              f"jobs run {prof['eval_jobs']} in parallel).", ""]
+    lines += ["## Datasets", "", "| Task | demos | frames | sigma_s (m) | kept seeds | expert success |",
+              "|---|---|---|---|---|---|"]
+    for t, d in res["datasets"].items():
+        lines.append(f"| {_short_task(t)} | {d['episodes']} | {d['frames']} | {d['sigma_s']:.2e} | {d['kept_seeds']} | "
+                     f"{_pct(d.get('expert_success_rate'), 0)} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def write_report(profile, output: Path, methods, datasets, records, items, inv, log: Callable[[str], None]) -> list[str]:
+    from benchmarks.harness import plots
+
+    res = build_results(profile, output, methods, datasets, records, items, inv)
+    files = []
+    json_path = output / "results.json"
+    json_path.write_text(json.dumps(res, indent=1, default=str))
+    files.append(str(json_path))
+    md_path = output / "results.md"
+    md_path.write_text(render_markdown(res))
+    files.append(str(md_path))
+    files += plots.make_plots(res, items, output / "plots")
+    log(f"[report] wrote {', '.join(Path(f).name for f in files)} in {output}")
+    return files
+
+
+__all__ = ["build_results", "render_markdown", "write_report", "METHODS"]

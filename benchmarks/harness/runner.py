@@ -1,0 +1,550 @@
+"""Runs a benchmark profile: datasets -> ``lerobot-train`` per (method, task, seed) -> evaluations
+-> report. Every stage is cached, so an interrupted benchmark resumes and a later invocation
+(more seeds, tasks or methods) adds to the earlier ones.
+
+Layout under ``output``::
+
+    datasets/<task>-n<demos>-c<factor>-p<points>-m<max steps>/   LeRobotDataset v3 with clouds + RGB
+    runs/<task>/<method>/seed<k>-<train key>/
+        train/                lerobot-train --output_dir (checkpoints/<step>/pretrained_model)
+        train.log, train.json log and done-marker (exact command, key, wall/CPU seconds)
+        eval/<variant>/<split>-step<step>.json           one evaluation (key-checked)
+        eval/<variant>/heldout-step<step>-selection.npz  GeoDiff's recorded candidates (episode 0)
+    jobs/                     evaluation job specs and logs
+    results.json, results.md, plots/*.png, last_invocation.json
+
+Cache keys: a training run is identified by a hash of its exact ``lerobot-train`` arguments (minus
+the output directory), the method's config file and the dataset's generation signature; its
+``train.json`` is written only after lerobot-train succeeded and the final checkpoint exists. A
+run directory without ``train.json`` but with a checkpoint is resumed (``lerobot-train
+--resume=true``), otherwise restarted. An evaluation is identified by the training key, the
+checkpoint step, its seeds, the env settings, sigma_s, the collision criterion and the
+inference-time overrides.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from benchmarks.harness.methods import METHODS, REPO_ROOT, Method, get_methods, trained_methods
+from benchmarks.harness.profiles import Profile
+
+BIN = Path(sys.executable).parent
+DATASET_SCRIPT = REPO_ROOT / "datasets_scripts" / "make_metaworld_dataset.py"
+EVAL_FORMAT_VERSION = 1
+STAGES = ("data", "train", "eval", "report")
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+
+
+def stable_hash(payload: Any, length: int = 10) -> str:
+    return hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:length]
+
+
+def subprocess_env(threads: int | None = None) -> dict[str, str]:
+    """Offline, headless, passive OpenMP waits (spin-waiting under load makes torch far slower)."""
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")
+    env.update(HF_HUB_OFFLINE="1", OMP_WAIT_POLICY="PASSIVE", WANDB_MODE="offline", WANDB_SILENT="true",
+               PYTHONUNBUFFERED="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
+        env["MKL_NUM_THREADS"] = str(threads)
+    return env
+
+
+def children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_logged(cmd: list[str], log_path: Path, env: dict[str, str] | None = None, append: bool = False) -> dict:
+    """Run ``cmd`` with stdout+stderr into ``log_path``; returns rc, wall_s, cpu_s (children)."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    cpu0, wall0 = children_cpu_s(), time.perf_counter()
+    with open(log_path, "a" if append else "w") as log:
+        log.write("+ " + " ".join(cmd) + "\n")
+        log.flush()
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env or subprocess_env(), cwd=REPO_ROOT).returncode
+    return {"rc": rc, "wall_s": time.perf_counter() - wall0, "cpu_s": children_cpu_s() - cpu0}
+
+
+def log_tail(path: Path, chars: int = 4000) -> str:
+    try:
+        return path.read_text(errors="replace")[-chars:]
+    except OSError:
+        return ""
+
+
+def write_json_atomic(path: Path, payload: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def read_json(path: Path) -> Any | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def cli_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "null"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(cli_value(v) for v in value) + "]"
+    return str(value)
+
+
+class BenchmarkError(RuntimeError):
+    pass
+
+
+# ---------------------------------------------------------------------------------------------
+# datasets
+
+
+@dataclass
+class DatasetInfo:
+    task: str
+    name: str
+    root: Path
+    repo_id: str
+    meta: dict[str, Any]
+    info: dict[str, Any]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.info["total_frames"])
+
+    @property
+    def num_points(self) -> int:
+        return int(self.meta["num_points"])
+
+    @property
+    def sigma_s(self) -> float:
+        return float(self.meta["sigma_s"])
+
+    @property
+    def kept_seeds(self) -> list[int]:
+        return sorted(int(s) for s in self.meta["tasks"][self.task]["kept_seeds"])
+
+    @property
+    def candidate_seed_range(self) -> list[int]:
+        return [int(v) for v in self.meta["seeds"]["candidate_seed_range"]]
+
+    def env_kwargs(self, use_pixels: bool, episode_length: int) -> dict[str, Any]:
+        env = self.meta.get("env", {})
+        kwargs = {"task": self.task, "num_points": self.num_points, "use_pixels": bool(use_pixels),
+                  "episode_length": int(episode_length)}
+        for key in ("camera_names", "depth_height", "depth_width", "image_height", "image_width"):
+            if key in env:
+                kwargs[key] = env[key]
+        return kwargs
+
+    def summary(self) -> dict[str, Any]:
+        task_meta = self.meta["tasks"][self.task]
+        return {
+            "task": self.task, "root": str(self.root), "repo_id": self.repo_id, "frames": self.num_frames,
+            "episodes": int(self.info["total_episodes"]), "num_points": self.num_points, "sigma_s": self.sigma_s,
+            "d_max": self.meta.get("d_max"), "kept_seeds": self.kept_seeds,
+            "candidate_seed_range": self.candidate_seed_range,
+            "expert_success_rate": task_meta.get("expert_success_rate"),
+            "mean_length_kept": task_meta.get("mean_length_kept"),
+            "generation_signature": self.meta.get("generation_signature"),
+        }
+
+
+def dataset_name(profile: Profile, task: str) -> str:
+    return f"{task}-n{profile.demos}-c{profile.candidate_factor}-p{profile.num_points}-m{profile.demo_max_steps}"
+
+
+def load_dataset_info(task: str, name: str, root: Path) -> DatasetInfo | None:
+    meta = read_json(root / "meta" / "geodiff.json")
+    info = read_json(root / "meta" / "info.json")
+    if not meta or not info or task not in meta.get("tasks", {}):
+        return None
+    return DatasetInfo(task, name, root, f"local/geodiff_bench_{name.replace('-', '_')}", meta, info)
+
+
+def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None]) -> tuple[DatasetInfo, dict]:
+    """The task's demos (``make_metaworld_dataset.py --image``; cached, resumable)."""
+    name = dataset_name(profile, task)
+    root = output / "datasets" / name
+    cached = load_dataset_info(task, name, root)
+    if cached is not None:
+        return cached, {"cached": True}
+    work = root.parent / (root.name + ".geodiff-work")
+    cmd = [sys.executable, str(DATASET_SCRIPT), "--tasks", task, "--episodes", str(profile.demos),
+           "--candidate-factor", str(profile.candidate_factor), "--max-steps", str(profile.demo_max_steps),
+           "--num-points", str(profile.num_points), "--image", "--output", str(root),
+           "--repo-id", f"local/geodiff_bench_{name.replace('-', '_')}", "--no-progress"]
+    if root.exists() or work.exists():
+        cmd.append("--resume")
+    log(f"[data] {task}: generating {profile.demos} demos -> {root}")
+    result = run_logged(cmd, output / "datasets" / f"{name}.log")
+    dataset = load_dataset_info(task, name, root)
+    if result["rc"] != 0 or dataset is None:
+        raise BenchmarkError(f"dataset generation for {task} failed:\n{log_tail(output / 'datasets' / f'{name}.log')}")
+    return dataset, {"cached": False, **result}
+
+
+# ---------------------------------------------------------------------------------------------
+# training
+
+
+@dataclass
+class TrainRun:
+    method: Method
+    task: str
+    seed: int
+    steps: int
+    key: str
+    run_dir: Path
+    command: list[str]
+
+    @property
+    def train_dir(self) -> Path:
+        return self.run_dir / "train"
+
+    @property
+    def record_path(self) -> Path:
+        return self.run_dir / "train.json"
+
+    def checkpoint(self, step: int) -> Path:
+        digits = max(6, len(str(self.steps)))
+        return self.train_dir / "checkpoints" / f"{step:0{digits}d}" / "pretrained_model"
+
+    def record(self) -> dict | None:
+        record = read_json(self.record_path)
+        if not record or record.get("key") != self.key:
+            return None
+        if not (self.checkpoint(self.steps) / "model.safetensors").is_file():
+            return None
+        return record
+
+
+def policy_overrides(profile: Profile, method: Method, dataset: DatasetInfo) -> dict[str, Any]:
+    policy_type = method.policy_type
+    overrides = {"scheduler_warmup_steps": profile.warmup_steps, **profile.policy_overrides,
+                 **profile.type_overrides.get(policy_type, {})}
+    if policy_type == "geodiff":
+        overrides["pointcloud_num_points"] = dataset.num_points
+    return overrides
+
+
+def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed: int, output: Path) -> TrainRun:
+    steps = profile.train_steps(dataset.num_frames)
+    args = [
+        f"--config_path={method.config_path}",
+        f"--dataset.repo_id={dataset.repo_id}",
+        f"--dataset.root={dataset.root}",
+        f"--policy.device={profile.device}",
+        "--policy.push_to_hub=false",
+        f"--steps={steps}",
+        f"--batch_size={profile.batch_size}",
+        f"--num_workers={profile.num_workers}",
+        f"--save_freq={profile.save_freq(steps)}",
+        f"--log_freq={profile.log_freq}",
+        f"--seed={seed}",
+        "--wandb.enable=false",
+    ]
+    if profile.device == "cpu":
+        # PNG-image datasets (no video decoder), so forked workers are safe and start ~20 s faster.
+        args.append("--dataloader_multiprocessing_context=fork")
+    args += [f"--policy.{k}={cli_value(v)}" for k, v in policy_overrides(profile, method, dataset).items()]
+    key_payload = {
+        "args": [a for a in args if not a.startswith("--dataset.root=")],
+        "config": method.config(),
+        "dataset": dataset.meta.get("generation_signature"),
+    }
+    key = stable_hash(key_payload)
+    run_dir = output / "runs" / dataset.task / method.key / f"seed{seed}-{key}"
+    command = [str(BIN / "lerobot-train"), *args, f"--output_dir={run_dir / 'train'}"]
+    return TrainRun(method, dataset.task, seed, steps, key, run_dir, command)
+
+
+def existing_checkpoints(run: TrainRun) -> list[int]:
+    root = run.train_dir / "checkpoints"
+    if not root.is_dir():
+        return []
+    return sorted(int(p.name) for p in root.iterdir()
+                  if p.name.isdigit() and (p / "pretrained_model" / "model.safetensors").is_file())
+
+
+def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) -> tuple[dict, bool]:
+    """Train (or resume) one run; returns (train.json record, trained_now)."""
+    record = run.record()
+    if record is not None:
+        return record, False
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    log_path = run.run_dir / "train.log"
+    resume_config = run.train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    result = None
+    resumed = False
+    if resume_config.is_file():
+        log(f"[train] {run.method.key} {run.task} seed {run.seed}: resuming from {resume_config.parent.parent.name}")
+        cmd = [str(BIN / "lerobot-train"), f"--config_path={resume_config}", "--resume=true"]
+        result = run_logged(cmd, log_path, append=True)
+        resumed = result["rc"] == 0
+    if not resumed:
+        if run.train_dir.exists():
+            shutil.rmtree(run.train_dir)
+        log(f"[train] {run.method.key} {run.task} seed {run.seed}: {run.steps} steps")
+        result = run_logged(run.command, log_path)
+    if result["rc"] != 0 or not (run.checkpoint(run.steps) / "model.safetensors").is_file():
+        raise BenchmarkError(f"lerobot-train failed for {run.run_dir}:\n{log_tail(log_path)}")
+    checkpoints = existing_checkpoints(run)
+    # Optimiser states of intermediate checkpoints are only needed to resume from them.
+    for step in checkpoints[:-1]:
+        shutil.rmtree(run.checkpoint(step).parent / "training_state", ignore_errors=True)
+    record = {
+        "key": run.key,
+        "method": run.method.key,
+        "task": run.task,
+        "seed": run.seed,
+        "steps": run.steps,
+        "checkpoints": checkpoints,
+        "command": run.command,
+        "resumed": resumed,
+        "wall_s": result["wall_s"],
+        "cpu_s": result["cpu_s"],
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "load_avg_end": os.getloadavg()[0],
+    }
+    write_json_atomic(run.record_path, record)
+    return record, True
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluation
+
+
+@dataclass
+class EvalItem:
+    variant: str
+    task: str
+    seed: int
+    step: int
+    final: bool
+    split: str  # "heldout" | "demo"
+    seeds: list[int]
+    checkpoint: Path
+    out: Path
+    record_selection: bool
+    env_kwargs: dict[str, Any]
+    sigma_s: float
+    criterion: dict[str, Any]
+    overrides: dict[str, Any]
+    key: str = ""
+
+    def cached(self) -> dict | None:
+        result = read_json(self.out)
+        return result if result and result.get("key") == self.key else None
+
+    def spec(self) -> dict[str, Any]:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+def criterion_dict(dataset: DatasetInfo) -> dict[str, Any]:
+    from lerobot_geodiff.evaluation import CollisionCriterion
+    from lerobot_geodiff.geometry import GeometryParams
+
+    params = GeometryParams(**dataset.meta["geometry_params"]) if dataset.meta.get("geometry_params") else GeometryParams()
+    return CollisionCriterion(geometry_params=params).to_dict()
+
+
+def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, dataset: DatasetInfo) -> list[EvalItem]:
+    steps = record["checkpoints"]
+    final = steps[-1]
+    heldout = list(range(profile.eval_seed, profile.eval_seed + profile.eval_episodes))
+    demo = dataset.kept_seeds[: profile.demo_episodes]
+    overlap = set(heldout) & set(range(*dataset.candidate_seed_range))
+    if overlap:
+        raise BenchmarkError(f"held-out seeds overlap the demos' candidate range: {sorted(overlap)[:5]}...")
+    env_kwargs = dataset.env_kwargs(method.needs_pixels, profile.episode_length)
+    criterion = criterion_dict(dataset)
+    items = []
+    plan = [(final, True, "heldout", heldout), (final, True, "demo", demo)]
+    plan += [(s, False, "heldout", heldout[: profile.convergence_episodes]) for s in steps[:-1]]
+    for step, is_final, split, seeds in plan:
+        if not seeds:
+            continue
+        out = run.run_dir / "eval" / method.key / f"{split}-step{step}.json"
+        item = EvalItem(
+            variant=method.key, task=run.task, seed=run.seed, step=step, final=is_final, split=split, seeds=seeds,
+            checkpoint=run.checkpoint(step), out=out,
+            record_selection=is_final and split == "heldout" and method.key == "geodiff",
+            env_kwargs=env_kwargs, sigma_s=dataset.sigma_s, criterion=criterion, overrides=dict(method.eval_overrides),
+        )
+        item.key = stable_hash({
+            "version": EVAL_FORMAT_VERSION, "train": run.key, "step": step, "seeds": seeds, "env": env_kwargs,
+            "sigma_s": dataset.sigma_s, "criterion": criterion, "overrides": item.overrides,
+            "device": profile.device, "record": item.record_selection,
+        })
+        items.append(item)
+    return items
+
+
+def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Callable[[str], None]) -> dict:
+    """Evaluate ``items`` in ``profile.eval_jobs`` parallel processes (one job per run+variant)."""
+    groups: dict[tuple, list[EvalItem]] = {}
+    for item in items:
+        groups.setdefault((item.variant, item.task, item.seed, str(item.checkpoint.parents[3])), []).append(item)
+    jobs_dir = output / "jobs"
+    jobs_dir.mkdir(parents=True, exist_ok=True)
+    threads = max(1, (os.cpu_count() or 1) // max(1, profile.eval_jobs))
+    pending = []
+    for (variant, task, seed, _), group in groups.items():
+        name = f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}"
+        spec_path = jobs_dir / f"{name}.json"
+        write_json_atomic(spec_path, {"device": profile.device, "items": [i.spec() for i in group]})
+        cmd = [sys.executable, "-m", "benchmarks.harness.evaluate_job", str(spec_path)]
+        pending.append((name, cmd, group))
+    running: list[tuple[str, subprocess.Popen, Any, list[EvalItem], float]] = []
+    failures = []
+    wall0 = time.perf_counter()
+    while pending or running:
+        while pending and len(running) < max(1, profile.eval_jobs):
+            name, cmd, group = pending.pop(0)
+            log(f"[eval] {group[0].variant} {group[0].task} seed {group[0].seed}: "
+                f"{len(group)} evaluation(s), {sum(len(i.seeds) for i in group)} episodes")
+            handle = open(jobs_dir / f"{name}.log", "w")
+            proc = subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=subprocess_env(threads), cwd=REPO_ROOT)
+            running.append((name, proc, handle, group, time.perf_counter()))
+        time.sleep(0.5)
+        for entry in list(running):
+            name, proc, handle, group, _ = entry
+            if proc.poll() is None:
+                continue
+            handle.close()
+            running.remove(entry)
+            missing = [i for i in group if i.cached() is None]
+            if proc.returncode != 0 or missing:
+                failures.append(f"{name} (rc {proc.returncode}):\n{log_tail(jobs_dir / f'{name}.log')}")
+    if failures:
+        raise BenchmarkError("evaluation job(s) failed:\n" + "\n".join(failures))
+    return {"wall_s": time.perf_counter() - wall0}
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole benchmark
+
+
+@dataclass
+class Invocation:
+    trained: int = 0
+    train_cached: int = 0
+    evaluated: int = 0
+    eval_cached: int = 0
+    datasets_generated: int = 0
+    datasets_cached: int = 0
+    cost: dict[str, dict[str, float]] = field(default_factory=dict)
+    files: list[str] = field(default_factory=list)
+
+
+def run_benchmark(
+    profile: Profile,
+    output: Path,
+    *,
+    stages: tuple[str, ...] = STAGES,
+    log: Callable[[str], None] = print,
+) -> Invocation:
+    """Run (or resume) ``profile`` into ``output``; returns what this invocation did."""
+    unknown = set(stages) - set(STAGES)
+    if unknown:
+        raise ValueError(f"unknown stage(s) {sorted(unknown)}; stages: {', '.join(STAGES)}")
+    output = Path(output).resolve()
+    output.mkdir(parents=True, exist_ok=True)
+    methods = get_methods(profile.methods)
+    to_train = trained_methods(methods)
+    inv = Invocation()
+    lock = open(output / ".lock", "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError as err:
+        raise BenchmarkError(f"another benchmark is running in {output}") from err
+    try:
+        # 1. datasets (needed by every later stage to know seeds, sigma_s and the frame counts)
+        t0, c0 = time.perf_counter(), children_cpu_s()
+        datasets: dict[str, DatasetInfo] = {}
+        for task in profile.tasks:
+            if "data" in stages:
+                dataset, info = ensure_dataset(profile, task, output, log)
+                inv.datasets_cached += int(info["cached"])
+                inv.datasets_generated += int(not info["cached"])
+            else:
+                dataset = load_dataset_info(task, dataset_name(profile, task), output / "datasets" / dataset_name(profile, task))
+                if dataset is None:
+                    raise BenchmarkError(f"no dataset for {task} in {output}; run the 'data' stage")
+            datasets[task] = dataset
+        inv.cost["data"] = {"wall_s": time.perf_counter() - t0, "cpu_s": children_cpu_s() - c0}
+
+        # 2. training
+        t0, c0 = time.perf_counter(), children_cpu_s()
+        records: dict[tuple[str, str, int], tuple[TrainRun, dict]] = {}
+        for task in profile.tasks:
+            for method in to_train:
+                for seed in profile.train_seeds:
+                    run = plan_train_run(profile, method, datasets[task], seed, output)
+                    if "train" in stages:
+                        record, trained = ensure_trained(run, profile, log)
+                        inv.trained += int(trained)
+                        inv.train_cached += int(not trained)
+                    else:
+                        record = run.record()
+                        if record is None:
+                            continue
+                    records[(method.key, task, seed)] = (run, record)
+        inv.cost["train"] = {"wall_s": time.perf_counter() - t0, "cpu_s": children_cpu_s() - c0}
+
+        # 3. evaluation
+        t0, c0 = time.perf_counter(), children_cpu_s()
+        items: list[EvalItem] = []
+        for task in profile.tasks:
+            for method in methods:
+                for seed in profile.train_seeds:
+                    if (method.train_key, task, seed) not in records:
+                        continue
+                    run, record = records[(method.train_key, task, seed)]
+                    items += plan_evals(profile, method, run, record, datasets[task])
+        pending = [i for i in items if i.cached() is None]
+        inv.eval_cached = len(items) - len(pending)
+        if "eval" in stages and pending:
+            run_eval_jobs(pending, profile, output, log)
+            inv.evaluated = len(pending)
+        inv.cost["eval"] = {"wall_s": time.perf_counter() - t0, "cpu_s": children_cpu_s() - c0}
+
+        # 4. report
+        if "report" in stages:
+            from benchmarks.harness.report import write_report
+
+            inv.files = write_report(profile, output, methods, datasets, records, items, inv, log)
+        write_json_atomic(output / "last_invocation.json", dataclasses.asdict(inv))
+        return inv
+    finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
+
+
+__all__ = ["METHODS", "run_benchmark", "Invocation", "BenchmarkError", "STAGES"]

@@ -1,0 +1,119 @@
+#!/usr/bin/env python
+"""Train and evaluate GeoDiff, LeRobot's Diffusion Policy (image), a DP3-style baseline and the
+paper's ablations on the same demos, seeds and episodes; write tables and plots.
+
+    python benchmarks/run_benchmark.py --profile quick                 # ~1 h on 2 idle CPU cores
+    python benchmarks/run_benchmark.py --profile paper --output results/paper   # GPU machine
+    python benchmarks/run_benchmark.py --profile quick --seeds 0,1      # adds seed 1 to the cache
+    python benchmarks/run_benchmark.py --profile quick --stages report  # re-render from the cache
+    python benchmarks/run_benchmark.py --list                            # profiles and methods
+
+Stages: data (make_metaworld_dataset.py, 5N scripted rollouts, best N kept, clouds + RGB) ->
+train (lerobot-train --config_path=configs/policy/<method>.json, one run per method, task,
+seed) -> eval (lerobot_geodiff.evaluation: lerobot-eval's rollout with success, S(tau), collision
+rate and time per decision, on held-out layouts and on the demos' own layouts, final checkpoint
+plus intermediate ones for convergence) -> report (results.json, results.md, plots/*.png).
+Each training run and each evaluation is cached under --output; rerunning resumes.
+On a shared machine run it under ``nice -n 10``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported anywhere
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("WANDB_MODE", "offline")
+
+from benchmarks.harness.methods import METHODS  # noqa: E402
+from benchmarks.harness.profiles import PROFILES, get_profile  # noqa: E402
+from benchmarks.harness.runner import STAGES, BenchmarkError, run_benchmark  # noqa: E402
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--profile", default="quick", choices=sorted(PROFILES))
+    parser.add_argument("--output", type=Path, help="results directory (default: results/<profile>)")
+    parser.add_argument("--tasks", type=_csv, help="comma-separated Meta-World tasks (default: the profile's)")
+    parser.add_argument("--methods", type=_csv, help=f"comma-separated methods from: {', '.join(METHODS)}")
+    parser.add_argument("--seeds", type=lambda s: tuple(int(v) for v in _csv(s)), help="training seeds, e.g. 0,1,2")
+    parser.add_argument("--steps", type=int, help="training steps (replaces the profile's steps/epochs)")
+    parser.add_argument("--epochs", type=int, help="training epochs (replaces the profile's steps/epochs)")
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--eval-episodes", type=int, help="held-out episodes per (method, task, seed)")
+    parser.add_argument("--demo-episodes", type=int, help="episodes on the demos' own layouts")
+    parser.add_argument("--episode-length", type=int)
+    parser.add_argument("--device", help="cpu / cuda, for training and evaluation")
+    parser.add_argument("--eval-jobs", type=int, help="parallel evaluation processes")
+    parser.add_argument("--num-workers", type=int, help="lerobot-train dataloader workers")
+    parser.add_argument("--stages", type=_csv, default=STAGES, help=f"subset of {','.join(STAGES)}")
+    parser.add_argument("--list", action="store_true", help="print profiles and methods, then exit")
+    return parser.parse_args(argv)
+
+
+def build_profile(args: argparse.Namespace):
+    profile = get_profile(args.profile)
+    changes = {}
+    for name, attr in (("tasks", "tasks"), ("methods", "methods"), ("seeds", "train_seeds"),
+                       ("batch_size", "batch_size"), ("eval_episodes", "eval_episodes"),
+                       ("demo_episodes", "demo_episodes"), ("episode_length", "episode_length"),
+                       ("device", "device"), ("eval_jobs", "eval_jobs"), ("num_workers", "num_workers")):
+        value = getattr(args, name)
+        if value is not None:
+            changes[attr] = value
+    if args.steps is not None:
+        changes.update(steps=args.steps, epochs=None)
+    if args.epochs is not None:
+        changes.update(epochs=args.epochs, steps=None)
+    if "eval_episodes" in changes:
+        changes["convergence_episodes"] = min(profile.convergence_episodes, changes["eval_episodes"])
+    if "tasks" in changes or "methods" in changes or "train_seeds" in changes:
+        pass  # the label still describes the scale; the tables list what was run
+    if changes:
+        shown = {k: v for k, v in changes.items() if k not in ("tasks", "methods", "train_seeds", "eval_jobs",
+                                                               "num_workers", "convergence_episodes")}
+        label = profile.label + (f" [overridden: {shown}]" if shown else "")
+        profile = profile.replace(label=label, **changes)
+    return profile
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.list:
+        for p in PROFILES.values():
+            print(f"{p.name}: {p.label}\n  tasks={list(p.tasks)}\n  methods={list(p.methods)} seeds={list(p.train_seeds)}")
+        for m in METHODS.values():
+            print(f"method {m.key}: {m.label} ({m.config_file}" + (f", evaluates {m.trained_as}'s checkpoints "
+                  f"with {m.eval_overrides}" if m.trained_as else "") + ")")
+        return 0
+    profile = build_profile(args)
+    output = args.output or REPO_ROOT / "results" / profile.name
+    start = time.perf_counter()
+    try:
+        inv = run_benchmark(profile, output, stages=tuple(args.stages),
+                            log=lambda msg: print(f"[{time.perf_counter() - start:7.0f}s] {msg}", flush=True))
+    except BenchmarkError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({"output": str(output), "trained": inv.trained, "train_cached": inv.train_cached,
+                      "evaluated": inv.evaluated, "eval_cached": inv.eval_cached,
+                      "wall_s": round(time.perf_counter() - start, 1)}, indent=1))
+    if inv.files:
+        print("files:\n  " + "\n  ".join(inv.files))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

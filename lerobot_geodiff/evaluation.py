@@ -1,0 +1,528 @@
+"""Rollout metrics for any LeRobot policy: success (Wilson 95 %), smoothness S(tau), collision
+rate and time per decision -- the metrics of the paper's Tables II-IV, measured the same way for
+every method (GeoDiff, LeRobot's ``diffusion``, the DP3-style baseline, the ablations).
+
+Rollout
+-------
+:func:`evaluate_checkpoint` runs ``lerobot-eval``'s rollout loop (``lerobot.scripts.lerobot_eval
+.rollout``) with batch size 1, using LeRobot's own pieces in the same order: ``set_seed(seeds[0])``,
+``make_env``, ``make_policy`` (config from the checkpoint, optional inference-time overrides such
+as ``use_physics_selection=False``), ``make_pre_post_processors(cfg, pretrained_path=...)``,
+``make_env_pre_post_processors``, then per episode ``policy.reset()``, ``env.reset(seed=[seed])``
+and per step ``preprocess_observation`` -> task text -> env preprocessor -> policy preprocessor ->
+``policy.select_action`` (under ``torch.inference_mode``) -> postprocessors -> ``env.step``.
+Success is lerobot-eval's: any step whose ``final_info`` / ``info`` reports ``is_success``. For
+contiguous seeds ``S .. S+E-1`` an evaluation therefore repeats ``lerobot-eval --seed=S
+--eval.n_episodes=E --eval.batch_size=1`` episode for episode (same policy noise, same layouts;
+the benchmark's tests compare the per-episode reward sums); it also accepts any seed list, e.g.
+the demonstrations' own layouts, which lerobot-eval's contiguous seeding cannot express.
+
+Decisions and chunks
+--------------------
+A *decision* is a ``select_action`` call that samples a new action chunk (for LeRobot's
+``DiffusionPolicy`` family, GeoDiff included: the action queue is empty before the call; a policy
+without an action queue decides at every step). The *executed chunk path* of a decision is the
+observed end-effector position (``observation.state[:3]``, Meta-World's hand position) at the
+decision followed by its position after each step executed from that chunk (n_action_steps + 1
+points, fewer if the episode ends).
+
+Metrics (per episode, then aggregated by :func:`summarize`)
+-----------------------------------------------------------
+- success: lerobot-eval's; the rate gets a Wilson score 95 % interval (:func:`wilson_interval`).
+- S(tau): eq. 8, ``max(0, 1 - kappa/sigma_s)`` with kappa of eq. 7 on each executed chunk path
+  (>= 3 points), ``sigma_s`` the dataset's (``meta/geodiff.json``), identical for all methods.
+  An episode's S is the mean over its chunks; a method's S is the mean over episodes.
+- collision: :class:`CollisionCriterion`: a chunk collides when a point of its executed path
+  (after the decision) violates eq. 10, ``D(p) < epsilon``, for the point-cloud SDF of the
+  *decision-time* cloud with the target region, the gripper and the arm removed
+  (``geometry.geometric_features_batch`` + ``geometry.obstacle_mask`` + ``PointCloudSDF``: the
+  obstacle model of GeoDiff's own selection, with GeodiffConfig's default margins), computed by
+  the evaluator for every method, DP included (the env always renders the cloud). An episode
+  collides when any of its chunks does; the collision rate (CR) is the share of such episodes.
+- time per decision: wall time from the raw observation to the env action (env/policy
+  preprocessors, ``select_action``, postprocessors) on decision steps; ``step_ms`` is the same
+  averaged over every step (GeoDiff clusters the cloud at every step, not only at decisions).
+  Wall times depend on the machine and its load; :func:`evaluate_checkpoint` records both.
+
+Usage::
+
+    from lerobot_geodiff.evaluation import evaluate_checkpoint, summarize
+    from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnvConfig
+    result = evaluate_checkpoint("outputs/train/x/checkpoints/last/pretrained_model",
+                                 MetaworldPointCloudEnvConfig(task="pick-place-v3"),
+                                 seeds=range(100_000, 100_050), sigma_s=meta["sigma_s"])
+    print(result["summary"]["success_rate"], result["summary"]["success_ci95"])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import os
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_geodiff import geometry, physics
+
+# GeodiffConfig's defaults (the obstacle model of its physics-aware selection).
+DEFAULT_COLLISION_MARGIN = 0.005
+DEFAULT_SDF_POINT_RADIUS = 0.01
+DEFAULT_GRIPPER_EXCLUSION_RADIUS = 0.08
+DEFAULT_TARGET_EXCLUSION_MARGIN = 0.02
+POINTCLOUD_KEY = "observation.pointcloud"
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (default 95 %): (low, high) in [0, 1].
+
+    ``n = 0`` gives ``(0.0, 1.0)`` (nothing is known).
+    """
+    if n < 0 or successes < 0 or successes > n:
+        raise ValueError(f"need 0 <= successes <= n, got successes={successes}, n={n}")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return low, high
+
+
+def chunk_smoothness(path: np.ndarray, sigma_s: float) -> tuple[float, float] | None:
+    """(S, kappa) of one executed path (T, 3), eqs. 7-8; None when T < 3."""
+    path = np.asarray(path, dtype=np.float64)
+    if path.ndim != 2 or path.shape[1] != 3:
+        raise ValueError(f"path must have shape (T, 3), got {path.shape}")
+    if path.shape[0] < 3:
+        return None
+    positions = torch.from_numpy(path)
+    k = float(physics.kappa(positions))
+    s = float(physics.smoothness_score(positions, sigma_s))
+    return s, k
+
+
+def expert_chunk_smoothness(
+    episode_states: Sequence[np.ndarray], chunk_steps: int, sigma_s: float
+) -> dict[str, float | int | None]:
+    """S of the demonstrations' own end-effector paths, chunked like a policy's (reference row).
+
+    Each episode's observed positions (T, 3) are cut into windows of ``chunk_steps + 1`` points
+    with stride ``chunk_steps`` (a decision every ``chunk_steps`` steps); S and kappa as for
+    policies (:func:`chunk_smoothness`), averaged per episode, then over episodes.
+    """
+    per_episode_s, per_episode_k = [], []
+    for states in episode_states:
+        states = np.asarray(states, dtype=np.float64)
+        values = [
+            chunk_smoothness(states[start : start + chunk_steps + 1], sigma_s)
+            for start in range(0, max(len(states) - 1, 0), chunk_steps)
+        ]
+        values = [v for v in values if v is not None]
+        if values:
+            per_episode_s.append(float(np.mean([v[0] for v in values])))
+            per_episode_k.append(float(np.mean([v[1] for v in values])))
+    return {
+        "episodes": len(per_episode_s),
+        "smoothness": float(np.mean(per_episode_s)) if per_episode_s else None,
+        "kappa": float(np.mean(per_episode_k)) if per_episode_k else None,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Collision criterion (eq. 10 on executed paths)
+
+
+@dataclass(frozen=True)
+class CollisionCriterion:
+    """Eq. 10 against the point-cloud SDF of a decision-time cloud (see the module docstring).
+
+    Attributes:
+        margin: epsilon of eq. 10 (m).
+        sdf_point_radius: sphere radius around each obstacle point (m).
+        gripper_exclusion_radius: cloud points this close to the decision-time end-effector are
+            the gripper, not obstacles (m).
+        target_exclusion_margin: points within target radius + this of the perceived target
+            centroid are the target (m).
+        geometry_params: clustering that finds the target and the arm (the dataset's).
+        remove_robot: also drop the arm's points (``geometry.robot_point_mask``).
+    """
+
+    margin: float = DEFAULT_COLLISION_MARGIN
+    sdf_point_radius: float = DEFAULT_SDF_POINT_RADIUS
+    gripper_exclusion_radius: float = DEFAULT_GRIPPER_EXCLUSION_RADIUS
+    target_exclusion_margin: float = DEFAULT_TARGET_EXCLUSION_MARGIN
+    geometry_params: geometry.GeometryParams = field(default_factory=geometry.GeometryParams)
+    remove_robot: bool = True
+
+    def obstacle_field(self, cloud: np.ndarray, ee_position: np.ndarray) -> dict[str, Any]:
+        """The obstacle SDF of one cloud (P, 3) seen from ``ee_position`` (3,), plus its masks."""
+        points = torch.as_tensor(np.asarray(cloud, dtype=np.float32)[None, :, :3])
+        ee = torch.as_tensor(np.asarray(ee_position, dtype=np.float32)[None])
+        features, robot = geometry.geometric_features_batch(points, ee, self.geometry_params, return_robot_mask=True)
+        parts = geometry.split_geometric_features(features, self.geometry_params.max_clusters)
+        mask = geometry.obstacle_mask(
+            points,
+            parts["target"],
+            parts["target_radius"],
+            ee,
+            ee_radius=self.gripper_exclusion_radius,
+            target_margin=self.target_exclusion_margin,
+            target_valid=parts["target_valid"] > 0.5,
+            free_mask=robot if self.remove_robot else None,
+        )
+        sdf = geometry.PointCloudSDF(points, radius=self.sdf_point_radius, mask=mask)
+        return {
+            "sdf": sdf,
+            "obstacle_mask": mask[0].numpy(),
+            "robot_mask": robot[0].numpy(),
+            "target": parts["target"][0].numpy().astype(np.float64),
+            "target_valid": bool(parts["target_valid"][0] > 0.5),
+        }
+
+    def check(self, cloud: np.ndarray, ee_position: np.ndarray, path: np.ndarray) -> tuple[bool, float]:
+        """(collides, min signed distance) of executed positions ``path`` (T, 3) against the cloud."""
+        path = np.asarray(path, dtype=np.float32)
+        if path.size == 0:
+            return False, float("inf")
+        sdf = self.obstacle_field(cloud, ee_position)["sdf"]
+        distances = sdf(torch.from_numpy(path)[None])[0]
+        return bool((distances < self.margin).any()), float(distances.min())
+
+    def to_dict(self) -> dict[str, Any]:
+        return json_ready(dataclasses.asdict(self))
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollout
+
+
+@dataclass
+class _Chunk:
+    start_step: int
+    ee: np.ndarray
+    cloud: np.ndarray | None
+    path: list[np.ndarray]
+    decision_s: float
+
+
+def _will_decide(policy) -> bool:
+    """Whether the next ``select_action`` samples a new chunk (LeRobot action-queue policies)."""
+    queues = getattr(policy, "_queues", None)
+    if isinstance(queues, dict) and "action" in queues:
+        return len(queues["action"]) == 0
+    return True
+
+
+def _successes(info: dict, num_envs: int) -> list[bool]:
+    """lerobot-eval's reading of success from a vector env's info."""
+    if "final_info" in info:
+        final_info = info["final_info"]
+        if isinstance(final_info, dict):
+            is_success = final_info.get("is_success", [False] * num_envs)
+            return is_success.tolist() if hasattr(is_success, "tolist") else [bool(is_success)] * num_envs
+        out = []
+        for item in final_info:
+            out.append(bool(item["is_success"]) if isinstance(item, dict) and "is_success" in item else False)
+        return out
+    if "is_success" in info:
+        is_success = info["is_success"]
+        return is_success.tolist() if hasattr(is_success, "tolist") else [bool(is_success)] * num_envs
+    return [False] * num_envs
+
+
+def _task_text(env) -> list[str]:
+    try:
+        return list(env.call("task_description"))
+    except (AttributeError, NotImplementedError):
+        try:
+            return list(env.call("task"))
+        except (AttributeError, NotImplementedError):
+            return [""] * env.num_envs
+
+
+def rollout_episode(
+    env,
+    policy,
+    env_preprocessor,
+    env_postprocessor,
+    preprocessor,
+    postprocessor,
+    seed: int,
+    *,
+    sigma_s: float,
+    criterion: CollisionCriterion,
+    record_selection: bool = False,
+) -> dict[str, Any]:
+    """One episode of lerobot-eval's rollout on a 1-env vector env, with the metrics above.
+
+    Returns a dict: seed, success, steps, sum_reward, max_reward, decisions, smoothness, kappa,
+    collided, colliding_chunks, chunks, min_clearance, decision_ms (list), step_ms (mean),
+    selection (counts of resamples / fallbacks when the policy reports them) and, with
+    ``record_selection``, ``selection_record``: per decision the cloud, the end-effector, the
+    candidates' end-effector positions, scores, collision flags and the chosen index
+    (``GeodiffPolicy.last_selection``), and the executed path.
+    """
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
+    from lerobot.utils.constants import ACTION, OBS_STATE
+
+    if env.num_envs != 1:
+        raise ValueError(f"rollout_episode needs a 1-env vector env, got {env.num_envs}")
+    policy.reset()
+    observation, _ = env.reset(seed=[int(seed)], options={NEW_ROLLOUT_OPTION: True})
+    max_steps = int(env.call("_max_episode_steps")[0])
+    stats_before = dict(getattr(policy, "selection_stats", {}) or {})
+
+    chunks: list[_Chunk] = []
+    step_times: list[float] = []
+    rewards: list[float] = []
+    success = False
+    record: list[dict[str, Any]] = []
+    step = 0
+    done = False
+    while not done and step < max_steps:
+        observation = preprocess_observation(observation)
+        observation["task"] = _task_text(env)
+        ee = observation[OBS_STATE][0, :3].double().numpy()
+        cloud = observation[POINTCLOUD_KEY][0, :, :3].numpy().copy() if POINTCLOUD_KEY in observation else None
+        deciding = _will_decide(policy)
+        if deciding and record_selection and hasattr(policy, "last_selection"):
+            policy.last_selection = {}
+
+        start = time.perf_counter()
+        observation = env_preprocessor(observation)
+        observation = preprocessor(observation)
+        with torch.inference_mode():
+            action = policy.select_action(observation)
+        action = postprocessor(action)
+        action = env_postprocessor({ACTION: action})[ACTION]
+        action_numpy = action.to("cpu").numpy()
+        elapsed = time.perf_counter() - start
+        step_times.append(elapsed)
+        if action_numpy.ndim != 2:
+            raise ValueError(f"Action dimensions should be (batch, action_dim), got {action_numpy.shape}")
+
+        if deciding:
+            chunks.append(_Chunk(step, ee, cloud, [ee], elapsed))
+            if record_selection:
+                selection = getattr(policy, "last_selection", None) or {}
+                entry = {"step": step, "ee": ee, "cloud": cloud}
+                for key in ("positions", "chosen", "score", "collides", "smoothness", "goal"):
+                    if key in selection:
+                        entry[key] = selection[key][0].numpy()
+                record.append(entry)
+
+        observation, reward, terminated, truncated, info = env.step(action_numpy)
+        rewards.append(float(np.asarray(reward)[0]))
+        success = success or bool(_successes(info, 1)[0])
+        chunks[-1].path.append(np.asarray(observation["agent_pos"], dtype=np.float64)[0, :3].copy())
+        done = bool(np.asarray(terminated)[0] or np.asarray(truncated)[0])
+        step += 1
+
+    smooth, kappas, colliding, clearances = [], [], 0, []
+    for chunk in chunks:
+        path = np.stack(chunk.path)
+        value = chunk_smoothness(path, sigma_s)
+        if value is not None:
+            smooth.append(value[0])
+            kappas.append(value[1])
+        if chunk.cloud is not None and len(path) > 1:
+            collides, clearance = criterion.check(chunk.cloud, chunk.ee, path[1:])
+            colliding += int(collides)
+            clearances.append(clearance)
+    stats_after = dict(getattr(policy, "selection_stats", {}) or {})
+    selection = {k: int(stats_after.get(k, 0) - stats_before.get(k, 0)) for k in stats_after}
+
+    result: dict[str, Any] = {
+        "seed": int(seed),
+        "success": bool(success),
+        "steps": step,
+        "sum_reward": float(np.sum(rewards)),
+        "max_reward": float(np.max(rewards)) if rewards else 0.0,
+        "decisions": len(chunks),
+        "smoothness": float(np.mean(smooth)) if smooth else None,
+        "kappa": float(np.mean(kappas)) if kappas else None,
+        "chunks_scored": len(smooth),
+        "collided": colliding > 0,
+        "colliding_chunks": colliding,
+        "chunks_checked": len(clearances),
+        "min_clearance": float(np.min(clearances)) if clearances else None,
+        "decision_ms": [1000 * c.decision_s for c in chunks],
+        "step_ms": 1000 * float(np.mean(step_times)) if step_times else None,
+        "selection": selection,
+    }
+    if record_selection:
+        for entry, chunk in zip(record, chunks, strict=True):
+            entry["executed"] = np.stack(chunk.path)
+        result["selection_record"] = record
+    return result
+
+
+def load_policy(
+    pretrained_path: str | Path,
+    env_cfg,
+    *,
+    device: str = "cpu",
+    policy_overrides: dict[str, Any] | None = None,
+):
+    """lerobot-eval's policy loading: (policy, preprocessor, postprocessor, policy_cfg)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    import lerobot_geodiff  # noqa: F401  (registers geodiff + its processor steps)
+
+    pretrained_path = str(pretrained_path)
+    policy_cfg = PreTrainedConfig.from_pretrained(pretrained_path)
+    policy_cfg.pretrained_path = pretrained_path
+    policy_cfg.device = device
+    for name, value in (policy_overrides or {}).items():
+        if not hasattr(policy_cfg, name):
+            raise ValueError(f"{type(policy_cfg).__name__} has no field {name!r} to override")
+        setattr(policy_cfg, name, value)
+    policy = make_policy(cfg=policy_cfg, env_cfg=env_cfg)
+    policy.eval()
+    preprocessor, postprocessor = make_pre_post_processors(
+        policy_cfg=policy_cfg,
+        pretrained_path=pretrained_path,
+        preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}},
+    )
+    return policy, preprocessor, postprocessor, policy_cfg
+
+
+def evaluate_checkpoint(
+    pretrained_path: str | Path,
+    env_cfg,
+    seeds: Iterable[int],
+    *,
+    sigma_s: float,
+    criterion: CollisionCriterion | None = None,
+    device: str = "cpu",
+    policy_overrides: dict[str, Any] | None = None,
+    record_selection_episodes: Sequence[int] = (),
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Evaluate one checkpoint on ``seeds`` (one episode each, in order); see the module docstring.
+
+    Args:
+        pretrained_path: a ``.../pretrained_model`` directory (config, weights, processors).
+        env_cfg: a LeRobot ``EnvConfig`` (e.g. ``MetaworldPointCloudEnvConfig``); its first task
+            is evaluated.
+        seeds: layout seeds, one episode each.
+        sigma_s: eq. 8 scale for S (the dataset's).
+        criterion: collision criterion (default: :class:`CollisionCriterion`()).
+        policy_overrides: inference-time config fields (e.g. ``{"use_physics_selection": False}``).
+        record_selection_episodes: indices (into ``seeds``) of episodes whose decisions are recorded.
+
+    Returns:
+        dict(episodes=[per-episode dicts], summary=:func:`summarize`, policy_config (the config
+        the policy ran with), env (env config), wall_s, cpu_s, load_avg (start, end)).
+    """
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.envs.utils import close_envs
+    from lerobot.utils.random_utils import set_seed
+
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("evaluate_checkpoint needs at least one seed")
+    criterion = criterion or CollisionCriterion()
+    record_set = set(record_selection_episodes)
+    load_start = os.getloadavg()
+    wall_start, cpu_start = time.perf_counter(), time.process_time()
+
+    set_seed(seeds[0])
+    envs = make_env(env_cfg, n_envs=1, use_async_envs=False)
+    try:
+        env = next(iter(next(iter(envs.values())).values()))
+        policy, preprocessor, postprocessor, policy_cfg = load_policy(
+            pretrained_path, env_cfg, device=device, policy_overrides=policy_overrides
+        )
+        env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy_cfg)
+        episodes = []
+        with torch.no_grad():
+            for index, seed in enumerate(seeds):
+                episode = rollout_episode(
+                    env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor, seed,
+                    sigma_s=sigma_s, criterion=criterion, record_selection=index in record_set,
+                )
+                if progress:
+                    print(f"    episode {index + 1}/{len(seeds)} seed {seed}: success={episode['success']} "
+                          f"steps={episode['steps']}", flush=True)
+                episodes.append(episode)
+    finally:
+        close_envs(envs)
+    return {
+        "episodes": episodes,
+        "summary": summarize(episodes),
+        "policy_config": json_ready(dataclasses.asdict(policy_cfg)) if dataclasses.is_dataclass(policy_cfg) else {},
+        "policy_overrides": json_ready(policy_overrides or {}),
+        "criterion": criterion.to_dict(),
+        "sigma_s": float(sigma_s),
+        "wall_s": time.perf_counter() - wall_start,
+        "cpu_s": time.process_time() - cpu_start,
+        "load_avg": [load_start[0], os.getloadavg()[0]],
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Aggregation
+
+
+def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Aggregate per-episode results: success rate + Wilson 95 %, S, CR (+ Wilson), timings."""
+    n = len(episodes)
+    wins = sum(bool(e["success"]) for e in episodes)
+    collided = sum(bool(e["collided"]) for e in episodes if e.get("chunks_checked"))
+    checked = sum(1 for e in episodes if e.get("chunks_checked"))
+    smooth = [e["smoothness"] for e in episodes if e.get("smoothness") is not None]
+    decision_ms = [t for e in episodes for t in e.get("decision_ms", [])]
+    step_ms = [e["step_ms"] for e in episodes if e.get("step_ms") is not None]
+    chunks = sum(e.get("chunks_checked", 0) for e in episodes)
+    colliding_chunks = sum(e.get("colliding_chunks", 0) for e in episodes)
+    return {
+        "n_episodes": n,
+        "successes": wins,
+        "success_rate": wins / n if n else None,
+        "success_ci95": list(wilson_interval(wins, n)),
+        "smoothness": float(np.mean(smooth)) if smooth else None,
+        "smoothness_std": float(np.std(smooth)) if smooth else None,
+        "collision_rate": collided / checked if checked else None,
+        "collision_ci95": list(wilson_interval(collided, checked)),
+        "colliding_chunk_share": colliding_chunks / chunks if chunks else None,
+        "decision_ms_mean": float(np.mean(decision_ms)) if decision_ms else None,
+        "decision_ms_median": float(np.median(decision_ms)) if decision_ms else None,
+        "step_ms_mean": float(np.mean(step_ms)) if step_ms else None,
+        "mean_steps": float(np.mean([e["steps"] for e in episodes])) if n else None,
+    }
+
+
+def json_ready(value: Any) -> Any:
+    """Tuples, paths, numpy scalars/arrays and enums -> JSON-serialisable values."""
+    if isinstance(value, dict):
+        return {str(k): json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, enum.Enum):
+        return json_ready(value.value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return json_ready(dataclasses.asdict(value))
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -1,0 +1,216 @@
+"""Benchmark harness (benchmarks/run_benchmark.py) and the rollout metrics (lerobot_geodiff.evaluation).
+
+The end-to-end test runs the real CLI on the ``tiny`` profile (Meta-World pick-place, 2 demos,
+GeoDiff + LeRobot's image ``diffusion`` trained for 2 steps with lerobot-train, plus GeoDiff's
+inference-time w/o-selection ablation, 1 episode of 20 steps per evaluation), checks every output
+file, then reruns it and checks that nothing is retrained or re-evaluated. It also checks that the
+harness's rollout reproduces lerobot-eval's rollout (``lerobot.scripts.lerobot_eval.eval_policy``)
+episode for episode.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_geodiff import evaluation
+from lerobot_geodiff.evaluation import CollisionCriterion, chunk_smoothness, summarize, wilson_interval
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CLI = REPO_ROOT / "benchmarks" / "run_benchmark.py"
+OUTPUT_FILES = ("results.json", "results.md", "plots/convergence.png", "plots/ablation.png", "plots/quality.png",
+                "plots/candidates.png")
+
+sys.path.insert(0, str(REPO_ROOT))
+
+
+# ---------------------------------------------------------------------------------------------
+# metrics (fast)
+
+
+def test_wilson_interval_known_values():
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    lo, hi = wilson_interval(0, 50)
+    assert lo == 0.0 and hi == pytest.approx(0.0713, abs=1e-4)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_chunk_smoothness_eq_7_8():
+    straight = np.linspace([0, 0, 0], [0.08, 0, 0], 9)
+    s, k = chunk_smoothness(straight, sigma_s=1e-3)
+    assert k == pytest.approx(0.0, abs=1e-12) and s == pytest.approx(1.0)
+    zigzag = straight.copy()
+    zigzag[1::2, 1] = 0.001  # second differences of norm 0.002 at every interior point
+    s, k = chunk_smoothness(zigzag, sigma_s=0.004)
+    assert k == pytest.approx(0.002) and s == pytest.approx(0.5)
+    assert chunk_smoothness(straight[:2], 1e-3) is None
+
+
+def test_collision_criterion_uses_obstacles_not_the_gripper():
+    rng = np.random.default_rng(0)
+    # A wall at x = 0.3 (a plate of points) and the end-effector at the origin, far from it.
+    wall = np.c_[np.full(200, 0.3), rng.uniform(0.5, 0.8, 200), rng.uniform(0.0, 0.3, 200)]
+    ee = np.array([0.0, 0.65, 0.15])
+    criterion = CollisionCriterion()
+    towards = np.linspace(ee, [0.3, 0.65, 0.15], 9)[1:]
+    away = np.linspace(ee, [-0.08, 0.65, 0.15], 9)[1:]
+    hit, clearance_hit = criterion.check(wall, ee, towards)
+    miss, clearance_miss = criterion.check(wall, ee, away)
+    assert hit and clearance_hit < criterion.margin
+    assert not miss and clearance_miss > 0.3
+    # Points around the end-effector are the gripper, never obstacles.
+    gripper = ee + rng.normal(scale=0.01, size=(30, 3))
+    assert not criterion.check(gripper, ee, np.linspace(ee, ee + [0.02, 0, 0], 4))[0]
+
+
+def test_summarize_aggregates_episodes():
+    eps = [
+        {"success": True, "collided": False, "chunks_checked": 3, "colliding_chunks": 0, "smoothness": 0.5,
+         "decision_ms": [10.0, 20.0], "step_ms": 5.0, "steps": 10},
+        {"success": False, "collided": True, "chunks_checked": 2, "colliding_chunks": 1, "smoothness": 0.7,
+         "decision_ms": [30.0], "step_ms": 7.0, "steps": 20},
+    ]
+    s = summarize(eps)
+    assert s["success_rate"] == 0.5 and s["collision_rate"] == 0.5
+    assert s["colliding_chunk_share"] == pytest.approx(0.2)
+    assert s["smoothness"] == pytest.approx(0.6) and s["decision_ms_mean"] == pytest.approx(20.0)
+    assert s["success_ci95"] == pytest.approx(list(wilson_interval(1, 2)))
+
+
+def test_method_configs_match_their_definitions():
+    from benchmarks.harness.methods import METHODS
+    from benchmarks.harness.profiles import PROFILES
+
+    cfg = {k: m.config()["policy"] for k, m in METHODS.items()}
+    assert cfg["dp3"]["type"] == "geodiff"
+    assert (cfg["dp3"]["use_clusters"], cfg["dp3"]["use_physics_selection"], cfg["dp3"]["use_physics_loss"],
+            cfg["dp3"]["use_task_label"], cfg["dp3"]["num_candidates"]) == (False, False, False, False, 1)
+    assert cfg["dp"]["type"] == "diffusion" and cfg["dp"]["pretrained_backbone_weights"] is None
+    assert cfg["proprio_only"]["use_pointcloud"] is False and cfg["wo_cluster"]["use_clusters"] is False
+    assert cfg["wo_physics_loss"]["use_physics_loss"] is False
+    assert METHODS["wo_physics_selection"].trained_as == "geodiff"
+    # Same temporal structure and U-Net widths for every method.
+    for key in ("n_obs_steps", "horizon", "n_action_steps", "down_dims", "num_inference_steps"):
+        assert len({json.dumps(c[key]) for c in cfg.values()}) == 1, key
+    quick = PROFILES["quick"]
+    assert quick.checkpoint_steps(quick.train_steps(500)) == [150, 300]
+    assert PROFILES["paper"].train_steps(518) == 4047  # ceil(1000 epochs * 518 frames / 128)
+
+
+# ---------------------------------------------------------------------------------------------
+# end to end on the tiny profile
+
+
+def _cli(output: Path, *extra: str) -> dict:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "OMP_WAIT_POLICY": "PASSIVE", "WANDB_MODE": "offline"}
+    out = subprocess.run([sys.executable, str(CLI), "--profile", "tiny", "--output", str(output), *extra],
+                         capture_output=True, text=True, env=env, timeout=900)
+    assert out.returncode == 0, f"run_benchmark failed:\n{out.stdout[-4000:]}\n{out.stderr[-6000:]}"
+    return json.loads((output / "last_invocation.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    output = tmp_path_factory.mktemp("bench") / "tiny"
+    first = _cli(output)
+    return output, first
+
+
+def test_tiny_profile_end_to_end_writes_every_output(tiny_run):
+    output, first = tiny_run
+    assert first["trained"] == 2 and first["train_cached"] == 0  # geodiff + dp; the ablation reuses geodiff
+    assert first["evaluated"] == 9  # 3 variants x (held-out final, demo-layout final, intermediate checkpoint)
+    for name in OUTPUT_FILES:
+        path = output / name
+        assert path.is_file() and path.stat().st_size > 0, name
+        if name.endswith(".png"):
+            assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    res = json.loads((output / "results.json").read_text())
+    task = "pick-place-v3"
+    for variant in ("geodiff", "dp", "wo_physics_selection"):
+        r = res["results"][variant][task]
+        assert r["heldout"]["n_episodes"] == 1 and r["demo"]["n_episodes"] == 1
+        assert [c["step"] for c in r["convergence"]] == [1, 2]
+        for key in ("success_rate", "success_ci95", "smoothness", "collision_rate", "decision_ms_mean"):
+            assert key in r["heldout"]
+    # Held-out layouts are outside the demos' seed range; demo layouts are the kept demos' seeds.
+    dataset = res["datasets"][task]
+    lo, hi = dataset["candidate_seed_range"]
+    evals = {(e["variant"], e["split"], e["step"]): e for e in res["evaluations"]}
+    assert all(not lo <= s < hi for s in evals[("geodiff", "heldout", 2)]["seeds"])
+    assert set(evals[("geodiff", "demo", 2)]["seeds"]) <= set(dataset["kept_seeds"])
+    # Same evaluation seeds for every method.
+    assert len({tuple(evals[(v, "heldout", 2)]["seeds"]) for v in ("geodiff", "dp", "wo_physics_selection")}) == 1
+    assert evals[("wo_physics_selection", "heldout", 2)]["policy_overrides"] == {"use_physics_selection": False}
+    assert evals[("dp", "heldout", 2)]["env"]["use_pixels"] is True
+    # Exact configs travel with the results.
+    runs = {r["method"]: r for r in res["runs"]}
+    assert runs["geodiff"]["policy_config"]["type"] == "geodiff"
+    assert runs["dp"]["policy_config"]["crop_shape"] == [76, 76]
+    assert runs["dp"]["policy_config"]["pretrained_backbone_weights"] is None
+    assert runs["geodiff"]["policy_config"]["sigma_s"] == pytest.approx(dataset["sigma_s"])
+    assert any("lerobot-train" in part for part in runs["geodiff"]["train"]["command"])
+    # GeoDiff's candidates were recorded for the plot.
+    selection = next(output.rglob("heldout-step2-selection.npz"))
+    data = np.load(selection)
+    assert data["positions"].ndim == 4 and data["positions"].shape[1] == 5
+    md = (output / "results.md").read_text()
+    assert "Table II" in md and "Table III" in md and "Table IV" in md and "Fig. 5" in md and "Fig. 4" in md
+
+
+def test_tiny_profile_rerun_uses_the_cache(tiny_run):
+    output, _ = tiny_run
+    records = sorted(output.rglob("train.json"))
+    models = sorted(output.rglob("model.safetensors"))
+    evals = sorted(p for p in output.glob("runs/**/eval/**/*.json"))
+    before = {p: p.stat().st_mtime_ns for p in records + models + evals}
+    second = _cli(output, "--stages", "data,train,eval,report")
+    assert second["trained"] == 0 and second["train_cached"] == 2
+    assert second["evaluated"] == 0 and second["eval_cached"] == 9
+    assert second["datasets_generated"] == 0
+    assert {p: p.stat().st_mtime_ns for p in before} == before
+
+
+def test_rollout_reproduces_lerobot_eval(tiny_run):
+    """evaluate_checkpoint == lerobot-eval's own rollout (eval_policy) on the same seed."""
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.envs.utils import close_envs
+    from lerobot.scripts.lerobot_eval import eval_policy
+    from lerobot.utils.random_utils import set_seed
+
+    from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnvConfig
+
+    output, _ = tiny_run
+    res = json.loads((output / "results.json").read_text())
+    ours = next(e for e in res["evaluations"] if e["variant"] == "geodiff" and e["split"] == "heldout" and e["step"] == 2)
+    checkpoint = next(r for r in res["runs"] if r["method"] == "geodiff")["run_dir"]
+    checkpoint = next(Path(checkpoint).glob("train/checkpoints/000002/pretrained_model"))
+    env_cfg = MetaworldPointCloudEnvConfig(**ours["env"])
+    seed = ours["seeds"][0]
+
+    set_seed(seed)
+    envs = make_env(env_cfg, n_envs=1)
+    try:
+        env = next(iter(next(iter(envs.values())).values()))
+        policy, pre, post, policy_cfg = evaluation.load_policy(checkpoint, env_cfg)
+        env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy_cfg)
+        with torch.no_grad():
+            info = eval_policy(env, policy, env_pre, env_post, pre, post, n_episodes=1, start_seed=seed)
+    finally:
+        close_envs(envs)
+    theirs = info["per_episode"][0]
+    assert theirs["seed"] == seed
+    assert theirs["success"] == ours["episodes"][0]["success"]
+    assert theirs["sum_reward"] == pytest.approx(ours["episodes"][0]["sum_reward"], rel=1e-6, abs=1e-9)
