@@ -6,6 +6,7 @@ Every file is always written; a plot without data says so in the image.
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +31,15 @@ def _empty(ax, text: str) -> None:
 
 
 def _caption(fig, res: dict[str, Any]) -> None:
-    fig.text(0.01, 0.005, res["label"][:160], fontsize=7, color="gray", ha="left", va="bottom")
+    width_chars = int(fig.get_figwidth() * 17)
+    text = textwrap.shorten(res["label"], width=2 * width_chars, placeholder=" ...")
+    fig.text(0.01, 0.005, textwrap.fill(text, width_chars), fontsize=6, color="gray", ha="left", va="bottom")
 
 
 def plot_convergence(res: dict[str, Any], path: Path) -> None:
     tasks = list(res["profile"]["tasks"])
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
+    width = 4.5 * len(tasks) + 2.6
+    fig, axes = plt.subplots(1, len(tasks), figsize=(width, 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
         drawn = False
         for method, per_task in res["results"].items():
@@ -63,9 +67,9 @@ def plot_convergence(res: dict[str, Any], path: Path) -> None:
     handles, labels = axes[0][0].get_legend_handles_labels()
     if handles:
         fig.legend(handles, labels, loc="upper right", fontsize=7)
-    fig.suptitle("Convergence (Fig. 4 layout): final-checkpoint protocol at each saved checkpoint", fontsize=10)
+    fig.suptitle("Convergence (Fig. 4 layout), held-out success at saved checkpoints", fontsize=10)
     _caption(fig, res)
-    fig.tight_layout(rect=(0, 0.03, 0.85, 0.95))
+    fig.tight_layout(rect=(0, 0.06, 1 - 2.4 / width, 0.94))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -105,7 +109,7 @@ def plot_ablation(res: dict[str, Any], path: Path) -> None:
         _empty(ax, "no ablation evaluations")
     ax.set_title("Ablations (Fig. 5 layout), Wilson 95% intervals", fontsize=10)
     _caption(fig, res)
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -116,7 +120,13 @@ def plot_quality(res: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(max(8.0, 4.5 * len(tasks) + 3), 3.8))
     if methods:
         _bars(axes[0], res, tasks, methods, "smoothness", None, "S(tau), eq. 8 (executed chunks)", scale=1.0)
+        for j, task in enumerate(tasks):
+            expert = res["datasets"].get(task, {}).get("expert_chunk_smoothness", {}).get("smoothness")
+            if expert is not None:
+                axes[0].hlines(expert, j - 0.45, j + 0.45, colors="k", linestyles=":",
+                               label="expert demos" if j == 0 else None)
         axes[0].set_ylim(0, 1.05)
+        axes[0].legend(fontsize=7)
         _bars(axes[1], res, tasks, methods, "collision_rate", "collision_ci95", "collision rate (% episodes)")
         axes[1].set_ylim(0, 105)
         axes[1].legend(fontsize=7, ncol=2)
@@ -125,7 +135,7 @@ def plot_quality(res: dict[str, Any], path: Path) -> None:
             _empty(ax, "no evaluations")
     fig.suptitle("Trajectory quality (Table IV layout): smoothness and collisions, every method", fontsize=10)
     _caption(fig, res)
-    fig.tight_layout(rect=(0, 0.04, 1, 0.94))
+    fig.tight_layout(rect=(0, 0.06, 1, 0.94))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -176,13 +186,15 @@ def plot_candidates(res: dict[str, Any], items: list, path: Path) -> None:
         ax.scatter(cloud[other, i], cloud[other, j], s=6, c="#fdae6b", label="target / gripper (removed)")
         if field["target_valid"]:
             ax.scatter([field["target"][i]], [field["target"][j]], marker="*", s=160, c="red", label="c_target")
+        labelled = set()
         for n in range(candidates.shape[0]):
-            path_n = np.concatenate([ee[None], candidates[n]])
             if n == chosen:
                 continue
+            path_n = np.concatenate([ee[None], candidates[n]])
+            kind = "colliding candidate" if collides[n] else "candidate"
             ax.plot(path_n[:, i], path_n[:, j], lw=1.2, ls="--" if collides[n] else "-",
-                    color="#d62728" if collides[n] else "#636363",
-                    label=("colliding candidate" if collides[n] else "candidate") if n == (1 if chosen == 0 else 0) else None)
+                    color="#d62728" if collides[n] else "#636363", label=None if kind in labelled else kind)
+            labelled.add(kind)
         best = np.concatenate([ee[None], candidates[chosen]])
         ax.plot(best[:, i], best[:, j], lw=3, color="#1b9e77", label=f"chosen (J={score[chosen]:.2f})")
         if len(executed) > 1:
