@@ -105,6 +105,8 @@ def test_method_configs_match_their_definitions():
     quick = PROFILES["quick"]
     assert quick.checkpoint_steps(quick.train_steps(500)) == [150, 300]
     assert PROFILES["paper"].train_steps(518) == 4047  # ceil(1000 epochs * 518 frames / 128)
+    assert PROFILES["paper"].wants_convergence("pick-place-v3", "geodiff")  # Fig. 4: pick-place only
+    assert not PROFILES["paper"].wants_convergence("soccer-v3", "geodiff")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -56,6 +56,8 @@ class Profile:
         demo_episodes: episodes on the demos' own layouts (at most ``demos``).
         convergence_episodes: held-out episodes per intermediate checkpoint (a prefix of the
             final evaluation's seeds, so the final point is read from it).
+        convergence_tasks, convergence_methods: where intermediate checkpoints are evaluated
+            (None = everywhere; the paper's Fig. 4 shows pick-place for DP, DP3 and GeoDiff).
         episode_length: env steps before truncation.
         device: ``--policy.device`` for training and evaluation.
         num_workers: ``lerobot-train --num_workers``.
@@ -82,6 +84,8 @@ class Profile:
     eval_episodes: int = 50
     demo_episodes: int = 10
     convergence_episodes: int = 20
+    convergence_tasks: tuple[str, ...] | None = None
+    convergence_methods: tuple[str, ...] | None = None
     episode_length: int = 500
     device: str = "cpu"
     num_workers: int = 2
@@ -103,6 +107,10 @@ class Profile:
             raise ValueError(f"profile {self.name}: convergence_episodes must be <= eval_episodes")
         if self.checkpoints < 1:
             raise ValueError(f"profile {self.name}: checkpoints must be >= 1")
+
+    def wants_convergence(self, task: str, method: str) -> bool:
+        return (self.convergence_tasks is None or task in self.convergence_tasks) and (
+            self.convergence_methods is None or method in self.convergence_methods)
 
     def train_steps(self, num_frames: int) -> int:
         if self.steps is not None:
@@ -208,6 +216,18 @@ QUICK = Profile(
     sizing=QUICK_SIZING,
 )
 
+PAPER_SIZING = """Rough cost of ``paper`` (an estimate from the CPU measurements, not measured on a GPU).
+
+Training: 1000 epochs at batch 128 are ceil(1000 * frames / 128) steps: 4047 (pick-place, 518
+frames) to ~8900 (pick-out-of-hole, 1142 frames) per run; 6 trained methods x 10 tasks x 3
+seeds = 180 runs. Loading costs ~6 ms per sample (0.8 CPU-s per batch, spread over 8 workers),
+so a GPU step is data-bound near ~0.1 s: ~10-15 min per run, ~30-45 GPU-hours in all.
+Evaluation: 7 variants x 10 tasks x 3 seeds x (50 + 10) episodes + Fig. 4 (pick-place, 3
+methods, 9 intermediate checkpoints x 20 episodes) ~ 13,000 episodes of <= 500 steps at ~40 ms
+per step (env rendering and clustering are CPU work): <= 20 s each, ~70 CPU-hours, ~6 h with
+``eval_jobs=12`` on 16 cores.
+"""
+
 PAPER = Profile(
     name="paper",
     label=(
@@ -224,13 +244,16 @@ PAPER = Profile(
     eval_episodes=50,
     demo_episodes=10,
     convergence_episodes=20,
+    convergence_tasks=("pick-place-v3",),
+    convergence_methods=("dp", "dp3", "geodiff"),
     episode_length=500,
     device="cuda",
     num_workers=8,
-    eval_jobs=4,
+    eval_jobs=12,
     warmup_steps=500,
     log_freq=200,
     policy_overrides={"down_dims": [512, 1024, 2048]},
+    sizing=PAPER_SIZING,
 )
 
 PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, QUICK, PAPER)}

@@ -386,7 +386,8 @@ def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, da
     criterion = criterion_dict(dataset)
     items = []
     plan = [(final, True, "heldout", heldout), (final, True, "demo", demo)]
-    plan += [(s, False, "heldout", heldout[: profile.convergence_episodes]) for s in steps[:-1]]
+    if profile.wants_convergence(run.task, method.key):
+        plan += [(s, False, "heldout", heldout[: profile.convergence_episodes]) for s in steps[:-1]]
     for step, is_final, split, seeds in plan:
         if not seeds:
             continue
