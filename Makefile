@@ -9,11 +9,14 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export WANDB_MODE ?= offline
 export PYTHONUNBUFFERED := 1
+# Sleeping (not spinning) OpenMP threads: with DataLoader workers or any other job on the 2 cores,
+# spinning torch threads made training steps 10-40x slower here.
+export OMP_WAIT_POLICY ?= PASSIVE
 
 # Demo knobs (override on the command line: make demo DEMO_STEPS=5000)
 DEMO_TASK ?= pick-place-v3
 DEMO_EPISODES ?= 10
-DEMO_STEPS ?= 3000
+DEMO_STEPS ?= 2000
 DEMO_EVAL_EPISODES ?= 10
 DEMO_DIR ?= outputs/demo
 

@@ -8,7 +8,7 @@
 
 Each stage is skipped when its output exists, so an interrupted demo resumes.
 
-    python -m lerobot_geodiff.demo --task pick-place-v3 --episodes 10 --steps 3000 --eval-episodes 10
+    python -m lerobot_geodiff.demo --task pick-place-v3 --episodes 10 --steps 2000 --eval-episodes 10
 """
 
 from __future__ import annotations
@@ -28,14 +28,15 @@ EVAL_SEED = 100_000
 
 def run(cmd: list[str]) -> None:
     print("+ " + " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    env = {"OMP_WAIT_POLICY": "PASSIVE", "MUJOCO_GL": "egl", **os.environ, "HF_HUB_OFFLINE": "1"}
+    subprocess.run(cmd, check=True, env=env)
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="pick-place-v3")
     parser.add_argument("--episodes", type=int, default=10, help="demonstrations kept (5x are generated)")
-    parser.add_argument("--steps", type=int, default=3000, help="training steps")
+    parser.add_argument("--steps", type=int, default=2000, help="training steps")
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--output", type=Path, default=Path("outputs/demo"))
