@@ -170,6 +170,11 @@ class AdroitForwardKinematics(nn.Module):
         self.register_buffer("site_pos", torch.from_numpy(model.site_pos[site_ids].copy()), persistent=False)
         self._site_ids = site_ids
 
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The ``MjModel`` the chain was read from (also used by :meth:`mujoco_site_positions`)."""
+        return self._model
+
     # -- action <-> joint target -------------------------------------------------------------------
 
     def joint_targets(self, actions: Tensor) -> Tensor:

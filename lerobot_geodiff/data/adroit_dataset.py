@@ -302,7 +302,8 @@ class AdroitDemoConfig:
     def resume_signature(self) -> dict[str, Any]:
         values = {name: getattr(self, name) for name in _RESUME_SENSITIVE}
         values["geometry_params"] = dataclasses.asdict(self.geometry_params)
-        values["mppi"] = dataclasses.asdict(self.mppi)
+        # Thread count does not change results (each rollout is sequential): not part of the signature.
+        values["mppi"] = {k: v for k, v in dataclasses.asdict(self.mppi).items() if k != "nthread"}
         values["expert"] = "mppi" if self.expert is None else "custom"
         return json.loads(json.dumps(values))
 
@@ -627,7 +628,7 @@ class AdroitDemoGenerator(MetaworldDemoGenerator):
                 "--expert-retries, or pass --allow-failures."
             )
         fk = AdroitForwardKinematics(task)
-        features = dataset_features(config, fk._model)
+        features = dataset_features(config, fk.model)
         dataset = LeRobotDataset.create(
             repo_id=config.repo_id,
             fps=ADROIT_FPS,

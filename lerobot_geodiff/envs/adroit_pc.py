@@ -53,8 +53,8 @@ scene is the seed (layout) plus :meth:`AdroitPointCloudEnv.get_physics_state` (M
 Point clouds
 ------------
 Depth only, 128 x 128, from the models' ``fixed`` camera (0, -0.7, 0.7), 45 degrees down over the
-hand toward the table, which sees the door handle, the hammer and nail, and both pens (DP3's Adroit
-clouds also come from one fixed camera). Sites are not rendered. Crop box x in (-0.5, 0.5),
+hand toward the table, which sees the door handle, the hammer and nail, and both pens. Sites are
+not rendered. Crop box x in (-0.5, 0.5),
 y in (-0.5, 0.6), z in (0.005, 0.9) m: the table (top at z = 0, half-size 0.45 m) with a 5 mm cut
 that removes its surface, the forearm clipped at the table edge. The hand is in the cloud (paper
 Fig. 3). Visibility of the task object at reset (some cloud point within 2 cm of the object's
