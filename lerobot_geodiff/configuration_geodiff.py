@@ -19,7 +19,7 @@ from lerobot_geodiff.geometry import GeometryParams
 
 # Clustering defaults come from geometry.py, where they were measured on metaworld_pc clouds.
 _GEOMETRY_DEFAULTS = GeometryParams()
-ACTION_SPACES = ("ee_delta", "ee_absolute")
+ACTION_SPACES = ("ee_delta", "ee_absolute", "joint")
 
 
 @PreTrainedConfig.register_subclass("geodiff")
@@ -59,6 +59,10 @@ class GeodiffConfig(DiffusionConfig):
         cluster_eps, cluster_min_samples: DBSCAN parameters (metres, points).
         ee_exclusion_radius: points this close to the end-effector are removed before clustering.
         max_clusters: K, the number of non-target centroids kept in the feature vector.
+        max_target_radius, arm_contact_margin, arm_height_margin, target_region_low,
+        target_region_high, grasp_offset: target-selection knobs, same names and meaning as in
+            ``GeometryParams`` (defaults measured on metaworld_pc clouds). All of them must match
+            the dataset's ``meta/geodiff.json`` when ``observation.geometry`` comes from the data.
 
     Physics-aware selection (eqs. 6-11):
         num_candidates: N trajectories sampled in ONE batched denoising pass per decision.
@@ -77,8 +81,12 @@ class GeodiffConfig(DiffusionConfig):
 
     Action space (physics runs on end-effector positions, eq. 3):
         action_space: ``"ee_delta"`` (Meta-World: mocap moves ``action_position_scale`` metres
-            per unit action) or ``"ee_absolute"`` (actions are xyz positions).
+            per unit action), ``"ee_absolute"`` (actions are xyz positions) or ``"joint"``
+            (Adroit joint targets, mapped to palm positions by differentiable forward kinematics,
+            ``adroit_kinematics.AdroitForwardKinematics``; the same map serves scoring and loss).
         action_position_scale: metres per unit delta action.
+        kinematics_task: the Adroit task (``door``, ``hammer``, ``pen``) whose hand model the
+            forward kinematics uses; required with ``action_space="joint"``.
 
     Physical-consistency loss (eqs. 12-17):
         lambda_phys: lambda_1 of eq. 12.
@@ -138,6 +146,12 @@ class GeodiffConfig(DiffusionConfig):
     cluster_min_samples: int = _GEOMETRY_DEFAULTS.min_samples
     ee_exclusion_radius: float = _GEOMETRY_DEFAULTS.ee_exclusion_radius
     max_clusters: int = _GEOMETRY_DEFAULTS.max_clusters
+    max_target_radius: float = _GEOMETRY_DEFAULTS.max_target_radius
+    arm_contact_margin: float = _GEOMETRY_DEFAULTS.arm_contact_margin
+    arm_height_margin: float = _GEOMETRY_DEFAULTS.arm_height_margin
+    target_region_low: tuple[float, float, float] = _GEOMETRY_DEFAULTS.target_region_low
+    target_region_high: tuple[float, float, float] = _GEOMETRY_DEFAULTS.target_region_high
+    grasp_offset: tuple[float, float, float] = _GEOMETRY_DEFAULTS.grasp_offset
 
     # Physics-aware selection.
     num_candidates: int = 5
@@ -154,6 +168,7 @@ class GeodiffConfig(DiffusionConfig):
     # Action space.
     action_space: str = "ee_delta"
     action_position_scale: float = 0.01
+    kinematics_task: str | None = None
 
     # Physical-consistency loss.
     lambda_phys: float = 1.0
@@ -206,6 +221,9 @@ class GeodiffConfig(DiffusionConfig):
             )
         if self.action_space not in ACTION_SPACES:
             raise ValueError(f"`action_space` must be one of {ACTION_SPACES}, got {self.action_space!r}.")
+        if self.action_space == "joint" and not self.kinematics_task:
+            raise ValueError("`action_space='joint'` needs `kinematics_task` (door, hammer or pen) for the FK.")
+        self.geometry_params()  # GeometryParams validates every clustering/selection field by name
         if self.inference_scheduler_type not in ("DDPM", "DDIM"):
             raise ValueError(
                 f"`inference_scheduler_type` must be 'DDPM' or 'DDIM', got {self.inference_scheduler_type!r}."
@@ -247,12 +265,18 @@ class GeodiffConfig(DiffusionConfig):
         return self.horizon - self.n_obs_steps + 1
 
     def geometry_params(self) -> GeometryParams:
-        """The ``geometry.GeometryParams`` these fields describe (other fields at their defaults)."""
+        """The ``geometry.GeometryParams`` these fields describe."""
         return GeometryParams(
             eps=self.cluster_eps,
             min_samples=self.cluster_min_samples,
             ee_exclusion_radius=self.ee_exclusion_radius,
             max_clusters=self.max_clusters,
+            max_target_radius=self.max_target_radius,
+            arm_contact_margin=self.arm_contact_margin,
+            arm_height_margin=self.arm_height_margin,
+            target_region_low=tuple(self.target_region_low),
+            target_region_high=tuple(self.target_region_high),
+            grasp_offset=tuple(self.grasp_offset),
         )
 
     @property

@@ -154,6 +154,13 @@ class GeodiffModel(DiffusionModel):
         self.inference_scheduler = _make_noise_scheduler(config.inference_scheduler_type, **scheduler_kwargs)
         self.num_inference_steps = config.num_inference_steps or config.num_train_timesteps
 
+        # Joint-space actions (Adroit): differentiable FK to palm positions, for scoring and loss.
+        self.joint_kinematics = None
+        if config.action_space == "joint":
+            from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+
+            self.joint_kinematics = AdroitForwardKinematics(config.kinematics_task)
+
         self.register_buffer("pointcloud_low", torch.full((3,), -1.0))
         self.register_buffer("pointcloud_high", torch.full((3,), 1.0))
         self.register_buffer("action_offset", torch.zeros(action_dim))
@@ -271,6 +278,9 @@ class GeodiffModel(DiffusionModel):
         """(..., H, A) normalized actions -> (..., T, 3) end-effector positions in metres (eq. 3)."""
         cfg = self.config
         future = self.unnormalize_actions(normalized_actions[..., cfg.n_obs_steps - 1 :, :])
+        if self.joint_kinematics is not None:
+            # Absolute joint targets -> palm positions of the commanded configuration.
+            return self.joint_kinematics.positions(future)
         start = ee_position.reshape(ee_position.shape[:1] + (1,) * (future.ndim - 3) + (3,))
         start = start.expand(future.shape[:-2] + (3,))
         return physics.actions_to_positions(

@@ -11,7 +11,9 @@ and the physics terms need metres. The model normalizes them per xyz channel its
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+import json
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -50,10 +52,13 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
     pointcloud_key: str = "observation.pointcloud"
     geometry_key: str = "observation.geometry"
     state_position_slice: tuple[int, int] = (0, 3)
-    eps: float = geometry.GeometryParams.eps
-    min_samples: int = geometry.GeometryParams.min_samples
-    ee_exclusion_radius: float = geometry.GeometryParams.ee_exclusion_radius
-    max_clusters: int = geometry.GeometryParams.max_clusters
+    # ``dataclasses.asdict(GeometryParams)``; saved with the checkpoint, so eval clusters exactly
+    # like the dataset did.
+    geometry_params: dict[str, Any] = field(default_factory=lambda: dataclasses.asdict(geometry.GeometryParams()))
+
+    def __post_init__(self):
+        params = {k: tuple(v) if isinstance(v, list) else v for k, v in self.geometry_params.items()}
+        self._params = geometry.GeometryParams(**params)
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         if self.geometry_key in observation:
@@ -65,39 +70,26 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
             )
         if OBS_STATE not in observation:
             raise KeyError(f"GeoDiff needs `{OBS_STATE}` (end-effector position) to compute `{self.geometry_key}`.")
-        cloud = torch.as_tensor(observation[self.pointcloud_key])
+        cloud = torch.as_tensor(observation[self.pointcloud_key])[..., :3]  # xyz of (P, 3) or (P, 6) clouds
         state = torch.as_tensor(observation[OBS_STATE])
         start, stop = self.state_position_slice
         lead_shape = cloud.shape[:-2]
         flat_cloud = cloud.reshape(-1, *cloud.shape[-2:])
         flat_ee = state[..., start:stop].reshape(-1, 3)
         features, robot_mask = geometry.geometric_features_batch(
-            flat_cloud, flat_ee, self._params(), return_robot_mask=True
+            flat_cloud, flat_ee, self._params, return_robot_mask=True
         )
         observation = dict(observation)
         observation[self.geometry_key] = features.reshape(*lead_shape, -1).to(cloud.device)
         observation[ROBOT_MASK_KEY] = robot_mask.reshape(*lead_shape, -1).to(cloud.device)
         return observation
 
-    def _params(self) -> geometry.GeometryParams:
-        if not hasattr(self, "_cached_params"):
-            self._cached_params = geometry.GeometryParams(
-                eps=self.eps,
-                min_samples=self.min_samples,
-                ee_exclusion_radius=self.ee_exclusion_radius,
-                max_clusters=self.max_clusters,
-            )
-        return self._cached_params
-
     def get_config(self) -> dict[str, Any]:
         return {
             "pointcloud_key": self.pointcloud_key,
             "geometry_key": self.geometry_key,
             "state_position_slice": list(self.state_position_slice),
-            "eps": self.eps,
-            "min_samples": self.min_samples,
-            "ee_exclusion_radius": self.ee_exclusion_radius,
-            "max_clusters": self.max_clusters,
+            "geometry_params": json.loads(json.dumps(dataclasses.asdict(self._params))),
         }
 
     def transform_features(
@@ -133,10 +125,7 @@ def make_geodiff_pre_post_processors(
                 pointcloud_key=config.pointcloud_key,
                 geometry_key=config.geometry_key,
                 state_position_slice=tuple(config.state_position_slice),
-                eps=config.cluster_eps,
-                min_samples=config.cluster_min_samples,
-                ee_exclusion_radius=config.ee_exclusion_radius,
-                max_clusters=config.max_clusters,
+                geometry_params=dataclasses.asdict(config.geometry_params()),
             )
         )
     input_steps += [steps.to_device, steps.normalize]

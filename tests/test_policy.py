@@ -339,3 +339,33 @@ def test_plugin_discovery_registers_policy_and_env_like_lerobot_train():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["GeodiffPolicy", "True"]
+
+
+# ---- joint-space actions (Adroit) ---------------------------------------------------------------
+
+
+def test_joint_action_space_needs_a_kinematics_task():
+    with pytest.raises(ValueError, match="kinematics_task"):
+        GeodiffConfig(action_space="joint")
+
+
+def test_joint_actions_are_scored_through_forward_kinematics(rng):
+    from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+
+    cfg = make_config(action_space="joint", kinematics_task="door")
+    cfg.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (31,))
+    cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (28,))}
+    stats = make_stats()
+    stats["observation.state"] = {"min": -torch.ones(31), "max": torch.ones(31)}
+    stats["action"] = {"min": -torch.ones(28), "max": torch.ones(28)}
+    policy = GeodiffPolicy(cfg, dataset_stats=stats)
+    actions = torch.rand(2, 5, cfg.horizon, 28) * 2 - 1
+    positions = policy.diffusion.future_positions(actions, torch.zeros(2, 3))
+    expected = AdroitForwardKinematics("door").positions(actions[..., cfg.n_obs_steps - 1 :, :])
+    assert positions.shape == (2, 5, cfg.future_steps, 3)
+    assert torch.allclose(positions, expected)
+    batch = _batch(cfg, rng, batch_size=2)
+    batch["observation.state"] = torch.rand(2, cfg.n_obs_steps, 31) * 2 - 1
+    batch["action"] = torch.rand(2, cfg.horizon, 28) * 2 - 1
+    loss, logs = policy.forward(batch)
+    assert torch.isfinite(loss) and logs["loss_cont"] > 0
