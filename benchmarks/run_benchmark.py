@@ -8,7 +8,9 @@ paper's ablations on the same demos, seeds and episodes; write tables and plots.
     python benchmarks/run_benchmark.py --profile quick --stages report  # re-render from the cache
     python benchmarks/run_benchmark.py --list                            # profiles and methods
 
-Stages: data (make_metaworld_dataset.py, 5N scripted rollouts, best N kept, clouds + RGB) ->
+Tasks: Meta-World v3 names (pick-place-v3) and adroit-door / adroit-hammer / adroit-pen.
+Stages: data (make_metaworld_dataset.py: 5N scripted rollouts, or make_adroit_dataset.py: 5N
+MPPI rollouts; best N kept, clouds + RGB) ->
 train (lerobot-train --config_path=configs/policy/<method>.json, one run per method, task,
 seed) -> eval (lerobot_geodiff.evaluation: lerobot-eval's rollout with success, S(tau), collision
 rate and time per decision, on held-out layouts and on the demos' own layouts, final checkpoint
@@ -46,7 +48,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--profile", default="quick", choices=sorted(PROFILES))
     parser.add_argument("--output", type=Path, help="results directory (default: results/<profile>)")
-    parser.add_argument("--tasks", type=_csv, help="comma-separated Meta-World tasks (default: the profile's)")
+    parser.add_argument("--tasks", type=_csv, help="comma-separated tasks: Meta-World v3 names, adroit-door, adroit-hammer, adroit-pen "
+                        "(default: the profile's)")
     parser.add_argument("--methods", type=_csv, help=f"comma-separated methods from: {', '.join(METHODS)}")
     parser.add_argument("--seeds", type=lambda s: tuple(int(v) for v in _csv(s)), help="training seeds, e.g. 0,1,2")
     parser.add_argument("--steps", type=int, help="training steps (replaces the profile's steps/epochs)")
@@ -104,7 +107,7 @@ def main(argv=None) -> int:
     try:
         inv = run_benchmark(profile, output, stages=tuple(args.stages),
                             log=lambda msg: print(f"[{time.perf_counter() - start:7.0f}s] {msg}", flush=True))
-    except BenchmarkError as err:
+    except (BenchmarkError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(json.dumps({"output": str(output), "trained": inv.trained, "train_cached": inv.train_cached,

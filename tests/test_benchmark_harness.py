@@ -109,14 +109,50 @@ def test_method_configs_match_their_definitions():
     assert not PROFILES["paper"].wants_convergence("soccer-v3", "geodiff")
 
 
+def test_suites_name_tasks_and_dictate_policy_fields():
+    from benchmarks.harness.suites import ADROIT, METAWORLD, check_tasks, suite_for_task
+
+    assert suite_for_task("pick-place-v3") is METAWORLD and suite_for_task("adroit-hammer") is ADROIT
+    assert ADROIT.env_task("adroit-pen") == "pen" and METAWORLD.env_task("soccer-v3") == "soccer-v3"
+    assert ADROIT.dataset_root(Path("/d"), "adroit-door") == Path("/d/door")
+    with pytest.raises(ValueError, match="adroit-door"):
+        suite_for_task("door")
+    with pytest.raises(ValueError, match="unknown Adroit task"):
+        suite_for_task("adroit-relocate")
+    with pytest.raises(ValueError, match="pick-plac-v3"):
+        check_tasks(["pick-place-v3", "pick-plac-v3"])
+    check_tasks(["pick-place-v3", "adroit-door"])
+
+    # An Adroit dataset's meta: joint actions, its own clustering -> the geodiff fields to pass.
+    from lerobot_geodiff.data.adroit_dataset import adroit_geometry_params
+    import dataclasses
+
+    meta = {"action_space": "joint", "kinematics": {"task": "door"}, "env": {"task": "door"},
+            "geometry_params": json.loads(json.dumps(dataclasses.asdict(adroit_geometry_params("policy"))))}
+    overrides = ADROIT.geodiff_overrides(meta)
+    # (eps 0.05 / min_samples 3 / max_clusters 4 are also GeodiffConfig's defaults; the 10 cm palm
+    # exclusion is Adroit's own.)
+    assert overrides == {"action_space": "joint", "kinematics_task": "door", "ee_exclusion_radius": 0.10}
+    # Meta-World datasets use GeodiffConfig's defaults: nothing to pass, command lines unchanged.
+    from lerobot_geodiff.geometry import GeometryParams
+
+    default_meta = {"action_space": "ee_delta",
+                    "geometry_params": json.loads(json.dumps(dataclasses.asdict(GeometryParams())))}
+    assert METAWORLD.geodiff_overrides(default_meta) == {}
+    cmd = ADROIT.dataset_command("adroit-door", Path("/d"), "local/x", demos=2, candidate_factor=1, max_steps=500,
+                                 num_points=64, extra={"samples": 8, "allow-failures": True, "resume": False})
+    assert cmd[cmd.index("--tasks") + 1] == "door" and cmd[cmd.index("--max-steps") + 1] == "200"
+    assert "--allow-failures" in cmd and cmd[cmd.index("--samples") + 1] == "8" and "--resume" not in cmd
+
+
 # ---------------------------------------------------------------------------------------------
 # end to end on the tiny profile
 
 
-def _cli(output: Path, *extra: str) -> dict:
+def _cli(output: Path, *extra: str, profile: str = "tiny") -> dict:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
            "OMP_WAIT_POLICY": "PASSIVE", "WANDB_MODE": "offline"}
-    out = subprocess.run([sys.executable, str(CLI), "--profile", "tiny", "--output", str(output), *extra],
+    out = subprocess.run([sys.executable, str(CLI), "--profile", profile, "--output", str(output), *extra],
                          capture_output=True, text=True, env=env, timeout=900)
     assert out.returncode == 0, f"run_benchmark failed:\n{out.stdout[-4000:]}\n{out.stderr[-6000:]}"
     return json.loads((output / "last_invocation.json").read_text())
@@ -216,3 +252,28 @@ def test_rollout_reproduces_lerobot_eval(tiny_run):
     assert theirs["seed"] == seed
     assert theirs["success"] == ours["episodes"][0]["success"]
     assert theirs["sum_reward"] == pytest.approx(ours["episodes"][0]["sum_reward"], rel=1e-6, abs=1e-9)
+
+
+def test_tiny_adroit_profile_end_to_end(tmp_path):
+    """Adroit door through the same harness: MPPI demos, GeoDiff on joint actions (FK), LeRobot DP."""
+    output = tmp_path / "tiny-adroit"
+    first = _cli(output, profile="tiny-adroit")
+    assert first["trained"] == 2 and first["evaluated"] == 9
+    for name in OUTPUT_FILES:
+        assert (output / name).is_file(), name
+    res = json.loads((output / "results.json").read_text())
+    task = "adroit-door"
+    assert res["datasets"][task]["suite"] == "adroit" and res["datasets"][task]["env_type"] == "adroit_pc"
+    runs = {r["method"]: r for r in res["runs"]}
+    geodiff = runs["geodiff"]["policy_config"]
+    assert geodiff["action_space"] == "joint" and geodiff["kinematics_task"] == "door"
+    assert geodiff["cluster_eps"] == pytest.approx(0.05) and geodiff["ee_exclusion_radius"] == pytest.approx(0.10)
+    for variant in ("geodiff", "dp", "wo_physics_selection"):
+        assert res["results"][variant][task]["heldout"]["n_episodes"] == 1
+    evals = [e for e in res["evaluations"] if e["task"] == task]
+    assert {e["env"]["task"] for e in evals} == {"door"} and all(e["env"]["episode_length"] == 20 for e in evals)
+    assert set(res["overall_by_suite"]) == {"adroit"}
+    md = (output / "results.md").read_text()
+    assert "| Dexterous Hand | adroit-door |" in md and "73.33" in md and "paper: Adroit" in md
+    selection = np.load(next(output.rglob("heldout-step2-selection.npz")))
+    assert selection["positions"].shape[1] == 5  # N candidates mapped to palm positions by FK

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     import lerobot_geodiff  # noqa: F401
-    from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnvConfig
+    from benchmarks.harness.suites import env_config
     from lerobot_geodiff.evaluation import CollisionCriterion, evaluate_checkpoint, json_ready
     from lerobot_geodiff.geometry import GeometryParams
 
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         criterion_kwargs = dict(item["criterion"])
         criterion_kwargs["geometry_params"] = GeometryParams(**criterion_kwargs["geometry_params"])
         criterion = CollisionCriterion(**criterion_kwargs)
-        env_cfg = MetaworldPointCloudEnvConfig(**item["env_kwargs"])
+        env_cfg = env_config(item.get("env_type", "metaworld_pc"), item["env_kwargs"])
         usage0 = resource.getrusage(resource.RUSAGE_SELF)
         print(f"evaluating {item['variant']} {item['task']} seed {item['seed']} step {item['step']} "
               f"{item['split']} ({len(item['seeds'])} episodes)", flush=True)
@@ -87,8 +87,9 @@ def main(argv: list[str] | None = None) -> int:
             episode.pop("selection_record", None)
         payload = {
             "key": item["key"],
-            "item": {k: item[k] for k in ("variant", "task", "seed", "step", "final", "split", "seeds", "checkpoint",
-                                          "overrides", "env_kwargs", "sigma_s")},
+            "item": {**{k: item[k] for k in ("variant", "task", "seed", "step", "final", "split", "seeds", "checkpoint",
+                                             "overrides", "env_kwargs", "sigma_s")},
+                     "env_type": item.get("env_type", "metaworld_pc")},
             **json_ready(result),
             "job_wall_s": time.perf_counter() - start,
             "job_cpu_s": (usage1.ru_utime + usage1.ru_stime) - (usage0.ru_utime + usage0.ru_stime),

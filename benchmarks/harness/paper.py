@@ -13,7 +13,7 @@ TABLE_II = {
     "geodiff": {"Meta-World(50)": 88.65, "Adroit": 70.78, "DexArt": 71.08, "Avg.": 86.48},
 }
 
-# Table III, Meta-World rows: task -> (category, {method: SR %}).
+# Table III: task -> (category, {method: SR %}).
 TABLE_III = {
     "pick-place-v3": ("Placement", {"dp": 12.3, "dp3": 63.0, "geodiff": 85.33}),
     "shelf-place-v3": ("Placement", {"dp": 5.0, "dp3": 43.33, "geodiff": 72.0}),
@@ -25,7 +25,13 @@ TABLE_III = {
     "hand-insert-v3": ("Reaching", {"dp": 4.33, "dp3": 13.0, "geodiff": 40.0}),
     "soccer-v3": ("Reaching", {"dp": 12.33, "dp3": 27.67, "geodiff": 56.67}),
     "bin-picking-v3": ("Reaching", {"dp": 15.67, "dp3": 74.0, "geodiff": 80.0}),
+    # Adroit rows (the paper's demos come from VRL3 agents; ours from an MPPI expert).
+    "adroit-door": ("Dexterous Hand", {"dp": 45.0, "dp3": 70.0, "geodiff": 73.33}),
+    "adroit-hammer": ("Dexterous Hand", {"dp": 42.33, "dp3": 85.67, "geodiff": 90.0}),
+    "adroit-pen": ("Dexterous Hand", {"dp": 22.67, "dp3": 46.0, "geodiff": 49.0}),
 }
+# Table II column of each benchmark suite (benchmarks.harness.suites).
+TABLE_II_COLUMN = {"metaworld": "Meta-World(50)", "adroit": "Adroit"}
 
 # Table IV: S(tau) and collision rate CR (%), "w/o" physics-aware evaluation vs GeoDiff.
 TABLE_IV = {
@@ -36,8 +42,9 @@ TABLE_IV = {
 }
 
 FIGURE_NOTES = {
-    "fig4": "GeoDiff plateaus within 200-400 epochs, DP3 400-600, DP 1000-1200; on pick-place GeoDiff "
-    "reaches 80%+ SR within 400 epochs while DP3 stays below 60% and DP below 30%.",
+    "fig4": "Pick-place, Adroit door and DexArt faucet: GeoDiff plateaus within 200-400 epochs, DP3 400-600, "
+    "DP 1000-1200; on pick-place GeoDiff reaches 80%+ SR within 400 epochs while DP3 stays below 60% and DP "
+    "below 30%.",
     "fig5": "Five Meta-World tasks; removing the cloud (proprio-only) or the clusters (w/o cluster) "
     "degrades Placement and Reaching most; on Push&Pull (handle-pull, stick-pull) the gain comes "
     "mainly from physics-aware evaluation.",

@@ -2,12 +2,18 @@
 
 ``tiny``   the test suite's end-to-end run (1 task, a trained pair + one inference-time ablation,
            2 training steps, 1 short episode per evaluation). Numbers are meaningless.
+``tiny-adroit``  the same on Adroit door (a 2-episode, 20-step MPPI dataset; GeoDiff on joint
+           actions through forward kinematics). Numbers are meaningless.
 ``quick``  all methods on 2 tasks within 60 minutes on an idle 2-core CPU machine; a smoke-scale
            run of the full protocol whose numbers are labelled as such (see ``QUICK`` for the
            sizing, ``QUICK_SIZING``). Not comparable with the paper: ~20 epochs instead of 1000.
-``paper``  the paper's settings for a GPU machine: the ten Table III tasks, 10 demos (best 10 of
-           50), 1000 epochs at batch 128, the 512-1024-2048 U-Net, 3 training seeds, 50 held-out
-           episodes per task and seed, Meta-World's 500-step horizon.
+``paper``  the paper's settings for a GPU machine: the ten Meta-World and three Adroit tasks of
+           Table III, 10 demos (best 10 of 50), 1000 epochs at batch 128, the 512-1024-2048
+           U-Net, 3 training seeds, 50 held-out episodes per task and seed, each benchmark's own
+           horizon (Meta-World 500 steps, Adroit 200).
+
+Task names: Meta-World v3 names, and ``adroit-door`` / ``adroit-hammer`` / ``adroit-pen``
+(``benchmarks.harness.suites``). Episode lengths and demo caps are clipped to the suite's horizon.
 
 Every profile evaluates the final checkpoint on held-out layouts (seeds from ``eval_seed``, which
 no demo used: demos draw from ``[0, candidate_factor * demos)``) and on the demos' own layouts
@@ -22,7 +28,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-TABLE_III_TASKS = (
+TABLE_III_METAWORLD_TASKS = (
     "pick-place-v3",
     "shelf-place-v3",
     "pick-out-of-hole-v3",
@@ -34,6 +40,8 @@ TABLE_III_TASKS = (
     "soccer-v3",
     "bin-picking-v3",
 )
+TABLE_III_ADROIT_TASKS = ("adroit-door", "adroit-hammer", "adroit-pen")
+TABLE_III_TASKS = TABLE_III_METAWORLD_TASKS + TABLE_III_ADROIT_TASKS
 ALL_METHODS = ("geodiff", "dp", "dp3", "proprio_only", "wo_cluster", "wo_physics_selection", "wo_physics_loss")
 
 
@@ -45,8 +53,10 @@ class Profile:
         name, label: identifier and the caption printed above every table.
         tasks, methods, train_seeds: what is run (``lerobot-train --seed``).
         demos, candidate_factor, demo_max_steps, num_points: dataset generation
-            (``datasets_scripts/make_metaworld_dataset.py``: best ``demos`` of
-            ``candidate_factor * demos`` scripted rollouts, ``num_points`` per cloud).
+            (``datasets_scripts/make_metaworld_dataset.py`` / ``make_adroit_dataset.py``: best
+            ``demos`` of ``candidate_factor * demos`` expert rollouts, ``num_points`` per cloud).
+        dataset_args: per suite (``metaworld`` / ``adroit``), extra generator flags, e.g.
+            ``{"adroit": {"samples": 8, "allow-failures": True}}`` (True = bare flag).
         batch_size: training batch.
         steps / epochs: training length; ``epochs`` (passes over the dataset's frames) wins when
             set, giving ``ceil(epochs * frames / batch_size)`` steps per task.
@@ -57,7 +67,8 @@ class Profile:
         convergence_episodes: held-out episodes per intermediate checkpoint (a prefix of the
             final evaluation's seeds, so the final point is read from it).
         convergence_tasks, convergence_methods: where intermediate checkpoints are evaluated
-            (None = everywhere; the paper's Fig. 4 shows pick-place for DP, DP3 and GeoDiff).
+            (None = everywhere; the paper's Fig. 4 shows pick-place and Adroit door (and DexArt
+            faucet) for DP, DP3 and GeoDiff).
         episode_length: env steps before truncation.
         device: ``--policy.device`` for training and evaluation.
         num_workers: ``lerobot-train --num_workers``.
@@ -76,6 +87,7 @@ class Profile:
     candidate_factor: int = 5
     demo_max_steps: int = 500
     num_points: int = 512
+    dataset_args: dict[str, dict[str, Any]] = field(default_factory=dict)
     batch_size: int = 64
     steps: int | None = None
     epochs: int | None = None
@@ -162,6 +174,17 @@ TINY = Profile(
     },
 )
 
+TINY_ADROIT = TINY.replace(
+    name="tiny-adroit",
+    label="tiny-adroit (test-suite smoke run on Adroit door: 2 unfiltered 20-step MPPI demos, 2 training steps, "
+    "1 episode of 20 steps; numbers are meaningless)",
+    tasks=("adroit-door",),
+    candidate_factor=1,
+    demo_max_steps=20,
+    # A small, unfiltered planner: the test checks the plumbing, not the expert (benchmarks/bench_adroit.py).
+    dataset_args={"adroit": {"samples": 8, "horizon": 8, "expert-retries": 0, "allow-failures": True}},
+)
+
 QUICK_SIZING = """Sizing of ``quick`` (to fit 60 minutes on an idle 2-core CPU machine).
 
 Measured on the 2-core development machine while other jobs loaded it (load average 4-5, so wall
@@ -219,19 +242,22 @@ QUICK = Profile(
 PAPER_SIZING = """Rough cost of ``paper`` (an estimate from the CPU measurements, not measured on a GPU).
 
 Training: 1000 epochs at batch 128 are ceil(1000 * frames / 128) steps: 4047 (pick-place, 518
-frames) to ~8900 (pick-out-of-hole, 1142 frames) per run; 6 trained methods x 10 tasks x 3
-seeds = 180 runs. Loading costs ~6 ms per sample (0.8 CPU-s per batch, spread over 8 workers),
-so a GPU step is data-bound near ~0.1 s: ~10-15 min per run, ~30-45 GPU-hours in all.
-Evaluation: 7 variants x 10 tasks x 3 seeds x (50 + 10) episodes + Fig. 4 (pick-place, 3
-methods, 9 intermediate checkpoints x 20 episodes) ~ 13,000 episodes of <= 500 steps at ~40 ms
-per step (env rendering and clustering are CPU work): <= 20 s each, ~70 CPU-hours, ~6 h with
-``eval_jobs=12`` on 16 cores.
+frames) to ~8900 (pick-out-of-hole, 1142 frames) per run; 6 trained methods x 13 tasks x 3
+seeds = 234 runs (Adroit demos: 10 MPPI episodes of <= 200 steps, ~1,000-2,000 frames).
+Loading costs ~6 ms per sample (0.8 CPU-s per batch, spread over 8 workers), so a GPU step is
+data-bound near ~0.1 s: ~10-15 min per run, ~40-60 GPU-hours in all.
+Adroit data: ~82 min for the three 10-of-50 sets on one core (extrapolated from
+benchmarks/bench_adroit.py's MPPI cost, 0.11-0.26 s a step; not run).
+Evaluation: 7 variants x 13 tasks x 3 seeds x (50 + 10) episodes + Fig. 4 (pick-place and
+Adroit door, 3 methods, 9 intermediate checkpoints x 20 episodes) ~ 17,500 episodes of <= 500
+steps at ~40 ms per step (env rendering and clustering are CPU work): <= 20 s each, ~90
+CPU-hours, ~8 h with ``eval_jobs=12`` on 16 cores.
 """
 
 PAPER = Profile(
     name="paper",
     label=(
-        "paper (Table III tasks, 10 demos = best 10 of 50, 1000 epochs at batch 128, U-Net 512-1024-2048, "
+        "paper (Table III Meta-World + Adroit tasks, 10 demos = best 10 of 50, 1000 epochs at batch 128, U-Net 512-1024-2048, "
         "3 training seeds, 50 held-out + 10 demo-layout episodes, 500-step episodes)"
     ),
     tasks=TABLE_III_TASKS,
@@ -244,7 +270,7 @@ PAPER = Profile(
     eval_episodes=50,
     demo_episodes=10,
     convergence_episodes=20,
-    convergence_tasks=("pick-place-v3",),
+    convergence_tasks=("pick-place-v3", "adroit-door"),
     convergence_methods=("dp", "dp3", "geodiff"),
     episode_length=500,
     device="cuda",
@@ -256,7 +282,7 @@ PAPER = Profile(
     sizing=PAPER_SIZING,
 )
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, QUICK, PAPER)}
+PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, QUICK, PAPER)}
 
 
 def get_profile(name: str) -> Profile:

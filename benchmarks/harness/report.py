@@ -25,6 +25,7 @@ import numpy as np
 from benchmarks.harness import paper
 from benchmarks.harness.methods import ABLATION_METHODS, MAIN_METHODS, METHODS, REPO_ROOT, Method
 from benchmarks.harness.profiles import Profile
+from benchmarks.harness.suites import SUITES, suite_for_task
 from lerobot_geodiff.evaluation import expert_chunk_smoothness, summarize, wilson_interval
 
 PROTOCOL = {
@@ -182,11 +183,10 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
             }
         results[method.key] = per_task
 
-    overall = {}
-    for method in methods:
-        rows = [r for r in results[method.key].values() if r["heldout"]]
+    def overall_of(method_key: str, tasks: list[str]) -> dict[str, Any] | None:
+        rows = [results[method_key][t] for t in tasks if t in results[method_key] and results[method_key][t]["heldout"]]
         if not rows:
-            continue
+            return None
 
         def mean_of(split, key):
             vals = [r[split][key] for r in rows if r.get(split) and r[split].get(key) is not None]
@@ -196,7 +196,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
         n = sum(r["heldout"]["n_episodes"] for r in rows)
         dwins = sum(r["demo"]["successes"] for r in rows if r["demo"])
         dn = sum(r["demo"]["n_episodes"] for r in rows if r["demo"])
-        overall[method.key] = {
+        return {
             "tasks": len(rows),
             "heldout_success_rate": mean_of("heldout", "success_rate"),
             "heldout_pooled_ci95": list(wilson_interval(wins, n)),
@@ -207,6 +207,15 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
             "decision_ms_mean": mean_of("heldout", "decision_ms_mean"),
             "step_ms_mean": mean_of("heldout", "step_ms_mean"),
         }
+
+    # Per benchmark suite (the paper's Table II columns), and over every task.
+    suite_tasks: dict[str, list[str]] = {}
+    for task in profile.tasks:
+        suite_tasks.setdefault(suite_for_task(task).name, []).append(task)
+    overall = {m.key: o for m in methods if (o := overall_of(m.key, list(profile.tasks)))}
+    overall_by_suite = {
+        suite: {m.key: o for m in methods if (o := overall_of(m.key, tasks))} for suite, tasks in suite_tasks.items()
+    }
 
     runs = []
     for (key, task, seed), (run, record) in sorted(records.items()):
@@ -249,6 +258,8 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
         "datasets": datasets_out,
         "results": results,
         "overall": overall,
+        "overall_by_suite": overall_by_suite,
+        "suite_tasks": suite_tasks,
         "paper": {"table_ii": paper.TABLE_II, "table_iii": paper.TABLE_III, "table_iv": paper.TABLE_IV,
                   "figures": paper.FIGURE_NOTES},
         "runs": runs,
@@ -294,18 +305,28 @@ def render_markdown(res: dict[str, Any]) -> str:
         "",
     ]
 
-    # Table II
-    lines += ["## Overall success rate (Table II layout)", "",
-              "| Method | held-out SR | demo-layout SR | paper: Meta-World(50) |", "|---|---|---|---|"]
+    # Table II: one column group per benchmark suite (older results.json files have no suites)
+    by_suite = res.get("overall_by_suite") or {"metaworld": overall}
+    suite_tasks = res.get("suite_tasks") or {"metaworld": tasks}
+    suites = [s for s in by_suite if by_suite[s]]
+    head = "| Method | " + " | ".join(
+        f"{SUITES[s].label} held-out SR | {SUITES[s].label} demo-layout SR | paper: {paper.TABLE_II_COLUMN[s]}"
+        for s in suites) + " |"
+    lines += ["## Overall success rate (Table II layout)", "", head, "|---" * (1 + 3 * len(suites)) + "|"]
     for m in MAIN_METHODS:
-        if m not in overall:
+        if not any(m in by_suite[s] for s in suites):
             continue
-        o = overall[m]
-        lines.append(f"| {label[m]} | {_pct(o['heldout_success_rate'])}{_ci(o['heldout_pooled_ci95'])} | "
-                     f"{_pct(o['demo_success_rate'])}{_ci(o['demo_pooled_ci95'])} | "
-                     f"{paper.TABLE_II[m]['Meta-World(50)']} |")
-    lines += ["", f"Ours: mean over {len(tasks)} task(s) ({', '.join(_short_task(t) for t in tasks)}); the paper "
-              "averages all 50 Meta-World tasks.", ""]
+        cells = []
+        for s in suites:
+            o = by_suite[s].get(m)
+            cells += [f"{_pct(o['heldout_success_rate'])}{_ci(o['heldout_pooled_ci95'])}" if o else "-",
+                      f"{_pct(o['demo_success_rate'])}{_ci(o['demo_pooled_ci95'])}" if o else "-",
+                      str(paper.TABLE_II[m][paper.TABLE_II_COLUMN[s]])]
+        lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
+    notes = [f"{SUITES[s].label}: mean over {len(suite_tasks[s])} task(s) "
+             f"({', '.join(_short_task(t) for t in suite_tasks[s])})" for s in suites]
+    lines += ["", "Ours: " + "; ".join(notes) + ". The paper averages all 50 Meta-World tasks and the 3 Adroit "
+              "tasks.", ""]
 
     # Table III
     main = [m for m in MAIN_METHODS if m in results]

@@ -4,7 +4,8 @@
 
 Layout under ``output``::
 
-    datasets/<task>-n<demos>-c<factor>-p<points>-m<max steps>/   LeRobotDataset v3 with clouds + RGB
+    datasets/<task>-n<demos>-c<factor>-p<points>-m<max steps>[-x<args hash>]/
+                              LeRobotDataset v3 with clouds + RGB (Adroit: in its <env task>/ subfolder)
     runs/<task>/<method>/seed<k>-<train key>/
         train/                lerobot-train --output_dir (checkpoints/<step>/pretrained_model)
         train.log, train.json log and done-marker (exact command, key, wall/CPU seconds)
@@ -41,9 +42,9 @@ from typing import Any
 
 from benchmarks.harness.methods import METHODS, REPO_ROOT, Method, get_methods, trained_methods
 from benchmarks.harness.profiles import Profile
+from benchmarks.harness.suites import Suite, check_tasks, suite_for_task
 
 BIN = Path(sys.executable).parent
-DATASET_SCRIPT = REPO_ROOT / "datasets_scripts" / "make_metaworld_dataset.py"
 EVAL_FORMAT_VERSION = 1
 STAGES = ("data", "train", "eval", "report")
 
@@ -134,6 +135,18 @@ class DatasetInfo:
     info: dict[str, Any]
 
     @property
+    def suite(self) -> Suite:
+        return suite_for_task(self.task)
+
+    @property
+    def env_task(self) -> str:
+        return self.suite.env_task(self.task)
+
+    @property
+    def env_type(self) -> str:
+        return self.suite.env_type
+
+    @property
     def num_frames(self) -> int:
         return int(self.info["total_frames"])
 
@@ -147,7 +160,7 @@ class DatasetInfo:
 
     @property
     def kept_seeds(self) -> list[int]:
-        return sorted(int(s) for s in self.meta["tasks"][self.task]["kept_seeds"])
+        return sorted(int(s) for s in self.meta["tasks"][self.env_task]["kept_seeds"])
 
     @property
     def candidate_seed_range(self) -> list[int]:
@@ -155,17 +168,17 @@ class DatasetInfo:
 
     def env_kwargs(self, use_pixels: bool, episode_length: int) -> dict[str, Any]:
         env = self.meta.get("env", {})
-        kwargs = {"task": self.task, "num_points": self.num_points, "use_pixels": bool(use_pixels),
-                  "episode_length": int(episode_length)}
+        kwargs = {"task": self.env_task, "num_points": self.num_points, "use_pixels": bool(use_pixels),
+                  "episode_length": min(int(episode_length), self.suite.max_episode_length)}
         for key in ("camera_names", "depth_height", "depth_width", "image_height", "image_width"):
             if key in env:
                 kwargs[key] = env[key]
         return kwargs
 
     def summary(self) -> dict[str, Any]:
-        task_meta = self.meta["tasks"][self.task]
+        task_meta = self.meta["tasks"][self.env_task]
         return {
-            "task": self.task, "root": str(self.root), "repo_id": self.repo_id, "frames": self.num_frames,
+            "task": self.task, "suite": self.suite.name, "env_type": self.env_type, "root": str(self.root), "repo_id": self.repo_id, "frames": self.num_frames,
             "episodes": int(self.info["total_episodes"]), "num_points": self.num_points, "sigma_s": self.sigma_s,
             "d_max": self.meta.get("d_max"), "kept_seeds": self.kept_seeds,
             "candidate_seed_range": self.candidate_seed_range,
@@ -176,29 +189,38 @@ class DatasetInfo:
 
 
 def dataset_name(profile: Profile, task: str) -> str:
-    return f"{task}-n{profile.demos}-c{profile.candidate_factor}-p{profile.num_points}-m{profile.demo_max_steps}"
+    suite = suite_for_task(task)
+    steps = min(profile.demo_max_steps, suite.max_episode_length)
+    name = f"{task}-n{profile.demos}-c{profile.candidate_factor}-p{profile.num_points}-m{steps}"
+    extra = profile.dataset_args.get(suite.name)
+    return name + (f"-x{stable_hash(extra, 6)}" if extra else "")
+
+
+def dataset_dir(output: Path, task: str, name: str) -> Path:
+    return suite_for_task(task).dataset_root(output / "datasets" / name, task)
 
 
 def load_dataset_info(task: str, name: str, root: Path) -> DatasetInfo | None:
     meta = read_json(root / "meta" / "geodiff.json")
     info = read_json(root / "meta" / "info.json")
-    if not meta or not info or task not in meta.get("tasks", {}):
+    if not meta or not info or suite_for_task(task).env_task(task) not in meta.get("tasks", {}):
         return None
     return DatasetInfo(task, name, root, f"local/geodiff_bench_{name.replace('-', '_')}", meta, info)
 
 
 def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None]) -> tuple[DatasetInfo, dict]:
-    """The task's demos (``make_metaworld_dataset.py --image``; cached, resumable)."""
+    """The task's demos (the suite's generator with ``--image``; cached, resumable)."""
+    suite = suite_for_task(task)
     name = dataset_name(profile, task)
-    root = output / "datasets" / name
+    directory = output / "datasets" / name
+    root = suite.dataset_root(directory, task)
     cached = load_dataset_info(task, name, root)
     if cached is not None:
         return cached, {"cached": True}
     work = root.parent / (root.name + ".geodiff-work")
-    cmd = [sys.executable, str(DATASET_SCRIPT), "--tasks", task, "--episodes", str(profile.demos),
-           "--candidate-factor", str(profile.candidate_factor), "--max-steps", str(profile.demo_max_steps),
-           "--num-points", str(profile.num_points), "--image", "--output", str(root),
-           "--repo-id", f"local/geodiff_bench_{name.replace('-', '_')}", "--no-progress"]
+    cmd = suite.dataset_command(task, directory, f"local/geodiff_bench_{name.replace('-', '_')}", demos=profile.demos,
+                                candidate_factor=profile.candidate_factor, max_steps=profile.demo_max_steps,
+                                num_points=profile.num_points, extra=profile.dataset_args.get(suite.name, {}))
     if root.exists() or work.exists():
         cmd.append("--resume")
     log(f"[data] {task}: generating {profile.demos} demos -> {root}")
@@ -250,6 +272,7 @@ def policy_overrides(profile: Profile, method: Method, dataset: DatasetInfo) -> 
                  **profile.type_overrides.get(policy_type, {})}
     if policy_type == "geodiff":
         overrides["pointcloud_num_points"] = dataset.num_points
+        overrides.update(dataset.suite.geodiff_overrides(dataset.meta))
     return overrides
 
 
@@ -353,6 +376,7 @@ class EvalItem:
     out: Path
     record_selection: bool
     env_kwargs: dict[str, Any]
+    env_type: str
     sigma_s: float
     criterion: dict[str, Any]
     overrides: dict[str, Any]
@@ -396,13 +420,16 @@ def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, da
             variant=method.key, task=run.task, seed=run.seed, step=step, final=is_final, split=split, seeds=seeds,
             checkpoint=run.checkpoint(step), out=out,
             record_selection=is_final and split == "heldout" and method.key == "geodiff",
-            env_kwargs=env_kwargs, sigma_s=dataset.sigma_s, criterion=criterion, overrides=dict(method.eval_overrides),
+            env_kwargs=env_kwargs, env_type=dataset.env_type, sigma_s=dataset.sigma_s, criterion=criterion, overrides=dict(method.eval_overrides),
         )
-        item.key = stable_hash({
+        key_payload = {
             "version": EVAL_FORMAT_VERSION, "train": run.key, "step": step, "seeds": seeds, "env": env_kwargs,
             "sigma_s": dataset.sigma_s, "criterion": criterion, "overrides": item.overrides,
             "device": profile.device, "record": item.record_selection,
-        })
+        }
+        if dataset.env_type != "metaworld_pc":  # Meta-World keys predate suites; keep them (and caches) valid
+            key_payload["env_type"] = dataset.env_type
+        item.key = stable_hash(key_payload)
         items.append(item)
     return items
 
@@ -475,6 +502,7 @@ def run_benchmark(
     unknown = set(stages) - set(STAGES)
     if unknown:
         raise ValueError(f"unknown stage(s) {sorted(unknown)}; stages: {', '.join(STAGES)}")
+    check_tasks(profile.tasks)
     output = Path(output).resolve()
     output.mkdir(parents=True, exist_ok=True)
     methods = get_methods(profile.methods)
@@ -495,7 +523,8 @@ def run_benchmark(
                 inv.datasets_cached += int(info["cached"])
                 inv.datasets_generated += int(not info["cached"])
             else:
-                dataset = load_dataset_info(task, dataset_name(profile, task), output / "datasets" / dataset_name(profile, task))
+                name = dataset_name(profile, task)
+                dataset = load_dataset_info(task, name, dataset_dir(output, task, name))
                 if dataset is None:
                     raise BenchmarkError(f"no dataset for {task} in {output}; run the 'data' stage")
             datasets[task] = dataset
