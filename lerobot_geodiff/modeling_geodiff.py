@@ -539,14 +539,15 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
     scripts); ``physics.physics_stats_from_dataset`` on the local dataset. The values are written
     into the config, so they are saved with the checkpoint.
     """
-    if config.sigma_s is not None and config.d_max is not None:
-        return
     stats: dict[str, Any] = {}
     root = getattr(dataset_meta, "root", None)
     if root is not None and (Path(root) / GEODIFF_META_RELPATH).is_file():
         stats = json.loads((Path(root) / GEODIFF_META_RELPATH).read_text())
         _check_geometry_params(config, stats.get("geometry_params"))
-    elif root is not None and config.needs_geometry:
+        _check_action_space(config, stats)
+    if config.sigma_s is not None and config.d_max is not None:
+        return
+    if not stats and root is not None and config.needs_geometry:
         from lerobot.datasets import LeRobotDataset
 
         logger.info("GeoDiff: %s missing, computing sigma_s and d_max from the dataset.", GEODIFF_META_RELPATH)
@@ -562,6 +563,29 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
         raise ValueError(
             "GeoDiff physics-aware selection needs `sigma_s` and `d_max` (eqs. 8-9): set "
             "--policy.sigma_s/--policy.d_max or train on a dataset with meta/geodiff.json."
+        )
+
+
+def _check_action_space(config: GeodiffConfig, meta: dict[str, Any]) -> None:
+    """The physics terms read actions as the dataset's action space (Adroit: joint targets)."""
+    recorded = meta.get("action_space")
+    if recorded is None:
+        return
+    fix = ""
+    if recorded == "joint":
+        task = (meta.get("kinematics") or {}).get("task")
+        fix = f" (--policy.action_space=joint --policy.kinematics_task={task})"
+    if recorded != config.action_space:
+        raise ValueError(
+            f"The dataset's actions are {recorded!r} but the policy reads them as {config.action_space!r}; "
+            f"physics-aware scoring and the physics loss would integrate the wrong positions. Set "
+            f"action_space={recorded!r}{fix}."
+        )
+    task = (meta.get("kinematics") or {}).get("task")
+    if recorded == "joint" and task and task != config.kinematics_task:
+        raise ValueError(
+            f"The dataset's forward kinematics are for {task!r}, the policy's kinematics_task is "
+            f"{config.kinematics_task!r}; set --policy.kinematics_task={task}."
         )
 
 

@@ -215,6 +215,25 @@ def test_default_geometry_preset_is_accepted_by_the_policy(tiny_dataset):
         _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10), table)
 
 
+def test_policy_refuses_to_read_joint_actions_as_end_effector_deltas(tiny_dataset):
+    """resolve_physics_constants checks the dataset's action space even when sigma_s/d_max are given."""
+    from types import SimpleNamespace
+
+    from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+    from lerobot_geodiff.modeling_geodiff import resolve_physics_constants
+
+    meta = SimpleNamespace(root=tiny_dataset, repo_id="local/x")
+    with pytest.raises(ValueError, match="action_space=joint --policy.kinematics_task=door"):
+        resolve_physics_constants(GeodiffConfig(ee_exclusion_radius=0.10, sigma_s=1e-3, d_max=0.5), meta)
+    with pytest.raises(ValueError, match="kinematics_task=door"):
+        resolve_physics_constants(GeodiffConfig(ee_exclusion_radius=0.10, action_space="joint",
+                                                kinematics_task="pen"), meta)
+    config = GeodiffConfig(ee_exclusion_radius=0.10, action_space="joint", kinematics_task="door")
+    resolve_physics_constants(config, meta)
+    recorded = load_geodiff_meta(tiny_dataset)
+    assert config.sigma_s == pytest.approx(recorded["sigma_s"]) and config.d_max == pytest.approx(recorded["d_max"])
+
+
 def test_only_successes_are_kept_when_required(tmp_path):
     calls: list = []
     config = tiny_config(tmp_path / "door", require_success=True, expert=fake_expert({1, 3}, calls=calls))
