@@ -20,6 +20,11 @@ from lerobot_geodiff.geometry import GeometryParams
 # Clustering defaults come from geometry.py, where they were measured on metaworld_pc clouds.
 _GEOMETRY_DEFAULTS = GeometryParams()
 ACTION_SPACES = ("ee_delta", "ee_absolute", "joint")
+# geometry.GeometryParams field -> GeodiffConfig field (the two DBSCAN parameters carry a prefix).
+GEOMETRY_CONFIG_FIELDS = {
+    name: {"eps": "cluster_eps", "min_samples": "cluster_min_samples"}.get(name, name)
+    for name in GeometryParams.__dataclass_fields__
+}
 
 
 @PreTrainedConfig.register_subclass("geodiff")
@@ -266,18 +271,20 @@ class GeodiffConfig(DiffusionConfig):
 
     def geometry_params(self) -> GeometryParams:
         """The ``geometry.GeometryParams`` these fields describe."""
-        return GeometryParams(
-            eps=self.cluster_eps,
-            min_samples=self.cluster_min_samples,
-            ee_exclusion_radius=self.ee_exclusion_radius,
-            max_clusters=self.max_clusters,
-            max_target_radius=self.max_target_radius,
-            arm_contact_margin=self.arm_contact_margin,
-            arm_height_margin=self.arm_height_margin,
-            target_region_low=tuple(self.target_region_low),
-            target_region_high=tuple(self.target_region_high),
-            grasp_offset=tuple(self.grasp_offset),
-        )
+        values = {name: getattr(self, field_name) for name, field_name in GEOMETRY_CONFIG_FIELDS.items()}
+        return GeometryParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+    def geometry_overrides(self, recorded: dict) -> dict:
+        """Config fields (name -> value) that differ from a recorded ``GeometryParams`` dict, e.g. a
+        dataset's ``meta/geodiff.json["geometry_params"]``: what to set to cluster like it."""
+        ours = self.geometry_params()
+        out = {}
+        for name, value in recorded.items():
+            if name in GEOMETRY_CONFIG_FIELDS:
+                mine = getattr(ours, name)
+                if (list(mine) if isinstance(mine, tuple) else mine) != (list(value) if isinstance(value, tuple) else value):
+                    out[GEOMETRY_CONFIG_FIELDS[name]] = value
+        return out
 
     @property
     def pointcloud_feature(self):

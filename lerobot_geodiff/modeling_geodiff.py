@@ -19,7 +19,6 @@ T future steps (H - S + 1), D geometric-feature dim, K max clusters.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import re
@@ -593,10 +592,11 @@ def _check_geometry_params(config: GeodiffConfig, recorded: dict | None) -> None
     """The stored observation.geometry was computed with the dataset's clustering parameters."""
     if not recorded or not config.use_clusters:
         return
-    ours = json.loads(json.dumps(dataclasses.asdict(config.geometry_params())))  # tuples -> lists
-    mismatched = {k: (v, recorded[k]) for k, v in ours.items() if k in recorded and recorded[k] != v}
-    if mismatched:
+    needed = config.geometry_overrides(recorded)
+    if needed:
+        mismatched = {name: (getattr(config, name), value) for name, value in needed.items()}
+        flags = " ".join(f"--policy.{name}={json.dumps(value).replace(' ', '')}" for name, value in needed.items())
         raise ValueError(
             "The dataset's observation.geometry was built with other clustering parameters "
-            f"(policy vs dataset): {mismatched}. Use the dataset's values or rebuild the dataset."
+            f"(policy vs dataset): {mismatched}. Use the dataset's values ({flags}) or rebuild the dataset."
         )

@@ -31,9 +31,6 @@ from benchmarks.harness.methods import REPO_ROOT
 ADROIT_PREFIX = "adroit-"
 ADROIT_TASKS = ("door", "hammer", "pen")
 
-# GeometryParams field -> GeodiffConfig field (the config prefixes the two DBSCAN parameters).
-GEOMETRY_TO_CONFIG = {"eps": "cluster_eps", "min_samples": "cluster_min_samples"}
-
 
 @dataclass(frozen=True)
 class Suite:
@@ -85,20 +82,11 @@ class Suite:
         """
         from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 
-        defaults = GeodiffConfig()
         overrides: dict[str, Any] = {}
         if meta.get("action_space") == "joint":
             overrides["action_space"] = "joint"
             overrides["kinematics_task"] = (meta.get("kinematics") or {}).get("task") or meta["env"]["task"]
-        for name, value in (meta.get("geometry_params") or {}).items():
-            field_name = GEOMETRY_TO_CONFIG.get(name, name)
-            if not hasattr(defaults, field_name):
-                continue
-            default = getattr(defaults, field_name)
-            if isinstance(default, tuple):
-                default = list(default)
-            if value != default:
-                overrides[field_name] = value
+        overrides.update(GeodiffConfig().geometry_overrides(meta.get("geometry_params") or {}))
         return overrides
 
 
