@@ -26,9 +26,11 @@ BIN = Path(sys.executable).parent
 EVAL_SEED = 100_000
 
 
-def run(cmd: list[str]) -> None:
+def run(cmd: list[str], threads: int | None = None) -> None:
     print("+ " + " ".join(cmd), flush=True)
     env = {"OMP_WAIT_POLICY": "PASSIVE", "MUJOCO_GL": "egl", **os.environ, "HF_HUB_OFFLINE": "1"}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     subprocess.run(cmd, check=True, env=env)
 
 
@@ -69,7 +71,10 @@ def main(argv: list[str] | None = None) -> dict:
     start = time.perf_counter()
     run([str(BIN / "lerobot-eval"), f"--policy.path={model_dir}", "--policy.device=cpu",
          "--env.type=metaworld_pc", f"--env.task={args.task}", f"--eval.n_episodes={args.eval_episodes}",
-         "--eval.batch_size=1", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}"])
+         "--eval.batch_size=1", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}"],
+        # One batch-1 decision is many tiny ops: with sleeping (passive) OpenMP waits a second
+        # thread costs more than it gives (bench_policy: N=5 decision 107 ms on 1 thread, 261 ms on 2).
+        threads=1)
     timings["eval_s"] = time.perf_counter() - start
 
     info = json.loads((eval_dir / "eval_info.json").read_text())
