@@ -2,7 +2,8 @@
 """Train and evaluate GeoDiff, LeRobot's Diffusion Policy (image), a DP3-style baseline and the
 paper's ablations on the same demos, seeds and episodes; write tables and plots.
 
-    python benchmarks/run_benchmark.py --profile quick                 # ~1 h on 2 idle CPU cores
+    python benchmarks/run_benchmark.py --profile quick                 # ~30 min on 2 idle CPU cores
+    python benchmarks/run_benchmark.py --profile smoke                 # every method, ~35 min
     python benchmarks/run_benchmark.py --profile paper --output results/paper   # GPU machine
     python benchmarks/run_benchmark.py --profile quick --seeds 0,1      # adds seed 1 to the cache
     python benchmarks/run_benchmark.py --profile quick --stages report  # re-render from the cache

@@ -102,8 +102,9 @@ def test_method_configs_match_their_definitions():
     # Same temporal structure and U-Net widths for every method.
     for key in ("n_obs_steps", "horizon", "n_action_steps", "down_dims", "num_inference_steps"):
         assert len({json.dumps(c[key]) for c in cfg.values()}) == 1, key
-    quick = PROFILES["quick"]
-    assert quick.checkpoint_steps(quick.train_steps(500)) == [150, 300]
+    smoke = PROFILES["smoke"]
+    assert smoke.checkpoint_steps(smoke.train_steps(500)) == [150, 300]
+    assert PROFILES["quick"].checkpoint_steps(PROFILES["quick"].train_steps(518)) == [1000, 2000]
     assert PROFILES["paper"].train_steps(518) == 4047  # ceil(1000 epochs * 518 frames / 128)
     assert PROFILES["paper"].wants_convergence("pick-place-v3", "geodiff")  # Fig. 4: pick-place only
     assert not PROFILES["paper"].wants_convergence("soccer-v3", "geodiff")

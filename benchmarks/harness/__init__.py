@@ -2,7 +2,7 @@
 ablations, trained with ``lerobot-train`` and evaluated with lerobot-eval's rollout on the same
 demos, seeds and episodes (``benchmarks/run_benchmark.py`` is the command line).
 
-Modules: :mod:`.profiles` (tiny / quick / paper), :mod:`.methods` (what each method trains and how
+Modules: :mod:`.profiles` (tiny / tiny-adroit / smoke / quick / paper), :mod:`.methods` (what each method trains and how
 it is evaluated), :mod:`.runner` (stages and caching), :mod:`.evaluate_job` (one evaluation
 process), :mod:`.report` (results.json, results.md), :mod:`.plots` (PNGs), :mod:`.paper` (the
 paper's numbers). The rollout metrics live in :mod:`lerobot_geodiff.evaluation`.

@@ -4,9 +4,12 @@
            2 training steps, 1 short episode per evaluation). Numbers are meaningless.
 ``tiny-adroit``  the same on Adroit door (a 2-episode, 20-step MPPI dataset; GeoDiff on joint
            actions through forward kinematics). Numbers are meaningless.
-``quick``  all methods on 2 tasks within 60 minutes on an idle 2-core CPU machine; a smoke-scale
-           run of the full protocol whose numbers are labelled as such (see ``QUICK`` for the
-           sizing, ``QUICK_SIZING``). Not comparable with the paper: ~20 epochs instead of 1000.
+``quick``  GeoDiff vs the DP3-style baseline (and GeoDiff without physics-aware selection, on the
+           same weights) on pick-place, long enough to separate them, within 60 minutes on an
+           idle 2-core CPU machine (measured: 29 min; ``QUICK_SIZING``). ~250 epochs instead of
+           the paper's 1000, 1 training seed; labelled as such.
+``smoke``  every method (DP included) on 2 tasks within 60 minutes (measured: 34 min), but only
+           ~11-19 epochs: a check of the whole protocol, whose success rates are all 0 here.
 ``paper``  the paper's settings for a GPU machine: the ten Meta-World and three Adroit tasks of
            Table III, 10 demos (best 10 of 50), 1000 epochs at batch 128, the 512-1024-2048
            U-Net, 3 training seeds, 50 held-out episodes per task and seed, each benchmark's own
@@ -185,7 +188,7 @@ TINY_ADROIT = TINY.replace(
     dataset_args={"adroit": {"samples": 8, "horizon": 8, "expert-retries": 0, "allow-failures": True}},
 )
 
-QUICK_SIZING = """Sizing of ``quick`` (to fit 60 minutes on an idle 2-core CPU machine).
+SMOKE_SIZING = """Sizing of ``smoke`` (to fit 60 minutes on an idle 2-core CPU machine).
 
 Measured on the 2-core development machine while other jobs loaded it (load average 4-5, so wall
 times read slow; CPU seconds carry over), with the datasets these tasks produce (10 demos:
@@ -210,15 +213,19 @@ pick-place 518 frames, shelf-place 893 frames):
      x 2 tasks ~ 1800 CPU-s, ~15 min wall with ``eval_jobs=2``.
 - total ~45 min including data, leaving ~15 min for a slower machine or longer episodes.
 
+Measured on 2026-12-15 (idle 2-core machine): 33.5 min in all (data 1 min, 12 training runs
+22 min -- DP 297 s, the GeoDiff family 65-84 s each --, 42 evaluations 10 min). No method
+succeeded on any episode at this length.
+
 The episode cap of 150 steps is ~1.7x the longest expert demo of these tasks (shelf-place ~89
 steps, pick-place ~52; Meta-World's own horizon is 500).
 """
 
-QUICK = Profile(
-    name="quick",
+SMOKE = Profile(
+    name="smoke",
     label=(
-        "quick (CPU smoke scale: 300 steps at batch 32, i.e. ~12-21 epochs instead of the paper's 1000; "
-        "10 held-out + 5 demo-layout episodes of at most 150 steps; 1 training seed) -- "
+        "smoke (CPU protocol check: all methods, 300 steps at batch 32, i.e. ~11-19 epochs instead of the "
+        "paper's 1000; 10 held-out + 5 demo-layout episodes of at most 150 steps; 1 training seed) -- "
         "NOT comparable with the paper's numbers"
     ),
     tasks=("pick-place-v3", "shelf-place-v3"),
@@ -229,6 +236,44 @@ QUICK = Profile(
     steps=300,
     checkpoints=2,
     eval_episodes=10,
+    demo_episodes=5,
+    convergence_episodes=5,
+    episode_length=150,
+    num_workers=2,
+    eval_jobs=2,
+    warmup_steps=30,
+    log_freq=50,
+    sizing=SMOKE_SIZING,
+)
+
+QUICK_SIZING = """Sizing of ``quick`` (to fit 60 minutes on an idle 2-core CPU machine), measured 2026-12-15.
+
+- data: 10 pick-place demos of 50 scripted rollouts, clouds + RGB: 24 s.
+- training, 2000 steps at batch 64 (~250 epochs of the 518 frames; the ``make demo`` setting,
+  where GeoDiff reached 50 % of 10 held-out layouts through lerobot-eval): GeoDiff 813 s,
+  DP3-style 768 s wall (0.38-0.41 s a step with 2 fork workers).
+- evaluation: 3 variants x (20 held-out + 5 demo-layout + 5 at step 1000) episodes of <= 150
+  steps, 2 jobs in parallel: 4 min.
+- total 29.4 min. LeRobot's image ``diffusion`` is left out: its ResNet-18 step is ~4.5x the
+  GeoDiff step (smoke: 297 s vs 84 s for 300 steps), so 2000 steps would add ~60 min; run
+  ``--methods geodiff,dp3,dp,wo_physics_selection`` (~1.5 h) or the ``smoke`` profile for it.
+"""
+
+QUICK = Profile(
+    name="quick",
+    label=(
+        "quick (CPU scale: pick-place, 2000 steps at batch 64 = ~250 epochs instead of the paper's 1000; "
+        "20 held-out + 5 demo-layout episodes of at most 150 steps; 1 training seed) -- "
+        "NOT comparable with the paper's numbers"
+    ),
+    tasks=("pick-place-v3",),
+    methods=("geodiff", "dp3", "wo_physics_selection"),
+    train_seeds=(0,),
+    demos=10,
+    batch_size=64,
+    steps=2000,
+    checkpoints=2,
+    eval_episodes=20,
     demo_episodes=5,
     convergence_episodes=5,
     episode_length=150,
@@ -282,7 +327,7 @@ PAPER = Profile(
     sizing=PAPER_SIZING,
 )
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, QUICK, PAPER)}
+PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, PAPER)}
 
 
 def get_profile(name: str) -> Profile:
