@@ -277,14 +277,12 @@ class GeodiffConfig(DiffusionConfig):
     def geometry_overrides(self, recorded: dict) -> dict:
         """Config fields (name -> value) that differ from a recorded ``GeometryParams`` dict, e.g. a
         dataset's ``meta/geodiff.json["geometry_params"]``: what to set to cluster like it."""
+        def plain(value):  # JSON has lists where GeometryParams has tuples
+            return list(value) if isinstance(value, tuple) else value
+
         ours = self.geometry_params()
-        out = {}
-        for name, value in recorded.items():
-            if name in GEOMETRY_CONFIG_FIELDS:
-                mine = getattr(ours, name)
-                if (list(mine) if isinstance(mine, tuple) else mine) != (list(value) if isinstance(value, tuple) else value):
-                    out[GEOMETRY_CONFIG_FIELDS[name]] = value
-        return out
+        return {GEOMETRY_CONFIG_FIELDS[name]: value for name, value in recorded.items()
+                if name in GEOMETRY_CONFIG_FIELDS and plain(getattr(ours, name)) != plain(value)}
 
     @property
     def pointcloud_feature(self):

@@ -570,17 +570,14 @@ def _check_action_space(config: GeodiffConfig, meta: dict[str, Any]) -> None:
     recorded = meta.get("action_space")
     if recorded is None:
         return
-    fix = ""
-    if recorded == "joint":
-        task = (meta.get("kinematics") or {}).get("task")
-        fix = f" (--policy.action_space=joint --policy.kinematics_task={task})"
+    task = (meta.get("kinematics") or {}).get("task")
     if recorded != config.action_space:
+        fix = f" (--policy.action_space=joint --policy.kinematics_task={task})" if recorded == "joint" else ""
         raise ValueError(
             f"The dataset's actions are {recorded!r} but the policy reads them as {config.action_space!r}; "
             f"physics-aware scoring and the physics loss would integrate the wrong positions. Set "
             f"action_space={recorded!r}{fix}."
         )
-    task = (meta.get("kinematics") or {}).get("task")
     if recorded == "joint" and task and task != config.kinematics_task:
         raise ValueError(
             f"The dataset's forward kinematics are for {task!r}, the policy's kinematics_task is "
