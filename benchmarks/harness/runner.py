@@ -178,7 +178,8 @@ class DatasetInfo:
     def summary(self) -> dict[str, Any]:
         task_meta = self.meta["tasks"][self.env_task]
         return {
-            "task": self.task, "suite": self.suite.name, "env_type": self.env_type, "root": str(self.root), "repo_id": self.repo_id, "frames": self.num_frames,
+            "task": self.task, "suite": self.suite.name, "env_type": self.env_type, "root": str(self.root),
+            "repo_id": self.repo_id, "frames": self.num_frames,
             "episodes": int(self.info["total_episodes"]), "num_points": self.num_points, "sigma_s": self.sigma_s,
             "d_max": self.meta.get("d_max"), "kept_seeds": self.kept_seeds,
             "candidate_seed_range": self.candidate_seed_range,
@@ -213,7 +214,7 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
     suite = suite_for_task(task)
     name = dataset_name(profile, task)
     directory = output / "datasets" / name
-    root = suite.dataset_root(directory, task)
+    root = dataset_dir(output, task, name)
     cached = load_dataset_info(task, name, root)
     if cached is not None:
         return cached, {"cached": True}
