@@ -259,7 +259,7 @@ QUICK_SIZING = """Sizing of ``quick`` (to fit 60 minutes on an idle 2-core CPU m
   ``--methods geodiff,dp3,dp,wo_physics_selection`` (~1.5 h) or the ``smoke`` profile for it.
 """
 
-QUICK = Profile(
+QUICK = SMOKE.replace(
     name="quick",
     label=(
         "quick (CPU scale: pick-place, 2000 steps at batch 64 = ~250 epochs instead of the paper's 1000; "
@@ -268,19 +268,9 @@ QUICK = Profile(
     ),
     tasks=("pick-place-v3",),
     methods=("geodiff", "dp3", "wo_physics_selection"),
-    train_seeds=(0,),
-    demos=10,
     batch_size=64,
     steps=2000,
-    checkpoints=2,
     eval_episodes=20,
-    demo_episodes=5,
-    convergence_episodes=5,
-    episode_length=150,
-    num_workers=2,
-    eval_jobs=2,
-    warmup_steps=30,
-    log_freq=50,
     sizing=QUICK_SIZING,
 )
 
