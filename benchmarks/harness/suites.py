@@ -29,7 +29,6 @@ from typing import Any
 from benchmarks.harness.methods import REPO_ROOT
 
 ADROIT_PREFIX = "adroit-"
-ADROIT_TASKS = ("door", "hammer", "pen")
 
 
 @dataclass(frozen=True)
@@ -44,6 +43,7 @@ class Suite:
         max_episode_length: the benchmark's own horizon; episodes and demos are capped to it.
         output_is_parent: the generator writes task ``T`` to ``--output/T`` (Adroit) instead of
             ``--output`` itself (Meta-World).
+        task_prefix: what the benchmark task name adds to the env's task name.
     """
 
     name: str
@@ -52,10 +52,11 @@ class Suite:
     dataset_script: Path
     max_episode_length: int
     output_is_parent: bool
+    task_prefix: str = ""
 
     def env_task(self, task: str) -> str:
         """The task's name inside the env and ``meta/geodiff.json`` (``adroit-door`` -> ``door``)."""
-        return task[len(ADROIT_PREFIX):] if self.name == "adroit" else task
+        return task.removeprefix(self.task_prefix)
 
     def dataset_root(self, directory: Path, task: str) -> Path:
         return directory / self.env_task(task) if self.output_is_parent else directory
@@ -105,6 +106,7 @@ ADROIT = Suite(
     dataset_script=REPO_ROOT / "datasets_scripts" / "make_adroit_dataset.py",
     max_episode_length=200,
     output_is_parent=True,
+    task_prefix=ADROIT_PREFIX,
 )
 SUITES = {s.name: s for s in (METAWORLD, ADROIT)}
 
@@ -112,8 +114,10 @@ SUITES = {s.name: s for s in (METAWORLD, ADROIT)}
 def suite_for_task(task: str) -> Suite:
     """The suite of a benchmark task name; unknown Adroit names are refused here, unknown
     Meta-World names by the generator (which knows Meta-World's task list)."""
+    from lerobot_geodiff.envs.adroit_pc import ALL_TASKS as ADROIT_TASKS  # the env's own task list
+
     if task.startswith(ADROIT_PREFIX):
-        if task[len(ADROIT_PREFIX):] not in ADROIT_TASKS:
+        if ADROIT.env_task(task) not in ADROIT_TASKS:
             raise ValueError(f"unknown Adroit task {task!r}; known: {', '.join(ADROIT_PREFIX + t for t in ADROIT_TASKS)}")
         return ADROIT
     if task in ADROIT_TASKS:
