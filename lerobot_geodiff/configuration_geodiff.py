@@ -80,9 +80,16 @@ class GeodiffConfig(DiffusionConfig):
             the candidate with the largest minimum signed distance is executed (documented
             fallback, counted in ``policy.selection_stats``).
         sdf_point_radius: radius of the sphere around each obstacle point in the point-cloud SDF.
-        gripper_exclusion_radius: cloud points this close to the end-effector are not obstacles.
+        gripper_exclusion_radius: fallback robot model of the obstacle field when a batch has no
+            ``observation.pointcloud_robot_mask`` (the env's self-filter): cloud points this close to
+            the end-effector are the gripper, not obstacles (``geometry.obstacle_mask``).
         target_exclusion_margin: cloud points within target radius + this margin of c_target are
             not obstacles (the target is meant to be touched).
+        guidance_scale: beyond the paper: at every DDIM step the predicted clean trajectory moves
+            down the gradient of the collision and goal terms (``GeodiffModel.guidance_cost``),
+            its most affected entry by ``guidance_scale`` normalized action units (0.1 = 1 mm per
+            Meta-World step per DDIM step), before the candidates are scored; 0 = plain
+            best-of-N (the paper).
 
     Action space (physics runs on end-effector positions, eq. 3):
         action_space: ``"ee_delta"`` (Meta-World: mocap moves ``action_position_scale`` metres
@@ -96,6 +103,9 @@ class GeodiffConfig(DiffusionConfig):
     Physical-consistency loss (eqs. 12-17):
         lambda_phys: lambda_1 of eq. 12.
         lambda_smooth, lambda_goal, lambda_collision: lambda_s, lambda_g, lambda_c of eq. 14.
+        physics_loss_units: ``"normalized"``: L_cont, L_goal, L_col (eqs. 15-17) in units of
+            sigma_s, d_max and sdf_point_radius, so each is O(1) against L_recon; ``"metres"``: as
+            printed (then L_cont ~ 1e-6 and does nothing; ``benchmarks/bench_loss_scales.py``).
 
     Ablations (Fig. 5, Table IV):
         use_pointcloud: ``False`` is the paper's "proprio-only" (no P, no clusters).
@@ -169,6 +179,7 @@ class GeodiffConfig(DiffusionConfig):
     sdf_point_radius: float = 0.01
     gripper_exclusion_radius: float = 0.08
     target_exclusion_margin: float = 0.02
+    guidance_scale: float = 0.0
 
     # Action space.
     action_space: str = "ee_delta"
@@ -180,6 +191,7 @@ class GeodiffConfig(DiffusionConfig):
     lambda_smooth: float = 1.0
     lambda_goal: float = 1.0
     lambda_collision: float = 1.0
+    physics_loss_units: str = "normalized"
 
     # Ablation switches.
     use_pointcloud: bool = True
@@ -212,8 +224,10 @@ class GeodiffConfig(DiffusionConfig):
             positive(name, allow_none=True)
         for name in ("alpha", "beta", "collision_margin", "max_resamples", "ee_exclusion_radius",
                      "max_clusters", "gripper_exclusion_radius", "target_exclusion_margin",
-                     "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision"):
+                     "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision", "guidance_scale"):
             non_negative(name)
+        if self.physics_loss_units not in ("normalized", "metres"):
+            raise ValueError(f"`physics_loss_units` must be 'normalized' or 'metres', got {self.physics_loss_units!r}.")
         if not 1 <= self.pointcloud_obs_steps <= self.n_obs_steps:
             raise ValueError(
                 f"`pointcloud_obs_steps` must be in [1, n_obs_steps={self.n_obs_steps}], got {self.pointcloud_obs_steps}."

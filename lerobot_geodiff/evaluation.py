@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+from collections import Counter
 import math
 import os
 import time
@@ -71,12 +72,19 @@ import torch
 
 from lerobot_geodiff import geometry, physics
 
-# GeodiffConfig's defaults (the obstacle model of its physics-aware selection).
-DEFAULT_COLLISION_MARGIN = 0.005
-DEFAULT_SDF_POINT_RADIUS = 0.01
-DEFAULT_GRIPPER_EXCLUSION_RADIUS = 0.08
-DEFAULT_TARGET_EXCLUSION_MARGIN = 0.02
+def _geodiff_default(name: str):
+    """A GeodiffConfig field's default (the obstacle model of its physics-aware selection)."""
+    from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+
+    return GeodiffConfig.__dataclass_fields__[name].default
+
+
+DEFAULT_COLLISION_MARGIN = _geodiff_default("collision_margin")
+DEFAULT_SDF_POINT_RADIUS = _geodiff_default("sdf_point_radius")
+DEFAULT_GRIPPER_EXCLUSION_RADIUS = _geodiff_default("gripper_exclusion_radius")
+DEFAULT_TARGET_EXCLUSION_MARGIN = _geodiff_default("target_exclusion_margin")
 POINTCLOUD_KEY = "observation.pointcloud"
+ROBOT_MASK_KEY = "observation.pointcloud_robot_mask"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -147,58 +155,67 @@ def expert_chunk_smoothness(
 
 @dataclass(frozen=True)
 class CollisionCriterion:
-    """Eq. 10 against the point-cloud SDF of a decision-time cloud (see the module docstring).
+    """Model-based collision check: eq. 10 against the point-cloud SDF of a decision-time cloud,
+    with GeoDiff's own obstacle model (``geometry.obstacle_mask``: the robot's points from the
+    env's self-filter and the perceived target removed). Second column beside the simulator's
+    contact-based rate (``info["robot_collision"]``); it sees only what the camera sees.
 
     Attributes:
         margin: epsilon of eq. 10 (m).
         sdf_point_radius: sphere radius around each obstacle point (m).
-        gripper_exclusion_radius: cloud points this close to the decision-time end-effector are
-            the gripper, not obstacles (m).
         target_exclusion_margin: points within target radius + this of the perceived target
             centroid are the target (m).
-        geometry_params: clustering that finds the target and the arm (the dataset's).
-        remove_robot: also drop the arm's points (``geometry.robot_point_mask``).
+        gripper_exclusion_radius: fallback robot model when the env gives no robot mask (m).
+        grasp_offset: end-effector -> grasp point (m); the path is checked at both points.
+        geometry_params: clustering that finds the target (the dataset's).
     """
 
     margin: float = DEFAULT_COLLISION_MARGIN
     sdf_point_radius: float = DEFAULT_SDF_POINT_RADIUS
-    gripper_exclusion_radius: float = DEFAULT_GRIPPER_EXCLUSION_RADIUS
     target_exclusion_margin: float = DEFAULT_TARGET_EXCLUSION_MARGIN
+    gripper_exclusion_radius: float = DEFAULT_GRIPPER_EXCLUSION_RADIUS
+    grasp_offset: tuple[float, float, float] = geometry.GeometryParams().grasp_offset
     geometry_params: geometry.GeometryParams = field(default_factory=geometry.GeometryParams)
-    remove_robot: bool = True
 
-    def obstacle_field(self, cloud: np.ndarray, ee_position: np.ndarray) -> dict[str, Any]:
+    def obstacle_field(
+        self, cloud: np.ndarray, ee_position: np.ndarray, robot_mask: np.ndarray | None = None
+    ) -> dict[str, Any]:
         """The obstacle SDF of one cloud (P, 3) seen from ``ee_position`` (3,), plus its masks."""
         points = torch.as_tensor(np.asarray(cloud, dtype=np.float32)[None, :, :3])
         ee = torch.as_tensor(np.asarray(ee_position, dtype=np.float32)[None])
-        features, robot = geometry.geometric_features_batch(points, ee, self.geometry_params, return_robot_mask=True)
+        features = geometry.geometric_features_batch(points, ee, self.geometry_params)
         parts = geometry.split_geometric_features(features, self.geometry_params.max_clusters)
+        robot = None if robot_mask is None else torch.as_tensor(np.asarray(robot_mask, dtype=np.float32)[None])
         mask = geometry.obstacle_mask(
             points,
             parts["target"],
             parts["target_radius"],
-            ee,
-            ee_radius=self.gripper_exclusion_radius,
             target_margin=self.target_exclusion_margin,
             target_valid=parts["target_valid"] > 0.5,
-            free_mask=robot if self.remove_robot else None,
+            robot_mask=robot,
+            ee_position=ee,
+            ee_radius=self.gripper_exclusion_radius,
         )
         sdf = geometry.PointCloudSDF(points, radius=self.sdf_point_radius, mask=mask)
         return {
             "sdf": sdf,
             "obstacle_mask": mask[0].numpy(),
-            "robot_mask": robot[0].numpy(),
             "target": parts["target"][0].numpy().astype(np.float64),
             "target_valid": bool(parts["target_valid"][0] > 0.5),
         }
 
-    def check(self, cloud: np.ndarray, ee_position: np.ndarray, path: np.ndarray) -> tuple[bool, float]:
-        """(collides, min signed distance) of executed positions ``path`` (T, 3) against the cloud."""
+    def check(
+        self, cloud: np.ndarray, ee_position: np.ndarray, path: np.ndarray, robot_mask: np.ndarray | None = None
+    ) -> tuple[bool, float]:
+        """(collides, min signed distance) of executed hand positions ``path`` (T, 3) and their
+        grasp points against the cloud."""
         path = np.asarray(path, dtype=np.float32)
         if path.size == 0:
             return False, float("inf")
-        sdf = self.obstacle_field(cloud, ee_position)["sdf"]
-        distances = sdf(torch.from_numpy(path)[None])[0]
+        sdf = self.obstacle_field(cloud, ee_position, robot_mask)["sdf"]
+        hand = torch.from_numpy(path)[None]
+        grasp = hand + torch.tensor(self.grasp_offset, dtype=hand.dtype)
+        distances = torch.minimum(sdf(hand), sdf(grasp))[0]
         return bool((distances < self.margin).any()), float(distances.min())
 
     def to_dict(self) -> dict[str, Any]:
@@ -214,6 +231,7 @@ class _Chunk:
     start_step: int
     ee: np.ndarray
     cloud: np.ndarray | None
+    robot_mask: np.ndarray | None
     path: list[np.ndarray]
     decision_s: float
 
@@ -290,6 +308,8 @@ def rollout_episode(
     rewards: list[float] = []
     success = False
     record: list[dict[str, Any]] = []
+    contact_steps, contact_bodies = 0, Counter()
+    reports_contacts = None
     step = 0
     done = False
     while not done and step < max_steps:
@@ -297,6 +317,7 @@ def rollout_episode(
         observation["task"] = _task_text(env)
         ee = observation[OBS_STATE][0, :3].double().numpy()
         cloud = observation[POINTCLOUD_KEY][0, :, :3].numpy().copy() if POINTCLOUD_KEY in observation else None
+        robot_mask = observation[ROBOT_MASK_KEY][0].numpy().copy() if ROBOT_MASK_KEY in observation else None
         deciding = _will_decide(policy)
         if deciding and record_selection and hasattr(policy, "last_selection"):
             policy.last_selection = {}
@@ -315,18 +336,24 @@ def rollout_episode(
             raise ValueError(f"Action dimensions should be (batch, action_dim), got {action_numpy.shape}")
 
         if deciding:
-            chunks.append(_Chunk(step, ee, cloud, [ee], elapsed))
+            chunks.append(_Chunk(step, ee, cloud, robot_mask, [ee], elapsed))
             if record_selection:
                 selection = getattr(policy, "last_selection", None) or {}
-                entry = {"step": step, "ee": ee, "cloud": cloud}
+                entry = {"step": step, "ee": ee, "cloud": cloud, "robot_mask": robot_mask}
                 for key in ("positions", "chosen", "score", "collides", "smoothness", "goal"):
                     if key in selection:
                         entry[key] = selection[key][0].numpy()
                 record.append(entry)
 
         observation, reward, terminated, truncated, info = env.step(action_numpy)
+        reports_contacts = "robot_collision" in info if reports_contacts is None else reports_contacts
         rewards.append(float(np.asarray(reward)[0]))
         success = success or bool(_successes(info, 1)[0])
+        if "robot_collision" in info and bool(np.asarray(info["robot_collision"]).reshape(-1)[0]):
+            contact_steps += 1
+            bodies = info.get("robot_collision_bodies")
+            if bodies is not None:
+                contact_bodies.update(b for b in str(np.asarray(bodies).reshape(-1)[0]).split(";") if b)
         chunks[-1].path.append(np.asarray(observation["agent_pos"], dtype=np.float64)[0, :3].copy())
         done = bool(np.asarray(terminated)[0] or np.asarray(truncated)[0])
         step += 1
@@ -339,7 +366,7 @@ def rollout_episode(
             smooth.append(value[0])
             kappas.append(value[1])
         if chunk.cloud is not None and len(path) > 1:
-            collides, clearance = criterion.check(chunk.cloud, chunk.ee, path[1:])
+            collides, clearance = criterion.check(chunk.cloud, chunk.ee, path[1:], chunk.robot_mask)
             colliding += int(collides)
             clearances.append(clearance)
     stats_after = dict(getattr(policy, "selection_stats", {}) or {})
@@ -357,6 +384,10 @@ def rollout_episode(
         "chunks_scored": len(smooth),
         "collided": colliding > 0,
         "colliding_chunks": colliding,
+        # Simulator contacts (ContactMonitor): None when the env does not report them.
+        "contact_collided": (contact_steps > 0) if reports_contacts else None,
+        "contact_steps": contact_steps if reports_contacts else None,
+        "contact_bodies": dict(contact_bodies),
         "chunks_checked": len(clearances),
         "min_clearance": float(np.min(clearances)) if clearances else None,
         "decision_ms": [1000 * c.decision_s for c in chunks],
@@ -484,6 +515,8 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     n = len(episodes)
     wins = sum(bool(e["success"]) for e in episodes)
     collided = sum(bool(e["collided"]) for e in episodes if e.get("chunks_checked"))
+    contact_known = [e for e in episodes if e.get("contact_collided") is not None]
+    contact_collided = sum(bool(e["contact_collided"]) for e in contact_known)
     checked = sum(1 for e in episodes if e.get("chunks_checked"))
     smooth = [e["smoothness"] for e in episodes if e.get("smoothness") is not None]
     decision_ms = [t for e in episodes for t in e.get("decision_ms", [])]
@@ -499,6 +532,9 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "smoothness_std": float(np.std(smooth)) if smooth else None,
         "collision_rate": collided / checked if checked else None,
         "collision_ci95": list(wilson_interval(collided, checked)),
+        "contact_collision_rate": contact_collided / len(contact_known) if contact_known else None,
+        "contact_collision_ci95": list(wilson_interval(contact_collided, len(contact_known))),
+        "contact_bodies": dict(sum((Counter(e.get("contact_bodies") or {}) for e in episodes), Counter())),
         "colliding_chunk_share": colliding_chunks / chunks if chunks else None,
         "decision_ms_mean": float(np.mean(decision_ms)) if decision_ms else None,
         "decision_ms_median": float(np.median(decision_ms)) if decision_ms else None,

@@ -328,44 +328,6 @@ def robot_cluster_flags(clusters: Clusters, ee_position: np.ndarray | None, para
     return touches & rises
 
 
-def robot_point_mask(points: np.ndarray, ee_position: np.ndarray, params: GeometryParams) -> np.ndarray:
-    """(P,) bool: the robot's own points in one cloud -- the gripper (inside the exclusion
-    sphere) and the arm clusters attached to it (:func:`robot_cluster_flags`).
-
-    Meant for :func:`obstacle_mask`'s ``free_mask``: the arm moves with the end-effector, so its
-    current points are not obstacles for the end-effector's future path.
-    """
-    points = _check_points(points)
-    ee = _check_ee(ee_position)
-    if not np.isfinite(ee).all():
-        return np.zeros(points.shape[0], dtype=bool)
-    return _robot_points_from_clusters(points, ee, cluster_point_cloud(points, params, ee), params)
-
-
-def _robot_points_from_clusters(
-    points: np.ndarray, ee: np.ndarray, clusters: Clusters, params: GeometryParams
-) -> np.ndarray:
-    if not np.isfinite(ee).all():
-        return np.zeros(points.shape[0], dtype=bool)
-    robot_clusters = np.flatnonzero(robot_cluster_flags(clusters, ee, params))
-    with np.errstate(invalid="ignore"):
-        in_sphere = np.linalg.norm(points - ee, axis=1) <= params.ee_exclusion_radius
-    return in_sphere | np.isin(clusters.labels, robot_clusters)
-
-
-def robot_point_mask_batch(points: torch.Tensor, ee_position: torch.Tensor, params: GeometryParams) -> torch.Tensor:
-    """Batched :func:`robot_point_mask`: (B, P, 3), (B, 3) -> (B, P) bool on ``points.device``
-    (CPU loop, one DBSCAN per sample: ~1.5 ms each)."""
-    if points.ndim != 3 or points.shape[-1] != 3:
-        raise ValueError(f"points must have shape (B, P, 3), got {tuple(points.shape)}")
-    if tuple(ee_position.shape) != (points.shape[0], 3):
-        raise ValueError(f"ee_position must have shape (B, 3) with B={points.shape[0]}, got {tuple(ee_position.shape)}")
-    points_np = points.detach().to("cpu", torch.float64).numpy()
-    ee_np = ee_position.detach().to("cpu", torch.float64).numpy()
-    masks = np.stack([robot_point_mask(points_np[b], ee_np[b], params) for b in range(points_np.shape[0])]) if points_np.shape[0] else np.zeros((0, points.shape[1]), dtype=bool)
-    return torch.from_numpy(masks).to(points.device)
-
-
 def target_candidate_flags(
     clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams
 ) -> np.ndarray:
@@ -541,14 +503,11 @@ def split_geometric_features(vector: torch.Tensor, max_clusters: int) -> dict[st
     }
 
 
-def geometric_features_batch(
-    points: torch.Tensor, ee_position: torch.Tensor, params: GeometryParams, *, return_robot_mask: bool = False
-) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+def geometric_features_batch(points: torch.Tensor, ee_position: torch.Tensor, params: GeometryParams) -> torch.Tensor:
     """Batched :func:`geometric_feature_vector`: (B, P, 3), (B, 3) -> (B, D) float32.
 
     Loops over the batch on CPU with numpy (DBSCAN has no batched form); the result is put on
-    ``points.device``. With ``return_robot_mask`` it also returns the (B, P) bool
-    :func:`robot_point_mask` derived from the same clustering (one DBSCAN per cloud, not two).
+    ``points.device``.
     """
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (B, P, 3), got {tuple(points.shape)}")
@@ -561,13 +520,7 @@ def geometric_features_batch(
     results = [geometric_feature_vector(points_np[b], ee_np[b], params) for b in range(points_np.shape[0])]
     dim = geometric_feature_dim(params.max_clusters)
     out = np.stack([r.vector for r in results]) if results else np.zeros((0, dim), dtype=np.float32)
-    features = torch.from_numpy(out).to(points.device)
-    if not return_robot_mask:
-        return features
-    masks = np.zeros(points.shape[:2], dtype=bool)
-    for b, result in enumerate(results):
-        masks[b] = _robot_points_from_clusters(points_np[b], ee_np[b], result.clusters, params)
-    return features, torch.from_numpy(masks).to(points.device)
+    return torch.from_numpy(out).to(points.device)
 
 
 class PointCloudSDF:
@@ -684,26 +637,30 @@ def obstacle_mask(
     points: torch.Tensor,
     target_centroid: torch.Tensor,
     target_radius: torch.Tensor,
-    ee_position: torch.Tensor,
-    ee_radius: float,
+    *,
     target_margin: float,
     target_valid: torch.Tensor | None = None,
-    free_mask: torch.Tensor | None = None,
+    robot_mask: torch.Tensor | None = None,
+    ee_position: torch.Tensor | None = None,
+    ee_radius: float = 0.0,
 ) -> torch.Tensor:
-    """(B, P) bool, True = obstacle point for :class:`PointCloudSDF`.
+    """(B, P) bool, True = obstacle point: the one obstacle model of selection (eq. 10), the
+    collision loss (eq. 17) and the evaluator's model-based collision rate.
 
-    Not obstacles: non-finite points; the target (points within ``target_radius +
-    target_margin`` of ``target_centroid``: the gripper must reach and touch it); the gripper
-    (points within ``ee_radius`` of ``ee_position``). Where ``target_valid`` (B,) is given and
-    False, no target region is removed (a fallback target is not an object). Where
-    ``free_mask`` (B, P) bool is given, its True points are not obstacles either -- e.g. the arm
-    from :func:`robot_point_mask_batch`: the arm moves with the end-effector, so its current
-    points would otherwise block any upward path (the ``ee_radius`` sphere covers only the
-    gripper, not the wrist ~15 cm above the Meta-World hand).
+    Not obstacles:
 
-    The table is not in the cloud (the env removes it) and is not an obstacle here: demonstrations
-    grasp objects resting on it, so the fingertips legitimately reach table height. Pass
-    ``floor_z`` to :class:`PointCloudSDF` to treat it as a half-space obstacle instead.
+    - non-finite points;
+    - the robot's own points, ``robot_mask`` (B, P) (bool or 0/1): the env's self-filter from the
+      robot's own geometry at its joint state (``envs.robot_body.RobotBody.point_mask``; datasets
+      store it as ``observation.pointcloud_robot_mask``). Without a mask (a source that has none),
+      the documented fallback is a ball of ``ee_radius`` about ``ee_position`` (B, 3): the
+      gripper only, the arm stays an obstacle;
+    - the target: points within ``target_radius + target_margin`` of ``target_centroid`` (B, 3)
+      where ``target_valid`` (B,) is True (the gripper must reach and touch it; a fallback target
+      is not an object).
+
+    The table is not in the cloud (the env cuts it) and is not an obstacle here: grasps touch it.
+    Pass ``floor_z`` to :class:`PointCloudSDF` to treat it as a half-space instead.
     """
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (B, P, 3), got {tuple(points.shape)}")
@@ -711,19 +668,22 @@ def obstacle_mask(
     for name, value, shape in (
         ("target_centroid", target_centroid, (batch, 3)),
         ("target_radius", target_radius, (batch,)),
-        ("ee_position", ee_position, (batch, 3)),
     ):
         if tuple(value.shape) != shape:
             raise ValueError(f"{name} must have shape {shape}, got {tuple(value.shape)}")
-    finite = torch.isfinite(points).all(dim=-1)
+    obstacle = torch.isfinite(points).all(dim=-1)
     to_target = torch.linalg.vector_norm(points - target_centroid.unsqueeze(1), dim=-1)
     in_target = to_target <= (target_radius + target_margin).unsqueeze(1)
     if target_valid is not None:
         in_target = in_target & target_valid.to(torch.bool).reshape(batch, 1)
-    in_gripper = torch.linalg.vector_norm(points - ee_position.unsqueeze(1), dim=-1) <= ee_radius
-    obstacle = finite & ~in_target & ~in_gripper
-    if free_mask is not None:
-        if tuple(free_mask.shape) != tuple(points.shape[:2]):
-            raise ValueError(f"free_mask must have shape {tuple(points.shape[:2])}, got {tuple(free_mask.shape)}")
-        obstacle = obstacle & ~free_mask.to(device=points.device, dtype=torch.bool)
+    obstacle = obstacle & ~in_target
+    if robot_mask is not None:
+        if tuple(robot_mask.shape) != tuple(points.shape[:2]):
+            raise ValueError(f"robot_mask must have shape {tuple(points.shape[:2])}, got {tuple(robot_mask.shape)}")
+        obstacle = obstacle & ~(robot_mask.to(points.device) > 0.5)
+    elif ee_position is not None and ee_radius > 0:
+        if tuple(ee_position.shape) != (batch, 3):
+            raise ValueError(f"ee_position must have shape {(batch, 3)}, got {tuple(ee_position.shape)}")
+        near_gripper = torch.linalg.vector_norm(points - ee_position.unsqueeze(1), dim=-1) <= ee_radius
+        obstacle = obstacle & ~near_gripper
     return obstacle

@@ -251,27 +251,50 @@ class GeodiffModel(DiffusionModel):
         return batch[key][:, self.config.n_obs_steps - 1]
 
     def scene_physics(self, batch: dict[str, Any]) -> Scene:
-        """The current scene in metres: target, end-effector and the obstacle SDF.
+        """The current scene in metres: target, end-effector, grasp offset and the obstacle SDF.
 
-        Obstacles are the current cloud's points minus the target cluster, the gripper and, when
-        the preprocessor clustered the cloud live, the arm (``geometry.obstacle_mask``).
+        Obstacles are ``geometry.obstacle_mask`` of the current cloud: every point but the robot's
+        own (``observation.pointcloud_robot_mask``, the env's self-filter; without it the
+        documented fallback is a ball of ``gripper_exclusion_radius`` about the end-effector) and
+        the target's.
         """
         cfg = self.config
         parts = geometry.split_geometric_features(self._current(batch, cfg.geometry_key), cfg.max_clusters)
-        points = self._current(batch, cfg.pointcloud_key)
-        # Arm/gripper points from the live clustering (inference); absent in dataset batches.
-        robot_points = self._current(batch, ROBOT_MASK_KEY) if ROBOT_MASK_KEY in batch else None
+        points = self._current(batch, cfg.pointcloud_key)[..., :3]
+        robot_mask = self._current(batch, ROBOT_MASK_KEY) if ROBOT_MASK_KEY in batch else None
+        if robot_mask is None and not getattr(self, "_warned_no_robot_mask", False):
+            logger.warning(
+                "GeoDiff: no `%s` in the batch; the robot is approximated by a %.2f m ball about the "
+                "end-effector in the obstacle field (the arm counts as an obstacle).",
+                ROBOT_MASK_KEY, cfg.gripper_exclusion_radius,
+            )
+            self._warned_no_robot_mask = True
+        target_valid = parts["target_valid"] > 0.5
         mask = geometry.obstacle_mask(
             points,
             parts["target"],
             parts["target_radius"],
-            parts["ee_position"],
-            ee_radius=cfg.gripper_exclusion_radius,
             target_margin=cfg.target_exclusion_margin,
-            target_valid=parts["target_valid"] > 0.5,
-            free_mask=robot_points,
+            target_valid=target_valid,
+            robot_mask=robot_mask,
+            ee_position=parts["ee_position"],
+            ee_radius=cfg.gripper_exclusion_radius,
         )
-        return Scene(parts["target"], parts["target_valid"] > 0.5, parts["ee_position"], points, mask, cfg.sdf_point_radius)
+        return Scene(
+            parts["target"], target_valid, parts["ee_position"], points, mask, cfg.sdf_point_radius,
+            self.goal_point_offset(points),
+        )
+
+    def goal_point_offset(self, like: Tensor) -> Tensor:
+        """(3,) offset from the scored end-effector position to the grasp point (eqs. 9, 16).
+
+        ``grasp_offset`` for end-effector action spaces (Meta-World's TCP is 4.5 cm below the hand
+        body); zero for joint actions, whose forward kinematics give the grasp point (Adroit's
+        ``S_grasp``) directly.
+        """
+        if self.joint_kinematics is not None:
+            return like.new_zeros(3)
+        return torch.as_tensor(self.config.grasp_offset, dtype=like.dtype, device=like.device)
 
     def future_positions(self, normalized_actions: Tensor, ee_position: Tensor) -> Tensor:
         """(..., H, A) normalized actions -> (..., T, 3) end-effector positions in metres (eq. 3)."""
@@ -291,6 +314,23 @@ class GeodiffModel(DiffusionModel):
     def compute_loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """L = L_recon + lambda1 * L_phys (eq. 12). Returns the loss and its logged terms."""
         cfg = self.config
+        terms = self.loss_terms(batch)
+        loss = terms["loss_recon"]
+        logs = {"loss_recon": loss.item(), "loss_phys": 0.0, "loss_cont": 0.0, "loss_goal": 0.0, "loss_col": 0.0}
+        if "loss_cont" not in terms:
+            return loss, logs
+        loss_phys = (
+            cfg.lambda_smooth * terms["loss_cont"] + cfg.lambda_goal * terms["loss_goal"]
+            + cfg.lambda_collision * terms["loss_col"]
+        )
+        logs.update({name: terms[name].item() for name in ("loss_cont", "loss_goal", "loss_col")}, loss_phys=loss_phys.item())
+        return loss + cfg.lambda_phys * loss_phys, logs
+
+    def loss_terms(self, batch: dict[str, Any]) -> dict[str, Tensor]:
+        """The unweighted terms of eq. 12: ``loss_recon`` and, with the physics loss active,
+        ``loss_cont`` / ``loss_goal`` / ``loss_col`` (eqs. 15-17), plus the U-Net output ``pred``
+        (B, H, A) they all depend on (``benchmarks/bench_loss_scales.py`` reads its gradients)."""
+        cfg = self.config
         trajectory = batch[ACTION]  # (B, H, A)
         bsize = trajectory.shape[0]
         global_cond = self._prepare_global_conditioning(batch)
@@ -307,11 +347,9 @@ class GeodiffModel(DiffusionModel):
             loss_recon = (recon * valid).sum() / (valid.sum() * recon.shape[-1]).clamp_min(1)
         else:
             loss_recon = recon.mean()
-
-        logs = {"loss_recon": loss_recon.item()}
+        terms = {"pred": pred, "loss_recon": loss_recon}
         if not cfg.physics_loss_active:
-            logs.update(loss_phys=0.0, loss_cont=0.0, loss_goal=0.0, loss_col=0.0)
-            return loss_recon, logs
+            return terms
 
         # Predicted clean trajectory tau^(0) from the network output.
         alpha_bar = self.alphas_cumprod.to(trajectory.device)[timesteps].view(-1, 1, 1)
@@ -326,40 +364,124 @@ class GeodiffModel(DiffusionModel):
             weight = weight * (~batch["action_is_pad"][:, cfg.n_obs_steps - 1 :].any(-1)).to(weight.dtype)
         scene = self.scene_physics(batch)
         positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
+        terms["loss_cont"], terms["loss_goal"], terms["loss_col"] = self.physics_terms(positions, scene, weight)
+        return terms
 
-        loss_cont = physics.continuity_loss(positions, weight=weight)  # eq. 15
-        goal_weight = weight * scene.target_valid.to(weight.dtype)
-        loss_goal = physics.goal_loss(positions, scene.target, weight=goal_weight)  # eq. 16
-        loss_col = physics.collision_loss(scene.sdf(positions), weight=weight)  # eq. 17
-        loss_phys = cfg.lambda_smooth * loss_cont + cfg.lambda_goal * loss_goal + cfg.lambda_collision * loss_col
-        loss = loss_recon + cfg.lambda_phys * loss_phys
-        logs.update(
-            loss_phys=loss_phys.item(), loss_cont=loss_cont.item(), loss_goal=loss_goal.item(), loss_col=loss_col.item()
-        )
-        return loss, logs
+    def loss_scales(self) -> tuple[float, float, float]:
+        """Units of L_cont, L_goal, L_col (m): (sigma_s, d_max, sdf_point_radius) with
+        ``physics_loss_units="normalized"`` (each term O(1) when the demos' kappa, the workspace
+        distance and the obstacle radius are the scale), (1, 1, 1) with "metres" (eqs. 15-17 as
+        printed). A missing sigma_s / d_max falls back to 1 m."""
+        cfg = self.config
+        if cfg.physics_loss_units == "metres":
+            return 1.0, 1.0, 1.0
+        return (cfg.sigma_s or 1.0), (cfg.d_max or 1.0), cfg.sdf_point_radius
+
+    def physics_terms(self, positions: Tensor, scene: Scene, weight: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """L_cont, L_goal, L_col (eqs. 15-17) of (B, T, 3) end-effector positions, in the units of
+        :meth:`loss_scales`; L_goal at the grasp point, L_col at the hand and the grasp point."""
+        smooth_unit, goal_unit, col_unit = self.loss_scales()
+        grasp = positions + scene.grasp_offset
+        loss_cont = physics.continuity_loss(positions / smooth_unit, weight=weight)  # eq. 15
+        goal_weight = None if weight is None else weight * scene.target_valid.to(weight.dtype)
+        if goal_weight is None:
+            goal_weight = scene.target_valid.to(positions.dtype)
+        loss_goal = physics.goal_loss(grasp / goal_unit, scene.target / goal_unit, weight=goal_weight)  # eq. 16
+        loss_col = physics.collision_loss(scene.gripper_sdf(positions) / col_unit, weight=weight)  # eq. 17
+        return loss_cont, loss_goal, loss_col
 
     # ---- inference (Algorithm 1) -------------------------------------------------------------
 
-    def conditional_sample(self, batch_size, global_cond=None, generator=None, noise=None) -> Tensor:
-        """LeRobot's sampling loop, run with the inference scheduler (DDIM, 10 steps by default)."""
-        training_scheduler = self.noise_scheduler
-        self.noise_scheduler = self.inference_scheduler
-        try:
-            return super().conditional_sample(batch_size, global_cond=global_cond, generator=generator, noise=noise)
-        finally:
-            self.noise_scheduler = training_scheduler
+    def conditional_sample(
+        self,
+        batch_size: int,
+        global_cond: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+        guide: Scene | None = None,
+    ) -> Tensor:
+        """Reverse diffusion with the inference scheduler (DDIM, 10 steps by default): (B*, H, A).
 
-    def sample_candidates(self, global_cond: Tensor, num_candidates: int, noise: Tensor | None = None) -> Tensor:
+        LeRobot's ``DiffusionModel.conditional_sample`` loop, repeated here because it always
+        steps ``self.noise_scheduler`` (the DDPM training schedule) and has no hook on the
+        predicted clean trajectory. With ``guide`` (a :class:`Scene` with one row per sample) and
+        ``guidance_scale > 0``, every step moves the predicted clean trajectory down the gradient
+        of the collision and goal terms (:meth:`guidance_cost`) before the scheduler step.
+        """
+        sample = noise
+        if sample is None:
+            sample = torch.randn(
+                size=(batch_size, self.config.horizon, self.config.action_feature.shape[0]),
+                dtype=self.action_scale.dtype,
+                device=self.action_scale.device,
+                generator=generator,
+            )
+        scheduler = self.inference_scheduler
+        scheduler.set_timesteps(self.num_inference_steps)
+        guided = guide is not None and self.config.guidance_scale > 0
+        for t in scheduler.timesteps:
+            model_output = self.unet(
+                sample, torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device), global_cond=global_cond
+            )
+            if guided:
+                model_output = self._guided_output(model_output, sample, int(t), guide)
+            sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
+        return sample
+
+    def guidance_cost(self, clean: Tensor, scene: Scene) -> Tensor:
+        """Per-sample cost the guidance descends, (B, H, A) normalized actions -> (B,):
+        lambda_c * sum_t min(0, (D - margin)/r)^2 (eq. 17 with the eq. 10 margin, at the hand and
+        the grasp point) + lambda_g * (||grasp_T - c_target|| / D_max)^2 (eq. 16, valid targets)."""
+        cfg = self.config
+        _, goal_unit, col_unit = self.loss_scales()
+        positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
+        penetration = torch.clamp(scene.gripper_sdf(positions) - cfg.collision_margin, max=0.0) / col_unit
+        cost = cfg.lambda_collision * (penetration**2).sum(dim=-1)
+        end_error = (positions[:, -1] + scene.grasp_offset - scene.target) / goal_unit
+        goal = (end_error**2).sum(dim=-1) * scene.target_valid.to(cost.dtype)
+        return cost + cfg.lambda_goal * goal
+
+    def _guided_output(self, model_output: Tensor, sample: Tensor, t: int, scene: Scene) -> Tensor:
+        """Shift the predicted clean trajectory x0 (B, H, A) against grad(cost)(x0), scaled so that
+        its largest entry moves by ``guidance_scale``, then return the model output (epsilon or x0)
+        that predicts the shifted x0 from the same x_t."""
+        cfg = self.config
+        alpha_bar = self.alphas_cumprod[t].to(sample.dtype)
+        if cfg.prediction_type == "epsilon":
+            clean = (sample - (1 - alpha_bar).sqrt() * model_output) / alpha_bar.sqrt()
+        else:
+            clean = model_output
+        with torch.enable_grad():
+            clean = clean.detach().requires_grad_(True)
+            (grad,) = torch.autograd.grad(self.guidance_cost(clean, scene).sum(), clean)
+        # A step of guidance_scale (normalized action units) on the sample's most affected entry:
+        # the collision term's gradient is ~1e3x the goal term's, a fixed step keeps both usable.
+        peak = grad.abs().amax(dim=(-2, -1), keepdim=True)
+        step = torch.where(peak > 0, grad / peak.clamp_min(1e-12), torch.zeros_like(grad))
+        shifted = clean.detach() - cfg.guidance_scale * step
+        if cfg.prediction_type == "epsilon":
+            return (sample - alpha_bar.sqrt() * shifted) / (1 - alpha_bar).sqrt()
+        return shifted
+
+    def sample_candidates(
+        self, global_cond: Tensor, num_candidates: int, noise: Tensor | None = None, scene: Scene | None = None
+    ) -> Tensor:
         """N candidates per observation in ONE batched denoising pass: (B, C) -> (B, N, H, A)."""
         bsize = global_cond.shape[0]
         cond = global_cond.repeat_interleave(num_candidates, dim=0)
         if noise is not None:
             noise = noise.reshape(bsize * num_candidates, *noise.shape[-2:])
-        samples = self.conditional_sample(bsize * num_candidates, global_cond=cond, noise=noise)
+        guide = scene.repeat_interleave(num_candidates) if scene is not None else None
+        samples = self.conditional_sample(bsize * num_candidates, global_cond=cond, noise=noise, guide=guide)
         return samples.reshape(bsize, num_candidates, *samples.shape[1:])
 
     def generate_actions(self, batch: dict[str, Any], noise: Tensor | None = None) -> tuple[Tensor, dict]:
-        """Sample, score (eq. 6) and select (eq. 11): returns (B, n_action_steps, A) and a report."""
+        """Sample, score (eq. 6) and select (eq. 11): returns (B, n_action_steps, A) and a report.
+
+        Every collision-free candidate outranks every colliding one (``physics.select_best``);
+        rows whose N candidates all collide are re-sampled up to ``max_resamples`` times, then the
+        candidate with the largest clearance is executed (counted as a fallback).
+        """
         cfg = self.config
         global_cond = self._prepare_global_conditioning(batch)
         bsize = global_cond.shape[0]
@@ -369,7 +491,7 @@ class GeodiffModel(DiffusionModel):
 
         n = cfg.num_candidates
         scene = self.scene_physics(batch)
-        candidates = self.sample_candidates(global_cond, n, noise=noise)  # (B, N, H, A)
+        candidates = self.sample_candidates(global_cond, n, noise=noise, scene=scene)  # (B, N, H, A)
         report = self._score(candidates, scene)
         resamples = torch.zeros(bsize, dtype=torch.long, device=global_cond.device)
         for _ in range(cfg.max_resamples):
@@ -377,28 +499,29 @@ class GeodiffModel(DiffusionModel):
             if not all_invalid.any():
                 break
             rows = all_invalid.nonzero().squeeze(1)
-            fresh = self.sample_candidates(global_cond[rows], n)
+            fresh = self.sample_candidates(global_cond[rows], n, scene=scene.rows(rows))
             fresh_report = self._score(fresh, scene.rows(rows))
             candidates[rows] = fresh
             for key, value in fresh_report.items():
                 report[key][rows] = value
             resamples[rows] += 1
 
-        all_invalid = report["collides"].all(dim=1)
-        # J = 0 everywhere: execute the candidate that stays farthest from obstacles (fallback).
-        chosen = torch.where(all_invalid, report["min_clearance"].argmax(dim=1), report["score"].argmax(dim=1))
+        chosen, all_invalid = physics.select_best(report["score"], report["collides"], report["min_clearance"])
         actions = candidates[torch.arange(bsize, device=candidates.device), chosen]
         report.update(chosen=chosen, resamples=resamples, fallback=all_invalid, candidates=candidates)
         return self._executed_part(actions), report
 
     def _score(self, candidates: Tensor, scene: Scene) -> dict[str, Tensor]:
-        """Eq. 6 for (B, N, H, A) candidates -> dict of (B, N) tensors (+ positions (B, N, T, 3))."""
+        """Eq. 6 for (B, N, H, A) candidates -> dict of (B, N) tensors (+ positions (B, N, T, 3)).
+
+        S on the end-effector path, G at the grasp point, C at the hand and the grasp point."""
         cfg = self.config
         positions = self.future_positions(candidates, scene.ee_position)  # (B, N, T, 3)
+        grasp = positions + scene.grasp_offset
         result = physics.trajectory_score(
-            positions,
+            grasp,
             scene.target.unsqueeze(1),
-            scene.sdf,
+            lambda q: scene.gripper_sdf(q - scene.grasp_offset),
             alpha=cfg.alpha,
             beta=cfg.beta * scene.target_valid.to(positions.dtype).unsqueeze(1),
             sigma_s=cfg.sigma_s,
@@ -422,7 +545,8 @@ class GeodiffModel(DiffusionModel):
 @dataclass
 class Scene:
     """Per-observation physics inputs in metres: target (B, 3), target_valid (B,), ee_position (B, 3),
-    cloud points (B, P, 3) and their obstacle mask (B, P)."""
+    cloud points (B, P, 3), their obstacle mask (B, P) (``geometry.obstacle_mask``), the SDF
+    point radius and the grasp offset (3,) from the end-effector to the grasp point."""
 
     target: Tensor
     target_valid: Tensor
@@ -430,15 +554,28 @@ class Scene:
     points: Tensor
     obstacle_mask: Tensor
     sdf_radius: float
+    grasp_offset: Tensor
 
     def __post_init__(self):
         self.sdf = geometry.PointCloudSDF(self.points, radius=self.sdf_radius, mask=self.obstacle_mask)
 
-    def rows(self, rows: Tensor) -> Scene:
+    def gripper_sdf(self, positions: Tensor) -> Tensor:
+        """(B, ..., T, 3) end-effector positions -> (B, ..., T): the smaller signed distance of the
+        hand and of the grasp point (the fingertips) at each step."""
+        return torch.minimum(self.sdf(positions), self.sdf(positions + self.grasp_offset))
+
+    def _select(self, index: Tensor) -> Scene:
         return Scene(
-            self.target[rows], self.target_valid[rows], self.ee_position[rows],
-            self.points[rows], self.obstacle_mask[rows], self.sdf_radius,
+            self.target[index], self.target_valid[index], self.ee_position[index],
+            self.points[index], self.obstacle_mask[index], self.sdf_radius, self.grasp_offset,
         )
+
+    def rows(self, rows: Tensor) -> Scene:
+        return self._select(rows)
+
+    def repeat_interleave(self, repeats: int) -> Scene:
+        """Each row ``repeats`` times in a row (the layout of :meth:`GeodiffModel.sample_candidates`)."""
+        return self._select(torch.arange(self.target.shape[0], device=self.target.device).repeat_interleave(repeats))
 
 
 def _task_texts(batch: dict[str, Any], batch_size: int) -> list[str]:

@@ -65,14 +65,18 @@ def smoothness_score(positions: torch.Tensor, sigma_s: float) -> torch.Tensor:
 
 
 def goal_score(positions: torch.Tensor, target: torch.Tensor, d_max: float) -> torch.Tensor:
-    """G(tau) = 1 - ||p_T - c_target|| / D_max, eq. (9): (..., T, 3), (..., 3) -> (...).
+    """G(tau) = clip(1 - ||p_T - c_target|| / D_max, 0, 1), eq. (9): (..., T, 3), (..., 3) -> (...).
 
-    Not clipped, as in eq. (9): an end point farther than D_max from the target gives G < 0.
+    ``positions`` are the points that should reach the target: the grasp point (see
+    ``GeodiffModel.future_positions``), not the hand body. Clipped to [0, 1] (eq. 9 as printed is
+    not): an end point farther than D_max from the target would otherwise give G < 0 and a
+    collision-free J below the J = 0 of a colliding candidate (eq. 6).
     """
     _check_positions(positions)
     if not d_max > 0:
         raise ValueError(f"d_max must be > 0, got {d_max!r}")
-    return 1 - torch.linalg.vector_norm(positions[..., -1, :] - target, dim=-1) / d_max
+    distance = torch.linalg.vector_norm(positions[..., -1, :] - target, dim=-1)
+    return torch.clamp(1 - distance / d_max, min=0.0, max=1.0)
 
 
 def collision_mask(sdf_values: torch.Tensor, margin: float) -> torch.Tensor:
@@ -132,13 +136,25 @@ def trajectory_score(
     return TrajectoryScores(score, smoothness, goal, collides, curvature, sdf_values.min(dim=-1).values)
 
 
-def select_best(scores: torch.Tensor) -> torch.Tensor:
-    """Index of the best candidate, eq. (11): (..., N) -> (...) long (first one on ties).
+def select_best(
+    scores: torch.Tensor, collides: torch.Tensor, min_clearance: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The candidate to execute, eq. (11): (..., N) scores J, (..., N) bool collisions -> (index, all_collide).
 
-    When every candidate scores 0 (all collide) the paper re-samples; detect that with
-    ``(scores <= 0).all(-1)`` before trusting the index.
+    A collision-free candidate always outranks a colliding one, whatever the scores (a colliding
+    candidate's J = 0 may tie with, or exceed, a collision-free J when S = G = 0 or an unclipped
+    G < 0). Among collision-free candidates the largest J wins (the first on exact ties). Where
+    every candidate collides (``all_collide`` (...) bool, the paper then re-samples) the one with
+    the largest ``min_clearance`` (..., N) is returned (the first one without ``min_clearance``).
     """
-    return torch.argmax(scores, dim=-1)
+    if scores.shape != collides.shape:
+        raise ValueError(f"scores {tuple(scores.shape)} and collides {tuple(collides.shape)} must have the same shape")
+    collides = collides.to(torch.bool)
+    ranked = torch.where(collides, torch.full_like(scores, -torch.inf), scores)
+    best_valid = ranked.argmax(dim=-1)
+    all_collide = collides.all(dim=-1)
+    fallback = min_clearance.argmax(dim=-1) if min_clearance is not None else torch.zeros_like(best_valid)
+    return torch.where(all_collide, fallback, best_valid), all_collide
 
 
 # --------------------------------------------------------------------------- losses (Sec. III-C)

@@ -4,7 +4,7 @@ Preprocessor: rename -> add batch dim -> geometric features (computed from the c
 observation lacks them, i.e. in a live env; datasets store them) -> device -> normalize.
 Postprocessor: unnormalize -> cpu.
 
-The point cloud and the geometric features are excluded from LeRobot's normalizer on purpose:
+The point cloud, its robot mask and the geometric features are excluded from LeRobot's normalizer on purpose:
 its stats for a (P, 3) cloud are per point *index*, which is meaningless for an unordered set,
 and the physics terms need metres. The model normalizes them per xyz channel itself.
 """
@@ -33,8 +33,9 @@ from lerobot.utils.constants import OBS_STATE
 from lerobot_geodiff import geometry
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 
-# (B, P) bool, the robot's own points in the cloud; added with live geometric features so the
-# obstacle field at inference ignores the arm (it moves with the end-effector).
+# (B, [S,] P) 0/1, the robot's own points in the cloud, from the env's self-filter (its own geoms
+# at its joint state, ``envs.robot_body``); datasets store it per frame. Not obstacles
+# (``geometry.obstacle_mask``).
 ROBOT_MASK_KEY = "observation.pointcloud_robot_mask"
 
 
@@ -44,8 +45,7 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
     """Adds ``geometry_key`` = ``geometry.geometric_features_batch(cloud, ee xyz)`` when absent.
 
     Runs before normalization, so the cloud and the state are in metres. Clustering runs on the
-    CPU (scikit-learn DBSCAN); the cloud is (B, P, 3) from a vector env or (B, S, P, 3). The same
-    clustering also gives :data:`ROBOT_MASK_KEY` (B, [S,] P), the arm and gripper points.
+    CPU (scikit-learn DBSCAN); the cloud is (B, P, 3) from a vector env or (B, S, P, 3).
     Datasets store ``geometry_key`` per frame, so in training this step passes batches through.
     """
 
@@ -76,12 +76,9 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
         lead_shape = cloud.shape[:-2]
         flat_cloud = cloud.reshape(-1, *cloud.shape[-2:])
         flat_ee = state[..., start:stop].reshape(-1, 3)
-        features, robot_mask = geometry.geometric_features_batch(
-            flat_cloud, flat_ee, self._params, return_robot_mask=True
-        )
+        features = geometry.geometric_features_batch(flat_cloud, flat_ee, self._params)
         observation = dict(observation)
         observation[self.geometry_key] = features.reshape(*lead_shape, -1).to(cloud.device)
-        observation[ROBOT_MASK_KEY] = robot_mask.reshape(*lead_shape, -1).to(cloud.device)
         return observation
 
     def get_config(self) -> dict[str, Any]:
@@ -98,7 +95,7 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
         obs = features.get(PipelineFeatureType.OBSERVATION, {})
         if self.pointcloud_key in obs and self.geometry_key not in obs:
             obs[self.geometry_key] = PolicyFeature(
-                type=FeatureType.STATE, shape=(geometry.geometric_feature_dim(self.max_clusters),)
+                type=FeatureType.STATE, shape=(geometry.geometric_feature_dim(self._params.max_clusters),)
             )
         return features
 
@@ -112,7 +109,7 @@ def make_geodiff_pre_post_processors(
 ]:
     """Builds GeoDiff's pipelines (see the module docstring for the step order)."""
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    metric_keys = {config.pointcloud_key, config.geometry_key}
+    metric_keys = {config.pointcloud_key, config.geometry_key, ROBOT_MASK_KEY}
     steps.normalize = NormalizerProcessorStep(
         features={k: v for k, v in {**config.input_features, **config.output_features}.items() if k not in metric_keys},
         norm_map=config.normalization_mapping,

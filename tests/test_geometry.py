@@ -20,8 +20,6 @@ from lerobot_geodiff.geometry import (
     geometric_features_batch,
     obstacle_mask,
     robot_cluster_flags,
-    robot_point_mask,
-    robot_point_mask_batch,
     select_target,
     split_geometric_features,
 )
@@ -150,27 +148,6 @@ def test_target_region_drops_rim_fragments():
         GeometryParams(target_region_low=(0.0, 1.0, 0.0))
     with pytest.raises(ValueError, match="grasp_offset"):
         GeometryParams(grasp_offset=(0.0, 0.0))
-
-
-def test_robot_point_mask_marks_gripper_and_arm_only():
-    ee = np.array([0.0, 0.6, 0.2])
-    obj = blob((0.05, 0.62, 0.02))
-    gripper = blob((0.0, 0.6, 0.18))
-    arm = slab((-0.01, 0.58, 0.265), (0.01, 0.6, 0.45))
-    points = np.concatenate([obj, gripper, arm])
-    mask = robot_point_mask(points, ee, PARAMS)
-    assert not mask[: len(obj)].any() and mask[len(obj) :].all()
-    batch = robot_point_mask_batch(torch.tensor(points[None]), torch.tensor(ee[None]), PARAMS)
-    assert batch.shape == (1, len(points)) and torch.equal(batch[0], torch.from_numpy(mask))
-    # The features pass yields the same mask from its own clustering (one DBSCAN, not two).
-    features, from_features = geometric_features_batch(
-        torch.tensor(points[None]), torch.tensor(ee[None]), PARAMS, return_robot_mask=True
-    )
-    assert torch.equal(from_features[0], torch.from_numpy(mask))
-    assert features.shape == (1, geometric_feature_dim(PARAMS.max_clusters))
-
-
-# ---------------------------------------------------------------- feature vector, eq. 2
 
 
 def test_feature_vector_layout_round_trips():
@@ -364,28 +341,33 @@ def test_sdf_floor_half_space_and_shape_errors():
         PointCloudSDF(torch.zeros(2, 5, 3), radius=0.01)(torch.zeros(3, 4, 3))
 
 
-def test_obstacle_mask_removes_target_gripper_and_non_finite():
+def test_obstacle_mask_removes_robot_target_and_non_finite():
     target = torch.tensor([[0.0, 0.6, 0.02]])
     ee = torch.tensor([[0.0, 0.6, 0.2]])
     points = torch.tensor(
         [
             [
                 [0.0, 0.6, 0.03],  # in target
-                [0.0, 0.6, 0.17],  # gripper
+                [0.0, 0.6, 0.17],  # gripper (on the robot)
                 [0.2, 0.6, 0.02],  # obstacle
                 [float("nan"), 0.0, 0.0],  # invalid
                 [0.0, 0.6, 0.065],  # just outside target radius + margin (0.02 + 0.02)
+                [0.0, 0.6, 0.45],  # the arm, 25 cm above the hand (on the robot)
+                [0.03, 0.6, 0.16],  # a wall 3 cm beside the fingers (not the robot)
             ]
         ]
     )
-    mask = obstacle_mask(points, target, torch.tensor([0.02]), ee, ee_radius=0.06, target_margin=0.02)
-    assert mask.tolist() == [[False, False, True, False, True]]
-    no_target = obstacle_mask(
-        points, target, torch.tensor([0.02]), ee, 0.06, 0.02, target_valid=torch.tensor([False])
-    )
-    assert no_target.tolist() == [[True, False, True, False, True]]
-    free = torch.tensor([[False, False, True, False, False]])
-    with_free = obstacle_mask(points, target, torch.tensor([0.02]), ee, 0.06, 0.02, free_mask=free)
-    assert with_free.tolist() == [[False, False, False, False, True]]
+    radius = torch.tensor([0.02])
+    robot = torch.tensor([[0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
+    mask = obstacle_mask(points, target, radius, target_margin=0.02, robot_mask=robot)
+    assert mask.tolist() == [[False, False, True, False, True, False, True]]
+    no_target = obstacle_mask(points, target, radius, target_margin=0.02, target_valid=torch.tensor([False]), robot_mask=robot)
+    assert no_target.tolist() == [[True, False, True, False, True, False, True]]
+    # Without the env's robot mask: the documented fallback is a ball about the end-effector,
+    # which keeps the arm as an obstacle.
+    fallback = obstacle_mask(points, target, radius, target_margin=0.02, ee_position=ee, ee_radius=0.035)
+    assert fallback.tolist() == [[False, False, True, False, True, True, True]]
     with pytest.raises(ValueError, match="target_radius"):
-        obstacle_mask(points, target, torch.tensor([[0.02]]), ee, 0.06, 0.02)
+        obstacle_mask(points, target, torch.tensor([[0.02]]), target_margin=0.02)
+    with pytest.raises(ValueError, match="robot_mask"):
+        obstacle_mask(points, target, radius, target_margin=0.02, robot_mask=robot[:, :3])

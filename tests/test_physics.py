@@ -69,12 +69,14 @@ def test_smoothness_score_equation_8():
         smoothness_score(path, sigma_s=0.0)
 
 
-def test_goal_score_equation_9_is_not_clipped():
+def test_goal_score_equation_9_is_clipped_to_unit_interval():
     path = straight_line(5, start=(0, 0, 0), velocity=(0.1, 0, 0))  # ends at (0.4, 0, 0)
     end = path[-1]
     assert goal_score(path, end, d_max=1.0).item() == pytest.approx(1.0)
     assert goal_score(path, end + torch.tensor([0, 0.5, 0], dtype=DT), d_max=1.0).item() == pytest.approx(0.5)
-    assert goal_score(path, end + torch.tensor([0, 0, 2.0], dtype=DT), d_max=1.0).item() == pytest.approx(-1.0)
+    # 2 m from the target with D_max = 1 m: eq. 9 as printed gives -1; clipped to 0 so that a
+    # collision-free J never drops below the J = 0 of a colliding candidate.
+    assert goal_score(path, end + torch.tensor([0, 0, 2.0], dtype=DT), d_max=1.0).item() == 0.0
 
 
 def test_collision_mask_is_strict_below_margin():
@@ -139,11 +141,34 @@ def test_trajectory_score_zero_exactly_when_colliding_and_argmax():
     torch.testing.assert_close(result.score[1:], expected[1:])
     assert result.goal[2].item() == pytest.approx(1 - 0.1 / 1.0)
     assert result.smoothness[1].item() == pytest.approx(1 - 0.02 / 0.04)
-    assert select_best(result.score).item() == 2
+    chosen, all_collide = select_best(result.score, result.collides, result.min_clearance)
+    assert chosen.item() == 2 and not all_collide.item()
 
-    # Batched (B=2, N=3): the second sample's best is the first candidate.
-    scores = torch.stack([result.score, torch.tensor([3.0, 1.0, 2.0], dtype=DT)])
-    assert select_best(scores).tolist() == [2, 0]
+
+def _select(scores, collides, clearance=None):
+    chosen, all_collide = select_best(
+        torch.tensor(scores, dtype=DT), torch.tensor(collides),
+        None if clearance is None else torch.tensor(clearance, dtype=DT),
+    )
+    return chosen.tolist(), all_collide.tolist()
+
+
+def test_select_best_never_executes_a_colliding_candidate_while_a_valid_one_exists():
+    # Ties at 0: the colliding first candidate (J = 0 by eq. 6) ties with a valid J = 0 (S = G = 0).
+    assert _select([[0.0, 0.0, 0.0]], [[True, False, True]]) == ([1], [False])
+    # A negative J (an unclipped G < 0) of the only valid candidate still beats colliding ones.
+    assert _select([[0.0, -0.3, 0.0]], [[True, False, True]]) == ([1], [False])
+    # A colliding candidate with a (wrongly) high score never wins.
+    assert _select([[0.9, 0.2, 0.1]], [[True, False, False]]) == ([1], [False])
+    # All valid: plain argmax, first on exact ties.
+    assert _select([[0.2, 0.7, 0.7]], [[False, False, False]]) == ([1], [False])
+    # All colliding: flagged, and the largest clearance is returned (first without clearances).
+    assert _select([[0.0, 0.0, 0.0]], [[True, True, True]], [[-0.02, 0.001, -0.01]]) == ([1], [True])
+    assert _select([[0.0, 0.0]], [[True, True]]) == ([0], [True])
+    # Batched (B=2): rows are independent.
+    assert _select([[0.5, 0.0], [0.0, 0.4]], [[False, True], [True, False]]) == ([0, 1], [False, False])
+    with pytest.raises(ValueError, match="same shape"):
+        _select([[0.5, 0.0]], [[False]])
 
 
 # ---------------------------------------------------------------- eq. 15, 16, 17 gradients

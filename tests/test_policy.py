@@ -218,14 +218,33 @@ def test_n_candidates_in_one_batched_pass_and_argmax_is_executed(rng, monkeypatc
     assert calls == [2 * 5]  # ONE pass for all N candidates of both observations
     report = policy.last_selection
     assert report["score"].shape == (2, 5)
-    expected_choice = report["score"].argmax(dim=1)
-    assert torch.equal(report["chosen"], expected_choice)
-    start = cfg.n_obs_steps - 1
-    for row in range(2):
-        chosen = report["candidates"][row, expected_choice[row], start : start + cfg.n_action_steps]
-        assert torch.allclose(actions[row], chosen)
     # Colliding candidates score exactly 0 (eq. 6).
     assert torch.all(report["score"][report["collides"]] == 0)
+
+
+def test_the_best_collision_free_candidate_is_executed_with_stubbed_scores(rng, monkeypatch):
+    cfg = make_config(num_candidates=4)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    # Row 0: the colliding candidate 0 ties at J = 0 with the valid candidate 3 (S = G = 0) and the
+    # others collide; row 1: candidate 2 has the best J among the valid ones.
+    scores = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.3, 0.9, 0.6, 0.1]])
+    collides = torch.tensor([[True, True, True, False], [False, True, False, False]])
+
+    def stub(candidates, scene):
+        b, n = candidates.shape[:2]
+        return {"score": scores.clone(), "smoothness": scores.clone(), "goal": scores.clone(),
+                "collides": collides.clone(), "min_clearance": torch.zeros(b, n),
+                "positions": torch.zeros(b, n, cfg.future_steps, 3)}
+
+    monkeypatch.setattr(policy.diffusion, "_score", stub)
+    actions = policy.predict_action_chunk(_batch(cfg, rng, batch_size=2, with_action=False))
+    report = policy.last_selection
+    assert report["chosen"].tolist() == [3, 2]
+    assert report["resamples"].tolist() == [0, 0] and not report["fallback"].any()
+    start = cfg.n_obs_steps - 1
+    for row, index in enumerate([3, 2]):
+        assert torch.equal(actions[row], report["candidates"][row, index, start : start + cfg.n_action_steps])
 
 
 def test_resamples_when_every_candidate_collides_then_falls_back(rng, monkeypatch):
@@ -270,23 +289,55 @@ def test_select_action_computes_geometry_from_the_cloud(rng):
     batch = _batch(cfg, rng, batch_size=2, with_action=False)
     processed = pre(_observation(batch))
     assert torch.allclose(processed["observation.geometry"], batch["observation.geometry"][:, -1])
-    # The same clustering marks the robot's own points, which the obstacle field then ignores.
-    robot_mask = processed[ROBOT_MASK_KEY]
-    assert robot_mask.shape == (2, cfg.pointcloud_num_points) and robot_mask.dtype == torch.bool
+    # The env's robot mask passes through un-normalized (0/1), for the obstacle field.
+    robot = (torch.rand(2, cfg.pointcloud_num_points, generator=torch.Generator().manual_seed(0)) > 0.5).float()
+    processed = pre({**_observation(batch), ROBOT_MASK_KEY: robot})
+    assert torch.equal(processed[ROBOT_MASK_KEY], robot)
     for _ in range(cfg.n_action_steps + 1):
         action = post(policy.select_action(pre(_observation(batch))))
         assert action.shape == (2, 4) and torch.isfinite(action).all()
 
 
-def test_robot_points_are_not_obstacles(rng):
+def test_robot_points_are_not_obstacles_and_a_wall_beside_the_gripper_is(rng):
     cfg = make_config()
     policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
     batch = _batch(cfg, rng, batch_size=1, with_action=False)
-    without = policy.diffusion.scene_physics(batch).obstacle_mask
-    robot = torch.zeros(1, cfg.n_obs_steps, cfg.pointcloud_num_points, dtype=torch.bool)
-    robot[:, -1, -5:] = True  # pretend the last 5 points are the arm
-    with_mask = policy.diffusion.scene_physics({**batch, ROBOT_MASK_KEY: robot}).obstacle_mask
-    assert torch.equal(with_mask, without & ~robot[:, -1])
+    ee = batch["observation.geometry"][0, -1, 3:6]
+    cloud = batch["observation.pointcloud"].clone()
+    # Last 8 points: the gripper's own (on the robot); 8 before them: a wall 3 cm beside it.
+    cloud[0, :, -8:] = ee + torch.tensor([0.0, 0.0, -0.03])
+    cloud[0, :, -16:-8] = ee + torch.tensor([0.03, 0.0, -0.045])
+    robot = torch.zeros(1, cfg.n_obs_steps, cfg.pointcloud_num_points)
+    robot[:, :, -8:] = 1.0
+    scene = policy.diffusion.scene_physics({**batch, "observation.pointcloud": cloud, ROBOT_MASK_KEY: robot})
+    assert not scene.obstacle_mask[0, -8:].any()
+    assert scene.obstacle_mask[0, -16:-8].all()
+    # The fingertips (grasp point) 3 cm from the wall are clear; moving them 3 cm into it collides.
+    still = ee.expand(1, 4, 3)
+    into_wall = ee + torch.tensor([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.02, 0.0, 0.0], [0.03, 0.0, 0.0]])
+    assert scene.gripper_sdf(still).min().item() == pytest.approx(0.02, abs=1e-5)
+    assert scene.gripper_sdf(into_wall[None]).min().item() < cfg.collision_margin
+
+
+def test_goal_is_scored_at_the_grasp_point(rng, monkeypatch):
+    """G (eq. 9) compares the grasp point, 4.5 cm below Meta-World's hand body, with c_target."""
+    cfg = make_config(num_candidates=2)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    batch = _batch(cfg, rng, batch_size=1, with_action=False)
+    geometry_vec = batch["observation.geometry"].clone()
+    geometry_vec[..., 0:3] = torch.tensor([0.05, 0.65, 0.02])
+    geometry_vec[..., 8] = 1.0  # target_valid
+    scene = policy.diffusion.scene_physics({**batch, "observation.geometry": geometry_vec})
+    target = scene.target[0]
+    steps = cfg.horizon - cfg.n_obs_steps + 1
+    hand_at_target = target.expand(1, 1, steps, 3)
+    grasp_at_target = hand_at_target - torch.tensor(cfg.grasp_offset)
+    monkeypatch.setattr(
+        policy.diffusion, "future_positions", lambda actions, ee: torch.cat([hand_at_target, grasp_at_target], dim=1)
+    )
+    report = policy.diffusion._score(torch.zeros(1, 2, cfg.horizon, 4), scene)
+    assert report["goal"][0, 1].item() == pytest.approx(1.0)
+    assert report["goal"][0, 0].item() == pytest.approx(1 - 0.045 / cfg.d_max, abs=1e-6)
 
 
 # ---- save / load -------------------------------------------------------------------------------
@@ -369,3 +420,27 @@ def test_joint_actions_are_scored_through_forward_kinematics(rng):
     batch["action"] = torch.rand(2, cfg.horizon, 28) * 2 - 1
     loss, logs = policy.forward(batch)
     assert torch.isfinite(loss) and logs["loss_cont"] > 0
+
+
+def test_guidance_lowers_the_collision_and_goal_cost_from_the_same_noise(rng):
+    """guidance_scale > 0 descends GeodiffModel.guidance_cost on the predicted clean trajectory."""
+    # A 10 cm margin puts the obstacles of the synthetic scene within reach of the candidates.
+    cfg = make_config(num_candidates=4, guidance_scale=0.1, collision_margin=0.1)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    model = policy.diffusion
+    batch = _batch(cfg, rng, batch_size=2, with_action=False)
+    geometry_vec = batch["observation.geometry"].clone()
+    geometry_vec[..., 8] = 1.0  # a valid target, so the goal term acts too
+    batch = {**batch, "observation.geometry": geometry_vec}
+    scene = model.scene_physics(batch).repeat_interleave(4)
+    cond = model._prepare_global_conditioning(batch).repeat_interleave(4, dim=0)
+    noise = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        plain = model.conditional_sample(8, global_cond=cond, noise=noise.clone())
+        guided = model.conditional_sample(8, global_cond=cond, noise=noise.clone(), guide=scene)
+        off = model.conditional_sample(8, global_cond=cond, noise=noise.clone(), guide=None)
+    assert torch.equal(plain, off)
+    assert model.guidance_cost(guided, scene).sum() < 0.9 * model.guidance_cost(plain, scene).sum()
+    # Off by default: the paper's plain best-of-N.
+    assert GeodiffConfig().guidance_scale == 0.0

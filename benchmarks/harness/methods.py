@@ -28,6 +28,9 @@ wo_physics_selection   Table IV "w/o" physics-aware evaluation: GeoDiff's own ch
                        not enter training (``GeodiffModel.compute_loss``), so this equals training
                        with it off, and isolates the selection on identical weights.
 wo_physics_loss        "w/o physics loss": use_physics_loss=false (L = L_recon), selection kept.
+geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated with
+                       guidance_scale=GUIDANCE_SCALE (collision + goal gradient on the predicted
+                       clean trajectory at every DDIM step, then the same best-of-N selection).
 =====================  ==========================================================================
 """
 
@@ -40,6 +43,8 @@ from typing import Any
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = REPO_ROOT / "configs" / "policy"
+# Step of the sampling-time guidance (GeodiffConfig.guidance_scale) the geodiff_guided variant uses.
+GUIDANCE_SCALE = 0.1
 
 
 @dataclass(frozen=True)
@@ -101,10 +106,19 @@ METHODS: dict[str, Method] = {
             eval_overrides={"use_physics_selection": False},
         ),
         Method("wo_physics_loss", "w/o physics loss", "geodiff_wo_physics_loss.json"),
+        Method(
+            "geodiff_guided",
+            "GeoDiff + guidance",
+            "geodiff.json",
+            trained_as="geodiff",
+            eval_overrides={"guidance_scale": GUIDANCE_SCALE},
+        ),
     )
 }
 MAIN_METHODS = ("dp", "dp3", "geodiff")
 ABLATION_METHODS = ("geodiff", "proprio_only", "wo_cluster", "wo_physics_selection", "wo_physics_loss", "dp3")
+# Table IV: the physics half of the method, on and off (and the guidance beyond the paper).
+PHYSICS_METHODS = ("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided")
 
 
 def get_methods(keys) -> list[Method]:

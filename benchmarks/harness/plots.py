@@ -173,8 +173,10 @@ def plot_candidates(res: dict[str, Any], items: list, path: Path) -> None:
     cloud, ee = data["cloud"][k], data["ee"][k]
     kwargs = dict(item.criterion)
     kwargs["geometry_params"] = GeometryParams(**kwargs["geometry_params"])
-    field = CollisionCriterion(**kwargs).obstacle_field(cloud, ee)
-    obstacle, robot = field["obstacle_mask"], field["robot_mask"]
+    robot_mask = data["robot_mask"][k] if "robot_mask" in data else None
+    field = CollisionCriterion(**kwargs).obstacle_field(cloud, ee, robot_mask)
+    obstacle = field["obstacle_mask"]
+    robot = (robot_mask > 0.5) if robot_mask is not None else np.zeros_like(obstacle)
     other = ~obstacle & ~robot
     candidates, chosen = data["positions"][k], int(data["chosen"][k])
     collides, score = data["collides"][k], data["score"][k]
@@ -183,7 +185,7 @@ def plot_candidates(res: dict[str, Any], items: list, path: Path) -> None:
     for ax, (i, j, names) in zip(axes, [(0, 1, ("x (m)", "y (m)")), (1, 2, ("y (m)", "z (m)"))], strict=True):
         ax.scatter(cloud[obstacle, i], cloud[obstacle, j], s=4, c="0.55", label="obstacle points")
         ax.scatter(cloud[robot, i], cloud[robot, j], s=4, c="#9ecae1", label="robot points (removed)")
-        ax.scatter(cloud[other, i], cloud[other, j], s=6, c="#fdae6b", label="target / gripper (removed)")
+        ax.scatter(cloud[other, i], cloud[other, j], s=6, c="#fdae6b", label="target (removed)")
         if field["target_valid"]:
             ax.scatter([field["target"][i]], [field["target"][j]], marker="*", s=160, c="red", label="c_target")
         labelled = set()

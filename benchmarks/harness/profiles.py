@@ -317,7 +317,42 @@ PAPER = Profile(
     sizing=PAPER_SIZING,
 )
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, PAPER)}
+TABLE4_SIZING = """Sizing of ``table4`` (to fit about 2 hours on an idle 2-core CPU machine).
+
+- data: 10 of 50 scripted demos per task, clouds + robot masks: ~1 min per task.
+- training: 2 runs per task (GeoDiff, w/o physics loss) x 4 tasks, 1500 steps at batch 64
+  (0.38-0.41 s a step with 2 fork workers, measured for ``quick``): ~10 min each, ~80 min.
+- evaluation: 4 variants x 4 tasks x 20 held-out episodes of <= 200 steps (~35 ms a step
+  all-in, a failed episode ~7 s), 2 jobs in parallel: ~20 min.
+- the three inference-time variants (w/o physics selection, + guidance) reuse GeoDiff's weights.
+"""
+
+TABLE4 = Profile(
+    name="table4",
+    label=(
+        "table4 (CPU scale, the paper's Table IV tasks: GeoDiff with / without physics-aware selection, without the "
+        "physics loss, and with sampling-time guidance; 10 demos, 1500 steps at batch 64; 20 held-out episodes of at "
+        "most 200 steps; 1 training seed) -- NOT comparable with the paper's numbers"
+    ),
+    tasks=("pick-out-of-hole-v3", "hand-insert-v3", "shelf-place-v3", "handle-pull-v3"),
+    methods=("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided"),
+    train_seeds=(0,),
+    demos=10,
+    batch_size=64,
+    steps=1500,
+    checkpoints=1,
+    eval_episodes=20,
+    demo_episodes=0,
+    convergence_episodes=0,
+    episode_length=200,
+    num_workers=2,
+    eval_jobs=2,
+    warmup_steps=30,
+    log_freq=100,
+    sizing=TABLE4_SIZING,
+)
+
+PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, PAPER)}
 
 
 def get_profile(name: str) -> Profile:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.harness import paper
-from benchmarks.harness.methods import ABLATION_METHODS, MAIN_METHODS, METHODS, REPO_ROOT, Method
+from benchmarks.harness.methods import ABLATION_METHODS, MAIN_METHODS, METHODS, PHYSICS_METHODS, REPO_ROOT, Method
 from benchmarks.harness.profiles import Profile
 from benchmarks.harness.suites import SUITES, suite_for_task
 from lerobot_geodiff.evaluation import expert_chunk_smoothness, summarize, wilson_interval
@@ -40,11 +40,15 @@ PROTOCOL = {
     "end-effector at the decision + after each executed step of the chunk, n_action_steps + 1 points), sigma_s = the "
     "dataset's meta/geodiff.json sigma_s; mean over chunks, then over episodes. The 'expert S' reference applies the "
     "same chunking (8 steps) to the demos' observed end-effector paths.",
-    "collision": "an episode collides when any executed chunk path point p (after its decision) has D(p) < epsilon "
-    "(eq. 10, epsilon = 5 mm) for the point-cloud SDF (1 cm spheres) of the decision-time cloud with the perceived "
-    "target region (+2 cm), the gripper (8 cm around the end-effector) and the arm (robot clusters) removed -- "
-    "GeoDiff's own obstacle model, computed by the evaluator for every method (DP included); CR = share of colliding "
-    "episodes (Wilson 95%). 'colliding chunks' = share of decisions whose executed chunk collides.",
+    "collision_contact": "headline CR: an episode collides when, at any step, a robot geom (arm, hand, fingers) is in "
+    "MuJoCo contact with a geom other than the task's manipulated object(s) (bodies with a joint) and the surface they "
+    "rest on at reset (lerobot_geodiff.envs.robot_body.ContactMonitor; a metric, it reads the simulator); share of "
+    "colliding episodes with a Wilson 95% interval, for every method.",
+    "collision": "model CR (second column): an episode collides when any executed chunk path point (hand and grasp "
+    "point, after its decision) has D(p) < epsilon (eq. 10, epsilon = 5 mm) for the point-cloud SDF (1 cm spheres) of "
+    "the decision-time cloud with the robot's own points (the env's self-filter) and the perceived target region "
+    "(+2 cm) removed -- GeoDiff's own obstacle model (geometry.obstacle_mask), computed by the evaluator for every "
+    "method; it sees only what the camera sees. 'colliding chunks' = share of decisions whose executed chunk collides.",
     "time_per_decision": "wall ms from the raw observation to the env action (env/policy pre- and postprocessors, "
     "select_action) on steps that sample a new chunk; ms/step averages every step. Machine- and load-dependent.",
     "rollout": "lerobot_geodiff.evaluation.evaluate_checkpoint: lerobot-eval's rollout loop (make_env, make_policy, "
@@ -204,6 +208,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
             "demo_pooled_ci95": list(wilson_interval(dwins, dn)),
             "smoothness": mean_of("heldout", "smoothness"),
             "collision_rate": mean_of("heldout", "collision_rate"),
+            "contact_collision_rate": mean_of("heldout", "contact_collision_rate"),
             "decision_ms_mean": mean_of("heldout", "decision_ms_mean"),
             "step_ms_mean": mean_of("heldout", "step_ms_mean"),
         }
@@ -341,22 +346,42 @@ def render_markdown(res: dict[str, Any]) -> str:
     lines.append("")
 
     # Table IV
-    if "geodiff" in results or "wo_physics_selection" in results:
-        lines += ["## Smoothness and collisions, physics-aware selection on/off (Table IV layout)", "",
-                  "| Task | S w/o | S GeoDiff | paper S (w/o / ours) | CR % w/o | CR % GeoDiff | paper CR % (w/o / ours) "
-                  "| expert-demo S |", "|---|---|---|---|---|---|---|---|"]
+    physics = [m for m in PHYSICS_METHODS if m in results]
+    if len(physics) > 1:
+        lines += ["## The physics half: selection, loss and guidance on and off (Table IV layout)", "",
+                  "| Task | Method | held-out SR | S | CR % contact | CR % model | ms/decision | paper S (w/o / ours) "
+                  "| paper CR % (w/o / ours) | expert-demo S |", "|---|---|---|---|---|---|---|---|---|---|"]
         for t in tasks:
-            wo = results.get("wo_physics_selection", {}).get(t, {}).get("heldout") or {}
-            ours = results.get("geodiff", {}).get(t, {}).get("heldout") or {}
             p = paper.TABLE_IV.get(t)
             ps = f"{p['S'][0]} / {p['S'][1]}" if p else "-"
             pc = f"{p['CR'][0]} / {p['CR'][1]}" if p else "-"
             expert = res["datasets"].get(t, {}).get("expert_chunk_smoothness", {}).get("smoothness")
-            lines.append(f"| {_short_task(t)} | {_num(wo.get('smoothness'))} | {_num(ours.get('smoothness'))} | {ps} | "
-                         f"{_pct(wo.get('collision_rate'), 0)}{_ci(wo.get('collision_ci95')) if wo else ''} | "
-                         f"{_pct(ours.get('collision_rate'), 0)}{_ci(ours.get('collision_ci95')) if ours else ''} | "
-                         f"{pc} | {_num(expert)} |")
-        lines += ["", "w/o = GeoDiff's checkpoint evaluated with use_physics_selection=false (N = 1).", ""]
+            for i, m in enumerate(physics):
+                h = results.get(m, {}).get(t, {}).get("heldout")
+                if not h:
+                    continue
+                first = i == 0
+                lines.append(
+                    f"| {_short_task(t) if first else ''} | {label[m]} | {_cell(results, m, t)} | {_num(h['smoothness'])} | "
+                    f"{_pct(h.get('contact_collision_rate'), 0)}{_ci(h.get('contact_collision_ci95')) if h.get('contact_collision_rate') is not None else ''} | "
+                    f"{_pct(h['collision_rate'], 0)}{_ci(h['collision_ci95'])} | {_num(h['decision_ms_mean'], 0)} | "
+                    f"{ps if first else ''} | {pc if first else ''} | {_num(expert) if first else ''} |")
+        lines += ["", "w/o physics selection = GeoDiff's checkpoint with use_physics_selection=false (N = 1); "
+                  "w/o physics loss = trained with use_physics_loss=false, selection on; + guidance = GeoDiff's checkpoint "
+                  "with guidance_scale > 0. Paper 'w/o' is without physics-aware evaluation.", ""]
+        bodies = {}
+        for m in physics:
+            for t in tasks:
+                h = results.get(m, {}).get(t, {}).get("heldout") or {}
+                for name, count in (h.get("contact_bodies") or {}).items():
+                    bodies.setdefault(t, {}).setdefault(name, 0)
+                    bodies[t][name] += count
+        if bodies:
+            lines += ["What the robot hit (robot body > other body: colliding steps, all variants pooled):", ""]
+            for t, counts in bodies.items():
+                top = sorted(counts.items(), key=lambda kv: -kv[1])[:6]
+                lines.append(f"- {_short_task(t)}: " + ", ".join(f"{k} ({v})" for k, v in top))
+            lines.append("")
 
     # Fig. 5
     abl = [m for m in ABLATION_METHODS if m in results]
@@ -369,8 +394,8 @@ def render_markdown(res: dict[str, Any]) -> str:
 
     # All metrics
     lines += ["## Every method: success, smoothness, collisions, time per decision", "",
-              "| Method | Task | held-out SR | demo SR | S | CR % | colliding chunks % | ms/decision (mean / median) "
-              "| ms/step | steps/episode |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "| Method | Task | held-out SR | demo SR | S | CR % contact | CR % model | colliding chunks % "
+              "| ms/decision (mean / median) | ms/step | steps/episode |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in present:
         for t in tasks:
             h = results.get(m, {}).get(t, {}).get("heldout")
@@ -378,7 +403,8 @@ def render_markdown(res: dict[str, Any]) -> str:
                 continue
             lines.append(
                 f"| {label[m]} | {_short_task(t)} | {_cell(results, m, t)} | {_cell(results, m, t, 'demo', False)} | "
-                f"{_num(h['smoothness'])} | {_pct(h['collision_rate'], 0)} | {_pct(h['colliding_chunk_share'])} | "
+                f"{_num(h['smoothness'])} | {_pct(h.get('contact_collision_rate'), 0)} | {_pct(h['collision_rate'], 0)} | "
+                f"{_pct(h['colliding_chunk_share'])} | "
                 f"{_num(h['decision_ms_mean'], 0)} / {_num(h['decision_ms_median'], 0)} | {_num(h['step_ms_mean'], 0)} | "
                 f"{_num(h['mean_steps'], 0)} |")
     lines.append("")

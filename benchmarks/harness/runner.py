@@ -45,7 +45,10 @@ from benchmarks.harness.profiles import Profile
 from benchmarks.harness.suites import Suite, check_tasks, suite_for_task
 
 BIN = Path(sys.executable).parent
-EVAL_FORMAT_VERSION = 1
+# Bumped when what a cached evaluation / training run measures changes (2: the robot self-filter
+# obstacle model, contact-based collisions, grasp-point goal, normalized physics loss).
+EVAL_FORMAT_VERSION = 2
+TRAIN_FORMAT_VERSION = 2
 STAGES = ("data", "train", "eval", "report")
 
 
@@ -298,6 +301,7 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
         args.append("--dataloader_multiprocessing_context=fork")
     args += [f"--policy.{k}={cli_value(v)}" for k, v in policy_overrides(profile, method, dataset).items()]
     key_payload = {
+        "version": TRAIN_FORMAT_VERSION,
         "args": [a for a in args if not a.startswith("--dataset.root=")],
         "config": method.config(),
         "dataset": dataset.meta.get("generation_signature"),

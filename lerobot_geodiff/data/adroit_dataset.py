@@ -124,7 +124,7 @@ from lerobot_geodiff.envs.adroit_pc import (
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 # d_max (eq. 9) floor, m: Pen's palm barely moves (only the wrist is actuated) and sits ~1 cm from
 # the pen's goal position, which would make G (eq. 9) swing by 1 per centimetre.
 D_MAX_FLOOR = 0.05
@@ -316,6 +316,8 @@ def dataset_features(config: AdroitDemoConfig, model: mujoco.MjModel) -> dict[st
     actuator_names = [model.actuator(i).name for i in range(action_dim)]
     features = {
         "observation.pointcloud": {"dtype": "float32", "shape": (config.num_points, 3), "names": None},
+        # 1.0 where the cloud point lies on the hand / forearm (their geoms' poses; RobotBody.point_mask).
+        "observation.pointcloud_robot_mask": {"dtype": "float32", "shape": (config.num_points,), "names": None},
         "observation.state": {"dtype": "float32", "shape": (3 + action_dim,), "names": state_names(model, action_dim)},
         "observation.geometry": {
             "dtype": "float32",
@@ -494,6 +496,7 @@ class AdroitDemoGenerator(MetaworldDemoGenerator):
             observation = env.observation()
             cloud = observation["pointcloud"]
             columns["observation.pointcloud"].append(cloud)
+            columns["observation.pointcloud_robot_mask"].append(observation["pointcloud_robot_mask"])
             columns["observation.state"].append(observation["agent_pos"])
             columns["observation.geometry"].append(
                 geometric_feature_vector(cloud[:, :3], observation["agent_pos"][:3], config.geometry_params).vector

@@ -125,7 +125,7 @@ from lerobot_geodiff.data.selection import SELECTION_RULE, coverage_report, gree
 logger = logging.getLogger(__name__)
 
 GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 WORK_SUFFIX = ".geodiff-work"
 # Settings that change what a recorded episode contains: a resumed run must use the same ones.
 _RESUME_SENSITIVE = (
@@ -258,6 +258,8 @@ def dataset_features(config: DemoGenerationConfig) -> dict[str, dict]:
 
     features = {
         "observation.pointcloud": {"dtype": "float32", "shape": (config.num_points, 3), "names": None},
+        # 1.0 where the cloud point lies on the robot (its own geoms' poses; RobotBody.point_mask).
+        "observation.pointcloud_robot_mask": {"dtype": "float32", "shape": (config.num_points,), "names": None},
         "observation.state": {
             "dtype": "float32",
             "shape": (AGENT_POS_DIM,),
@@ -574,6 +576,7 @@ class MetaworldDemoGenerator:
             cloud = observation["pointcloud"]
             ee_xyz = observation["agent_pos"][:3]
             columns["observation.pointcloud"].append(cloud)
+            columns["observation.pointcloud_robot_mask"].append(observation["pointcloud_robot_mask"])
             columns["observation.state"].append(observation["agent_pos"])
             columns["observation.geometry"].append(
                 geometric_feature_vector(cloud[:, :3], ee_xyz, config.geometry_params).vector

@@ -79,10 +79,15 @@ from lerobot.envs.utils import _LazyAsyncVectorEnv
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
 
 from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
+from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
 
 logger = logging.getLogger(__name__)
 
 OBS_POINTCLOUD = f"{OBS_STR}.pointcloud"
+# The Adroit hand's root body (forearm -> wrist -> palm -> fingers): the robot.
+ROBOT_ROOT_BODY = "forearm"
+TABLE_BODY = "table"
+ROBOT_MASK_OBS = "pointcloud_robot_mask"
 # gymnasium-robotics' MujocoEnv metadata: frame_skip 5 x timestep 2 ms.
 ADROIT_FPS = 100
 # gymnasium.spec("AdroitHand*-v1").max_episode_steps for all three tasks.
@@ -307,6 +312,7 @@ class AdroitPointCloudEnv(gym.Env):
                 low=-np.inf, high=np.inf, shape=(num_points, self.cloud_spec.channels), dtype=np.float32
             ),
             "agent_pos": spaces.Box(low=-np.inf, high=np.inf, shape=(self.state_dim,), dtype=np.float32),
+            ROBOT_MASK_OBS: spaces.Box(low=0.0, high=1.0, shape=(num_points,), dtype=np.float32),
         }
         if use_pixels:
             observation_spaces["pixels"] = spaces.Box(
@@ -341,6 +347,8 @@ class AdroitPointCloudEnv(gym.Env):
         else:
             self._object_geoms = [body_geoms[i] if isinstance(i, int) else env.model.geom(i).id for i in self.spec_task.object_geoms]
         self._cloud_renderer = DepthPointCloudRenderer(env.model, self.cloud_spec)
+        self._robot = RobotBody(env.model, [ROBOT_ROOT_BODY])
+        self._contacts = ContactMonitor(env.model, self._robot, table_body=TABLE_BODY)
 
     @property
     def unwrapped_adroit(self):
@@ -412,7 +420,13 @@ class AdroitPointCloudEnv(gym.Env):
 
     def observation(self) -> dict[str, np.ndarray]:
         """The observation dict of the current simulator state (also after :meth:`set_physics_state`)."""
-        observation = {"pointcloud": self.point_cloud(), "agent_pos": self.agent_pos()}
+        cloud = self.point_cloud()
+        observation = {
+            "pointcloud": cloud,
+            "agent_pos": self.agent_pos(),
+            # The hand and forearm's own points, from their geoms' poses (RobotBody.point_mask).
+            ROBOT_MASK_OBS: self._robot.point_mask(self.data, cloud).astype(np.float32),
+        }
         if self.use_pixels:
             observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
         return observation
@@ -428,6 +442,7 @@ class AdroitPointCloudEnv(gym.Env):
         raw_obs, _ = self._env.reset(seed=None if seed is None else int(seed))
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
         self._elapsed_steps = 0
+        self._contacts.reset(self.data)
         return self.observation(), {"is_success": False, "task": self.task}
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
@@ -442,7 +457,10 @@ class AdroitPointCloudEnv(gym.Env):
         terminated = is_success and self.terminate_on_success
         truncated = self._elapsed_steps >= self._max_episode_steps and not terminated
         info = dict(adroit_info)
-        info.update({"task": self.task, "is_success": is_success})
+        hits = self._contacts.hits(self.data)
+        # Evaluation metric (simulator contacts), never a policy input: see ContactMonitor.
+        info.update({"task": self.task, "is_success": is_success, "robot_collision": bool(hits),
+                     "robot_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in hits}))})
         if terminated or truncated:
             # lerobot-eval reads success from info["final_info"] when an episode ends.
             info["final_info"] = {"task": self.task, "is_success": is_success}

@@ -108,6 +108,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
 from metaworld.sawyer_xyz_env import SawyerMocapBase
 
 from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
+from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
 
 logger = logging.getLogger(__name__)
 
@@ -130,6 +131,10 @@ ALL_TASKS: tuple[str, ...] = tuple(sorted(TASK_DESCRIPTIONS))
 # RGB images do.
 TABLE_WALL_BODY = "RetainingWall"
 HIDDEN_GEOM_GROUP = 5
+# The Sawyer arm's root body: it and every body below it (links, wrist, hand, claws, pads) are the robot.
+ROBOT_ROOT_BODY = "right_arm_base_link"
+TABLE_BODY = "tablelink"
+ROBOT_MASK_OBS = "pointcloud_robot_mask"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -262,6 +267,7 @@ class MetaworldPointCloudEnv(gym.Env):
                 low=-np.inf, high=np.inf, shape=(num_points, self.cloud_spec.channels), dtype=np.float32
             ),
             "agent_pos": spaces.Box(low=-np.inf, high=np.inf, shape=(AGENT_POS_DIM,), dtype=np.float32),
+            ROBOT_MASK_OBS: spaces.Box(low=0.0, high=1.0, shape=(num_points,), dtype=np.float32),
         }
         if use_pixels:
             observation_spaces["pixels"] = spaces.Box(
@@ -299,6 +305,8 @@ class MetaworldPointCloudEnv(gym.Env):
             env.model.geom_group[env.model.geom_bodyid == wall_body] = HIDDEN_GEOM_GROUP
         self._env = env
         self._cloud_renderer = DepthPointCloudRenderer(env.model, self.cloud_spec)
+        self._robot = RobotBody(env.model, [ROBOT_ROOT_BODY])
+        self._contacts = ContactMonitor(env.model, self._robot, table_body=TABLE_BODY)
 
     @property
     def unwrapped_metaworld(self):
@@ -357,10 +365,24 @@ class MetaworldPointCloudEnv(gym.Env):
         self._ensure_env()
         return self._cloud_renderer(self._env.data)
 
+    def robot_point_mask(self, cloud: np.ndarray) -> np.ndarray:
+        """(P,) float32 1/0: the cloud points on the robot itself, from its own geoms' poses
+        (:meth:`RobotBody.point_mask`; no object state is read)."""
+        self._ensure_env()
+        return self._robot.point_mask(self._env.data, cloud).astype(np.float32)
+
+    def robot_contacts(self) -> list[tuple[str, str]]:
+        """The robot's contacts with anything but the manipulated object(s) and their support
+        (:class:`ContactMonitor`): [(robot body, other body), ...]. A metric, not a policy input."""
+        self._ensure_env()
+        return self._contacts.hits(self._env.data)
+
     def _format_obs(self, raw_obs: np.ndarray) -> dict[str, np.ndarray]:
+        cloud = self.point_cloud()
         observation = {
-            "pointcloud": self.point_cloud(),
+            "pointcloud": cloud,
             "agent_pos": np.asarray(raw_obs[:AGENT_POS_DIM], dtype=np.float32),
+            ROBOT_MASK_OBS: self.robot_point_mask(cloud),
         }
         if self.use_pixels:
             observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
@@ -380,6 +402,7 @@ class MetaworldPointCloudEnv(gym.Env):
             self._env.seed(int(seed))
         raw_obs, _ = self._env.reset()
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
+        self._contacts.reset(self._env.data)
         return self._raw_obs
 
     def simulate_step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -395,7 +418,10 @@ class MetaworldPointCloudEnv(gym.Env):
         terminated = is_success and self.terminate_on_success
         truncated = self._env.curr_path_length >= self._max_episode_steps and not terminated
         info = dict(metaworld_info)
-        info.update({"task": self.task, "is_success": is_success})
+        hits = self._contacts.hits(self._env.data)
+        # Evaluation metric (simulator contacts), never a policy input: see ContactMonitor.
+        info.update({"task": self.task, "is_success": is_success, "robot_collision": bool(hits),
+                     "robot_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in hits}))})
         if terminated or truncated:
             # lerobot-eval reads success from info["final_info"] when an episode ends.
             info["final_info"] = {"task": self.task, "is_success": is_success}

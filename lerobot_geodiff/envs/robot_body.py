@@ -1,0 +1,151 @@
+"""The robot's own body in a MuJoCo scene: self-filtering its points out of the cloud, and its
+contacts with the world.
+
+Two jobs, both about what belongs to the robot:
+
+- :meth:`RobotBody.point_mask` marks the cloud points that lie on the robot itself, from the
+  robot's *own* geometry posed at its current joint state (``data.geom_xpos`` / ``geom_xmat`` of
+  the geoms of the robot's bodies; on a real robot the same boxes come from the URDF through
+  forward kinematics, as in a depth self-filter). A point is the robot's when it lies inside a
+  robot geom's local bounding box (``model.geom_aabb``) grown by ``margin`` on every side. No
+  object pose is read. The env returns this mask with the cloud (``pointcloud_robot_mask``) and
+  the policy's obstacle field (:func:`lerobot_geodiff.geometry.obstacle_field`) drops these
+  points.
+- :class:`ContactMonitor` is an *evaluation metric* (it may read the simulator): the robot
+  collides when one of its geoms touches any geom other than the task's manipulated object(s) and
+  the surface they rest on (see :class:`ContactMonitor` for the exact rule).
+
+Shapes: points (P, 3) world-frame metres; masks (P,) bool.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import mujoco
+import numpy as np
+
+# Growth of each robot geom's local bounding box for the self-filter (m). Depth points lie on the
+# surface, within a few mm of the box faces; 1 cm keeps an obstacle 2 cm from a finger pad.
+SELF_FILTER_MARGIN = 0.01
+
+
+def body_subtree(model: mujoco.MjModel, root: int) -> np.ndarray:
+    """(nbody,) bool: ``root`` and every body below it in the kinematic tree."""
+    inside = np.zeros(model.nbody, dtype=bool)
+    inside[root] = True
+    # Bodies are stored parents-first (MuJoCo's depth-first order), so one pass suffices.
+    for body in range(root + 1, model.nbody):
+        inside[body] = inside[model.body_parentid[body]]
+    return inside
+
+
+def _body_id(model: mujoco.MjModel, name: str) -> int:
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+    if body < 0:
+        raise ValueError(f"the model has no body {name!r}")
+    return body
+
+
+def body_label(model: mujoco.MjModel, body: int) -> str:
+    """A readable name for a body (unnamed bodies: ``<parent>/#id``)."""
+    name = model.body(body).name
+    return name or f"{model.body(model.body_parentid[body]).name}/#{body}"
+
+
+class RobotBody:
+    """The geoms of the robot's bodies (every body below ``root_bodies``), collision and visual.
+
+    Args:
+        model: the MuJoCo model.
+        root_bodies: names of the robot's root bodies (Meta-World's Sawyer: ``right_arm_base_link``;
+            Adroit: the forearm).
+        margin: self-filter growth of each geom's bounding box (m).
+    """
+
+    def __init__(self, model: mujoco.MjModel, root_bodies: Iterable[str], margin: float = SELF_FILTER_MARGIN):
+        if not (np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
+        self.model = model
+        self.body_mask = np.zeros(model.nbody, dtype=bool)
+        for name in root_bodies:
+            self.body_mask |= body_subtree(model, _body_id(model, name))
+        self.geom_ids = np.flatnonzero(self.body_mask[model.geom_bodyid])
+        if self.geom_ids.size == 0:
+            raise ValueError(f"the robot bodies under {list(root_bodies)} have no geoms")
+        aabb = np.asarray(model.geom_aabb, dtype=np.float64)[self.geom_ids]  # (G, 6): centre, half size
+        self._centre = aabb[:, :3]
+        self._half = aabb[:, 3:] + margin
+        self.margin = float(margin)
+
+    def point_mask(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
+        """(P,) bool, True where a point (P, >=3) lies on the robot (see the module docstring)."""
+        xyz = np.asarray(points, dtype=np.float64)[:, :3]
+        mask = np.zeros(xyz.shape[0], dtype=bool)
+        if xyz.shape[0] == 0:
+            return mask
+        position = data.geom_xpos[self.geom_ids]  # (G, 3)
+        rotation = data.geom_xmat[self.geom_ids].reshape(-1, 3, 3)  # (G, 3, 3) local -> world
+        # Local coordinates of every point in every geom frame: R^T (p - x), (G, P, 3).
+        local = np.einsum("gpi,gij->gpj", xyz[None, :, :] - position[:, None, :], rotation)
+        inside = (np.abs(local - self._centre[:, None, :]) <= self._half[:, None, :]).all(axis=-1)
+        mask = inside.any(axis=0)
+        return mask & np.isfinite(xyz).all(axis=1)
+
+
+class ContactMonitor:
+    """Robot-world collisions from MuJoCo's contacts (a metric; it reads the simulator).
+
+    At :meth:`reset` the *allowed* geoms are fixed: every geom of a manipulated body (a body that
+    is not the robot and has a joint itself or below a jointed ancestor: the object, the handle,
+    the ball, the stick and what it pulls), the geoms those bodies touch at reset (the surface
+    each object rests on: the table top, the bin floor, the raised table of hand-insert), and the
+    largest geom of ``table_body`` (the table top, in case an object starts off it). Every step,
+    :meth:`hits` lists the contacts between a robot geom and any other geom, as
+    ``(robot body, other body)`` names. Contacts of the robot with itself are ignored.
+    """
+
+    def __init__(self, model: mujoco.MjModel, robot: RobotBody, table_body: str | None = None):
+        self.model = model
+        self.robot = robot
+        self.robot_geom = np.zeros(model.ngeom, dtype=bool)
+        self.robot_geom[robot.geom_ids] = True
+        jointed = np.zeros(model.nbody, dtype=bool)
+        for body in range(1, model.nbody):
+            jointed[body] = model.body_jntnum[body] > 0 or jointed[model.body_parentid[body]]
+        mocap = np.asarray(model.body_mocapid) >= 0
+        self.manipulated_body = jointed & ~robot.body_mask & ~mocap
+        self.table_geom = None
+        if table_body is not None:
+            table = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, table_body)
+            geoms = np.flatnonzero((model.geom_bodyid == table) & ((model.geom_contype | model.geom_conaffinity) > 0))
+            if geoms.size:
+                volume = np.prod(model.geom_size[geoms], axis=1)
+                self.table_geom = int(geoms[np.argmax(volume)])
+        self.allowed = np.zeros(model.ngeom, dtype=bool)
+
+    def reset(self, data: mujoco.MjData) -> None:
+        model = self.model
+        allowed = self.manipulated_body[model.geom_bodyid].copy()
+        for i in range(data.ncon):
+            g1, g2 = int(data.contact[i].geom1), int(data.contact[i].geom2)
+            for a, b in ((g1, g2), (g2, g1)):
+                if self.manipulated_body[model.geom_bodyid[a]] and not self.robot_geom[b]:
+                    allowed[b] = True
+        if self.table_geom is not None:
+            allowed[self.table_geom] = True
+        self.allowed = allowed
+
+    def hits(self, data: mujoco.MjData) -> list[tuple[str, str]]:
+        """The robot's disallowed contacts now: [(robot body, other body), ...] (empty = none)."""
+        model = self.model
+        out = []
+        for i in range(data.ncon):
+            g1, g2 = int(data.contact[i].geom1), int(data.contact[i].geom2)
+            r1, r2 = self.robot_geom[g1], self.robot_geom[g2]
+            if r1 == r2:
+                continue
+            robot_geom, other = (g1, g2) if r1 else (g2, g1)
+            if not self.allowed[other]:
+                out.append((body_label(model, model.geom_bodyid[robot_geom]), body_label(model, model.geom_bodyid[other])))
+        return out
