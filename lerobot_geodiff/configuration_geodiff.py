@@ -188,8 +188,11 @@ class GeodiffConfig(DiffusionConfig):
 
     # Physical-consistency loss.
     lambda_phys: float = 1.0
-    lambda_smooth: float = 1.0
-    lambda_goal: float = 1.0
+    # In physics_loss_units="normalized": at lambda 1, L_cont took 94-99 % of the gradient on the
+    # U-Net output and L_goal 42 % of L_recon's; these give ~20 % / ~4 % / ~5 % of L_recon's
+    # (benchmarks/bench_loss_scales.py, README "Loss scales").
+    lambda_smooth: float = 0.01
+    lambda_goal: float = 0.1
     lambda_collision: float = 1.0
     physics_loss_units: str = "normalized"
 
