@@ -127,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, DatasetGenerationError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Recorded episodes are saved atomically in the work directory; nothing finished is lost.
+        print(f"interrupted: rerun the same command with --resume to continue ({args.output}).", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -28,7 +28,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--tasks", required=True, help="comma-separated Meta-World v3 tasks, e.g. pick-place-v3,push-v3")
+    parser.add_argument("--tasks", required=True, help="comma-separated Meta-World v3 tasks or difficulty groups (easy, medium, hard, very_hard), "
+                        "e.g. pick-place-v3,push-v3")
     parser.add_argument("--episodes", type=int, default=10, help="demonstrations kept per task (N)")
     parser.add_argument("--candidate-factor", type=int, default=5, help="scripted rollouts per kept demo (paper: 5)")
     parser.add_argument("--output", required=True, help="dataset root directory")
@@ -91,6 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, DatasetGenerationError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Recorded episodes are saved atomically in the work directory; nothing finished is lost.
+        print(f"interrupted: rerun the same command with --resume to continue ({args.output}).", file=sys.stderr)
+        return 130
     return 0
 
 

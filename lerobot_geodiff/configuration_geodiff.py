@@ -44,6 +44,9 @@ class GeodiffConfig(DiffusionConfig):
             when an observation lacks it (live env), the preprocessor computes it from the cloud.
         pointcloud_num_points: P, the number of points per cloud the encoder expects.
         state_position_slice: ``(start, stop)`` of the end-effector xyz inside ``observation.state``.
+        train_tasks: the task texts of the training dataset (filled from the dataset at policy
+            creation, saved with the checkpoint); ``select_action`` warns once per task text
+            outside them. ``None``: unknown (no warning).
 
     Point-cloud encoder (DP3-style: per-point MLP with LayerNorm, max-pool, projection):
         pointcloud_encoder_dims: widths of the per-point MLP layers. CPU default (32, 64, 128);
@@ -135,6 +138,7 @@ class GeodiffConfig(DiffusionConfig):
     geometry_key: str = "observation.geometry"
     pointcloud_num_points: int = 512
     state_position_slice: tuple[int, int] = (0, 3)
+    train_tasks: list[str] | None = None
 
     # Point-cloud encoder.
     pointcloud_encoder_dims: tuple[int, ...] = (32, 64, 128)

@@ -377,13 +377,25 @@ def load_policy(
     device: str = "cpu",
     policy_overrides: dict[str, Any] | None = None,
 ):
-    """lerobot-eval's policy loading: (policy, preprocessor, postprocessor, policy_cfg)."""
+    """lerobot-eval's policy loading: (policy, preprocessor, postprocessor, policy_cfg).
+
+    Before the rollout it also refuses, with the fix named: a missing checkpoint path or an
+    unreadable config.json; for GeoDiff, an env whose cloud differs from the checkpoint's
+    ``(pointcloud_num_points, 3)`` (``--env.num_points``, ``--env.pointcloud_rgb``) and a
+    preprocessor whose clustering differs from the policy config.
+    """
     from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.utils import env_to_policy_features
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     import lerobot_geodiff  # noqa: F401  (registers geodiff + its processor steps)
+    from lerobot_geodiff.checkpoint import check_pretrained_config
+    from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+    from lerobot_geodiff.input_checks import check_env_features
+    from lerobot_geodiff.processor_geodiff import GeometricFeaturesProcessorStep, check_geometry_step_matches
 
     pretrained_path = str(pretrained_path)
+    check_pretrained_config(pretrained_path)
     policy_cfg = PreTrainedConfig.from_pretrained(pretrained_path)
     policy_cfg.pretrained_path = pretrained_path
     policy_cfg.device = device
@@ -398,6 +410,11 @@ def load_policy(
         pretrained_path=pretrained_path,
         preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}},
     )
+    if isinstance(policy_cfg, GeodiffConfig):
+        check_env_features(policy_cfg, env_to_policy_features(env_cfg))
+        for step in preprocessor.steps:
+            if isinstance(step, GeometricFeaturesProcessorStep):
+                check_geometry_step_matches(step.get_config(), policy_cfg, f"{pretrained_path} (preprocessor)")
     return policy, preprocessor, postprocessor, policy_cfg
 
 

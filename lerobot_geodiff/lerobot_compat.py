@@ -1,5 +1,12 @@
 """Small, output-preserving fixes to LeRobot 0.6 internals, applied when the plugin is imported.
 
+1. :func:`patch_dataset_reader_column_queries` (below): a 10x faster dataset read.
+2. :func:`patch_pretrained_config_checks`: ``PreTrainedConfig.from_pretrained`` (what
+   ``lerobot-eval --policy.path=...`` calls first) runs ``checkpoint.check_pretrained_config``
+   before LeRobot's code, so a missing local path or an unreadable ``config.json`` raises an
+   error naming the path and the file instead of a Hub repo-id error or a bare JSONDecodeError.
+   Valid checkpoints load exactly as before.
+
 ``DatasetReader._query_hf_dataset`` (used by every ``LeRobotDataset.__getitem__`` with delta
 timestamps, i.e. every training batch) indexes ``hf_dataset[key][indices]``. With
 ``datasets`` 4.x that formats *all* columns of the queried rows through LeRobot's
@@ -108,4 +115,33 @@ def patch_dataset_reader_column_queries() -> bool:
     setattr(_query_hf_dataset, _PATCHED_ATTR, True)
     _query_hf_dataset.__wrapped__ = original
     DatasetReader._query_hf_dataset = _query_hf_dataset
+    return True
+
+
+def patch_pretrained_config_checks() -> bool:
+    """Wrap ``PreTrainedConfig.from_pretrained`` with ``checkpoint.check_pretrained_config``
+    (item 2 of the module docstring). Idempotent; False when disabled or not applicable."""
+    if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES"):
+        return False
+    try:
+        from lerobot.configs.policies import PreTrainedConfig
+    except ImportError:
+        return False
+    original = PreTrainedConfig.__dict__.get("from_pretrained")
+    if not isinstance(original, classmethod):
+        return False
+    func = original.__func__
+    if getattr(func, _PATCHED_ATTR, False):
+        return True
+
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        from lerobot_geodiff.checkpoint import check_pretrained_config
+
+        check_pretrained_config(pretrained_name_or_path)
+        return func(cls, pretrained_name_or_path, *args, **kwargs)
+
+    setattr(from_pretrained, _PATCHED_ATTR, True)
+    from_pretrained.__wrapped__ = func
+    from_pretrained.__doc__ = func.__doc__
+    PreTrainedConfig.from_pretrained = classmethod(from_pretrained)
     return True

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
 import zlib
 from collections import Counter, deque
@@ -44,11 +45,11 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_geodiff import geometry, physics
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
+from lerobot_geodiff.input_checks import check_finite_actions, check_policy_observation
 from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY
 
 logger = logging.getLogger(__name__)
-
-GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -60,6 +61,13 @@ class PointCloudEncoder(nn.Module):
     """DP3-style encoder: per-point MLP (Linear, LayerNorm, ReLU), max-pool over points, projection.
 
     (..., P, 3) normalized xyz -> (..., out_dim). Max-pooling makes it invariant to point order.
+
+    Non-finite points are masked, as ``geometry.cluster_point_cloud`` drops them: a point whose
+    input or per-point feature is not finite never enters the max-pool. The per-point MLP ends in
+    a ReLU, so features are >= 0 and 0 is the max-pool's neutral value: masking a point sets its
+    features to 0, which leaves the max over the other points unchanged (all-finite clouds encode
+    exactly as without the mask), and a cloud with no finite point (P = 0 or all NaN/inf) pools to
+    the zero vector, a fixed "empty cloud" embedding (the geometry's empty-cloud fallback).
     """
 
     def __init__(self, hidden_dims: tuple[int, ...], out_dim: int):
@@ -72,8 +80,20 @@ class PointCloudEncoder(nn.Module):
         self.point_mlp = nn.Sequential(*layers)
         self.projection = nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim))
 
+    def encode(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """(..., P, 3) -> ((..., out_dim) embedding, (..., P) bool: the points that were pooled)."""
+        valid = torch.isfinite(points).all(dim=-1)
+        features = self.point_mlp(torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points)))
+        valid = valid & torch.isfinite(features).all(dim=-1)
+        features = features.masked_fill(~valid.unsqueeze(-1), 0.0)
+        if features.shape[-2] == 0:
+            pooled = features.new_zeros(features.shape[:-2] + features.shape[-1:])
+        else:
+            pooled = features.amax(dim=-2)
+        return self.projection(pooled), valid
+
     def forward(self, points: Tensor) -> Tensor:
-        return self.projection(self.point_mlp(points).max(dim=-2).values)
+        return self.encode(points)[0]
 
 
 class HashedTextEmbedding(nn.Module):
@@ -167,6 +187,9 @@ class GeodiffModel(DiffusionModel):
         self.register_buffer(
             "alphas_cumprod", torch.as_tensor(self.noise_scheduler.alphas_cumprod, dtype=torch.float32)
         )
+        # The horizon the U-Net was trained on: a 1-D conv net loads with any horizon, so an edited
+        # config.json would silently change the actions; from_pretrained compares the two.
+        self.register_buffer("trained_horizon", torch.tensor(config.horizon, dtype=torch.long))
 
     @staticmethod
     def geometry_condition_dim(max_clusters: int) -> int:
@@ -232,18 +255,24 @@ class GeodiffModel(DiffusionModel):
 
     def _prepare_global_conditioning(self, batch: dict[str, Any]) -> Tensor:
         """Encode F over the n_obs_steps observations -> (B, global_cond_dim)."""
+        return self._conditioning(batch)[0]
+
+    def _conditioning(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor | None]:
+        """(B, global_cond_dim) conditioning and the (B, k, P) bool mask of the encoded cloud
+        points that were finite (None without a point cloud); k = pointcloud_obs_steps."""
         cfg = self.config
         features = [batch[OBS_STATE]]  # (B, S, state_dim), normalized by the preprocessor
         if cfg.use_clusters:
             features.append(self._geometry_condition(batch[cfg.geometry_key]))
         cond = torch.cat(features, dim=-1).flatten(start_dim=1)
+        valid = None
         if cfg.use_pointcloud:
             clouds = batch[cfg.pointcloud_key][:, -cfg.pointcloud_obs_steps :]  # (B, k, P, 3)
-            encoded = self.pointcloud_encoder(self.normalize_positions(clouds))  # (B, k, E)
+            encoded, valid = self.pointcloud_encoder.encode(self.normalize_positions(clouds))  # (B, k, E)
             cond = torch.cat([cond, encoded.flatten(start_dim=1)], dim=-1)
         if cfg.use_task_label:
             cond = torch.cat([cond, self.task_embedding(_task_texts(batch, cond.shape[0]))], dim=-1)
-        return cond
+        return cond, valid
 
     # ---- physics in metres -------------------------------------------------------------------
 
@@ -361,11 +390,16 @@ class GeodiffModel(DiffusionModel):
     def generate_actions(self, batch: dict[str, Any], noise: Tensor | None = None) -> tuple[Tensor, dict]:
         """Sample, score (eq. 6) and select (eq. 11): returns (B, n_action_steps, A) and a report."""
         cfg = self.config
-        global_cond = self._prepare_global_conditioning(batch)
+        global_cond, valid = self._conditioning(batch)
         bsize = global_cond.shape[0]
+        inputs: dict[str, Tensor] = {}
+        if valid is not None:
+            # (B,) per decision: any encoded cloud point masked / no finite point in an encoded cloud.
+            inputs["non_finite_points"] = (~valid).flatten(1).any(dim=1)
+            inputs["empty_cloud"] = (~valid.any(dim=-1)).any(dim=-1)
         if not cfg.physics_selection_active:
             actions = self.sample_candidates(global_cond, 1, noise=noise)[:, 0]
-            return self._executed_part(actions), {}
+            return self._executed_part(actions), inputs
 
         n = cfg.num_candidates
         scene = self.scene_physics(batch)
@@ -388,7 +422,7 @@ class GeodiffModel(DiffusionModel):
         # J = 0 everywhere: execute the candidate that stays farthest from obstacles (fallback).
         chosen = torch.where(all_invalid, report["min_clearance"].argmax(dim=1), report["score"].argmax(dim=1))
         actions = candidates[torch.arange(bsize, device=candidates.device), chosen]
-        report.update(chosen=chosen, resamples=resamples, fallback=all_invalid, candidates=candidates)
+        report.update(chosen=chosen, resamples=resamples, fallback=all_invalid, candidates=candidates, **inputs)
         return self._executed_part(actions), report
 
     def _score(self, candidates: Tensor, scene: Scene) -> dict[str, Tensor]:
@@ -470,6 +504,13 @@ class GeodiffPolicy(DiffusionPolicy):
     Inherits ``DiffusionPolicy``'s action queue, ``select_action`` and ``get_optim_params`` (every
     parameter lives in ``self.diffusion``); adds queues for the cloud and geometric features.
     After each decision ``self.last_selection`` holds the candidates, their scores and the choice.
+
+    Inputs are checked where they enter (``input_checks.check_policy_observation``): a wrong shape,
+    a missing feature or a non-finite ``observation.state`` raises ``GeodiffInputError`` naming the
+    feature; non-finite cloud points are masked (``PointCloudEncoder``). ``selection_stats`` counts
+    decisions, "resampled", "fallback" (every candidate collided), "non_finite_points" (decisions
+    whose encoded cloud had a masked point) and "empty_cloud" (decisions with no finite point in an
+    encoded cloud). An action leaving the policy is finite or ``NonFiniteActionError`` is raised.
     """
 
     config_class = GeodiffConfig
@@ -485,6 +526,8 @@ class GeodiffPolicy(DiffusionPolicy):
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
         resolve_physics_constants(config, dataset_meta)
+        if config.train_tasks is None and getattr(dataset_meta, "tasks", None) is not None:
+            config.train_tasks = sorted(str(t) for t in dataset_meta.tasks.index)
         self.config = config
         self._queues = None
         self.diffusion = GeodiffModel(config)
@@ -492,7 +535,51 @@ class GeodiffPolicy(DiffusionPolicy):
         self.last_selection: dict[str, Tensor] = {}
         self.selection_stats: Counter = Counter()
         self._task: list[str] | None = None
+        self._warned_tasks: set[str] = set()
         self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: GeodiffConfig | None = None, **kwargs):
+        """LeRobot's loading, plus: a named error for a missing local path or unreadable
+        config.json; refusal of a config whose horizon differs from the one the weights were
+        trained with, or whose clustering differs from the checkpoint's preprocessor."""
+        from lerobot_geodiff.checkpoint import check_pretrained_config, saved_geometry_step_config
+        from lerobot_geodiff.processor_geodiff import check_geometry_step_matches
+
+        if config is None:
+            check_pretrained_config(pretrained_name_or_path)
+        policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        trained = int(policy.diffusion.trained_horizon)
+        if trained != policy.config.horizon:
+            raise ValueError(
+                f"{pretrained_name_or_path}: config horizon={policy.config.horizon} but the weights were trained "
+                f"with horizon={trained}; the U-Net would load and predict other actions. Restore "
+                f"horizon={trained} (--policy.horizon={trained}); n_action_steps and num_inference_steps are "
+                "the inference-time settings."
+            )
+        if policy.config.needs_geometry:
+            step_config = saved_geometry_step_config(pretrained_name_or_path)
+            if step_config is not None:
+                check_geometry_step_matches(step_config, policy.config, str(pretrained_name_or_path))
+        return policy
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """LeRobot's non-strict load, refusing missing or unexpected weights: a config.json
+        edited so the architecture changed (e.g. use_task_label) would otherwise run with
+        randomly initialised modules. ``trained_horizon`` may be missing (older checkpoints)."""
+        from safetensors.torch import load_model
+
+        from lerobot.utils.device_utils import resolve_safetensors_device
+
+        missing, unexpected = load_model(model, model_file, strict=False, device=resolve_safetensors_device(map_location))
+        missing = [k for k in missing if k != "diffusion.trained_horizon"]
+        if missing or unexpected:
+            raise ValueError(
+                f"{model_file} does not match the policy built from its config.json (edited config?): "
+                f"missing weights {missing[:8]}, unexpected weights {unexpected[:8]}."
+            )
+        return model
 
     def reset(self):
         super().reset()
@@ -507,6 +594,7 @@ class GeodiffPolicy(DiffusionPolicy):
         if queues_populated:
             stacked = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._queues if k != ACTION and self._queues[k]}
         else:
+            check_policy_observation(batch, self.config, stacked=True)
             stacked = dict(batch)
         if "task" in batch:
             stacked["task"] = batch["task"]
@@ -515,16 +603,40 @@ class GeodiffPolicy(DiffusionPolicy):
         actions, report = self.diffusion.generate_actions(stacked, noise=noise)
         if report:
             self.last_selection = {k: v.detach().cpu() for k, v in report.items()}
-            self.selection_stats["decisions"] += report["chosen"].numel()
-            self.selection_stats["resampled"] += int((report["resamples"] > 0).sum())
-            self.selection_stats["fallback"] += int(report["fallback"].sum())
+            for key in ("non_finite_points", "empty_cloud"):
+                if key in report:
+                    self.selection_stats[key] += int(report[key].sum())
+            if "chosen" in report:
+                self.selection_stats["decisions"] += report["chosen"].numel()
+                self.selection_stats["resampled"] += int((report["resamples"] > 0).sum())
+                self.selection_stats["fallback"] += int(report["fallback"].sum())
+        check_finite_actions(actions, "predict_action_chunk")
         return actions
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], noise: Tensor | None = None) -> Tensor:
+        """One action (B, A) per env step; the observation is checked before it is queued."""
+        check_policy_observation(batch, self.config, stacked=False)
         if "task" in batch:
             self._task = batch["task"]
-        return super().select_action(batch, noise=noise)
+            self._warn_unseen_tasks(batch["task"])
+        action = super().select_action(batch, noise=noise)
+        check_finite_actions(action, "select_action")
+        return action
+
+    def _warn_unseen_tasks(self, task: Any) -> None:
+        """Warn once per task text the training dataset did not contain (config.train_tasks)."""
+        if not self.config.train_tasks:
+            return
+        texts = [task] if isinstance(task, str) else [str(t) for t in task]
+        for text in texts:
+            if text not in self.config.train_tasks and text not in self._warned_tasks:
+                self._warned_tasks.add(text)
+                logger.warning(
+                    "GeoDiff: task %r is not among the %d task(s) this checkpoint was trained on (%s); the "
+                    "task embedding and the learned behaviour may not transfer.",
+                    text, len(self.config.train_tasks), "; ".join(self.config.train_tasks[:4]),
+                )
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """Training loss (eq. 12) and its terms for lerobot-train's logger (and wandb)."""
@@ -540,8 +652,9 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
     """
     stats: dict[str, Any] = {}
     root = getattr(dataset_meta, "root", None)
-    if root is not None and (Path(root) / GEODIFF_META_RELPATH).is_file():
-        stats = json.loads((Path(root) / GEODIFF_META_RELPATH).read_text())
+    meta = read_geodiff_meta(root, required=False) if root is not None else None  # schema-checked
+    if meta is not None:
+        stats = meta
         _check_geometry_params(config, stats.get("geometry_params"))
         _check_action_space(config, stats)
     if config.sigma_s is not None and config.d_max is not None:
@@ -554,10 +667,18 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
         stats = physics.physics_stats_from_dataset(
             dataset, action_space=config.action_space, scale=config.action_position_scale, horizon=config.future_steps
         )
-    if config.sigma_s is None and stats.get("sigma_s") is not None:
-        config.sigma_s = float(stats["sigma_s"])
-    if config.d_max is None and stats.get("d_max") is not None:
-        config.d_max = float(stats["d_max"])
+    source = Path(root) / GEODIFF_META_RELPATH if meta is not None else "physics_stats_from_dataset"
+    for name in ("sigma_s", "d_max"):
+        value = stats.get(name)
+        if getattr(config, name) is None and value is not None:
+            # The config's own > 0 check ran in __post_init__; check what is copied in after it.
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                number = math.nan
+            if not (math.isfinite(number) and number > 0):
+                raise ValueError(f"{source}: {name}={value!r} is not a finite number > 0; set --policy.{name}.")
+            setattr(config, name, number)
     if config.physics_selection_active and (config.sigma_s is None or config.d_max is None):
         raise ValueError(
             "GeoDiff physics-aware selection needs `sigma_s` and `d_max` (eqs. 8-9): set "

@@ -31,7 +31,8 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from lerobot.utils.constants import OBS_STATE
 
 from lerobot_geodiff import geometry
-from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.configuration_geodiff import GEOMETRY_CONFIG_FIELDS, GeodiffConfig
+from lerobot_geodiff.input_checks import GeodiffInputError, check_pointcloud_shape
 
 # (B, P) bool, the robot's own points in the cloud; added with live geometric features so the
 # obstacle field at inference ignores the arm (it moves with the end-effector).
@@ -70,9 +71,15 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
             )
         if OBS_STATE not in observation:
             raise KeyError(f"GeoDiff needs `{OBS_STATE}` (end-effector position) to compute `{self.geometry_key}`.")
-        cloud = torch.as_tensor(observation[self.pointcloud_key])[..., :3]  # xyz of (P, 3) or (P, 6) clouds
+        cloud = torch.as_tensor(observation[self.pointcloud_key])
+        check_pointcloud_shape(cloud, self.pointcloud_key)  # (B, [S,] P, 3), B, P >= 1
         state = torch.as_tensor(observation[OBS_STATE])
         start, stop = self.state_position_slice
+        if tuple(state.shape[:-1]) != tuple(cloud.shape[:-2]) or state.ndim == 0 or state.shape[-1] < stop:
+            raise GeodiffInputError(
+                f"`{OBS_STATE}` has shape {tuple(state.shape)}; with `{self.pointcloud_key}` of shape "
+                f"{tuple(cloud.shape)} it must be {tuple(cloud.shape[:-2])} + (state_dim >= {stop},)."
+            )
         lead_shape = cloud.shape[:-2]
         flat_cloud = cloud.reshape(-1, *cloud.shape[-2:])
         flat_ee = state[..., start:stop].reshape(-1, 3)
@@ -98,9 +105,54 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
         obs = features.get(PipelineFeatureType.OBSERVATION, {})
         if self.pointcloud_key in obs and self.geometry_key not in obs:
             obs[self.geometry_key] = PolicyFeature(
-                type=FeatureType.STATE, shape=(geometry.geometric_feature_dim(self.max_clusters),)
+                type=FeatureType.STATE, shape=(geometry.geometric_feature_dim(self._params.max_clusters),)
             )
         return features
+
+
+def geometry_step_config(config: GeodiffConfig) -> dict[str, Any]:
+    """The ``get_config()`` of the GeometricFeaturesProcessorStep that ``config`` describes."""
+    return GeometricFeaturesProcessorStep(
+        pointcloud_key=config.pointcloud_key,
+        geometry_key=config.geometry_key,
+        state_position_slice=tuple(config.state_position_slice),
+        geometry_params=dataclasses.asdict(config.geometry_params()),
+    ).get_config()
+
+
+def geometry_step_mismatches(step_config: dict[str, Any], config: GeodiffConfig) -> dict[str, tuple[Any, Any]]:
+    """Policy-config fields on which a saved geometry step config disagrees with ``config``:
+    ``{config field: (config value, step value)}`` (JSON values: lists for tuples)."""
+    ours = geometry_step_config(config)
+    theirs = json.loads(json.dumps(step_config))
+    out: dict[str, tuple[Any, Any]] = {}
+    for name in ("pointcloud_key", "geometry_key", "state_position_slice"):
+        if name in theirs and theirs[name] != ours[name]:
+            out[name] = (ours[name], theirs[name])
+    for name, value in (theirs.get("geometry_params") or {}).items():
+        if name in ours["geometry_params"] and value != ours["geometry_params"][name]:
+            out[GEOMETRY_CONFIG_FIELDS[name]] = (ours["geometry_params"][name], value)
+    return out
+
+
+def check_geometry_step_matches(step_config: dict[str, Any], config: GeodiffConfig, source: str) -> None:
+    """The policy config is the one source of truth for the clustering: refuse a geometry step
+    (saved in ``source``) that clusters otherwise.
+
+    The checkpoint's step holds the clustering of the dataset the model was trained on (training
+    refuses a config that differs from the dataset's ``meta/geodiff.json``), and its features are
+    model inputs: an override at evaluation (``--policy.cluster_eps=...``) would feed the model
+    features it never saw while the printed config claimed otherwise.
+    """
+    mismatched = geometry_step_mismatches(step_config, config)
+    if mismatched:
+        flags = " ".join(f"--policy.{name}={json.dumps(theirs).replace(' ', '')}" for name, (_, theirs) in mismatched.items())
+        raise ValueError(
+            f"The policy config and the geometry preprocessor saved in {source} disagree (config vs "
+            f"preprocessor): {mismatched}. The preprocessor clusters like the dataset the model was "
+            f"trained on and GeoDiff does not re-cluster at evaluation: drop the override ({flags} "
+            "restores the trained values) or retrain on a dataset built with the new parameters."
+        )
 
 
 def make_geodiff_pre_post_processors(

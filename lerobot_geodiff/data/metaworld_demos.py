@@ -117,14 +117,14 @@ from lerobot_geodiff.envs.metaworld_pc import (
     METAWORLD_MAX_PATH_LENGTH,
     TASK_POLICY_MAPPING,
     MetaworldPointCloudEnv,
-    normalize_task_name,
+    resolve_task_groups,
     task_description,
 )
+from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
 from lerobot_geodiff.data.selection import SELECTION_RULE, coverage_report, greedy_coverage_selection
 
 logger = logging.getLogger(__name__)
 
-GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
 FORMAT_VERSION = 1
 WORK_SUFFIX = ".geodiff-work"
 # Settings that change what a recorded episode contains: a resumed run must use the same ones.
@@ -202,7 +202,10 @@ class DemoGenerationConfig:
             self.tasks = [t for t in self.tasks.split(",") if t.strip()]
         if not self.tasks:
             raise ValueError("No task given.")
-        self.tasks = [normalize_task_name(task) for task in self.tasks]  # ValueError lists valid names
+        # Task names or difficulty groups (easy, medium, ...), as the env's --env.task; the
+        # ValueError of an unknown name lists both.
+        groups = resolve_task_groups(",".join(self.tasks))
+        self.tasks = [task for names in groups.values() for task in names]
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"Duplicate task in {self.tasks}")
         for task in self.tasks:
@@ -388,15 +391,13 @@ def _looks_like_lerobot_dataset(path: Path) -> bool:
 def load_geodiff_meta(root: str | Path) -> dict:
     """The dataset's ``meta/geodiff.json`` (schema in the module docstring) as a dict.
 
+    Validated by :func:`lerobot_geodiff.dataset_meta.read_geodiff_meta`.
+
     Raises:
         FileNotFoundError: with a clear message when the dataset has none.
+        GeodiffMetaError: invalid JSON or a field against the schema (file and field named).
     """
-    path = Path(root) / GEODIFF_META_RELPATH
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"{path} not found: {root} was not written by lerobot_geodiff.data (or is incomplete)."
-        )
-    return json.loads(path.read_text())
+    return read_geodiff_meta(root)
 
 
 # ---------------------------------------------------------------------------------------------------

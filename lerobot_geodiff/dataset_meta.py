@@ -1,0 +1,151 @@
+"""The one reader of a dataset's ``meta/geodiff.json``, with its schema.
+
+Every reader of the file (policy creation in ``modeling_geodiff.resolve_physics_constants``, the
+generators' ``load_geodiff_meta``, the benchmark harness) goes through :func:`read_geodiff_meta`,
+so a broken file fails at the first read with the file and the field named, not later (e.g. a
+``sigma_s`` of NaN copied into a policy config after the config's own checks ran).
+
+Schema: the top level is a JSON object. Every key below is optional (the generators write all of
+them, hand-made datasets may write a subset); a present key must have the listed type. Unknown
+keys are kept unchecked.
+
+==================== ===============================================================
+key                  type
+==================== ===============================================================
+format_version       int >= 1
+generator            str
+sigma_s, d_max       finite number > 0, or null (eqs. 8-9; null = not recorded)
+action_space         one of ``configuration_geodiff.ACTION_SPACES``
+action_scale         finite number > 0 (metres per unit delta action)
+num_points, fps      int >= 1 / finite number > 0
+geometry_params      object; keys are ``geometry.GeometryParams`` fields, values pass its checks
+kinematics           object; ``task``, if present, a str (the Adroit FK hand model)
+env, physics,        object
+selection, seeds,
+dataset,
+generation_signature
+tasks                object of objects (per-task reports)
+episodes             list of objects
+==================== ===============================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
+
+_OBJECT_FIELDS = ("env", "physics", "selection", "seeds", "dataset", "generation_signature")
+
+
+class GeodiffMetaError(ValueError):
+    """A ``meta/geodiff.json`` that is not valid JSON or does not follow the schema."""
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _problem(key: str, value: Any) -> str | None:
+    """What is wrong with ``value`` for the top-level ``key`` (None: fine or unchecked)."""
+    from lerobot_geodiff.configuration_geodiff import ACTION_SPACES
+
+    if key == "format_version":
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            return "must be an int >= 1"
+    elif key == "generator":
+        if not isinstance(value, str):
+            return "must be a string"
+    elif key in ("sigma_s", "d_max"):
+        if value is not None and not (_is_number(value) and math.isfinite(value) and value > 0):
+            return "must be a finite number > 0 (or null)"
+    elif key == "action_space":
+        if value not in ACTION_SPACES:
+            return f"must be one of {list(ACTION_SPACES)}"
+    elif key in ("action_scale", "fps"):
+        if not (_is_number(value) and math.isfinite(value) and value > 0):
+            return "must be a finite number > 0"
+    elif key == "num_points":
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            return "must be an int >= 1"
+    elif key == "geometry_params":
+        return _geometry_params_problem(value)
+    elif key == "kinematics":
+        if not isinstance(value, dict):
+            return "must be an object"
+        if "task" in value and not isinstance(value["task"], str):
+            return "field 'task' must be a string"
+    elif key in _OBJECT_FIELDS:
+        if not isinstance(value, dict):
+            return "must be an object"
+    elif key == "tasks":
+        if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):
+            return "must be an object of objects (one per task)"
+    elif key == "episodes":
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            return "must be a list of objects (one per episode)"
+    return None
+
+
+def _geometry_params_problem(value: Any) -> str | None:
+    from lerobot_geodiff.geometry import GeometryParams
+
+    if not isinstance(value, dict):
+        return "must be an object of GeometryParams fields"
+    known = {f.name for f in dataclasses.fields(GeometryParams)}
+    unknown = sorted(set(value) - known)
+    if unknown:
+        return f"has unknown GeometryParams fields {unknown} (known: {sorted(known)})"
+    try:
+        GeometryParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+    except (TypeError, ValueError) as err:
+        return f"is invalid: {err}"
+    return None
+
+
+def validate_geodiff_meta(meta: Any, source: str | Path = GEODIFF_META_RELPATH) -> dict[str, Any]:
+    """``meta`` if it follows the schema (module docstring); GeodiffMetaError naming ``source``
+    and the field otherwise."""
+    if not isinstance(meta, dict):
+        raise GeodiffMetaError(f"{source}: the top level must be a JSON object, got {type(meta).__name__}.")
+    for key, value in meta.items():
+        problem = _problem(key, value)
+        if problem:
+            raise GeodiffMetaError(f"{source}: field {key!r} {problem}; got {value!r}.")
+    return meta
+
+
+def read_geodiff_meta(root: str | Path, *, required: bool = True) -> dict[str, Any] | None:
+    """The validated ``<root>/meta/geodiff.json``.
+
+    Args:
+        root: the dataset root (the directory holding ``meta/``).
+        required: when the file is absent, raise FileNotFoundError (True) or return None (False).
+
+    Raises:
+        FileNotFoundError: no such file and ``required``.
+        GeodiffMetaError: unreadable, empty, not JSON, or against the schema; the message names
+            the file and the field.
+    """
+    path = Path(root) / GEODIFF_META_RELPATH
+    if not path.is_file():
+        if not required:
+            return None
+        raise FileNotFoundError(
+            f"{path} not found: {root} was not written by lerobot_geodiff.data (or is incomplete)."
+        )
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise GeodiffMetaError(f"{path}: cannot be read ({err}).") from err
+    if not text.strip():
+        raise GeodiffMetaError(f"{path}: the file is empty; regenerate the dataset.")
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise GeodiffMetaError(f"{path}: not valid JSON ({err}).") from err
+    return validate_geodiff_meta(meta, path)
