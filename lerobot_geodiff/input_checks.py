@@ -42,11 +42,13 @@ def _rows(bad: Tensor) -> list[int]:
 
 
 def check_pointcloud_shape(
-    cloud: Any, key: str, *, num_points: int | None = None, stacked: bool | None = None
+    cloud: Any, key: str, *, num_points: int | None = None, stacked: bool | None = None, allow_empty: bool = False
 ) -> None:
     """Refuse a cloud that is not (B, P, 3) / (B, S, P, 3) with B, P >= 1 (P = ``num_points`` if given).
 
-    ``stacked``: True requires the S axis, False forbids it, None accepts both.
+    ``stacked``: True requires the S axis, False forbids it, None accepts both. ``allow_empty``
+    accepts P = 0 (the geometry step: it has an empty-cloud fallback and leaves the refusal,
+    with the expected P, to the policy).
     """
     shape = _shape(cloud)
     expected = {True: "(B, S, P, 3)", False: "(B, P, 3)", None: "(B, P, 3) or (B, S, P, 3)"}[stacked]
@@ -71,7 +73,7 @@ def check_pointcloud_shape(
             else " Pass the xyz channels only."
         )
         raise GeodiffInputError(f"`{key}` has {shape[-1]} channels per point, shape {shape}; expected {expected}.{fix}")
-    if shape[-2] == 0:
+    if shape[-2] == 0 and not allow_empty:
         fix = f" Set --env.num_points={num_points}." if num_points else ""
         raise GeodiffInputError(f"`{key}` has 0 points, shape {shape}; expected {expected}.{fix}")
     if num_points is not None and shape[-2] != num_points:

@@ -46,7 +46,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot_geodiff import geometry, physics
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
-from lerobot_geodiff.input_checks import check_finite_actions, check_policy_observation
+from lerobot_geodiff.input_checks import GeodiffInputError, check_finite_actions, check_policy_observation
 from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY
 
 logger = logging.getLogger(__name__)
@@ -572,13 +572,16 @@ class GeodiffPolicy(DiffusionPolicy):
 
         from lerobot.utils.device_utils import resolve_safetensors_device
 
-        missing, unexpected = load_model(model, model_file, strict=False, device=resolve_safetensors_device(map_location))
+        mismatch = f"{model_file} does not match the policy built from its config.json (edited config?)"
+        try:
+            missing, unexpected = load_model(
+                model, model_file, strict=False, device=resolve_safetensors_device(map_location)
+            )
+        except RuntimeError as err:  # torch's "size mismatch for <key>" list
+            raise ValueError(f"{mismatch}: {err}") from err
         missing = [k for k in missing if k != "diffusion.trained_horizon"]
         if missing or unexpected:
-            raise ValueError(
-                f"{model_file} does not match the policy built from its config.json (edited config?): "
-                f"missing weights {missing[:8]}, unexpected weights {unexpected[:8]}."
-            )
+            raise ValueError(f"{mismatch}: missing weights {missing[:8]}, unexpected weights {unexpected[:8]}.")
         return model
 
     def reset(self):
@@ -616,7 +619,13 @@ class GeodiffPolicy(DiffusionPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], noise: Tensor | None = None) -> Tensor:
         """One action (B, A) per env step; the observation is checked before it is queued."""
-        check_policy_observation(batch, self.config, stacked=False)
+        bsize = check_policy_observation(batch, self.config, stacked=False)
+        history = self._queues[OBS_STATE]
+        if history and history[-1].shape[0] != bsize:
+            raise GeodiffInputError(
+                f"`{OBS_STATE}` has batch size {bsize} but the policy's observation history has "
+                f"{history[-1].shape[0]}: call policy.reset() when the number of envs changes."
+            )
         if "task" in batch:
             self._task = batch["task"]
             self._warn_unseen_tasks(batch["task"])

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -65,14 +66,14 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
         if self.geometry_key in observation:
             return observation
         if self.pointcloud_key not in observation:
-            raise KeyError(
+            raise GeodiffInputError(
                 f"GeoDiff needs `{self.pointcloud_key}` to compute `{self.geometry_key}`; observation keys: "
                 f"{sorted(k for k in observation if isinstance(k, str))}."
             )
         if OBS_STATE not in observation:
-            raise KeyError(f"GeoDiff needs `{OBS_STATE}` (end-effector position) to compute `{self.geometry_key}`.")
+            raise GeodiffInputError(f"GeoDiff needs `{OBS_STATE}` (end-effector position) to compute `{self.geometry_key}`.")
         cloud = torch.as_tensor(observation[self.pointcloud_key])
-        check_pointcloud_shape(cloud, self.pointcloud_key)  # (B, [S,] P, 3), B, P >= 1
+        check_pointcloud_shape(cloud, self.pointcloud_key, allow_empty=True)  # (B, [S,] P, 3), B >= 1
         state = torch.as_tensor(observation[OBS_STATE])
         start, stop = self.state_position_slice
         if tuple(state.shape[:-1]) != tuple(cloud.shape[:-2]) or state.ndim == 0 or state.shape[-1] < stop:
@@ -80,15 +81,16 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
                 f"`{OBS_STATE}` has shape {tuple(state.shape)}; with `{self.pointcloud_key}` of shape "
                 f"{tuple(cloud.shape)} it must be {tuple(cloud.shape[:-2])} + (state_dim >= {stop},)."
             )
-        lead_shape = cloud.shape[:-2]
-        flat_cloud = cloud.reshape(-1, *cloud.shape[-2:])
-        flat_ee = state[..., start:stop].reshape(-1, 3)
+        lead_shape, num_points = cloud.shape[:-2], cloud.shape[-2]
+        rows = math.prod(lead_shape)  # explicit sizes: a 0-point cloud has 0 elements
+        flat_cloud = cloud.reshape(rows, num_points, 3)
+        flat_ee = state[..., start:stop].reshape(rows, 3)
         features, robot_mask = geometry.geometric_features_batch(
             flat_cloud, flat_ee, self._params, return_robot_mask=True
         )
         observation = dict(observation)
-        observation[self.geometry_key] = features.reshape(*lead_shape, -1).to(cloud.device)
-        observation[ROBOT_MASK_KEY] = robot_mask.reshape(*lead_shape, -1).to(cloud.device)
+        observation[self.geometry_key] = features.reshape(*lead_shape, features.shape[-1]).to(cloud.device)
+        observation[ROBOT_MASK_KEY] = robot_mask.reshape(*lead_shape, num_points).to(cloud.device)
         return observation
 
     def get_config(self) -> dict[str, Any]:
