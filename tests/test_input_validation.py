@@ -269,10 +269,12 @@ def test_env_cloud_size_or_rgb_is_refused_before_the_rollout(tmp_path):
         load_policy(path, MetaworldPointCloudEnvConfig(task="pick-place-v3"))
 
 
-def test_training_tasks_are_recorded_and_other_tasks_warn_once(rng, caplog):
+def test_training_tasks_are_recorded_and_other_tasks_warn_once(rng, caplog, tmp_path):
     meta = types.SimpleNamespace(root=None, tasks=pd.DataFrame({"task_index": [0, 1]}, index=[TASK, "push the puck"]))
     policy = GeodiffPolicy(make_config(), dataset_stats=make_stats(), dataset_meta=meta)
     assert policy.config.train_tasks == sorted([TASK, "push the puck"])
+    policy.save_pretrained(tmp_path)
+    assert GeodiffPolicy.from_pretrained(tmp_path).config.train_tasks == sorted([TASK, "push the puck"])
     policy.eval()
     pre, _ = make_geodiff_pre_post_processors(policy.config, make_stats())
     with caplog.at_level(logging.WARNING, logger="lerobot_geodiff.modeling_geodiff"):
