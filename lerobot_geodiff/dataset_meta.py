@@ -16,7 +16,7 @@ format_version       int >= 1
 generator            str
 sigma_s, d_max       finite number > 0, or null (eqs. 8-9; null = not recorded)
 action_space         one of ``configuration_geodiff.ACTION_SPACES``
-action_scale         finite number > 0 (metres per unit delta action)
+action_scale         finite number > 0 (metres per unit delta action), or null (joint actions)
 num_points, fps      int >= 1 / finite number > 0
 geometry_params      object; keys are ``geometry.GeometryParams`` fields, values pass its checks
 kinematics           object; ``task``, if present, a str (the Adroit FK hand model)
@@ -66,7 +66,10 @@ def _problem(key: str, value: Any) -> str | None:
     elif key == "action_space":
         if value not in ACTION_SPACES:
             return f"must be one of {list(ACTION_SPACES)}"
-    elif key in ("action_scale", "fps"):
+    elif key == "action_scale":
+        if value is not None and not (_is_number(value) and math.isfinite(value) and value > 0):
+            return "must be a finite number > 0 (or null: joint actions)"
+    elif key == "fps":
         if not (_is_number(value) and math.isfinite(value) and value > 0):
             return "must be a finite number > 0"
     elif key == "num_points":
