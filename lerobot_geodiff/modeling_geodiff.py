@@ -57,13 +57,18 @@ logger = logging.getLogger(__name__)
 # ---------------------------------------------------------------------------------------------
 
 
+# Normalized cloud coordinates are clamped to this magnitude before the encoder's MLP.
+POINT_COORD_LIMIT = 1e6
+
+
 class PointCloudEncoder(nn.Module):
     """DP3-style encoder: per-point MLP (Linear, LayerNorm, ReLU), max-pool over points, projection.
 
     (..., P, 3) normalized xyz -> (..., out_dim). Max-pooling makes it invariant to point order.
 
-    Non-finite points are masked, as ``geometry.cluster_point_cloud`` drops them: a point whose
-    input or per-point feature is not finite never enters the max-pool. The per-point MLP ends in
+    Non-finite points are masked, as ``geometry.cluster_point_cloud`` drops them: a point with a
+    NaN or inf coordinate never enters the max-pool; finite coordinates are clamped to
+    +-``POINT_COORD_LIMIT`` (normalized units) so no finite point overflows. The per-point MLP ends in
     a ReLU, so features are >= 0 and 0 is the max-pool's neutral value: masking a point sets its
     features to 0, which leaves the max over the other points unchanged (all-finite clouds encode
     exactly as without the mask), and a cloud with no finite point (P = 0 or all NaN/inf) pools to
@@ -83,13 +88,17 @@ class PointCloudEncoder(nn.Module):
     def encode(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """(..., P, 3) -> ((..., out_dim) embedding, (..., P) bool: the points that were pooled)."""
         valid = torch.isfinite(points).all(dim=-1)
-        features = self.point_mlp(torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points)))
-        valid = valid & torch.isfinite(features).all(dim=-1)
-        features = features.masked_fill(~valid.unsqueeze(-1), 0.0)
+        all_valid = bool(valid.all())
+        if not all_valid:
+            points = torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points))
+        # Finite outliers cannot overflow the MLP: |coordinate| <= 1e6 (the workspace is [-1, 1]).
+        features = self.point_mlp(points.clamp(-POINT_COORD_LIMIT, POINT_COORD_LIMIT))
+        if not all_valid:
+            features = features.masked_fill(~valid.unsqueeze(-1), 0.0)
         if features.shape[-2] == 0:
             pooled = features.new_zeros(features.shape[:-2] + features.shape[-1:])
         else:
-            pooled = features.amax(dim=-2)
+            pooled = features.max(dim=-2).values
         return self.projection(pooled), valid
 
     def forward(self, points: Tensor) -> Tensor:

@@ -105,6 +105,14 @@ def test_all_nan_cloud_falls_back_and_is_counted(rng):
     assert policy.selection_stats["empty_cloud"] == 1 and policy.selection_stats["non_finite_points"] == 1
 
 
+def test_huge_finite_points_do_not_overflow_the_encoder():
+    encoder = PointCloudEncoder((8, 16), 4)
+    cloud = torch.rand(1, 1, 10, 3)
+    cloud[0, 0, 0] = torch.tensor([3e38, -3e38, 1e30])
+    out, valid = encoder.encode(cloud)
+    assert valid.all() and torch.isfinite(out).all()
+
+
 def test_finite_clouds_encode_as_before_the_mask():
     """The mask must not change a finite cloud's embedding (checkpoints keep their behaviour)."""
     encoder = PointCloudEncoder((8, 16), 4)
@@ -411,9 +419,9 @@ def test_ctrl_c_during_generation_says_rerun_with_resume(tmp_path, monkeypatch, 
 
 def _corrupt(obs: dict, rng: np.random.Generator) -> dict:
     cloud, state = obs["observation.pointcloud"], obs["observation.state"]
-    kinds = ["nan_points", "inf_points", "all_nan", "nan_state", "inf_state", "no_points", "empty_batch",
-             "unbatched", "rgb", "fewer_points", "no_cloud", "clean"]
-    weights = np.array([4, 3, 2, 1, 1, 1, 1, 1, 1, 1, 1, 4], dtype=float)
+    kinds = ["nan_points", "inf_points", "all_nan", "huge_points", "nan_state", "inf_state", "no_points",
+             "empty_batch", "unbatched", "rgb", "fewer_points", "no_cloud", "clean"]
+    weights = np.array([4, 3, 2, 1, 1, 1, 1, 1, 1, 1, 1, 1, 4], dtype=float)
     for kind in rng.choice(kinds, size=int(rng.integers(1, 3)), p=weights / weights.sum()):
         if kind == "nan_points":
             cloud[:, rng.integers(0, cloud.shape[1], 5)] = float("nan")
@@ -423,6 +431,8 @@ def _corrupt(obs: dict, rng: np.random.Generator) -> dict:
             cloud[:] = float("nan")
         elif kind == "nan_state":
             state[:, rng.integers(0, 4)] = float("nan")
+        elif kind == "huge_points":
+            cloud[:, 0] = 1e30
         elif kind == "inf_state":
             state[:, 0] = float("inf")
         elif kind == "no_cloud":
