@@ -459,3 +459,16 @@ def test_fuzz_every_action_is_finite_or_a_named_error_is_raised():
         assert action.ndim == 2 and action.shape[-1] == 4 and torch.isfinite(action).all()
         outcomes["action"] += 1
     assert outcomes["action"] > 5 and outcomes["error"] > 5
+
+
+def test_geometry_step_declares_the_feature_it_adds():
+    """transform_features read a missing attribute (AttributeError) before the fix."""
+    from lerobot.configs import PipelineFeatureType
+
+    from lerobot_geodiff.geometry import GeometryParams, geometric_feature_dim
+    from lerobot_geodiff.processor_geodiff import GeometricFeaturesProcessorStep
+
+    step = GeometricFeaturesProcessorStep(geometry_params={**vars(GeometryParams()), "max_clusters": 2})
+    features = {PipelineFeatureType.OBSERVATION: {"observation.pointcloud": PolicyFeature(FeatureType.STATE, (64, 3))}}
+    out = step.transform_features(features)[PipelineFeatureType.OBSERVATION]
+    assert out["observation.geometry"].shape == (geometric_feature_dim(2),)
