@@ -28,7 +28,7 @@ import torch
 TERMS = ("loss_recon", "loss_cont", "loss_goal", "loss_col")
 
 
-def load(dataset_root: Path, units: str):
+def load(dataset_root: Path, units: str, lambdas: str | None = None):
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.utils.feature_utils import dataset_to_policy_features
@@ -39,7 +39,10 @@ def load(dataset_root: Path, units: str):
     from lerobot_geodiff.processor_geodiff import make_geodiff_pre_post_processors
 
     meta = LeRobotDatasetMetadata("local/bench", root=dataset_root)
-    cfg = GeodiffConfig(device="cpu", physics_loss_units=units)
+    extra = {}
+    if lambdas:
+        extra = dict(zip(("lambda_smooth", "lambda_goal", "lambda_collision"), map(float, lambdas.split(",")), strict=True))
+    cfg = GeodiffConfig(device="cpu", physics_loss_units=units, **extra)
     features = dataset_to_policy_features(meta.features)
     cfg.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
     cfg.input_features = {k: f for k, f in features.items() if k not in cfg.output_features and k.startswith("observation.")
@@ -62,7 +65,7 @@ def measure(policy, pre, batch) -> dict[str, tuple[float, float]]:
             continue
         weighted = weights[name] * terms[name]
         (grad,) = torch.autograd.grad(weighted, terms["pred"], retain_graph=True, allow_unused=True)
-        out[name] = (float(weighted), 0.0 if grad is None else float(grad.norm()))
+        out[name] = (float(weighted.detach()), 0.0 if grad is None else float(grad.norm()))
     return out
 
 
@@ -73,6 +76,7 @@ def main(argv=None) -> None:
     parser.add_argument("--at", default="0,100,300", help="steps at which to measure")
     parser.add_argument("--measure-batches", type=int, default=4)
     parser.add_argument("--units", default="metres,normalized")
+    parser.add_argument("--lambdas", default=None, help="lambda_s,lambda_g,lambda_c (default: GeodiffConfig's)")
     args = parser.parse_args(argv)
     root = Path(args.dataset)
     if not root.exists():
@@ -80,11 +84,12 @@ def main(argv=None) -> None:
                         "--episodes", "10", "--output", str(root), "--repo-id", "local/bench"], check=True)
     at = sorted({int(s) for s in args.at.split(",")})
     torch.manual_seed(0)
-    print(f"dataset {root}; batch 64; lambda_phys = lambda_s = lambda_g = lambda_c = 1 (GeodiffConfig defaults)")
+    print(f"dataset {root}; batch 64; lambdas as in GeodiffConfig unless --lambdas")
     for units in args.units.split(","):
-        cfg, dataset, policy, pre = load(root, units)
+        cfg, dataset, policy, pre = load(root, units, args.lambdas)
         print(f"\n== physics_loss_units={units}  (sigma_s={cfg.sigma_s:.2e} m, d_max={cfg.d_max:.3f} m, "
-              f"sdf radius={cfg.sdf_point_radius} m)")
+              f"sdf radius={cfg.sdf_point_radius} m; lambda_phys={cfg.lambda_phys}, lambda_s={cfg.lambda_smooth}, "
+              f"lambda_g={cfg.lambda_goal}, lambda_c={cfg.lambda_collision})")
         print(f"{'step':>5} " + " ".join(f"{t + ' value':>16} {'grad share':>10}" for t in TERMS))
         loader = torch.utils.data.DataLoader(dataset, batch_size=64, shuffle=True, num_workers=0, drop_last=True)
         optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())

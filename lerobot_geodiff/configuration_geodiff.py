@@ -192,10 +192,10 @@ class GeodiffConfig(DiffusionConfig):
 
     # Physical-consistency loss.
     lambda_phys: float = 1.0
-    # In physics_loss_units="normalized": at lambda 1, L_cont took 94-99 % of the gradient on the
-    # U-Net output and L_goal 42 % of L_recon's; these give ~20 % / ~4 % / ~5 % of L_recon's
-    # (benchmarks/bench_loss_scales.py, README "Loss scales").
-    lambda_smooth: float = 0.01
+    # physics_loss_units="normalized", 400 steps on 10 pick-place demos: at lambda_s = 1, L_cont took
+    # 94-99 % of the gradient on the U-Net output, at 0.01 still 58 % (L_recon +44 %); these give
+    # each physics term 5-20 % (benchmarks/bench_loss_scales.py).
+    lambda_smooth: float = 0.001
     lambda_goal: float = 0.1
     lambda_collision: float = 1.0
     physics_loss_units: str = "normalized"
