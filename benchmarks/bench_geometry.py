@@ -8,7 +8,6 @@ Prints figures; not a test. Run (2 CPU threads, as on the eval machine)::
 
 Timings (median over repeats, per call):
 - features: clustering (eq. 1) + target selection + feature vector (eq. 2) for one 512-point cloud;
-- robot mask: the arm/gripper point mask (one more DBSCAN), optional in the policy;
 - SDF build: obstacle mask + PointCloudSDF for one cloud;
 - scoring: 5 candidates x 16 steps, delta actions -> positions, eq. 6 (S, G, C) and argmax (eq. 11);
 - per decision: features + SDF build + scoring (what one policy decision adds on CPU);
@@ -128,8 +127,8 @@ def run_timings(cloud: np.ndarray, ee: np.ndarray, params: GeometryParams, repea
 
     def sdf_build():
         mask = geometry.obstacle_mask(
-            cloud_t, parts["target"], parts["target_radius"], parts["ee_position"],
-            ee_radius=0.08, target_margin=0.02, target_valid=parts["target_valid"] > 0.5,
+            cloud_t, parts["target"], parts["target_radius"], target_margin=0.02,
+            target_valid=parts["target_valid"] > 0.5, ee_position=parts["ee_position"], ee_radius=0.08,
         )
         return geometry.PointCloudSDF(cloud_t, radius=0.01, mask=mask)
 
@@ -142,20 +141,21 @@ def run_timings(cloud: np.ndarray, ee: np.ndarray, params: GeometryParams, repea
             positions, parts["target"].unsqueeze(1), sdf,
             alpha=0.5, beta=0.5, sigma_s=0.005, d_max=1.0, margin=0.005,
         )
-        return physics.select_best(result.score)
+        return physics.select_best(result.score, result.collides, result.min_clearance)
 
     def per_decision():
         nonlocal feature_vec
         vec = features()
         p = geometry.split_geometric_features(vec, params.max_clusters)
-        mask = geometry.obstacle_mask(cloud_t, p["target"], p["target_radius"], p["ee_position"], 0.08, 0.02)
+        mask = geometry.obstacle_mask(cloud_t, p["target"], p["target_radius"], target_margin=0.02,
+                                      ee_position=p["ee_position"], ee_radius=0.08)
         field = geometry.PointCloudSDF(cloud_t, radius=0.01, mask=mask)
         start = p["ee_position"].unsqueeze(1).expand(1, num_candidates, 3)
         positions = physics.delta_actions_to_positions(actions, start)
         result = physics.trajectory_score(
             positions, p["target"].unsqueeze(1), field, alpha=0.5, beta=0.5, sigma_s=0.005, d_max=1.0, margin=0.005
         )
-        return physics.select_best(result.score)
+        return physics.select_best(result.score, result.collides, result.min_clearance)
 
     batch = 64
     clouds = cloud_t.expand(batch, -1, -1).contiguous() + 0.001 * torch.randn(batch, cloud.shape[0], 3, generator=rng)
@@ -175,12 +175,8 @@ def run_timings(cloud: np.ndarray, ee: np.ndarray, params: GeometryParams, repea
         loss.backward()
         loss_actions.grad = None
 
-    def robot_mask():
-        return geometry.robot_point_mask_batch(cloud_t, ee_t, params)
-
     return [
         ("features (cluster + target + vector), 1 x 512 pts", median_ms(features, repeats)),
-        ("robot point mask (optional), 1 x 512 pts", median_ms(robot_mask, repeats)),
         ("SDF build (obstacle mask + PointCloudSDF)", median_ms(sdf_build, repeats)),
         ("scoring 5 candidates x 16 steps (eqs. 6-11)", median_ms(scoring, repeats)),
         ("per decision: features + SDF + scoring", median_ms(per_decision, repeats)),
