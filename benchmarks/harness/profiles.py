@@ -320,8 +320,9 @@ PAPER = Profile(
 TABLE4_SIZING = """Sizing of ``table4`` (to fit about 2 hours on an idle 2-core CPU machine).
 
 - data: 10 of 50 scripted demos per task, clouds + robot masks: ~1 min per task.
-- training: 2 runs per task (GeoDiff, w/o physics loss) x 4 tasks, 1500 steps at batch 64
-  (0.38-0.41 s a step with 2 fork workers, measured for ``quick``): ~10 min each, ~80 min.
+- training: 2 runs per task (GeoDiff, w/o physics loss) x 4 tasks, 1000 steps at batch 64
+  (0.38-0.41 s a step with 2 fork workers, measured for ``quick``; GeoDiff reached 40 % of 5
+  held-out pick-place layouts at step 1000 there): ~7 min each, ~55 min.
 - evaluation: 4 variants x 4 tasks x 20 held-out episodes of <= 200 steps (~35 ms a step
   all-in, a failed episode ~7 s), 2 jobs in parallel: ~20 min.
 - the three inference-time variants (w/o physics selection, + guidance) reuse GeoDiff's weights.
@@ -331,7 +332,7 @@ TABLE4 = Profile(
     name="table4",
     label=(
         "table4 (CPU scale, the paper's Table IV tasks: GeoDiff with / without physics-aware selection, without the "
-        "physics loss, and with sampling-time guidance; 10 demos, 1500 steps at batch 64; 20 held-out episodes of at "
+        "physics loss, and with sampling-time guidance; 10 demos, 1000 steps at batch 64; 20 held-out episodes of at "
         "most 200 steps; 1 training seed) -- NOT comparable with the paper's numbers"
     ),
     tasks=("pick-out-of-hole-v3", "hand-insert-v3", "shelf-place-v3", "handle-pull-v3"),
@@ -339,7 +340,7 @@ TABLE4 = Profile(
     train_seeds=(0,),
     demos=10,
     batch_size=64,
-    steps=1500,
+    steps=1000,
     checkpoints=1,
     eval_episodes=20,
     demo_episodes=0,
