@@ -105,3 +105,23 @@ def test_metaworld_env_masks_the_gripper_not_the_object():
         assert info["robot_collision"] is False and info["robot_collision_bodies"] == ""
     finally:
         env.close()
+
+
+def test_adroit_env_masks_the_hand_and_reports_contacts():
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
+
+    env = AdroitPointCloudEnv("door", num_points=256)
+    try:
+        observation, _ = env.reset(seed=0)
+        cloud, mask = observation["pointcloud"], observation["pointcloud_robot_mask"] > 0.5
+        from lerobot_geodiff.envs.adroit_pc import distance_to_geoms
+
+        on_handle = distance_to_geoms(cloud, env.model, env.data, env.object_geom_ids()) < 0.005
+        assert on_handle.sum() >= 3 and not mask[on_handle].any()
+        assert 0 < mask.sum() < len(mask)  # the hand is part of the cloud, not all of it
+        palm = observation["agent_pos"][:3]
+        assert np.linalg.norm(cloud[mask] - palm, axis=1).max() < 0.6  # hand and forearm only
+        _, _, _, _, info = env.step(np.zeros(env.action_dim, dtype=np.float32))
+        assert isinstance(info["robot_collision"], bool) and isinstance(info["robot_collision_bodies"], str)
+    finally:
+        env.close()
