@@ -44,8 +44,47 @@ logger = logging.getLogger(__name__)
 _FPS_KDTREE_HEIGHT = 5
 
 
+def pinhole_unproject(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """Unproject a planar depth image with pinhole intrinsics into OpenCV camera-frame points.
+
+    OpenCV convention: x right, y down, z forward (the optical axis); pixel (u, v) = (column, row)
+    has its centre at integer coordinates, so ``x = (u - cx) * z / fx``, ``y = (v - cy) * z / fy``,
+    ``z = depth[v, u]`` (librealsense's ``ppx, ppy`` are ``cx, cy`` in this convention).
+
+    Args:
+        depth: (H, W) depth along the optical axis, any length unit (the points share it).
+        fx, fy: focal lengths in pixels; cx, cy: principal point in pixels.
+
+    Returns:
+        (H * W, 3) float64 points, row-major pixel order.
+    """
+    height, width = depth.shape
+    cols = (np.arange(width) - cx) / fx
+    rows = (np.arange(height) - cy) / fy
+    depth64 = depth.astype(np.float64)
+    x = depth64 * cols[None, :]
+    y = depth64 * rows[:, None]
+    return np.stack([x, y, depth64], axis=-1).reshape(-1, 3)
+
+
+def mujoco_pinhole_intrinsics(fovy_degrees: float, height: int, width: int) -> tuple[float, float, float, float]:
+    """``(fx, fy, cx, cy)`` of a MuJoCo camera rendering (H, W) images, in the OpenCV pixel convention
+    of :func:`pinhole_unproject`: square pixels ``fx = fy = (H / 2) / tan(fovy / 2)``, principal point
+    at the image centre ``cx = W / 2 - 0.5``, ``cy = H / 2 - 0.5``."""
+    focal = 0.5 * height / np.tan(np.deg2rad(fovy_degrees) / 2.0)
+    return float(focal), float(focal), width / 2.0 - 0.5, height / 2.0 - 0.5
+
+
+# OpenCV camera axes (x right, y down, z forward) written in the MuJoCo camera frame (x right,
+# y up, looking along -z): p_mujoco = OPENCV_TO_MUJOCO_CAMERA @ p_opencv.
+OPENCV_TO_MUJOCO_CAMERA = np.diag([1.0, -1.0, -1.0])
+
+
 def depth_to_camera_points(depth: np.ndarray, fovy_degrees: float) -> np.ndarray:
-    """Unproject a planar metric depth image into camera-frame points.
+    """Unproject a planar metric depth image into MuJoCo camera-frame points.
+
+    :func:`pinhole_unproject` with :func:`mujoco_pinhole_intrinsics`, axes flipped to MuJoCo's
+    camera frame (the flips are exact, so the points equal the OpenCV ones up to sign bit for bit).
 
     Args:
         depth: (H, W) float depth along the optical axis, metres (``mujoco.Renderer`` depth output).
@@ -56,15 +95,8 @@ def depth_to_camera_points(depth: np.ndarray, fovy_degrees: float) -> np.ndarray
         row-major pixel order.
     """
     height, width = depth.shape
-    focal = 0.5 * height / np.tan(np.deg2rad(fovy_degrees) / 2.0)
-    # Pixel centres, measured from the optical centre; image rows grow downward while camera +y is up.
-    cols = (np.arange(width) + 0.5 - width / 2.0) / focal
-    rows = -(np.arange(height) + 0.5 - height / 2.0) / focal
-    depth64 = depth.astype(np.float64)
-    x = depth64 * cols[None, :]
-    y = depth64 * rows[:, None]
-    z = -depth64
-    return np.stack([x, y, z], axis=-1).reshape(-1, 3)
+    points = pinhole_unproject(depth, *mujoco_pinhole_intrinsics(fovy_degrees, height, width))
+    return points * np.diag(OPENCV_TO_MUJOCO_CAMERA)
 
 
 def camera_to_world(points_camera: np.ndarray, cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:
