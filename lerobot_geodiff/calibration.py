@@ -207,6 +207,16 @@ class Calibration:
         path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
         return path
 
+    def camera(self, key: str, source: str = "calibration") -> CameraCalibration:
+        """The entry of depth feature ``key``; :class:`CalibrationError` naming the known ones if absent."""
+        camera = self.cameras.get(key)
+        if camera is None:
+            raise CalibrationError(
+                f"{source} has no camera {key!r}; it has {sorted(self.cameras)}. Add an entry keyed by the "
+                "depth feature key."
+            )
+        return camera
+
     def check_depth_features(self, image_sizes: dict[str, tuple[int, int]], source: str = "calibration") -> None:
         """Raise :class:`CalibrationError` unless every depth key has a camera entry of its size.
 
@@ -214,12 +224,7 @@ class Calibration:
             image_sizes: depth feature key -> (H, W) of its frames.
         """
         for key, (height, width) in image_sizes.items():
-            camera = self.cameras.get(key)
-            if camera is None:
-                raise CalibrationError(
-                    f"{source} has no camera {key!r}; it has {sorted(self.cameras)}. Add an entry keyed by the "
-                    "depth feature key."
-                )
+            camera = self.camera(key, source)
             if (camera.height, camera.width) != (int(height), int(width)):
                 raise CalibrationError(
                     f"{source}: camera {key!r} is calibrated for {camera.width} x {camera.height} (W x H) but its "

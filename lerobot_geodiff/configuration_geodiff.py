@@ -11,6 +11,7 @@ settings live in ``configs/policy/``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
@@ -25,6 +26,20 @@ GEOMETRY_CONFIG_FIELDS = {
     name: {"eps": "cluster_eps", "min_samples": "cluster_min_samples"}.get(name, name)
     for name in GeometryParams.__dataclass_fields__
 }
+
+
+def check_ee_source(ee_from: str, urdf_path: str | None, joint_slice: Any) -> None:
+    """Raise ValueError naming the field unless the end-effector source is complete."""
+    if ee_from not in ("state", "kinematics"):
+        raise ValueError(f"`ee_from` must be 'state' or 'kinematics', got {ee_from!r}.")
+    if ee_from == "kinematics":
+        if not urdf_path:
+            raise ValueError("`ee_from='kinematics'` needs `ee_urdf_path` (the robot's URDF).")
+        if joint_slice is None or len(joint_slice) != 2 or not 0 <= joint_slice[0] < joint_slice[1]:
+            raise ValueError(
+                f"`ee_from='kinematics'` needs `ee_joint_slice` = (start, stop) of the joint positions in "
+                f"observation.state, got {joint_slice!r}."
+            )
 
 
 @PreTrainedConfig.register_subclass("geodiff")
@@ -47,6 +62,32 @@ class GeodiffConfig(DiffusionConfig):
         train_tasks: the task texts of the training dataset (filled from the dataset at policy
             creation, saved with the checkpoint); ``select_action`` warns once per task text
             outside them. ``None``: unknown (no warning).
+
+    Depth inputs (recorded depth datasets, live depth cameras; ``depth_cloud``, ``calibration``):
+        depth_keys: depth-map features (LeRobot's ``info["is_depth_map"]``, e.g.
+            ``observation.images.front_depth``) that the preprocessor turns into ``pointcloud_key``
+            (``processor_geodiff.DepthToPointCloudProcessorStep``). ``()``: the data holds the cloud.
+        calibration_path: the calibration JSON (``calibration`` module docstring). ``None``: the
+            dataset's ``meta/geodiff_calibration.json`` at policy creation. Its content is saved
+            in the preprocessor, so deployment needs no separate copy.
+        depth_unit: ``"m"`` or ``"mm"``, the unit of the depth frames as they reach the policy
+            (LeRobotDataset returns ``--dataset.depth_output_unit``, default ``"mm"``; LeRobot
+            cameras read millimetres).
+        workspace_low, workspace_high: (3,) crop box in the base frame, metres (defaults: the
+            Meta-World env's box).
+        support_plane_removal, support_plane_margin, support_plane_tolerance: fit and remove the
+            table plane (``depth_cloud.fit_support_plane``): points at most ``margin`` above it
+            are removed; ``tolerance`` is the widest inlier band of the fit (metres).
+        depth_cache_size: clouds of this many distinct frames are kept by the preprocessor (about
+            12 * P bytes each), so training converts each frame once; 0 disables.
+
+    End-effector source (the ``d``, robot mask and scores of the geometry):
+        ee_from: ``"state"``: ``observation.state[state_position_slice]`` holds the xyz;
+            ``"kinematics"``: forward kinematics of ``observation.state[ee_joint_slice]`` (joint
+            positions in degrees) with ``lerobot.model.kinematics.RobotKinematics`` (placo).
+        ee_urdf_path, ee_frame, ee_joint_names: the URDF, its end-effector frame, and its joints
+            in state order (``None``: the URDF's joint order); used with ``"kinematics"`` only.
+        ee_joint_slice: ``(start, stop)`` of the joint positions inside ``observation.state``.
 
     Point-cloud encoder (DP3-style: per-point MLP with LayerNorm, max-pool, projection):
         pointcloud_encoder_dims: widths of the per-point MLP layers. CPU default (32, 64, 128);
@@ -149,6 +190,24 @@ class GeodiffConfig(DiffusionConfig):
     pointcloud_num_points: int = 512
     state_position_slice: tuple[int, int] = (0, 3)
     train_tasks: list[str] | None = None
+
+    # Depth inputs.
+    depth_keys: tuple[str, ...] = ()
+    calibration_path: str | None = None
+    depth_unit: str = "mm"
+    workspace_low: tuple[float, float, float] = (-0.7, 0.2, -0.1)
+    workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
+    support_plane_removal: bool = True
+    support_plane_margin: float = 0.005
+    support_plane_tolerance: float = 0.01
+    depth_cache_size: int = 20000
+
+    # End-effector source.
+    ee_from: str = "state"
+    ee_urdf_path: str | None = None
+    ee_frame: str = "gripper_frame_link"
+    ee_joint_names: tuple[str, ...] | None = None
+    ee_joint_slice: tuple[int, int] | None = None
 
     # Point-cloud encoder.
     pointcloud_encoder_dims: tuple[int, ...] = (32, 64, 128)
@@ -264,11 +323,41 @@ class GeodiffConfig(DiffusionConfig):
             )
         if self.horizon - self.n_obs_steps + 1 < 3:
             raise ValueError("The future part of the horizon needs >= 3 steps for kappa (eq. 7).")
+        self._validate_depth_fields()
         if not self.use_pointcloud and self.use_clusters:
             # Proprio-only removes P and therefore the clusters computed from it.
             raise ValueError("`use_clusters=True` needs `use_pointcloud=True` (set both False for proprio-only).")
 
+    def _validate_depth_fields(self) -> None:
+        from lerobot_geodiff.depth_cloud import DEPTH_UNITS
+
+        self.depth_keys = tuple(self.depth_keys)
+        if len(set(self.depth_keys)) != len(self.depth_keys) or self.pointcloud_key in self.depth_keys:
+            raise ValueError(f"`depth_keys` must be distinct depth features, got {list(self.depth_keys)}.")
+        if self.depth_unit not in DEPTH_UNITS:
+            raise ValueError(f"`depth_unit` must be one of {sorted(DEPTH_UNITS)}, got {self.depth_unit!r}.")
+        if len(self.workspace_low) != 3 or len(self.workspace_high) != 3 or not all(
+            lo < hi for lo, hi in zip(self.workspace_low, self.workspace_high)
+        ):
+            raise ValueError(
+                f"`workspace_low` < `workspace_high` per axis (x, y, z) required, got {self.workspace_low}, "
+                f"{self.workspace_high}."
+            )
+        for name in ("support_plane_margin", "support_plane_tolerance"):
+            value = getattr(self, name)
+            if not value >= 0 or value != value:
+                raise ValueError(f"`{name}` must be >= 0, got {value!r}.")
+        if self.depth_cache_size < 0:
+            raise ValueError(f"`depth_cache_size` must be >= 0, got {self.depth_cache_size}.")
+        check_ee_source(self.ee_from, self.ee_urdf_path, self.ee_joint_slice)
+
     # ---- derived quantities -------------------------------------------------------------------
+
+    def support_plane_params(self):
+        """The ``depth_cloud.SupportPlaneParams`` these fields describe."""
+        from lerobot_geodiff.depth_cloud import SupportPlaneParams
+
+        return SupportPlaneParams(margin=self.support_plane_margin, tolerance=self.support_plane_tolerance)
 
     @property
     def needs_geometry(self) -> bool:
@@ -314,7 +403,9 @@ class GeodiffConfig(DiffusionConfig):
         return self.input_features.get(self.geometry_key) if self.input_features else None
 
     def validate_features(self) -> None:
-        """GeoDiff needs a state and, unless proprio-only, a (P, 3) point cloud.
+        """GeoDiff needs a state and, unless proprio-only, a (P, 3) point cloud, or one-channel depth
+        features named by ``depth_keys`` (then the (P, 3) cloud feature is added: the preprocessor
+        computes it).
 
         (``DiffusionConfig.validate_features`` demands an image or environment_state, which
         GeoDiff does not use.)
@@ -330,6 +421,8 @@ class GeodiffConfig(DiffusionConfig):
             raise ValueError("GeoDiff needs an `action` output feature.")
         if self.action_feature.shape[0] < 3:
             raise ValueError(f"Actions must start with 3 translational entries, got shape {self.action_feature.shape}.")
+        if self.use_pointcloud and self.depth_keys:
+            self._validate_depth_features()
         if self.use_pointcloud:
             pc = self.pointcloud_feature
             if pc is None:
@@ -354,6 +447,31 @@ class GeodiffConfig(DiffusionConfig):
                     f"`{self.geometry_key}` has shape {tuple(geo.shape)} but max_clusters={self.max_clusters} "
                     f"needs ({expected},): the dataset was built with other geometry parameters."
                 )
+
+    def depth_image_sizes(self) -> dict[str, tuple[int, int]]:
+        """depth key -> (H, W) from the input features ((1, H, W) or (H, W, 1))."""
+        sizes = {}
+        for key in self.depth_keys:
+            feature = self.input_features.get(key)
+            if feature is None:
+                raise ValueError(
+                    f"`depth_keys` names {key!r}, which is not an input feature; available: {sorted(self.input_features)}."
+                )
+            shape = tuple(feature.shape)
+            if len(shape) == 3 and shape[0] == 1:
+                sizes[key] = shape[1:]
+            elif len(shape) == 3 and shape[2] == 1:
+                sizes[key] = shape[:2]
+            else:
+                raise ValueError(f"Depth feature {key!r} must be one channel, (1, H, W) or (H, W, 1); got {shape}.")
+        return sizes
+
+    def _validate_depth_features(self) -> None:
+        """Depth inputs replace the cloud feature: the preprocessor's depth step declares it."""
+        from lerobot.configs.types import FeatureType, PolicyFeature
+
+        self.depth_image_sizes()
+        self.input_features[self.pointcloud_key] = PolicyFeature(FeatureType.STATE, (self.pointcloud_num_points, 3))
 
     @property
     def image_features(self) -> dict:

@@ -208,12 +208,17 @@ class GeodiffModel(DiffusionModel):
     # ---- normalization helpers ---------------------------------------------------------------
 
     def set_normalization_from_stats(self, dataset_stats: dict[str, dict[str, Any]] | None) -> None:
-        """Fill the buffers from LeRobot dataset stats (per-index stats are reduced per channel)."""
+        """Fill the buffers from LeRobot dataset stats (per-index stats are reduced per channel);
+        with ``depth_keys`` the cloud bounds are the crop box (the dataset has no cloud stats)."""
+        cfg = self.config
+        if cfg.depth_keys:
+            # Clouds computed from depth have no dataset stats; every point lies in the crop box.
+            self.pointcloud_low.copy_(torch.as_tensor(cfg.workspace_low, dtype=torch.float32))
+            self.pointcloud_high.copy_(torch.as_tensor(cfg.workspace_high, dtype=torch.float32))
         if not dataset_stats:
             return
-        cfg = self.config
         pc_stats = dataset_stats.get(cfg.pointcloud_key)
-        if pc_stats is not None and "min" in pc_stats:
+        if pc_stats is not None and "min" in pc_stats and not cfg.depth_keys:
             low = torch.as_tensor(pc_stats["min"], dtype=torch.float32).reshape(-1, 3).amin(0)
             high = torch.as_tensor(pc_stats["max"], dtype=torch.float32).reshape(-1, 3).amax(0)
             self.pointcloud_low.copy_(low)
@@ -671,6 +676,7 @@ class GeodiffPolicy(DiffusionPolicy):
     ):
         PreTrainedPolicy.__init__(self, config)
         config.validate_features()
+        resolve_depth_inputs(config, dataset_meta)
         resolve_physics_constants(config, dataset_meta)
         if config.train_tasks is None and getattr(dataset_meta, "tasks", None) is not None:
             config.train_tasks = sorted(str(t) for t in dataset_meta.tasks.index)
@@ -796,6 +802,41 @@ class GeodiffPolicy(DiffusionPolicy):
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """Training loss (eq. 12) and its terms for lerobot-train's logger (and wandb)."""
         return self.diffusion.compute_loss(batch)
+
+
+def resolve_depth_inputs(config: GeodiffConfig, dataset_meta: Any | None) -> None:
+    """Depth configs: find the calibration and check it and the dataset's depth features.
+
+    ``calibration_path`` unset: ``<dataset root>/meta/geodiff_calibration.json`` when it exists
+    (written into the config, so the checkpoint names it). The file must calibrate every depth key
+    at its feature's (H, W); each depth key must be a depth map of the dataset
+    (``info["is_depth_map"]``, ``LeRobotDatasetMetadata.depth_keys``). A feature without a recorded
+    ``depth_unit`` is read as stored, so ``depth_unit`` is trusted for it (warning).
+    """
+    if not (config.use_pointcloud and config.depth_keys):
+        return
+    from lerobot_geodiff.calibration import CALIBRATION_RELPATH, Calibration
+
+    root = getattr(dataset_meta, "root", None)
+    if config.calibration_path is None and root is not None and (Path(root) / CALIBRATION_RELPATH).is_file():
+        config.calibration_path = str(Path(root) / CALIBRATION_RELPATH)
+    if config.calibration_path is not None:
+        Calibration.read(config.calibration_path).check_depth_features(config.depth_image_sizes(), config.calibration_path)
+    features = getattr(dataset_meta, "features", None)
+    if not features:
+        return
+    dataset_depth_keys = set(getattr(dataset_meta, "depth_keys", []) or [])
+    for key in config.depth_keys:
+        if key not in dataset_depth_keys:
+            raise ValueError(
+                f"`depth_keys` names {key!r}, which the dataset does not mark as a depth map "
+                f"(features[{key!r}]['info']['is_depth_map']); its depth features: {sorted(dataset_depth_keys)}."
+            )
+        if (features[key].get("info") or {}).get("depth_unit") is None:
+            logger.warning(
+                "GeoDiff: depth feature %s records no depth_unit; LeRobot returns it as stored, read as %r "
+                "(--policy.depth_unit).", key, config.depth_unit,
+            )
 
 
 def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -> None:
