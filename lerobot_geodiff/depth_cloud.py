@@ -20,13 +20,16 @@ env does up to the fit's float error (``tests/test_depth_cloud.py`` states the t
 
 Support-plane rule (:func:`fit_support_plane`), ``SupportPlaneParams`` holds the numbers:
     seed: ``z0 = estimate_table_height`` (the env's rule: densest 2 mm z-bin among the points in
-    the box's xy limits with z in ``search_range``; median z of that bin). Inliers: points in the
-    box's xy limits with ``|z - plane| < threshold``, starting from the horizontal plane z = z0
-    with threshold ``tolerance``. Then ``iterations`` times: least-squares fit ``z = a x + b y + c``
-    on the inliers, residuals r, new threshold ``min(tolerance, max(min_threshold, 3 * 1.4826 *
-    MAD(r)))`` (3 robust sigmas of the sensor noise, never wider than ``tolerance``). A fit tilted
-    by more than ``max_tilt_degrees`` from horizontal, or with < 3 inliers, falls back to z = z0.
-    Removal keeps points with ``z - (a x + b y + c) > margin``.
+    the box's xy limits with z in ``search_range``; median z of that bin); no point there: no plane,
+    nothing removed. Candidates: points in the box's xy limits with z in ``search_range`` widened
+    by ``tolerance`` (every k-th, at most ``max_fit_points``). Inliers: candidates with ``|z - plane| < threshold``,
+    starting from the horizontal plane z = z0 with threshold ``tolerance``. Then ``iterations``
+    times: least-squares fit ``z = a x + b y + c`` on the inliers, residuals r, new threshold
+    ``min(tolerance, max(min_threshold, 3 * 1.4826 * MAD(r)))`` (3 robust sigmas of the sensor
+    noise, never wider than ``tolerance``). A fit tilted by more than ``max_tilt_degrees`` from
+    horizontal, or with < 3 inliers, falls back to z = z0. Removal keeps points with
+    ``z - (a x + b y + c) > margin``. Unlike the env (which estimates the table once per episode),
+    the plane is fitted on every frame, so the step needs no state.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ class SupportPlaneParams:
         search_range: (z_min, z_max) where the seed looks for the table, base frame.
         iterations: least-squares refits.
         max_tilt_degrees: steepest plane still taken as the support (else horizontal fallback).
+        max_fit_points: the fit uses every k-th candidate, k = ceil(candidates / max_fit_points).
     """
 
     margin: float = 0.005
@@ -70,6 +74,7 @@ class SupportPlaneParams:
     search_range: tuple[float, float] = (-0.02, 0.15)
     iterations: int = 3
     max_tilt_degrees: float = 15.0
+    max_fit_points: int = 2048
 
 
 def depth_to_metres(depth: np.ndarray, unit: str) -> np.ndarray:
@@ -104,9 +109,14 @@ def fit_support_plane(
     z0 = estimate_table_height(points, low, high, params.search_range)
     if z0 is None:
         return None
-    xy = ((points[:, 0] > low[0]) & (points[:, 0] < high[0]) & (points[:, 1] > low[1]) & (points[:, 1] < high[1])
-          & np.isfinite(points).all(axis=1))
-    candidates = points[xy]
+    # The box's xy limits, z in the search range widened by the tolerance (non-finite points fail
+    # every comparison); the first inlier band is |z - z0| < tolerance, later bands follow the fit.
+    z_low, z_high = params.search_range
+    near = workspace_mask(
+        points, (low[0], low[1], z_low - params.tolerance), (high[0], high[1], z_high + params.tolerance)
+    )
+    candidates = points[near]
+    candidates = candidates[:: max(1, -(-len(candidates) // params.max_fit_points))]
     plane = np.array([0.0, 0.0, z0])
     threshold = params.tolerance
     design = np.column_stack([candidates[:, 0], candidates[:, 1], np.ones(len(candidates))])
@@ -114,8 +124,12 @@ def fit_support_plane(
         inliers = np.abs(candidates[:, 2] - design @ plane) < threshold
         if inliers.sum() < 3:
             return (0.0, 0.0, z0)
-        fit, *_ = np.linalg.lstsq(design[inliers], candidates[inliers, 2], rcond=None)
-        residuals = candidates[inliers, 2] - design[inliers] @ fit
+        rows = design[inliers]
+        try:
+            fit = np.linalg.solve(rows.T @ rows, rows.T @ candidates[inliers, 2])  # normal equations, 3 x 3
+        except np.linalg.LinAlgError:  # collinear inliers: no plane through them
+            return (0.0, 0.0, z0)
+        residuals = candidates[inliers, 2] - rows @ fit
         mad = float(np.median(np.abs(residuals - np.median(residuals))))
         threshold = min(params.tolerance, max(params.min_threshold, 3.0 * 1.4826 * mad))
         plane = fit
