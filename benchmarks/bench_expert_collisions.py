@@ -24,8 +24,13 @@ from lerobot.envs.metaworld import TASK_POLICY_MAPPING  # noqa: E402
 from lerobot_geodiff.data.metaworld_demos import scripted_action  # noqa: E402
 from lerobot_geodiff.envs.metaworld_pc import METAWORLD_MAX_PATH_LENGTH, MetaworldPointCloudEnv  # noqa: E402
 
-TABLE_III = ("pick-place-v3,shelf-place-v3,stick-pull-v3,push-wall-v3,handle-pull-v3,soccer-v3,bin-picking-v3,"
-             "hand-insert-v3,pick-out-of-hole-v3,sweep-into-v3")
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.harness.profiles import TABLE_III_METAWORLD_TASKS  # noqa: E402  (the one Table III list)
+
+TABLE_III = ",".join(TABLE_III_METAWORLD_TASKS)
 
 
 def main(argv=None) -> None:

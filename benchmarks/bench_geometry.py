@@ -41,10 +41,13 @@ import torch
 from lerobot_geodiff import geometry, physics
 from lerobot_geodiff.geometry import GeometryParams
 
-TABLE_III_TASKS = (
-    "pick-place-v3,push-v3,reach-v3,shelf-place-v3,sweep-into-v3,soccer-v3,push-wall-v3,"
-    "bin-picking-v3,stick-pull-v3,handle-pull-v3"
-)
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.harness.profiles import TABLE_III_METAWORLD_TASKS  # noqa: E402  (the one Table III list)
+
+TABLE_III_TASKS = ",".join(TABLE_III_METAWORLD_TASKS)
 HIT_RADIUS = 0.03
 CONTACT_DISTANCE = 0.10
 

@@ -42,18 +42,12 @@ from lerobot_geodiff.envs.pointcloud import (
 )
 from lerobot_geodiff.geometry import GeometryParams, geometric_feature_vector
 
-TABLE_III_TASKS = (
-    "pick-place-v3",
-    "shelf-place-v3",
-    "pick-out-of-hole-v3",
-    "sweep-into-v3",
-    "handle-pull-v3",
-    "push-wall-v3",
-    "stick-pull-v3",
-    "hand-insert-v3",
-    "soccer-v3",
-    "bin-picking-v3",
-)
+import sys
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.harness.profiles import TABLE_III_METAWORLD_TASKS  # noqa: E402  (the one Table III list)
+
+TABLE_III_TASKS = TABLE_III_METAWORLD_TASKS
 
 
 def timed(fn, repeats: int) -> float:

@@ -4,7 +4,7 @@ LeRobot treats any path that is not an existing directory as a Hub repo id, so a
 path fails with a repo-id validation error, and an unreadable ``config.json`` with a bare
 JSONDecodeError. :func:`check_pretrained_config` names the path, the file and the problem; it runs
 in ``GeodiffPolicy.from_pretrained``, ``evaluation.load_policy`` and (through
-``lerobot_compat``) LeRobot's ``PreTrainedConfig.from_pretrained``.
+``patches``) LeRobot's ``PreTrainedConfig.from_pretrained``.
 """
 
 from __future__ import annotations

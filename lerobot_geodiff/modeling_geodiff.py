@@ -46,6 +46,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot_geodiff import geometry, physics
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
+from lerobot_geodiff.patches import patch_dataset_reader_column_queries
 from lerobot_geodiff.input_checks import GeodiffInputError, check_finite_actions, check_policy_observation
 from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY
 
@@ -670,6 +671,8 @@ class GeodiffPolicy(DiffusionPolicy):
         **kwargs,
     ):
         PreTrainedPolicy.__init__(self, config)
+        # GeoDiff's dataset reads go through the single-column query (lerobot_geodiff.patches).
+        patch_dataset_reader_column_queries()
         config.validate_features()
         resolve_physics_constants(config, dataset_meta)
         if config.train_tasks is None and getattr(dataset_meta, "tasks", None) is not None:

@@ -198,7 +198,7 @@ pick-place 518 frames, shelf-place 893 frames):
   (shelf-place).
 - lerobot-train start-up: ~11 CPU-s per run (fork dataloader workers; spawn added ~20 CPU-s).
 - one training step at batch 32 (``num_workers=0`` so that every CPU second is counted; dataset
-  reads through ``lerobot_geodiff.lerobot_compat``'s cached column view): GeoDiff family
+  reads through ``lerobot_geodiff.patches``'s cached column view): GeoDiff family
   ~0.45 CPU-s (U-Net 64-128-256, cloud encoder, physics loss, ~6 ms of loading per sample),
   LeRobot ``diffusion`` ~1.6 CPU-s (ResNet-18 on two 76x76 crops per sample). With 2 fork
   workers on 2 idle cores: ~0.3 s and ~0.85 s wall per step.

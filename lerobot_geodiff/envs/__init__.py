@@ -1,14 +1,32 @@
 """Point-cloud environments registered as LeRobot env types.
 
 Importing this package registers ``--env.type=metaworld_pc``
-(:class:`~lerobot_geodiff.envs.metaworld_pc.MetaworldPointCloudEnvConfig`).
+(:class:`~lerobot_geodiff.envs.metaworld_pc.MetaworldPointCloudEnvConfig`) and ``--env.type=adroit_pc``
+(:class:`~lerobot_geodiff.envs.adroit_pc.AdroitPointCloudEnvConfig`). A suite whose simulator
+cannot be imported (a broken metaworld or gymnasium-robotics install) is skipped with a warning
+and its error kept in :data:`IMPORT_ERRORS`, so the policy half of the plugin still imports.
 """
 
-from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnv, MetaworldPointCloudEnvConfig
+import importlib
+import logging
 
-__all__ = ["MetaworldPointCloudEnv", "MetaworldPointCloudEnvConfig"]
+logger = logging.getLogger(__name__)
 
-# Adroit Door / Hammer / Pen (``--env.type=adroit_pc``).
-from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv, AdroitPointCloudEnvConfig  # noqa: E402
+_SUITES = {
+    "metaworld_pc": ("lerobot_geodiff.envs.metaworld_pc", ("MetaworldPointCloudEnv", "MetaworldPointCloudEnvConfig")),
+    "adroit_pc": ("lerobot_geodiff.envs.adroit_pc", ("AdroitPointCloudEnv", "AdroitPointCloudEnvConfig")),
+}
+# env type -> the exception its import raised.
+IMPORT_ERRORS: dict[str, BaseException] = {}
+__all__ = ["IMPORT_ERRORS"]
 
-__all__ += ["AdroitPointCloudEnv", "AdroitPointCloudEnvConfig"]
+for _env_type, (_module_name, _names) in _SUITES.items():
+    try:
+        _module = importlib.import_module(_module_name)
+    except Exception as _err:  # noqa: BLE001 - any simulator failure must not break the policy import
+        IMPORT_ERRORS[_env_type] = _err
+        logger.warning("lerobot_geodiff: env type %r is unavailable (%s: %s).", _env_type, type(_err).__name__, _err)
+        continue
+    for _name in _names:
+        globals()[_name] = getattr(_module, _name)
+        __all__.append(_name)

@@ -64,30 +64,28 @@ surface, :func:`distance_to_geoms`) is checked by ``tests/test_adroit_env.py`` f
 from __future__ import annotations
 
 import logging
-from collections import defaultdict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import mujoco
 import numpy as np
-from gymnasium import spaces
-from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
-from lerobot.envs.utils import _LazyAsyncVectorEnv
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
+from lerobot.envs.configs import EnvConfig
 
-from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
-from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
+from lerobot_geodiff.envs.base import (  # noqa: F401 - OBS_POINTCLOUD, ROBOT_MASK_OBS re-exported
+    OBS_POINTCLOUD,
+    ROBOT_MASK_OBS,
+    MujocoPointCloudEnv,
+    PointCloudEnvConfig,
+    create_pointcloud_envs,
+)
 
 logger = logging.getLogger(__name__)
 
-OBS_POINTCLOUD = f"{OBS_STR}.pointcloud"
 # The Adroit hand's root body (forearm -> wrist -> palm -> fingers): the robot.
 ROBOT_ROOT_BODY = "forearm"
 TABLE_BODY = "table"
-ROBOT_MASK_OBS = "pointcloud_robot_mask"
 # gymnasium-robotics' MujocoEnv metadata: frame_skip 5 x timestep 2 ms.
 ADROIT_FPS = 100
 # gymnasium.spec("AdroitHand*-v1").max_episode_steps for all three tasks.
@@ -248,14 +246,17 @@ def distance_to_geoms(points: np.ndarray, model: mujoco.MjModel, data: mujoco.Mj
 # the gymnasium env
 
 
-class AdroitPointCloudEnv(gym.Env):
+class AdroitPointCloudEnv(MujocoPointCloudEnv):
     """One Adroit task with depth point-cloud observations (see the module docstring).
 
-    The simulator and its GL renderers are created on first ``reset`` (not in ``__init__``), so that
-    AsyncVectorEnv workers each build their own GL context after they start.
+    The shared half (spaces, renderers, robot mask, contacts, step info, render / close) is
+    :class:`~lerobot_geodiff.envs.base.MujocoPointCloudEnv`; this class adds the gymnasium-robotics
+    simulator, the palm + joint proprioception and full-physics snapshots.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": ADROIT_FPS}
+    ROBOT_ROOT_BODY = ROBOT_ROOT_BODY
+    TABLE_BODY = TABLE_BODY
 
     def __init__(
         self,
@@ -278,66 +279,25 @@ class AdroitPointCloudEnv(gym.Env):
         terminate_on_success: bool = True,
         render_mode: str = "rgb_array",
     ):
-        super().__init__()
         self.task = normalize_task_name(task)
         self.spec_task = TASKS[self.task]
         self.task_description = self.spec_task.description
-        if isinstance(camera_names, str):
-            camera_names = [name.strip() for name in camera_names.split(",") if name.strip()]
-        self.cloud_spec = PointCloudCameraSpec(
-            camera_names=tuple(camera_names),
-            height=depth_height,
-            width=depth_width,
-            workspace_low=tuple(float(v) for v in workspace_low),
-            workspace_high=tuple(float(v) for v in workspace_high),
-            table_z=0.0,
-            table_margin=table_margin,
-            num_points=num_points,
-            use_rgb=pointcloud_rgb,
+        super().__init__(
+            action_dim=self.spec_task.action_dim, state_dim=3 + self.spec_task.action_dim, num_points=num_points,
+            camera_names=camera_names, depth_height=depth_height, depth_width=depth_width,
+            workspace_low=workspace_low, workspace_high=workspace_high, table_z=0.0, table_margin=table_margin,
+            pointcloud_rgb=pointcloud_rgb, use_pixels=use_pixels, image_height=image_height,
+            image_width=image_width, render_height=render_height, render_width=render_width,
+            episode_length=episode_length, terminate_on_success=terminate_on_success, render_mode=render_mode,
         )
-        self.use_pixels = use_pixels
-        self.image_size = (image_height, image_width)
-        self.render_size = (render_height, render_width)
-        if episode_length < 1:
-            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
-        # lerobot-eval reads this through env.call("_max_episode_steps") to bound its rollout loop.
-        self._max_episode_steps = episode_length
-        self.terminate_on_success = terminate_on_success
-        self.render_mode = render_mode
-        self.action_dim = self.spec_task.action_dim
-        self.state_dim = 3 + self.action_dim
-
-        observation_spaces = {
-            "pointcloud": spaces.Box(
-                low=-np.inf, high=np.inf, shape=(num_points, self.cloud_spec.channels), dtype=np.float32
-            ),
-            "agent_pos": spaces.Box(low=-np.inf, high=np.inf, shape=(self.state_dim,), dtype=np.float32),
-            ROBOT_MASK_OBS: spaces.Box(low=0.0, high=1.0, shape=(num_points,), dtype=np.float32),
-        }
-        if use_pixels:
-            observation_spaces["pixels"] = spaces.Box(
-                low=0, high=255, shape=(image_height, image_width, 3), dtype=np.uint8
-            )
-        self.observation_space = spaces.Dict(observation_spaces)
-        self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(self.action_dim,), dtype=np.float32)
-
-        self._env = None
-        self._cloud_renderer: DepthPointCloudRenderer | None = None
-        self._rgb_renderers: dict[tuple[int, int], mujoco.Renderer] = {}
-        self._scene_option = mujoco.MjvOption()
-        self._scene_option.sitegroup[:] = 0
-        self._raw_obs: np.ndarray | None = None
         self._elapsed_steps = 0
 
     # -- simulator -------------------------------------------------------------------------------
 
-    def _ensure_env(self) -> None:
-        if self._env is not None:
-            return
+    def _build_simulator(self):
         env = make_adroit_simulator(self.task)
         if env.model.nu != self.action_dim:
             raise RuntimeError(f"{self.spec_task.gym_id} has {env.model.nu} actuators, expected {self.action_dim}")
-        self._env = env
         self._palm_site = env.model.site(PALM_SITE).id
         self._target_site = env.model.site(self.spec_task.target_site).id
         body_id = env.model.body(self.spec_task.object_body).id
@@ -346,32 +306,13 @@ class AdroitPointCloudEnv(gym.Env):
             self._object_geoms = body_geoms
         else:
             self._object_geoms = [body_geoms[i] if isinstance(i, int) else env.model.geom(i).id for i in self.spec_task.object_geoms]
-        self._cloud_renderer = DepthPointCloudRenderer(env.model, self.cloud_spec)
-        self._robot = RobotBody(env.model, [ROBOT_ROOT_BODY])
-        self._contacts = ContactMonitor(env.model, self._robot, table_body=TABLE_BODY)
+        return env
 
     @property
     def unwrapped_adroit(self):
         """The underlying gymnasium-robotics ``AdroitHand*Env`` (built on first use)."""
         self._ensure_env()
         return self._env
-
-    @property
-    def model(self) -> mujoco.MjModel:
-        self._ensure_env()
-        return self._env.model
-
-    @property
-    def data(self) -> mujoco.MjData:
-        self._ensure_env()
-        return self._env.data
-
-    @property
-    def raw_observation(self) -> np.ndarray:
-        """The last full gymnasium-robotics observation (39 / 46 / 45-d; diagnostics and experts only)."""
-        if self._raw_obs is None:
-            raise RuntimeError("Call reset() first.")
-        return self._raw_obs
 
     def palm_position(self) -> np.ndarray:
         """(3,) world position of the palm site ``S_grasp`` (= ``agent_pos[:3]``)."""
@@ -400,36 +341,10 @@ class AdroitPointCloudEnv(gym.Env):
 
     # -- observations ----------------------------------------------------------------------------
 
-    def _rgb(self, size: tuple[int, int], camera_name: str) -> np.ndarray:
-        renderer = self._rgb_renderers.get(size)
-        if renderer is None:
-            renderer = mujoco.Renderer(self._env.model, height=size[0], width=size[1])
-            self._rgb_renderers[size] = renderer
-        renderer.update_scene(self._env.data, camera=camera_name, scene_option=self._scene_option)
-        return renderer.render()
-
-    def point_cloud(self) -> np.ndarray:
-        """(P, C) float32 point cloud of the current state."""
-        self._ensure_env()
-        return self._cloud_renderer(self._env.data)
-
     def agent_pos(self) -> np.ndarray:
         """(3 + A,) float32: palm xyz, then the actuated joint positions ``qpos[:A]``."""
         data = self.data
         return np.concatenate([data.site_xpos[self._palm_site], data.qpos[: self.action_dim]]).astype(np.float32)
-
-    def observation(self) -> dict[str, np.ndarray]:
-        """The observation dict of the current simulator state (also after :meth:`set_physics_state`)."""
-        cloud = self.point_cloud()
-        observation = {
-            "pointcloud": cloud,
-            "agent_pos": self.agent_pos(),
-            # The hand and forearm's own points, from their geoms' poses (RobotBody.point_mask).
-            ROBOT_MASK_OBS: self._robot.point_mask(self.data, cloud).astype(np.float32),
-        }
-        if self.use_pixels:
-            observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
-        return observation
 
     # -- gym API -----------------------------------------------------------------------------------
 
@@ -438,49 +353,20 @@ class AdroitPointCloudEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Draw a new layout; ``seed`` (if given) fixes it (see "Layouts and seeds")."""
         self._ensure_env()
-        super().reset(seed=seed)
+        gym.Env.reset(self, seed=seed)
         raw_obs, _ = self._env.reset(seed=None if seed is None else int(seed))
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
         self._elapsed_steps = 0
-        self._contacts.reset(self.data)
-        return self.observation(), {"is_success": False, "task": self.task}
+        info = self._after_reset()
+        return self.observation(), info
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         self._ensure_env()
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (self.action_dim,):
-            raise ValueError(f"Expected an action of shape ({self.action_dim},), got {action.shape}")
-        raw_obs, reward, _, _, adroit_info = self._env.step(np.clip(action, -1.0, 1.0))
+        raw_obs, reward, _, _, adroit_info = self._env.step(self._check_action(action))
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
         self._elapsed_steps += 1
-        is_success = bool(adroit_info.get("success", False))
-        terminated = is_success and self.terminate_on_success
-        truncated = self._elapsed_steps >= self._max_episode_steps and not terminated
-        info = dict(adroit_info)
-        hits = self._contacts.hits(self.data)
-        # Evaluation metric (simulator contacts), never a policy input: see ContactMonitor.
-        info.update({"task": self.task, "is_success": is_success, "robot_collision": bool(hits),
-                     "robot_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in hits}))})
-        if terminated or truncated:
-            # lerobot-eval reads success from info["final_info"] when an episode ends.
-            info["final_info"] = {"task": self.task, "is_success": is_success}
+        terminated, truncated, info = self._step_info(adroit_info, self._elapsed_steps)
         return self.observation(), float(reward), terminated, truncated, info
-
-    def render(self) -> np.ndarray:
-        """(render_height, render_width, 3) uint8 RGB frame from the first camera (eval videos)."""
-        self._ensure_env()
-        return self._rgb(self.render_size, self.cloud_spec.camera_names[0])
-
-    def close(self) -> None:
-        if self._cloud_renderer is not None:
-            self._cloud_renderer.close()
-            self._cloud_renderer = None
-        for renderer in self._rgb_renderers.values():
-            renderer.close()
-        self._rgb_renderers.clear()
-        if self._env is not None:
-            self._env.close()
-            self._env = None
 
 
 def create_adroit_pc_envs(
@@ -489,23 +375,12 @@ def create_adroit_pc_envs(
     gym_kwargs: dict[str, Any] | None = None,
     env_cls: Callable[[Sequence[Callable[[], Any]]], Any] | None = None,
 ) -> dict[str, dict[int, Any]]:
-    """``{group: {task_id: vector_env}}`` of ``n_envs`` copies per task (``metaworld_pc``'s layout)."""
-    if env_cls is None or not callable(env_cls):
-        raise ValueError("env_cls must be a callable that wraps a list of environment factory callables.")
-    if not isinstance(n_envs, int) or n_envs <= 0:
-        raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
-    gym_kwargs = dict(gym_kwargs or {})
-    is_async = env_cls is gym.vector.AsyncVectorEnv
-    out: dict[str, dict[int, Any]] = defaultdict(dict)
-    for group, tasks in resolve_task_groups(task).items():
-        for task_id, task_name in enumerate(tasks):
-            factories = [(lambda name=task_name: AdroitPointCloudEnv(task=name, **gym_kwargs)) for _ in range(n_envs)]
-            if is_async:
-                # Spaces differ per task (A = 28 / 26 / 24): no space caching across tasks.
-                out[group][task_id] = _LazyAsyncVectorEnv(factories)
-            else:
-                out[group][task_id] = env_cls(factories)
-    return {group: dict(task_map) for group, task_map in out.items()}
+    """``{group: {task_id: vector_env}}`` of ``n_envs`` copies per task (``metaworld_pc``'s layout).
+
+    Spaces differ per task (A = 28 / 26 / 24): no space sharing across tasks."""
+    return create_pointcloud_envs(
+        AdroitPointCloudEnv, resolve_task_groups(task), n_envs, gym_kwargs, env_cls, share_spaces=False
+    )
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -514,45 +389,29 @@ def create_adroit_pc_envs(
 
 @EnvConfig.register_subclass("adroit_pc")
 @dataclass
-class AdroitPointCloudEnvConfig(EnvConfig):
+class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
     """``--env.type=adroit_pc``: Adroit Door / Hammer / Pen with depth point clouds (module docstring).
+
+    The shared fields are :class:`~lerobot_geodiff.envs.base.PointCloudEnvConfig`'s; Adroit sets:
 
     Attributes:
         task: ``door``, ``hammer``, ``pen``, ``all`` or a comma-separated list (one action size per
             run: features are sized from the first task).
         fps: control rate (100 Hz).
         episode_length: steps before truncation (200).
-        num_points: P, points per cloud.
-        camera_names: comma-separated MuJoCo camera names whose clouds are merged.
-        depth_height, depth_width: depth image size per camera, pixels.
-        workspace_low, workspace_high: world-frame crop box, metres.
-        table_margin: points less than this far above the table top (z = 0) are dropped, metres.
-        pointcloud_rgb: append rgb in [0, 1] to every point, (P, 6).
-        use_pixels: also return an RGB image ``pixels`` (-> ``observation.image``).
-        image_height, image_width: size of that image.
-        render_height, render_width: size of ``render()`` frames (lerobot-eval videos).
-        terminate_on_success: end the episode at the first success.
+        table_margin: above the table top at z = 0.
     """
 
     task: str = "door"
     fps: int = ADROIT_FPS
     episode_length: int = ADROIT_MAX_EPISODE_STEPS
-    num_points: int = 512
     camera_names: str = "fixed"
-    depth_height: int = 128
-    depth_width: int = 128
     workspace_low: tuple[float, float, float] = (-0.5, -0.5, -0.1)
     workspace_high: tuple[float, float, float] = (0.5, 0.6, 0.9)
-    table_margin: float = 0.005
-    pointcloud_rgb: bool = False
-    use_pixels: bool = False
-    image_height: int = 84
-    image_width: int = 84
-    render_height: int = 256
-    render_width: int = 256
-    terminate_on_success: bool = True
-    features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(default_factory=dict)
+
+    env_class = AdroitPointCloudEnv
+    share_spaces = False
+    resolve_task_groups = staticmethod(resolve_task_groups)
 
     def __post_init__(self):
         groups = resolve_task_groups(self.task)  # fail at config time on an unknown task name
@@ -563,42 +422,4 @@ class AdroitPointCloudEnvConfig(EnvConfig):
                 "one policy (and one env config) handles one action size; evaluate them separately."
             )
         action_dim = action_dims.pop()
-        channels = 6 if self.pointcloud_rgb else 3
-        self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(3 + action_dim,)),
-            # LeRobot types every non-image "observation.*" key as STATE; the env says the same.
-            "pointcloud": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, channels)),
-        }
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "pointcloud": OBS_POINTCLOUD}
-        if self.use_pixels:
-            self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_height, self.image_width, 3))
-            self.features_map["pixels"] = OBS_IMAGE
-
-    @property
-    def gym_kwargs(self) -> dict:
-        return {
-            "num_points": self.num_points,
-            "camera_names": self.camera_names,
-            "depth_height": self.depth_height,
-            "depth_width": self.depth_width,
-            "workspace_low": tuple(self.workspace_low),
-            "workspace_high": tuple(self.workspace_high),
-            "table_margin": self.table_margin,
-            "pointcloud_rgb": self.pointcloud_rgb,
-            "use_pixels": self.use_pixels,
-            "image_height": self.image_height,
-            "image_width": self.image_width,
-            "render_height": self.render_height,
-            "render_width": self.render_width,
-            "episode_length": self.episode_length,
-            "terminate_on_success": self.terminate_on_success,
-        }
-
-    def create_envs(self, n_envs: int, use_async_envs: bool = False):
-        return create_adroit_pc_envs(
-            task=self.task,
-            n_envs=n_envs,
-            gym_kwargs=self.gym_kwargs,
-            env_cls=_make_vec_env_cls(use_async_envs, n_envs),
-        )
+        self._set_features(action_dim, 3 + action_dim)

@@ -80,39 +80,35 @@ prints it for the ten Table III tasks):
 
 Compatibility
 -------------
-metaworld 3.0.0 writes 11 values into each weld constraint's ``eq_data`` row, but newer MuJoCo
-(3.17.0 in this venv, and 4.x) rows have 12 entries, so building any Meta-World env raises a broadcast ``ValueError``.
-Importing this module patches ``SawyerMocapBase.reset_mocap_welds`` to write the 11 values into the
-first 11 slots and leave the rest at MuJoCo's defaults (the patch is a no-op on older MuJoCo). It also
-fixes LeRobot's own ``metaworld`` env in the same process.
+Building the simulator applies :func:`lerobot_geodiff.patches.apply_metaworld_patches` (metaworld
+3.0.0's mocap-weld reset on MuJoCo >= 3.3.1; see that module).
 """
 
 from __future__ import annotations
 
 import logging
-from collections import defaultdict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import metaworld
 import mujoco
 import numpy as np
-from gymnasium import spaces
-from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
+from lerobot.envs.configs import EnvConfig
 from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, TASK_POLICY_MAPPING
-from lerobot.envs.utils import _LazyAsyncVectorEnv
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
-from metaworld.sawyer_xyz_env import SawyerMocapBase
 
-from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
-from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
+from lerobot_geodiff.envs.base import (  # noqa: F401 - OBS_POINTCLOUD, ROBOT_MASK_OBS re-exported
+    OBS_POINTCLOUD,
+    ROBOT_MASK_OBS,
+    MujocoPointCloudEnv,
+    PointCloudEnvConfig,
+    create_pointcloud_envs,
+)
+from lerobot_geodiff.patches import apply_metaworld_patches
 
 logger = logging.getLogger(__name__)
 
-OBS_POINTCLOUD = f"{OBS_STR}.pointcloud"
 ACTION_DIM = 4
 AGENT_POS_DIM = 4
 # Meta-World's own control rate (MujocoEnv metadata "render_fps"), also LeRobot's MetaworldEnv.fps.
@@ -134,28 +130,6 @@ HIDDEN_GEOM_GROUP = 5
 # The Sawyer arm's root body: it and every body below it (links, wrist, hand, claws, pads) are the robot.
 ROBOT_ROOT_BODY = "right_arm_base_link"
 TABLE_BODY = "tablelink"
-ROBOT_MASK_OBS = "pointcloud_robot_mask"
-
-
-# ---------------------------------------------------------------------------------------------------
-# metaworld 3.0.0 x MuJoCo >= 3.3.1 compatibility
-
-
-_METAWORLD_WELD_EQ_DATA = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0])
-
-
-def _reset_mocap_welds(self: SawyerMocapBase) -> None:
-    """Meta-World's weld reset, writing only the 11 values it knows (anchor, relpose, torquescale)."""
-    if self.model.nmocap > 0 and self.model.eq_data is not None:
-        for i in range(self.model.eq_data.shape[0]):
-            if self.model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-                self.model.eq_data[i, : len(_METAWORLD_WELD_EQ_DATA)] = _METAWORLD_WELD_EQ_DATA
-    mujoco.mj_forward(self.model, self.data)
-
-
-if not getattr(SawyerMocapBase.reset_mocap_welds, "_geodiff_patched", False):
-    _reset_mocap_welds._geodiff_patched = True  # type: ignore[attr-defined]
-    SawyerMocapBase.reset_mocap_welds = _reset_mocap_welds
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -200,15 +174,18 @@ def task_description(task: str) -> str:
 # the gymnasium env
 
 
-class MetaworldPointCloudEnv(gym.Env):
+class MetaworldPointCloudEnv(MujocoPointCloudEnv):
     """One Meta-World v3 MT1 task with depth point-cloud observations (see the module docstring).
 
-    The simulator and its GL renderers are created on first ``reset`` (not in ``__init__``), like
-    LeRobot's MetaworldEnv, so that AsyncVectorEnv workers each build their own GL context after
-    they start instead of inheriting the parent's.
+    The shared half (spaces, renderers, robot mask, contacts, step info, render / close) is
+    :class:`~lerobot_geodiff.envs.base.MujocoPointCloudEnv`; this class adds the Meta-World
+    simulator, its raw-observation fast path for the demo generator and the corner2 camera.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": METAWORLD_FPS}
+    ROBOT_ROOT_BODY = ROBOT_ROOT_BODY
+    TABLE_BODY = TABLE_BODY
+    FAST_RGB = True
 
     def __init__(
         self,
@@ -234,61 +211,24 @@ class MetaworldPointCloudEnv(gym.Env):
         terminate_on_success: bool = True,
         render_mode: str = "rgb_array",
     ):
-        super().__init__()
         self.task = normalize_task_name(task)
         self.task_description = TASK_DESCRIPTIONS[self.task]
-        if isinstance(camera_names, str):
-            camera_names = [name.strip() for name in camera_names.split(",") if name.strip()]
-        self.cloud_spec = PointCloudCameraSpec(
-            camera_names=tuple(camera_names),
-            height=depth_height,
-            width=depth_width,
-            workspace_low=tuple(float(v) for v in workspace_low),
-            workspace_high=tuple(float(v) for v in workspace_high),
-            table_z=table_z,
-            table_margin=table_margin,
-            num_points=num_points,
-            use_rgb=pointcloud_rgb,
+        super().__init__(
+            action_dim=ACTION_DIM, state_dim=AGENT_POS_DIM, num_points=num_points, camera_names=camera_names,
+            depth_height=depth_height, depth_width=depth_width, workspace_low=workspace_low,
+            workspace_high=workspace_high, table_z=table_z, table_margin=table_margin,
+            pointcloud_rgb=pointcloud_rgb, use_pixels=use_pixels, image_height=image_height,
+            image_width=image_width, render_height=render_height, render_width=render_width,
+            episode_length=episode_length, terminate_on_success=terminate_on_success, render_mode=render_mode,
         )
-        self.use_pixels = use_pixels
-        self.image_size = (image_height, image_width)
-        self.render_size = (render_height, render_width)
-        if episode_length < 1:
-            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
-        # lerobot-eval reads this through env.call("_max_episode_steps") to bound its rollout loop.
-        self._max_episode_steps = episode_length
         self.lerobot_corner2_pose = lerobot_corner2_pose
         self.hide_table_walls = hide_table_walls
-        self.terminate_on_success = terminate_on_success
-        self.render_mode = render_mode
-
-        observation_spaces = {
-            "pointcloud": spaces.Box(
-                low=-np.inf, high=np.inf, shape=(num_points, self.cloud_spec.channels), dtype=np.float32
-            ),
-            "agent_pos": spaces.Box(low=-np.inf, high=np.inf, shape=(AGENT_POS_DIM,), dtype=np.float32),
-            ROBOT_MASK_OBS: spaces.Box(low=0.0, high=1.0, shape=(num_points,), dtype=np.float32),
-        }
-        if use_pixels:
-            observation_spaces["pixels"] = spaces.Box(
-                low=0, high=255, shape=(image_height, image_width, 3), dtype=np.uint8
-            )
-        self.observation_space = spaces.Dict(observation_spaces)
-        self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(ACTION_DIM,), dtype=np.float32)
-
-        self._env = None
-        self._cloud_renderer: DepthPointCloudRenderer | None = None
-        self._rgb_renderers: dict[tuple[int, int], mujoco.Renderer] = {}
-        self._scene_option = mujoco.MjvOption()
-        self._scene_option.sitegroup[:] = 0  # no goal / end-effector marker sites in images either
         self._scene_option.geomgroup[HIDDEN_GEOM_GROUP] = 1  # images keep the table walls
-        self._raw_obs: np.ndarray | None = None
 
     # -- simulator -------------------------------------------------------------------------------
 
-    def _ensure_env(self) -> None:
-        if self._env is not None:
-            return
+    def _build_simulator(self):
+        apply_metaworld_patches()
         benchmark = metaworld.MT1(self.task, seed=MT1_BENCHMARK_SEED)
         env = benchmark.train_classes[self.task]()
         env.set_task(benchmark.train_tasks[0])
@@ -303,23 +243,13 @@ class MetaworldPointCloudEnv(gym.Env):
             wall_body = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, TABLE_WALL_BODY)
             # Only the visual group changes: collisions (contype/conaffinity) are untouched.
             env.model.geom_group[env.model.geom_bodyid == wall_body] = HIDDEN_GEOM_GROUP
-        self._env = env
-        self._cloud_renderer = DepthPointCloudRenderer(env.model, self.cloud_spec)
-        self._robot = RobotBody(env.model, [ROBOT_ROOT_BODY])
-        self._contacts = ContactMonitor(env.model, self._robot, table_body=TABLE_BODY)
+        return env
 
     @property
     def unwrapped_metaworld(self):
         """The underlying Meta-World ``SawyerXYZEnv`` (built on first use)."""
         self._ensure_env()
         return self._env
-
-    @property
-    def raw_observation(self) -> np.ndarray:
-        """The last full (39,) Meta-World observation (what its scripted policies consume)."""
-        if self._raw_obs is None:
-            raise RuntimeError("Call reset() first.")
-        return self._raw_obs
 
     def object_position(self) -> np.ndarray:
         """(3,) true position of the task's main object, from the simulator (Meta-World ``obs[4:7]``).
@@ -335,58 +265,15 @@ class MetaworldPointCloudEnv(gym.Env):
 
     # -- observations ----------------------------------------------------------------------------
 
-    def _rgb(self, size: tuple[int, int], camera_name: str) -> np.ndarray:
-        renderer = self._rgb_renderers.get(size)
-        if renderer is None:
-            model = self._env.model
-            # No multisampling: with software (Mesa) EGL it dominates the cost of small images.
-            samples, model.vis.quality.offsamples = model.vis.quality.offsamples, 0
-            renderer = mujoco.Renderer(model, height=size[0], width=size[1])
-            model.vis.quality.offsamples = samples
-            self._rgb_renderers[size] = renderer
-        renderer.update_scene(self._env.data, camera=camera_name, scene_option=self._scene_option)
-        # Shadows and reflections cost ~200 ms a frame with software EGL (~25 ms without) and carry
-        # no information a policy needs.
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        image = renderer.render()
+    def _postprocess_image(self, image: np.ndarray, camera_name: str) -> np.ndarray:
         if camera_name == "corner2":
             # corner2's orientation renders upside down; LeRobot's metaworld env flips it the same way.
             image = np.ascontiguousarray(np.flip(image, (0, 1)))
         return image
 
-    @property
-    def table_height(self) -> float | None:
-        """Table-top z used by the cloud's surface cut (estimated on the first frame unless fixed)."""
-        return None if self._cloud_renderer is None else self._cloud_renderer.table_z
-
-    def point_cloud(self) -> np.ndarray:
-        """(P, C) float32 point cloud of the current state."""
-        self._ensure_env()
-        return self._cloud_renderer(self._env.data)
-
-    def robot_point_mask(self, cloud: np.ndarray) -> np.ndarray:
-        """(P,) float32 1/0: the cloud points on the robot itself, from its own geoms' poses
-        (:meth:`RobotBody.point_mask`; no object state is read)."""
-        self._ensure_env()
-        return self._robot.point_mask(self._env.data, cloud).astype(np.float32)
-
-    def robot_contacts(self) -> list[tuple[str, str]]:
-        """The robot's contacts with anything but the manipulated object(s) and their support
-        (:class:`ContactMonitor`): [(robot body, other body), ...]. A metric, not a policy input."""
-        self._ensure_env()
-        return self._contacts.hits(self._env.data)
-
-    def _format_obs(self, raw_obs: np.ndarray) -> dict[str, np.ndarray]:
-        cloud = self.point_cloud()
-        observation = {
-            "pointcloud": cloud,
-            "agent_pos": np.asarray(raw_obs[:AGENT_POS_DIM], dtype=np.float32),
-            ROBOT_MASK_OBS: self.robot_point_mask(cloud),
-        }
-        if self.use_pixels:
-            observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
-        return observation
+    def agent_pos(self) -> np.ndarray:
+        """(4,) float32 Meta-World ``obs[:4]``: end-effector xyz and gripper opening."""
+        return np.asarray(self.raw_observation[:AGENT_POS_DIM], dtype=np.float32)
 
     # -- gym API -----------------------------------------------------------------------------------
 
@@ -397,63 +284,33 @@ class MetaworldPointCloudEnv(gym.Env):
         demonstrations cheaply before rendering the chosen ones.
         """
         self._ensure_env()
-        super().reset(seed=seed)
+        gym.Env.reset(self, seed=seed)
         if seed is not None:
             self._env.seed(int(seed))
         raw_obs, _ = self._env.reset()
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
-        self._contacts.reset(self._env.data)
+        self._reset_info = self._after_reset()
         return self._raw_obs
 
     def simulate_step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """:meth:`step` without rendering: (raw (39,) obs, reward, terminated, truncated, info)."""
         self._ensure_env()
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (ACTION_DIM,):
-            raise ValueError(f"Expected an action of shape ({ACTION_DIM},), got {action.shape}")
-        action = np.clip(action, -1.0, 1.0)
-        raw_obs, reward, _, _, metaworld_info = self._env.step(action)
+        raw_obs, reward, _, _, metaworld_info = self._env.step(self._check_action(action))
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
-        is_success = bool(metaworld_info.get("success", 0.0))
-        terminated = is_success and self.terminate_on_success
-        truncated = self._env.curr_path_length >= self._max_episode_steps and not terminated
-        info = dict(metaworld_info)
-        hits = self._contacts.hits(self._env.data)
-        # Evaluation metric (simulator contacts), never a policy input: see ContactMonitor.
-        info.update({"task": self.task, "is_success": is_success, "robot_collision": bool(hits),
-                     "robot_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in hits}))})
-        if terminated or truncated:
-            # lerobot-eval reads success from info["final_info"] when an episode ends.
-            info["final_info"] = {"task": self.task, "is_success": is_success}
+        terminated, truncated, info = self._step_info(metaworld_info, self._env.curr_path_length)
         return self._raw_obs, float(reward), terminated, truncated, info
 
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Draw a new layout; ``seed`` (if given) fixes it (see "Layouts and seeds")."""
-        raw_obs = self.simulate_reset(seed)
-        return self._format_obs(raw_obs), {"is_success": False, "task": self.task}
+        self.simulate_reset(seed)
+        return self.observation(), self._reset_info
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Apply a (4,) action (clipped to [-1, 1]); the observation is rendered after the step."""
-        raw_obs, reward, terminated, truncated, info = self.simulate_step(action)
-        return self._format_obs(raw_obs), reward, terminated, truncated, info
-
-    def render(self) -> np.ndarray:
-        """(render_height, render_width, 3) uint8 RGB frame from the first camera (eval videos)."""
-        self._ensure_env()
-        return self._rgb(self.render_size, self.cloud_spec.camera_names[0])
-
-    def close(self) -> None:
-        if self._cloud_renderer is not None:
-            self._cloud_renderer.close()
-            self._cloud_renderer = None
-        for renderer in self._rgb_renderers.values():
-            renderer.close()
-        self._rgb_renderers.clear()
-        if self._env is not None:
-            self._env.close()
-            self._env = None
+        _, reward, terminated, truncated, info = self.simulate_step(action)
+        return self.observation(), reward, terminated, truncated, info
 
 
 def create_metaworld_pc_envs(
@@ -463,28 +320,7 @@ def create_metaworld_pc_envs(
     env_cls: Callable[[Sequence[Callable[[], Any]]], Any] | None = None,
 ) -> dict[str, dict[int, Any]]:
     """``{group: {task_id: vector_env}}`` of ``n_envs`` copies per task (LeRobot's metaworld layout)."""
-    if env_cls is None or not callable(env_cls):
-        raise ValueError("env_cls must be a callable that wraps a list of environment factory callables.")
-    if not isinstance(n_envs, int) or n_envs <= 0:
-        raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
-    gym_kwargs = dict(gym_kwargs or {})
-    task_groups = resolve_task_groups(task)
-    is_async = env_cls is gym.vector.AsyncVectorEnv
-    out: dict[str, dict[int, Any]] = defaultdict(dict)
-    cached_spaces = None
-    for group, tasks in task_groups.items():
-        for task_id, task_name in enumerate(tasks):
-            factories = [
-                (lambda name=task_name: MetaworldPointCloudEnv(task=name, **gym_kwargs)) for _ in range(n_envs)
-            ]
-            if is_async:
-                # Deferred like LeRobot's metaworld env: only the task being evaluated holds workers.
-                lazy = _LazyAsyncVectorEnv(factories, *(cached_spaces or (None, None, None)))
-                cached_spaces = cached_spaces or (lazy.observation_space, lazy.action_space, lazy.metadata)
-                out[group][task_id] = lazy
-            else:
-                out[group][task_id] = env_cls(factories)
-    return {group: dict(task_map) for group, task_map in out.items()}
+    return create_pointcloud_envs(MetaworldPointCloudEnv, resolve_task_groups(task), n_envs, gym_kwargs, env_cls)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -493,97 +329,33 @@ def create_metaworld_pc_envs(
 
 @EnvConfig.register_subclass("metaworld_pc")
 @dataclass
-class MetaworldPointCloudEnvConfig(EnvConfig):
+class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
     """``--env.type=metaworld_pc``: Meta-World v3 with depth point clouds (see the module docstring).
+
+    The shared fields are :class:`~lerobot_geodiff.envs.base.PointCloudEnvConfig`'s; Meta-World adds:
 
     Attributes:
         task: task name(s), e.g. ``pick-place-v3``, ``pick-place-v3,push-v3`` or ``easy``.
         fps: Meta-World's control rate (80 Hz), used for videos and datasets.
-        episode_length: steps before truncation (Meta-World's horizon is 500).
-        num_points: P, points per cloud.
-        camera_names: comma-separated MuJoCo camera names whose clouds are merged.
-        depth_height, depth_width: depth image size per camera, pixels.
-        workspace_low, workspace_high: world-frame crop box, metres.
+        episode_length: Meta-World's horizon is 500.
         table_z: table-top height, metres; None estimates it from the first depth frame.
-        table_margin: points less than this far above the table top are dropped, metres.
-        pointcloud_rgb: append rgb in [0, 1] to every point, (P, 6).
-        use_pixels: also return an RGB image ``pixels`` (-> ``observation.image``).
-        image_height, image_width: size of that image.
-        render_height, render_width: size of ``render()`` frames (lerobot-eval videos).
         lerobot_corner2_pose: move ``corner2`` to (0.75, 0.075, 0.7) like LeRobot's metaworld env.
         hide_table_walls: keep the table's 12 cm rim out of the point cloud (it stays in images).
-        terminate_on_success: end the episode at the first success (LeRobot's metaworld behaviour).
     """
 
     task: str = "pick-place-v3"
     fps: int = METAWORLD_FPS
     episode_length: int = METAWORLD_MAX_PATH_LENGTH
-    num_points: int = 512
     camera_names: str = "corner2"
-    depth_height: int = 128
-    depth_width: int = 128
     workspace_low: tuple[float, float, float] = (-0.7, 0.2, -0.1)
     workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
     table_z: float | None = None
-    table_margin: float = 0.005
-    pointcloud_rgb: bool = False
-    use_pixels: bool = False
-    image_height: int = 84
-    image_width: int = 84
-    render_height: int = 256
-    render_width: int = 256
     lerobot_corner2_pose: bool = True
     hide_table_walls: bool = True
-    terminate_on_success: bool = True
-    features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(default_factory=dict)
+
+    env_class = MetaworldPointCloudEnv
+    resolve_task_groups = staticmethod(resolve_task_groups)
 
     def __post_init__(self):
         resolve_task_groups(self.task)  # fail at config time on an unknown task name
-        channels = 6 if self.pointcloud_rgb else 3
-        # Filled here (not as field defaults) because shapes depend on the other fields; a config
-        # reloaded from JSON arrives with them already set and they are recomputed identically.
-        self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,)),
-            # Not an image and not the robot state: LeRobot's dataset_to_policy_features types every
-            # other "observation.*" key as STATE, so the env says the same.
-            "pointcloud": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, channels)),
-        }
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "pointcloud": OBS_POINTCLOUD}
-        if self.use_pixels:
-            self.features["pixels"] = PolicyFeature(
-                type=FeatureType.VISUAL, shape=(self.image_height, self.image_width, 3)
-            )
-            self.features_map["pixels"] = OBS_IMAGE
-
-    @property
-    def gym_kwargs(self) -> dict:
-        return {
-            "num_points": self.num_points,
-            "camera_names": self.camera_names,
-            "depth_height": self.depth_height,
-            "depth_width": self.depth_width,
-            "workspace_low": tuple(self.workspace_low),
-            "workspace_high": tuple(self.workspace_high),
-            "table_z": self.table_z,
-            "table_margin": self.table_margin,
-            "pointcloud_rgb": self.pointcloud_rgb,
-            "use_pixels": self.use_pixels,
-            "image_height": self.image_height,
-            "image_width": self.image_width,
-            "render_height": self.render_height,
-            "render_width": self.render_width,
-            "episode_length": self.episode_length,
-            "lerobot_corner2_pose": self.lerobot_corner2_pose,
-            "hide_table_walls": self.hide_table_walls,
-            "terminate_on_success": self.terminate_on_success,
-        }
-
-    def create_envs(self, n_envs: int, use_async_envs: bool = False):
-        return create_metaworld_pc_envs(
-            task=self.task,
-            n_envs=n_envs,
-            gym_kwargs=self.gym_kwargs,
-            env_cls=_make_vec_env_cls(use_async_envs, n_envs),
-        )
+        self._set_features(ACTION_DIM, AGENT_POS_DIM)

@@ -1,0 +1,382 @@
+"""What every MuJoCo point-cloud env of this package shares: the LeRobot-facing half.
+
+:class:`MujocoPointCloudEnv` is a gymnasium env around one MuJoCo simulator whose observation is a
+depth point cloud (:mod:`lerobot_geodiff.envs.pointcloud`), the robot's self-filter mask and
+proprioception (``agent_pos``), optionally an RGB image; it owns the renderers, ``render`` /
+``close``, the robot body and its contact metric (:mod:`lerobot_geodiff.envs.robot_body`) and the
+``info`` of a step. A suite (``metaworld_pc``, ``adroit_pc``) adds only what differs: how its
+simulator is built, stepped and reset, its proprioception, its camera tweaks, and its constants
+(:attr:`ROBOT_ROOT_BODY`, :attr:`TABLE_BODY`).
+
+:class:`PointCloudEnvConfig` is the shared :class:`~lerobot.envs.configs.EnvConfig` half: the
+observation fields, the features LeRobot maps to ``observation.*``, ``gym_kwargs`` (every field the
+env accepts, named once) and ``create_envs`` (:func:`create_pointcloud_envs`, LeRobot's
+``{group: {task_id: vector_env}}`` layout).
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
+from lerobot.envs.utils import _LazyAsyncVectorEnv
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
+
+from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
+from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
+
+# The point-cloud feature and the self-filter mask, as LeRobot's preprocess_observation names them.
+OBS_POINTCLOUD = f"{OBS_STR}.pointcloud"
+ROBOT_MASK_OBS = "pointcloud_robot_mask"
+OBS_POINTCLOUD_ROBOT_MASK = f"{OBS_STR}.{ROBOT_MASK_OBS}"
+
+
+class MujocoPointCloudEnv(gym.Env):
+    """One MuJoCo task with depth point-cloud observations (see the module docstring).
+
+    Subclasses implement :meth:`_build_simulator` (returning an object with ``.model`` / ``.data``
+    and ``close()``), :meth:`agent_pos`, ``reset`` and ``step`` (calling :meth:`_after_reset` and
+    :meth:`_step_info`). The simulator and its GL renderers are created on first use (not in
+    ``__init__``), so AsyncVectorEnv workers each build their own GL context after they start.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+    # The robot's root body (it and every body below it are the robot) and the table's body.
+    ROBOT_ROOT_BODY: ClassVar[str]
+    TABLE_BODY: ClassVar[str]
+    # Draw RGB images without multisampling, shadows and reflections (~25 ms instead of ~200 ms a
+    # frame with software EGL); False keeps MuJoCo's default look.
+    FAST_RGB: ClassVar[bool] = False
+
+    def __init__(
+        self,
+        *,
+        action_dim: int,
+        state_dim: int,
+        num_points: int,
+        camera_names: Sequence[str] | str,
+        depth_height: int,
+        depth_width: int,
+        workspace_low: Sequence[float],
+        workspace_high: Sequence[float],
+        table_z: float | None,
+        table_margin: float,
+        pointcloud_rgb: bool,
+        use_pixels: bool,
+        image_height: int,
+        image_width: int,
+        render_height: int,
+        render_width: int,
+        episode_length: int,
+        terminate_on_success: bool,
+        render_mode: str,
+    ):
+        super().__init__()
+        if isinstance(camera_names, str):
+            camera_names = [name.strip() for name in camera_names.split(",") if name.strip()]
+        self.cloud_spec = PointCloudCameraSpec(
+            camera_names=tuple(camera_names),
+            height=depth_height,
+            width=depth_width,
+            workspace_low=tuple(float(v) for v in workspace_low),
+            workspace_high=tuple(float(v) for v in workspace_high),
+            table_z=table_z,
+            table_margin=table_margin,
+            num_points=num_points,
+            use_rgb=pointcloud_rgb,
+        )
+        self.use_pixels = use_pixels
+        self.image_size = (image_height, image_width)
+        self.render_size = (render_height, render_width)
+        if episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        # lerobot-eval reads this through env.call("_max_episode_steps") to bound its rollout loop.
+        self._max_episode_steps = episode_length
+        self.terminate_on_success = terminate_on_success
+        self.render_mode = render_mode
+        self.action_dim = action_dim
+        self.state_dim = state_dim
+
+        observation_spaces = {
+            "pointcloud": spaces.Box(
+                low=-np.inf, high=np.inf, shape=(num_points, self.cloud_spec.channels), dtype=np.float32
+            ),
+            "agent_pos": spaces.Box(low=-np.inf, high=np.inf, shape=(state_dim,), dtype=np.float32),
+            ROBOT_MASK_OBS: spaces.Box(low=0.0, high=1.0, shape=(num_points,), dtype=np.float32),
+        }
+        if use_pixels:
+            observation_spaces["pixels"] = spaces.Box(
+                low=0, high=255, shape=(image_height, image_width, 3), dtype=np.uint8
+            )
+        self.observation_space = spaces.Dict(observation_spaces)
+        self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(action_dim,), dtype=np.float32)
+
+        self._env = None
+        self._cloud_renderer: DepthPointCloudRenderer | None = None
+        self._rgb_renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._scene_option = mujoco.MjvOption()
+        self._scene_option.sitegroup[:] = 0  # no goal / marker sites in images either
+        self._raw_obs: np.ndarray | None = None
+
+    # -- simulator -------------------------------------------------------------------------------
+
+    def _build_simulator(self):
+        """The suite's simulator (with ``.model``, ``.data``, ``close()``), built on first use."""
+        raise NotImplementedError
+
+    def _ensure_env(self) -> None:
+        if self._env is not None:
+            return
+        env = self._build_simulator()
+        self._env = env
+        self._cloud_renderer = DepthPointCloudRenderer(env.model, self.cloud_spec)
+        self._robot = RobotBody(env.model, [self.ROBOT_ROOT_BODY])
+        self._contacts = ContactMonitor(env.model, self._robot, table_body=self.TABLE_BODY)
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        self._ensure_env()
+        return self._env.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        self._ensure_env()
+        return self._env.data
+
+    @property
+    def raw_observation(self) -> np.ndarray:
+        """The suite's last full observation (what its experts consume; diagnostics only)."""
+        if self._raw_obs is None:
+            raise RuntimeError("Call reset() first.")
+        return self._raw_obs
+
+    # -- observations ----------------------------------------------------------------------------
+
+    def _postprocess_image(self, image: np.ndarray, camera_name: str) -> np.ndarray:
+        """Hook for a camera whose image needs fixing (Meta-World's upside-down corner2)."""
+        return image
+
+    def _rgb(self, size: tuple[int, int], camera_name: str) -> np.ndarray:
+        renderer = self._rgb_renderers.get(size)
+        if renderer is None:
+            model = self._env.model
+            samples = model.vis.quality.offsamples
+            if self.FAST_RGB:
+                # No multisampling: with software (Mesa) EGL it dominates the cost of small images.
+                model.vis.quality.offsamples = 0
+            renderer = mujoco.Renderer(model, height=size[0], width=size[1])
+            model.vis.quality.offsamples = samples
+            self._rgb_renderers[size] = renderer
+        renderer.update_scene(self._env.data, camera=camera_name, scene_option=self._scene_option)
+        if self.FAST_RGB:
+            # Shadows and reflections carry no information a policy needs.
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return self._postprocess_image(renderer.render(), camera_name)
+
+    @property
+    def table_height(self) -> float | None:
+        """Table-top z used by the cloud's surface cut (estimated on the first frame unless fixed)."""
+        return None if self._cloud_renderer is None else self._cloud_renderer.table_z
+
+    def point_cloud(self) -> np.ndarray:
+        """(P, C) float32 point cloud of the current state."""
+        self._ensure_env()
+        return self._cloud_renderer(self._env.data)
+
+    def robot_point_mask(self, cloud: np.ndarray) -> np.ndarray:
+        """(P,) float32 1/0: the cloud points on the robot itself, from its own geoms' poses
+        (:meth:`RobotBody.point_mask`; no object state is read)."""
+        self._ensure_env()
+        return self._robot.point_mask(self._env.data, cloud).astype(np.float32)
+
+    def robot_contacts(self) -> list[tuple[str, str]]:
+        """The robot's contacts with anything but the manipulated object(s) and their support
+        (:class:`ContactMonitor`): [(robot body, other body), ...]. A metric, not a policy input."""
+        self._ensure_env()
+        return self._contacts.hits(self._env.data)
+
+    def agent_pos(self) -> np.ndarray:
+        """(state_dim,) float32 proprioception of the current state."""
+        raise NotImplementedError
+
+    def observation(self) -> dict[str, np.ndarray]:
+        """The observation dict of the current simulator state."""
+        cloud = self.point_cloud()
+        observation = {"pointcloud": cloud, "agent_pos": self.agent_pos(), ROBOT_MASK_OBS: self.robot_point_mask(cloud)}
+        if self.use_pixels:
+            observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
+        return observation
+
+    # -- gym API helpers -------------------------------------------------------------------------
+
+    def _check_action(self, action: np.ndarray) -> np.ndarray:
+        """The (A,) float32 action clipped to [-1, 1]; ValueError on another shape."""
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"Expected an action of shape ({self.action_dim},), got {action.shape}")
+        return np.clip(action, -1.0, 1.0)
+
+    def _after_reset(self) -> dict[str, Any]:
+        """Called by a suite's reset once the simulator is reset: fixes the contact metric's
+        allowed geoms and returns the reset ``info``."""
+        self._contacts.reset(self._env.data)
+        return {"is_success": False, "task": self.task}
+
+    def _step_info(self, sim_info: dict[str, Any], elapsed_steps: int) -> tuple[bool, bool, dict[str, Any]]:
+        """(terminated, truncated, info) of a step from the simulator's ``info`` (its ``success``)."""
+        is_success = bool(sim_info.get("success", False))
+        terminated = is_success and self.terminate_on_success
+        truncated = elapsed_steps >= self._max_episode_steps and not terminated
+        info = dict(sim_info)
+        hits = self._contacts.hits(self._env.data)
+        # Evaluation metric (simulator contacts), never a policy input: see ContactMonitor.
+        info.update({"task": self.task, "is_success": is_success, "robot_collision": bool(hits),
+                     "robot_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in hits}))})
+        if terminated or truncated:
+            # lerobot-eval reads success from info["final_info"] when an episode ends.
+            info["final_info"] = {"task": self.task, "is_success": is_success}
+        return terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        """(render_height, render_width, 3) uint8 RGB frame from the first camera (eval videos)."""
+        self._ensure_env()
+        return self._rgb(self.render_size, self.cloud_spec.camera_names[0])
+
+    def close(self) -> None:
+        if self._cloud_renderer is not None:
+            self._cloud_renderer.close()
+            self._cloud_renderer = None
+        for renderer in self._rgb_renderers.values():
+            renderer.close()
+        self._rgb_renderers.clear()
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+
+def create_pointcloud_envs(
+    env_class: Callable[..., gym.Env],
+    task_groups: dict[str, list[str]],
+    n_envs: int,
+    gym_kwargs: dict[str, Any] | None = None,
+    env_cls: Callable[[Sequence[Callable[[], Any]]], Any] | None = None,
+    share_spaces: bool = True,
+) -> dict[str, dict[int, Any]]:
+    """``{group: {task_id: vector_env}}`` of ``n_envs`` copies per task (LeRobot's metaworld layout).
+
+    With ``AsyncVectorEnv`` the workers are deferred like LeRobot's metaworld env (only the task
+    being evaluated holds workers); ``share_spaces`` reuses the first task's spaces for the others
+    (False where spaces differ per task).
+    """
+    if env_cls is None or not callable(env_cls):
+        raise ValueError("env_cls must be a callable that wraps a list of environment factory callables.")
+    if not isinstance(n_envs, int) or n_envs <= 0:
+        raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
+    gym_kwargs = dict(gym_kwargs or {})
+    is_async = env_cls is gym.vector.AsyncVectorEnv
+    out: dict[str, dict[int, Any]] = defaultdict(dict)
+    cached_spaces = None
+    for group, tasks in task_groups.items():
+        for task_id, task_name in enumerate(tasks):
+            factories = [(lambda name=task_name: env_class(task=name, **gym_kwargs)) for _ in range(n_envs)]
+            if not is_async:
+                out[group][task_id] = env_cls(factories)
+                continue
+            lazy = _LazyAsyncVectorEnv(factories, *(cached_spaces or (None, None, None)))
+            if share_spaces and cached_spaces is None:
+                cached_spaces = (lazy.observation_space, lazy.action_space, lazy.metadata)
+            out[group][task_id] = lazy
+    return {group: dict(task_map) for group, task_map in out.items()}
+
+
+@dataclass
+class PointCloudEnvConfig(EnvConfig):
+    """The shared fields of a point-cloud env type (each suite sets its own defaults).
+
+    Attributes:
+        episode_length: steps before truncation.
+        num_points: P, points per cloud.
+        camera_names: comma-separated MuJoCo camera names whose clouds are merged.
+        depth_height, depth_width: depth image size per camera, pixels.
+        workspace_low, workspace_high: world-frame crop box, metres.
+        table_margin: points less than this far above the table top are dropped, metres.
+        pointcloud_rgb: append rgb in [0, 1] to every point, (P, 6).
+        use_pixels: also return an RGB image ``pixels`` (-> ``observation.image``).
+        image_height, image_width: size of that image.
+        render_height, render_width: size of ``render()`` frames (lerobot-eval videos).
+        terminate_on_success: end the episode at the first success.
+    """
+
+    episode_length: int = 200
+    num_points: int = 512
+    camera_names: str = ""
+    depth_height: int = 128
+    depth_width: int = 128
+    workspace_low: tuple[float, float, float] = (-0.5, -0.5, -0.1)
+    workspace_high: tuple[float, float, float] = (0.5, 0.5, 0.9)
+    table_margin: float = 0.005
+    pointcloud_rgb: bool = False
+    use_pixels: bool = False
+    image_height: int = 84
+    image_width: int = 84
+    render_height: int = 256
+    render_width: int = 256
+    terminate_on_success: bool = True
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    # The suite's gym env class and how its task string resolves into groups (set per suite).
+    env_class: ClassVar[type[MujocoPointCloudEnv]]
+    share_spaces: ClassVar[bool] = True
+
+    @staticmethod
+    def resolve_task_groups(task: str) -> dict[str, list[str]]:
+        raise NotImplementedError
+
+    def _set_features(self, action_dim: int, state_dim: int) -> None:
+        """Fill ``features`` / ``features_map`` (shapes depend on the other fields; a config
+        reloaded from JSON arrives with them set and they are recomputed identically)."""
+        channels = 6 if self.pointcloud_rgb else 3
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
+            # Not an image and not the robot state: LeRobot's dataset_to_policy_features types every
+            # other "observation.*" key as STATE, so the env says the same.
+            "pointcloud": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, channels)),
+        }
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "pointcloud": OBS_POINTCLOUD}
+        if self.use_pixels:
+            self.features["pixels"] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(self.image_height, self.image_width, 3)
+            )
+            self.features_map["pixels"] = OBS_IMAGE
+
+    @property
+    def gym_kwargs(self) -> dict:
+        """Every field the env's constructor accepts (tuples for the crop box)."""
+        accepted = inspect.signature(self.env_class.__init__).parameters
+        kwargs = {f.name: getattr(self, f.name) for f in fields(self) if f.name in accepted and f.name != "task"}
+        for name in ("workspace_low", "workspace_high"):
+            if name in kwargs:
+                kwargs[name] = tuple(kwargs[name])
+        return kwargs
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        return create_pointcloud_envs(
+            self.env_class,
+            self.resolve_task_groups(self.task),
+            n_envs=n_envs,
+            gym_kwargs=self.gym_kwargs,
+            env_cls=_make_vec_env_cls(use_async_envs, n_envs),
+            share_spaces=self.share_spaces,
+        )
