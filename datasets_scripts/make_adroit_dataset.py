@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from lerobot_geodiff.data.adroit_dataset import AdroitDemoConfig, generate_adroit_dataset, push_adroit_dataset_to_hub
     from lerobot_geodiff.data.adroit_expert import MPPIConfig
-    from lerobot_geodiff.data.metaworld_demos import DatasetGenerationError
+    from lerobot_geodiff.data.generator import DatasetGenerationError
     from lerobot_geodiff.envs.adroit_pc import resolve_task_groups
 
     try:

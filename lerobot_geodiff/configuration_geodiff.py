@@ -15,11 +15,12 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
+from lerobot_geodiff.features import OBS_GEOMETRY, OBS_POINTCLOUD
 from lerobot_geodiff.geometry import GeometryParams
+from lerobot_geodiff.physics import ACTION_SPACES, METAWORLD_ACTION_SCALE
 
 # Clustering defaults come from geometry.py, where they were measured on metaworld_pc clouds.
 _GEOMETRY_DEFAULTS = GeometryParams()
-ACTION_SPACES = ("ee_delta", "ee_absolute", "joint")
 # geometry.GeometryParams field -> GeodiffConfig field (the two DBSCAN parameters carry a prefix).
 GEOMETRY_CONFIG_FIELDS = {
     name: {"eps": "cluster_eps", "min_samples": "cluster_min_samples"}.get(name, name)
@@ -133,8 +134,6 @@ class GeodiffConfig(DiffusionConfig):
         default_factory=lambda: {
             "VISUAL": NormalizationMode.MEAN_STD,
             "STATE": NormalizationMode.MIN_MAX,
-            # LeRobot leaves ENV features unnormalized by default; normalize them like STATE.
-            "ENV": NormalizationMode.MIN_MAX,
             "ACTION": NormalizationMode.MIN_MAX,
         }
     )
@@ -144,8 +143,8 @@ class GeodiffConfig(DiffusionConfig):
     num_inference_steps: int | None = 10
 
     # Inputs.
-    pointcloud_key: str = "observation.pointcloud"
-    geometry_key: str = "observation.geometry"
+    pointcloud_key: str = OBS_POINTCLOUD
+    geometry_key: str = OBS_GEOMETRY
     pointcloud_num_points: int = 512
     state_position_slice: tuple[int, int] = (0, 3)
     train_tasks: list[str] | None = None
@@ -187,7 +186,7 @@ class GeodiffConfig(DiffusionConfig):
 
     # Action space.
     action_space: str = "ee_delta"
-    action_position_scale: float = 0.01
+    action_position_scale: float = METAWORLD_ACTION_SCALE
     kinematics_task: str | None = None
 
     # Physical-consistency loss.

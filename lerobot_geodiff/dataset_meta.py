@@ -1,6 +1,7 @@
-"""The one reader of a dataset's ``meta/geodiff.json``, with its schema.
+"""The owner of a dataset's ``meta/geodiff.json``: its path, version, schema, reader and writer.
 
-Every reader of the file (policy creation in ``modeling_geodiff.resolve_physics_constants``, the
+The generators build a :class:`GeodiffMeta` and write it with :func:`write_geodiff_meta`
+(validated, atomic); every reader of the file (policy creation in ``modeling_geodiff.resolve_physics_constants``, the
 generators' ``load_geodiff_meta``, the benchmark harness) goes through :func:`read_geodiff_meta`,
 so a broken file fails at the first read with the file and the field named, not later (e.g. a
 ``sigma_s`` of NaN copied into a policy config after the config's own checks ran).
@@ -34,10 +35,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
 GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
+# Version the generators write (2: robot self-filter mask recorded; 1: without it).
+GEODIFF_META_FORMAT_VERSION = 2
 
 _OBJECT_FIELDS = ("env", "physics", "selection", "seeds", "dataset", "generation_signature")
 
@@ -52,7 +56,7 @@ def _is_number(value: Any) -> bool:
 
 def _problem(key: str, value: Any) -> str | None:
     """What is wrong with ``value`` for the top-level ``key`` (None: fine or unchecked)."""
-    from lerobot_geodiff.configuration_geodiff import ACTION_SPACES
+    from lerobot_geodiff.physics import ACTION_SPACES
 
     if key == "format_version":
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
@@ -152,3 +156,59 @@ def read_geodiff_meta(root: str | Path, *, required: bool = True) -> dict[str, A
     except json.JSONDecodeError as err:
         raise GeodiffMetaError(f"{path}: not valid JSON ({err}).") from err
     return validate_geodiff_meta(meta, path)
+
+
+def write_json_atomic(path: str | Path, payload: Any) -> None:
+    """Write ``payload`` as indented JSON through a per-process temporary file and an atomic
+    rename: the file exists complete or not at all (a killed writer leaves the previous version,
+    concurrent writers do not share a temporary file). Non-JSON values are written with ``str``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+@dataclasses.dataclass
+class GeodiffMeta:
+    """The fields every generator writes (schema: module docstring); ``extra`` holds the
+    suite's own top-level keys (Adroit: ``kinematics``, ``state_names``, ``expert``)."""
+
+    generator: str
+    generation_signature: dict
+    env: dict
+    num_points: int
+    camera: str
+    fps: float
+    action_space: str
+    action_scale: float | None
+    physics: dict
+    geometry_params: dict
+    selection: dict
+    seeds: dict
+    tasks: dict
+    episodes: list
+    dataset: dict
+    extra: dict = dataclasses.field(default_factory=dict)
+    format_version: int = GEODIFF_META_FORMAT_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object, in the generators' key order; sigma_s / d_max from ``physics``."""
+        out: dict[str, Any] = {"format_version": self.format_version}
+        for f in dataclasses.fields(self):
+            if f.name in ("format_version", "extra"):
+                continue
+            if f.name == "physics":
+                out.update(self.extra)  # suite keys before the physics constants, as before
+                out["sigma_s"], out["d_max"] = self.physics["sigma_s"], self.physics["d_max"]
+            out[f.name] = getattr(self, f.name)
+        return out
+
+
+def write_geodiff_meta(root: str | Path, meta: GeodiffMeta | dict[str, Any]) -> Path:
+    """Validate ``meta`` against the schema and write ``<root>/meta/geodiff.json`` atomically."""
+    payload = meta.to_dict() if isinstance(meta, GeodiffMeta) else meta
+    path = Path(root) / GEODIFF_META_RELPATH
+    validate_geodiff_meta(json.loads(json.dumps(payload)), path)
+    write_json_atomic(path, payload)
+    return path

@@ -71,6 +71,7 @@ import numpy as np
 import torch
 
 from lerobot_geodiff import geometry, physics
+from lerobot_geodiff.features import OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
 
 def _geodiff_default(name: str):
     """A GeodiffConfig field's default (the obstacle model of its physics-aware selection)."""
@@ -83,8 +84,8 @@ DEFAULT_COLLISION_MARGIN = _geodiff_default("collision_margin")
 DEFAULT_SDF_POINT_RADIUS = _geodiff_default("sdf_point_radius")
 DEFAULT_GRIPPER_EXCLUSION_RADIUS = _geodiff_default("gripper_exclusion_radius")
 DEFAULT_TARGET_EXCLUSION_MARGIN = _geodiff_default("target_exclusion_margin")
-POINTCLOUD_KEY = "observation.pointcloud"
-ROBOT_MASK_KEY = "observation.pointcloud_robot_mask"
+POINTCLOUD_KEY = OBS_POINTCLOUD
+ROBOT_MASK_KEY = OBS_POINTCLOUD_ROBOT_MASK
 
 
 # ---------------------------------------------------------------------------------------------

@@ -823,7 +823,9 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
         logger.info("GeoDiff: %s missing, computing sigma_s and d_max from the dataset.", GEODIFF_META_RELPATH)
         dataset = LeRobotDataset(dataset_meta.repo_id, root=root)
         stats = physics.physics_stats_from_dataset(
-            dataset, action_space=config.action_space, scale=config.action_position_scale, horizon=config.future_steps
+            dataset, action_space=config.action_space, scale=config.action_position_scale,
+            state_position_slice=tuple(config.state_position_slice), kinematics_task=config.kinematics_task,
+            horizon=config.future_steps,
         )
     source = Path(root) / GEODIFF_META_RELPATH if meta is not None else "physics_stats_from_dataset"
     for name in ("sigma_s", "d_max"):

@@ -21,9 +21,12 @@ import torch
 
 logger = logging.getLogger(__name__)
 
-# Meta-World moves the mocap by action_scale = 1/100 m per unit of (clipped) action.
+# Meta-World moves the mocap by action_scale = 1/100 m per unit of (clipped) action
+# (SawyerXYZEnv.action_scale; the env, the generator and GeodiffConfig read it from here).
 METAWORLD_ACTION_SCALE = 0.01
-ACTION_SPACES = ("ee_delta", "ee_absolute")
+# How actions map to end-effector positions: Meta-World deltas, absolute positions, or joint
+# targets through forward kinematics (Adroit, lerobot_geodiff.adroit_kinematics).
+ACTION_SPACES = ("ee_delta", "ee_absolute", "joint")
 # Smallest sigma_s (eq. 8) returned from data (m): straight-line, constant-velocity experts have
 # kappa = 0, which would make S a step function; 1e-4 m is a second difference of 0.01 action
 # units at Meta-World's scale, far below any real jitter.
@@ -265,22 +268,32 @@ def actions_to_positions(
     start_position: torch.Tensor,
     action_space: str = "ee_delta",
     scale: float = METAWORLD_ACTION_SCALE,
+    kinematics=None,
 ) -> torch.Tensor:
-    """Dispatch on ``action_space``: "ee_delta" (:func:`delta_actions_to_positions`) or
-    "ee_absolute" (:func:`absolute_actions_to_positions`); anything else raises ValueError."""
+    """Dispatch on ``action_space``: "ee_delta" (:func:`delta_actions_to_positions`),
+    "ee_absolute" (:func:`absolute_actions_to_positions`) or "joint" (``kinematics.positions``,
+    an :class:`~lerobot_geodiff.adroit_kinematics.AdroitForwardKinematics`); anything else raises
+    ValueError."""
     if action_space == "ee_delta":
         return delta_actions_to_positions(actions, start_position, scale)
     if action_space == "ee_absolute":
         return absolute_actions_to_positions(actions, start_position)
+    if action_space == "joint":
+        if kinematics is None:
+            raise ValueError("action_space='joint' needs the forward kinematics (kinematics=...)")
+        return kinematics.positions(actions)
     raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
 
 
 # --------------------------------------------------------------------------- statistics from data
 
 
-def _kappa_np(positions: np.ndarray) -> float:
-    second_difference = positions[2:] - 2 * positions[1:-1] + positions[:-2]
-    return float(np.linalg.norm(second_difference, axis=-1).mean())
+def path_kappa(positions: np.ndarray) -> float:
+    """:func:`kappa` (eq. 7) of one (T, 3) numpy path as a float; 0.0 when T < 3."""
+    positions = np.asarray(positions, dtype=np.float64)
+    if positions.shape[0] < 3:
+        return 0.0
+    return float(kappa(torch.from_numpy(positions)))
 
 
 def window_kappas(positions: np.ndarray, horizon: int) -> np.ndarray:
@@ -294,7 +307,7 @@ def window_kappas(positions: np.ndarray, horizon: int) -> np.ndarray:
     if positions.shape[0] < 3:
         return np.zeros(0)
     if positions.shape[0] <= horizon:
-        return np.array([_kappa_np(positions)])
+        return np.array([path_kappa(positions)])
     step_norms = np.linalg.norm(positions[2:] - 2 * positions[1:-1] + positions[:-2], axis=-1)
     # A window of H positions holds H-2 consecutive second differences: sliding mean via cumsum.
     cumulative = np.concatenate([[0.0], np.cumsum(step_norms)])
@@ -311,7 +324,7 @@ def sigma_s_from_episodes(episode_positions: Sequence[np.ndarray], horizon: int 
     :data:`SIGMA_S_FLOOR` with a warning.
     """
     if horizon is None:
-        values = [_kappa_np(np.asarray(p, dtype=np.float64)) for p in episode_positions if len(p) >= 3]
+        values = [path_kappa(p) for p in episode_positions if len(p) >= 3]
     else:
         chunks = [window_kappas(p, horizon) for p in episode_positions]
         values = np.concatenate(chunks).tolist() if chunks else []
@@ -326,54 +339,83 @@ def _workspace_diagonal(low: Sequence[float], high: Sequence[float]) -> float:
     return float(np.linalg.norm(np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)))
 
 
+def physics_stats_from_paths(
+    episode_positions: Sequence[np.ndarray],
+    start_to_target: Sequence[float] = (),
+    *,
+    horizon: int | None = None,
+    d_max_floor: float = 0.0,
+    d_max_fallback: float | None = None,
+) -> dict:
+    """sigma_s (eq. 8) and D_max (eq. 9) from expert end-effector paths: the one rule of both suites.
+
+    sigma_s: the median over episodes of the whole-episode kappa (eq. 7), the paper's "median
+    smoothness value measured from expert demonstration trajectories" (:func:`sigma_s_from_episodes`
+    with ``horizon=None``). A per-step average, so on the scale of a candidate chunk's kappa. The
+    median over ``horizon``-long windows is returned too (``sigma_s_window``, diagnostics only): it
+    is dominated by the steady phases of long demonstrations (kappa ~ 0) and sat at the floor on
+    Meta-World shelf-place and soccer, where S (eq. 8) then stops ranking candidates.
+
+    d_max: the max over episodes of ||first position - target|| (``start_to_target``); below
+    ``d_max_floor`` (or none given) it is ``d_max_fallback`` (default: the floor itself).
+
+    Returns:
+        dict(sigma_s, sigma_s_mode="episode", sigma_s_episode, sigma_s_window (None without
+        horizon), d_max, d_max_source ("dataset" | "fallback"), n_episodes, horizon).
+    """
+    sigma_episode = sigma_s_from_episodes(episode_positions)
+    sigma_window = sigma_s_from_episodes(episode_positions, horizon) if horizon is not None else None
+    d_max, d_max_source = (float(max(start_to_target)), "dataset") if len(start_to_target) else (0.0, "fallback")
+    if not (np.isfinite(d_max) and d_max > d_max_floor):
+        d_max, d_max_source = float(d_max_floor if d_max_fallback is None else d_max_fallback), "fallback"
+    return {
+        "sigma_s": sigma_episode,
+        "sigma_s_mode": "episode",
+        "sigma_s_episode": sigma_episode,
+        "sigma_s_window": sigma_window,
+        "d_max": d_max,
+        "d_max_source": d_max_source,
+        "n_episodes": len(episode_positions),
+        "horizon": horizon,
+    }
+
+
 def physics_stats_from_dataset(
     dataset,
     *,
     action_space: str = "ee_delta",
     scale: float = METAWORLD_ACTION_SCALE,
-    state_position_slice: slice = slice(0, 3),
+    state_position_slice: slice | tuple[int, int] = slice(0, 3),
+    kinematics_task: str | None = None,
     horizon: int | None = None,
-    sigma_s_mode: str = "episode",
     target_key: str = "label.target_position",
     workspace_low: Sequence[float] = METAWORLD_WORKSPACE_LOW,
     workspace_high: Sequence[float] = METAWORLD_WORKSPACE_HIGH,
+    d_max_floor: float = 0.0,
+    d_max_fallback: float | None = None,
 ) -> dict:
-    """sigma_s (eq. 8) and D_max (eq. 9) from a LeRobotDataset's expert episodes.
+    """:func:`physics_stats_from_paths` of a LeRobotDataset's expert episodes.
 
     Per episode, the end-effector path is rebuilt from the actions exactly as candidates are at
-    inference (:func:`actions_to_positions`, deltas integrated from the episode's first
-    ``observation.state[state_position_slice]``), so expert and candidate kappas are comparable.
-
-    sigma_s: both are computed and returned; ``sigma_s_mode`` picks ``sigma_s``.
-
-    - "episode" (default): the median over episodes of the whole-episode kappa -- the paper's
-      literal "median smoothness value measured from expert demonstration trajectories".
-    - "window" (needs ``horizon``): the median kappa over all horizon-length windows (stride 1),
-      the length of the chunks scored at inference.
-
-    Both are per-step averages, so either is on the scale of a candidate chunk's kappa. The
-    episode median is the default because the window median is dominated by the long steady
-    phases of long demonstrations (constant, often saturated, actions have kappa ~ 0): on
-    Meta-World scripted experts (5 episodes, horizon 16) window / episode medians were
-    shelf-place 1.0e-4 (the floor) / 2.9e-4 m, soccer 1.0e-4 / 6.9e-4 m, pick-place
-    1.05e-3 / 0.93e-3 m. With sigma_s at the floor, S (eq. 8) is 0 for almost every generated
-    candidate and stops ranking them.
-
-    d_max: max over episodes of ||first ee position - target|| when ``target_key`` is a dataset
-    feature (target taken at the episode's first frame); otherwise the diagonal of the workspace
-    box [workspace_low, workspace_high] (Meta-World's: ~1.25 m), the "maximum possible distance
-    within the workspace". A zero result also falls back to the diagonal.
-
-    Returns:
-        dict(sigma_s, sigma_s_mode, sigma_s_episode, sigma_s_window (None without horizon),
-        d_max, d_max_source ("dataset" | "workspace"), n_episodes, horizon).
+    inference (:func:`actions_to_positions`: deltas integrated from the episode's first
+    ``observation.state[state_position_slice]``, or the forward kinematics of ``kinematics_task``
+    for joint actions), so expert and candidate kappas are comparable. d_max uses the episode's
+    first ``observation.state[state_position_slice]`` and ``target_key`` (when it is a dataset
+    feature); at or below ``d_max_floor`` it is ``d_max_fallback``, by default the diagonal of
+    [workspace_low, workspace_high] (Meta-World's: ~1.25 m), the "maximum possible distance within
+    the workspace" (d_max_source "workspace").
     """
     if action_space not in ACTION_SPACES:
         raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
-    if sigma_s_mode not in ("episode", "window"):
-        raise ValueError(f"sigma_s_mode must be 'episode' or 'window', got {sigma_s_mode!r}")
-    if sigma_s_mode == "window" and horizon is None:
-        raise ValueError("sigma_s_mode='window' needs a horizon")
+    kinematics = None
+    if action_space == "joint":
+        if not kinematics_task:
+            raise ValueError("action_space='joint' needs kinematics_task (door, hammer or pen) for the FK")
+        from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+
+        kinematics = AdroitForwardKinematics(kinematics_task)
+    if not isinstance(state_position_slice, slice):
+        state_position_slice = slice(*state_position_slice)
     columns = ["episode_index", "action", "observation.state"]
     has_target = target_key in dataset.features
     if has_target:
@@ -389,27 +431,19 @@ def physics_stats_from_dataset(
     for episode in np.unique(episode_index):
         rows = np.flatnonzero(episode_index == episode)  # frames are stored in time order
         start = states[rows[0], state_position_slice]
-        positions = actions_to_positions(
-            torch.from_numpy(actions[rows]), torch.from_numpy(start), action_space, scale
-        ).numpy()
+        with torch.no_grad():
+            positions = actions_to_positions(
+                torch.from_numpy(actions[rows]), torch.from_numpy(start), action_space, scale, kinematics
+            ).numpy()
         episode_positions.append(positions)
         if targets is not None:
             start_to_target.append(float(np.linalg.norm(start - targets[rows[0], :3])))
-
-    sigma_episode = sigma_s_from_episodes(episode_positions)
-    sigma_window = sigma_s_from_episodes(episode_positions, horizon) if horizon is not None else None
-    d_max, d_max_source = 0.0, "workspace"
-    if start_to_target:
-        d_max, d_max_source = float(max(start_to_target)), "dataset"
-    if not (np.isfinite(d_max) and d_max > 0):
-        d_max, d_max_source = _workspace_diagonal(workspace_low, workspace_high), "workspace"
-    return {
-        "sigma_s": sigma_window if sigma_s_mode == "window" else sigma_episode,
-        "sigma_s_mode": sigma_s_mode,
-        "sigma_s_episode": sigma_episode,
-        "sigma_s_window": sigma_window,
-        "d_max": d_max,
-        "d_max_source": d_max_source,
-        "n_episodes": len(episode_positions),
-        "horizon": horizon,
-    }
+    workspace = d_max_fallback is None
+    if workspace:
+        d_max_fallback = _workspace_diagonal(workspace_low, workspace_high)
+    stats = physics_stats_from_paths(
+        episode_positions, start_to_target, horizon=horizon, d_max_floor=d_max_floor, d_max_fallback=d_max_fallback
+    )
+    if workspace and stats["d_max_source"] == "fallback":
+        stats["d_max_source"] = "workspace"
+    return stats

@@ -32,13 +32,14 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from lerobot.utils.constants import OBS_STATE
 
 from lerobot_geodiff import geometry
+from lerobot_geodiff.features import OBS_GEOMETRY, OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
 from lerobot_geodiff.configuration_geodiff import GEOMETRY_CONFIG_FIELDS, GeodiffConfig
 from lerobot_geodiff.input_checks import GeodiffInputError, check_pointcloud_shape
 
 # (B, [S,] P) 0/1, the robot's own points in the cloud, from the env's self-filter (its own geoms
 # at its joint state, ``envs.robot_body``); datasets store it per frame. Not obstacles
 # (``geometry.obstacle_mask``).
-ROBOT_MASK_KEY = "observation.pointcloud_robot_mask"
+ROBOT_MASK_KEY = OBS_POINTCLOUD_ROBOT_MASK
 
 
 @ProcessorStepRegistry.register(name="geodiff_geometric_features")
@@ -51,8 +52,8 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
     Datasets store ``geometry_key`` per frame, so in training this step passes batches through.
     """
 
-    pointcloud_key: str = "observation.pointcloud"
-    geometry_key: str = "observation.geometry"
+    pointcloud_key: str = OBS_POINTCLOUD
+    geometry_key: str = OBS_GEOMETRY
     state_position_slice: tuple[int, int] = (0, 3)
     # ``dataclasses.asdict(GeometryParams)``; saved with the checkpoint, so eval clusters exactly
     # like the dataset did.

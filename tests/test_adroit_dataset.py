@@ -41,7 +41,7 @@ from lerobot_geodiff.data.adroit_expert import (
     low_pass,
     run_expert_episode,
 )
-from lerobot_geodiff.data.metaworld_demos import DatasetGenerationError, load_geodiff_meta
+from lerobot_geodiff.data.generator import DatasetGenerationError, load_geodiff_meta
 from lerobot_geodiff.envs.adroit_pc import TASKS, AdroitPointCloudEnv
 from lerobot_geodiff.geometry import geometric_feature_dim, geometric_feature_vector
 

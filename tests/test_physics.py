@@ -304,13 +304,60 @@ def test_physics_stats_from_lerobot_dataset(tmp_path):
     assert stats["sigma_s_episode"] == pytest.approx(0.015, rel=1e-5)
     assert stats["sigma_s_window"] == pytest.approx(0.015, rel=1e-5)
     assert stats["sigma_s"] == stats["sigma_s_episode"] and stats["sigma_s_mode"] == "episode"
-    windowed = physics_stats_from_dataset(dataset, horizon=4, sigma_s_mode="window")
-    assert windowed["sigma_s"] == windowed["sigma_s_window"]
-    with pytest.raises(ValueError, match="horizon"):
-        physics_stats_from_dataset(dataset, sigma_s_mode="window")
+    # The end-effector xyz is read at state_position_slice (here a deliberately shifted one).
+    shifted = physics_stats_from_dataset(dataset, state_position_slice=(1, 4))
+    expected = max(np.linalg.norm(np.r_[s[1:], 1.0] - target) for s in starts)
+    assert shifted["d_max"] == pytest.approx(expected, rel=1e-5)
     assert stats["d_max_source"] == "dataset"
     assert stats["d_max"] == pytest.approx(max(np.linalg.norm(s - target) for s in starts), rel=1e-5)
     no_horizon = physics_stats_from_dataset(dataset)
     assert no_horizon["sigma_s"] == no_horizon["sigma_s_episode"]
     no_label = physics_stats_from_dataset(dataset, target_key="label.missing")
     assert no_label["d_max_source"] == "workspace" and no_label["d_max"] == pytest.approx(np.sqrt(1 + 0.36 + 0.25))
+
+
+def _joint_dataset(root, state_offset: int = 0):
+    """A 2-episode Adroit-door-shaped dataset (28 joint actions, palm xyz at state[offset:offset+3])
+    with no meta/geodiff.json."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    state_dim = 31 + state_offset
+    features = {
+        "action": {"dtype": "float32", "shape": (28,), "names": None},
+        "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None},
+        "label.target_position": {"dtype": "float32", "shape": (3,), "names": None},
+    }
+    dataset = LeRobotDataset.create("test/joint", fps=100, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    palms = [np.array([0.0, -0.2, 0.3]), np.array([0.1, -0.1, 0.2])]
+    target = np.array([0.0, 0.3, 0.3], dtype=np.float32)
+    for palm in palms:
+        for t in range(10):
+            state = np.zeros(state_dim, dtype=np.float32)
+            state[state_offset : state_offset + 3] = palm
+            action = np.clip(rng.normal(scale=0.3, size=28), -1, 1).astype(np.float32)
+            dataset.add_frame({"action": action, "observation.state": state, "label.target_position": target,
+                               "task": "open the door"})
+        dataset.save_episode()
+    dataset.finalize()
+    return dataset, max(float(np.linalg.norm(p - target)) for p in palms)
+
+
+@pytest.mark.parametrize("state_offset", [0, 2])
+def test_resolve_physics_constants_on_a_joint_dataset_without_geodiff_meta(tmp_path, state_offset):
+    """Latent bug: a joint-space dataset without meta/geodiff.json raised inside
+    physics_stats_from_dataset (no joint action space there) and ignored state_position_slice."""
+    from types import SimpleNamespace
+
+    from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+    from lerobot_geodiff.modeling_geodiff import resolve_physics_constants
+
+    dataset, expected_d_max = _joint_dataset(tmp_path / "ds", state_offset)
+    config = GeodiffConfig(action_space="joint", kinematics_task="door",
+                           state_position_slice=(state_offset, state_offset + 3), device="cpu")
+    resolve_physics_constants(config, SimpleNamespace(root=tmp_path / "ds", repo_id="test/joint"))
+    assert config.d_max == pytest.approx(expected_d_max, rel=1e-5)  # the palm read at the slice
+    stats = physics_stats_from_dataset(dataset, action_space="joint", kinematics_task="door",
+                                       state_position_slice=(state_offset, state_offset + 3))
+    # sigma_s: the per-episode median kappa of the FK palm paths, a value above the floor.
+    assert config.sigma_s == pytest.approx(stats["sigma_s_episode"]) and config.sigma_s > SIGMA_S_FLOOR

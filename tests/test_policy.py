@@ -444,3 +444,25 @@ def test_guidance_lowers_the_collision_and_goal_cost_from_the_same_noise(rng):
     assert model.guidance_cost(guided, scene).sum() < 0.9 * model.guidance_cost(plain, scene).sum()
     # Off by default: the paper's plain best-of-N.
     assert GeodiffConfig().guidance_scale == 0.0
+
+
+def test_the_policy_imports_when_a_simulator_is_broken():
+    """Latent bug: the package promised the policy still imports with a broken simulator, but the
+    env import was unguarded. A failing metaworld import now leaves only metaworld_pc unavailable."""
+    code = textwrap.dedent(
+        """
+        import sys
+        sys.modules["metaworld"] = None  # any `import metaworld` raises ImportError
+        import lerobot_geodiff
+        from lerobot_geodiff import envs
+        from lerobot_geodiff.modeling_geodiff import GeodiffPolicy
+        from lerobot.envs.configs import EnvConfig
+        assert set(envs.IMPORT_ERRORS) == {"metaworld_pc"}, envs.IMPORT_ERRORS
+        assert "adroit_pc" in EnvConfig.get_known_choices() and "metaworld_pc" not in EnvConfig.get_known_choices()
+        print("ok")
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "ok"
+    assert "env type 'metaworld_pc' is unavailable" in out.stderr

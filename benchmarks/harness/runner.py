@@ -43,6 +43,7 @@ from typing import Any
 from benchmarks.harness.methods import METHODS, REPO_ROOT, Method, get_methods, trained_methods
 from benchmarks.harness.profiles import Profile
 from benchmarks.harness.suites import Suite, check_tasks, suite_for_task
+from lerobot_geodiff.dataset_meta import write_json_atomic
 
 BIN = Path(sys.executable).parent
 # Bumped when what a cached evaluation / training run measures changes (2: the robot self-filter
@@ -94,13 +95,6 @@ def log_tail(path: Path, chars: int = 4000) -> str:
         return path.read_text(errors="replace")[-chars:]
     except OSError:
         return ""
-
-
-def write_json_atomic(path: Path, payload: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=2, default=str))
-    os.replace(tmp, path)
 
 
 def read_json(path: Path) -> Any | None:

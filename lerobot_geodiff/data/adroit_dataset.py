@@ -38,9 +38,9 @@ nail head / pen goal position from the simulator (diagnostics only); ``next.rewa
 gymnasium-robotics' dense reward; ``next.success`` bool (1,); ``next.done`` bool (1,); task text =
 :data:`lerobot_geodiff.envs.adroit_pc.TASK_DESCRIPTIONS`. fps = 100.
 
-Work directory, resume, overwrite: as the Meta-World generator (this module subclasses its
-generator for the directory logic and the report table): ``<output>.geodiff-work/`` holds
-``progress.json`` and per-episode ``.npz`` files written atomically; ``--resume`` continues, an
+Work directory, resume, overwrite, assembly: :class:`lerobot_geodiff.data.generator.DemoGenerator`
+(this module provides its Adroit hooks): ``<output>.geodiff-work/`` holds ``progress.json``, the
+saved candidates and per-episode ``.npz`` files written atomically; ``--resume`` continues, an
 existing output without ``--resume``/``--overwrite`` is an error.
 
 meta/geodiff.json
@@ -53,13 +53,13 @@ The Meta-World schema (:mod:`lerobot_geodiff.data.metaworld_demos`) with these A
     action_space     "joint" (normalized joint targets; positions by forward kinematics)
     action_scale     null
     kinematics       {"module", "class", "task", "site": "S_grasp", "action_to_joint_target"}
-    sigma_s, d_max   eq. 8 / eq. 9 constants: sigma_s = median kappa (eq. 7) of the kept demos'
-                     palm paths, the palm path being the FK of the executed actions (what the policy's
-                     candidates are scored on); over sigma_s_horizon-long windows (and whole
-                     episodes, both in "physics"); d_max = max over kept demos of
-                     ||palm_0 - target_0||, floored at D_MAX_FLOOR
-    physics          {sigma_s_window, sigma_s_episode, horizon, sigma_s_achieved_palm_window (the
-                     measured palm path, for comparison), d_max, d_max_source, n_episodes}
+    sigma_s, d_max   eq. 8 / eq. 9 constants, the Meta-World rule (physics_stats_from_paths):
+                     sigma_s = per-episode median kappa (eq. 7) of the kept demos' palm paths, the
+                     palm path being the FK of the executed actions (what the policy's candidates
+                     are scored on); d_max = max over kept demos of ||palm_0 - target_0||,
+                     D_MAX_FLOOR below it
+    physics          physics_stats_from_dataset's output (sigma_s_episode, sigma_s_window
+                     (diagnostics), horizon, d_max, d_max_source, n_episodes)
     geometry_params  dataclasses.asdict(GeometryParams) used for observation.geometry
     state_names      names of observation.state entries
     expert           {"type": "mppi", "config": MPPIConfig, "costs": cost class attributes}
@@ -86,7 +86,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -100,18 +100,10 @@ from lerobot_geodiff.data.adroit_expert import (
     MPPIConfig,
     run_expert_episode,
 )
-from lerobot_geodiff.data.metaworld_demos import (
-    GEODIFF_META_RELPATH,
-    WORK_SUFFIX,
-    DatasetGenerationError,
-    GenerationReport,
-    MetaworldDemoGenerator,
-    TaskReport,
-    _write_json_atomic,
-    directory_bytes,
-    load_geodiff_meta,
-)
+from lerobot_geodiff.data import generator
+from lerobot_geodiff.data.generator import DemoConfig, DemoGenerator, GenerationReport, load_geodiff_meta
 from lerobot_geodiff.data.selection import coverage_report, greedy_coverage_selection
+from lerobot_geodiff.dataset_meta import write_json_atomic
 from lerobot_geodiff.envs.adroit_pc import (
     ADROIT_FPS,
     ADROIT_MAX_EPISODE_STEPS,
@@ -121,10 +113,11 @@ from lerobot_geodiff.envs.adroit_pc import (
     normalize_task_name,
     task_description,
 )
+from lerobot_geodiff.features import LABEL_TARGET_POSITION
+from lerobot_geodiff.physics import path_kappa
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 2
 # d_max (eq. 9) floor, m: Pen's palm barely moves (only the wrist is actuated) and sits ~1 cm from
 # the pen's goal position, which would make G (eq. 9) swing by 1 per centimetre.
 D_MAX_FLOOR = 0.05
@@ -134,22 +127,6 @@ SELECTION_RULE = (
     "selection in layout space (door: frame xyz; hammer: nail-board xyz; pen: goal axis), near-ties "
     "(within tie_tolerance) broken by earlier first success, then lower kappa (eq. 7, FK palm path); "
     "without require_success the best failures (highest final progress) fill up to N"
-)
-_RESUME_SENSITIVE = (
-    "task",
-    "episodes_per_task",
-    "candidate_factor",
-    "base_seed",
-    "max_steps",
-    "expert_retries",
-    "num_points",
-    "camera_names",
-    "depth_size",
-    "with_image",
-    "image_size",
-    "tie_tolerance",
-    "require_success",
-    "require_head_strike",
 )
 
 # A test or a caller may replace the MPPI expert: (env, layout seed, attempt) -> ExpertEpisode.
@@ -206,102 +183,54 @@ def adroit_geometry_params(preset: str = "policy"):
 # configuration
 
 
-@dataclass
-class AdroitDemoConfig:
-    """One Adroit task's dataset (see the module docstring).
+@dataclass(kw_only=True)
+class AdroitDemoConfig(DemoConfig):
+    """One Adroit task's dataset (see the module docstring; shared fields: :class:`DemoConfig`).
 
     Attributes:
         task: ``door`` / ``hammer`` / ``pen``.
-        output: dataset root directory.
-        repo_id: dataset id ``ORG/NAME`` (Hub push, dataset metadata).
-        episodes_per_task: N kept. candidate_factor: candidates per kept demo (paper: 5).
-        base_seed: candidate i uses layout seed ``base_seed + i``.
+        repo_id: ``{task}`` is replaced by the task.
         max_steps: episode cap (gymnasium-robotics: 200); an episode ends at its first success.
         expert_retries: extra reseeded planner attempts for a failed candidate.
         mppi: the planner's settings.
-        num_points, camera_names, depth_size, with_image, image_size: observation settings.
         geometry_params: for observation.geometry (None: ``adroit_geometry_params(geometry_preset)``).
         geometry_preset: ``"policy"`` (default) or ``"table"``, see :func:`adroit_geometry_params`.
-        tie_tolerance: near-tie slack of the coverage selection.
-        sigma_s_horizon: window of the sigma_s median (policy horizon - n_obs_steps + 1); None =
-            whole episodes.
         require_success: keep successes only (may keep fewer than N); False: fill with the best
             failures (lets tiny test budgets produce a dataset).
         require_head_strike: hammer successes must be head strikes to count.
         expert: replaces the MPPI expert (tests); not part of the resume signature.
-        resume, overwrite, keep_work_dir, show_progress: as the Meta-World generator.
     """
 
     task: str
-    output: Path
     repo_id: str = "local/adroit_pc_{task}"
-    episodes_per_task: int = 10
-    candidate_factor: int = 5
-    base_seed: int = 0
     max_steps: int = ADROIT_MAX_EPISODE_STEPS
     expert_retries: int = 2
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
-    num_points: int = 512
     camera_names: str = "fixed"
-    depth_size: int = 128
-    with_image: bool = False
-    image_size: int = 84
-    geometry_params: Any = None
     geometry_preset: str = "policy"
-    tie_tolerance: float = 0.1
-    sigma_s_horizon: int | None = 15
     require_success: bool = True
     require_head_strike: bool = True
     expert: ExpertFn | None = None
-    resume: bool = False
-    overwrite: bool = False
-    keep_work_dir: bool = False
-    show_progress: bool = True
+
+    RESUME_SENSITIVE: ClassVar[tuple[str, ...]] = DemoConfig.RESUME_SENSITIVE + (
+        "task", "expert_retries", "require_success", "require_head_strike",
+    )
 
     def __post_init__(self):
         self.task = normalize_task_name(self.task)
-        self.output = Path(self.output).expanduser().absolute()
+        self._check_common()
         self.repo_id = self.repo_id.format(task=self.task)
-        if self.episodes_per_task < 1 or self.candidate_factor < 1:
-            raise ValueError("episodes_per_task and candidate_factor must be >= 1")
-        if self.max_steps < 2:
-            raise ValueError(f"max_steps must be >= 2, got {self.max_steps}")
         if self.expert_retries < 0:
             raise ValueError(f"expert_retries must be >= 0, got {self.expert_retries}")
-        if self.resume and self.overwrite:
-            raise ValueError("Pass either resume or overwrite, not both.")
         if self.geometry_params is None:
             self.geometry_params = adroit_geometry_params(self.geometry_preset)
 
-    # The Meta-World generator's directory logic and run() loop read these.
     @property
     def tasks(self) -> list[str]:
         return [self.task]
 
-    @property
-    def num_candidates(self) -> int:
-        return self.episodes_per_task * self.candidate_factor
-
-    @property
-    def work_dir(self) -> Path:
-        return self.output.with_name(self.output.name + WORK_SUFFIX)
-
-    def env_kwargs(self) -> dict[str, Any]:
-        return {
-            "num_points": self.num_points,
-            "camera_names": self.camera_names,
-            "depth_height": self.depth_size,
-            "depth_width": self.depth_size,
-            "use_pixels": self.with_image,
-            "image_height": self.image_size,
-            "image_width": self.image_size,
-            "episode_length": self.max_steps,
-            "terminate_on_success": True,
-        }
-
     def resume_signature(self) -> dict[str, Any]:
-        values = {name: getattr(self, name) for name in _RESUME_SENSITIVE}
-        values["geometry_params"] = dataclasses.asdict(self.geometry_params)
+        values = super().resume_signature()
         # Thread count does not change results (each rollout is sequential): not part of the signature.
         values["mppi"] = {k: v for k, v in dataclasses.asdict(self.mppi).items() if k != "nthread"}
         values["expert"] = "mppi" if self.expert is None else "custom"
@@ -310,32 +239,17 @@ class AdroitDemoConfig:
 
 def dataset_features(config: AdroitDemoConfig, model: mujoco.MjModel) -> dict[str, dict]:
     """LeRobot feature spec of one task's demonstrations (module docstring)."""
-    from lerobot_geodiff.geometry import geometric_feature_dim
-
     action_dim = TASKS[config.task].action_dim
     actuator_names = [model.actuator(i).name for i in range(action_dim)]
-    features = {
-        "observation.pointcloud": {"dtype": "float32", "shape": (config.num_points, 3), "names": None},
-        # 1.0 where the cloud point lies on the hand / forearm (their geoms' poses; RobotBody.point_mask).
-        "observation.pointcloud_robot_mask": {"dtype": "float32", "shape": (config.num_points,), "names": None},
-        "observation.state": {"dtype": "float32", "shape": (3 + action_dim,), "names": state_names(model, action_dim)},
-        "observation.geometry": {
-            "dtype": "float32",
-            "shape": (geometric_feature_dim(config.geometry_params.max_clusters),),
-            "names": None,
-        },
+    features = generator.observation_features(config, 3 + action_dim, state_names(model, action_dim))
+    image = features.pop("observation.image", None)
+    features.update({
         "action": {"dtype": "float32", "shape": (action_dim,), "names": actuator_names},
-        "label.target_position": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
-        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
-        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
-    }
-    if config.with_image:
-        features["observation.image"] = {
-            "dtype": "image",
-            "shape": (config.image_size, config.image_size, 3),
-            "names": ["height", "width", "channels"],
-        }
+        LABEL_TARGET_POSITION: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        **generator.outcome_features(),
+    })
+    if image is not None:
+        features["observation.image"] = image
     return features
 
 
@@ -364,12 +278,6 @@ def fk_palm_path(task: str, actions: np.ndarray, fk=None) -> np.ndarray:
     fk = fk or AdroitForwardKinematics(task)
     with torch.no_grad():
         return fk.positions(torch.from_numpy(np.asarray(actions, dtype=np.float64))).numpy()
-
-
-def _kappa(positions: np.ndarray) -> float:
-    if len(positions) < 3:
-        return 0.0
-    return float(np.linalg.norm(positions[2:] - 2 * positions[1:-1] + positions[:-2], axis=-1).mean())
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -414,11 +322,87 @@ def select_demos(
 # the generator
 
 
-class AdroitDemoGenerator(MetaworldDemoGenerator):
-    """Runs an :class:`AdroitDemoConfig`; the directory handling and ``run()`` are the Meta-World
-    generator's, the per-task work and the assembly are Adroit's."""
+class AdroitDemoGenerator(DemoGenerator):
+    """Runs an :class:`AdroitDemoConfig`: Adroit's hooks of :class:`DemoGenerator`."""
 
     config: AdroitDemoConfig
+    ENV_CLASS = AdroitPointCloudEnv
+    FPS = ADROIT_FPS
+    ROBOT_TYPE = "adroit_hand"
+    ENV_TYPE = "adroit_pc"
+    ACTION_SPACE = "joint"
+    ACTION_SCALE = None
+    SELECTION_RULE = SELECTION_RULE
+
+    def _features(self, task: str) -> dict[str, dict]:
+        from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+
+        return dataset_features(self.config, AdroitForwardKinematics(task).model)
+
+    def _task_description(self, task: str) -> str:
+        return task_description(task)
+
+    def _physics_kwargs(self, task: str) -> dict[str, Any]:
+        # Palm paths: the FK of the executed actions (what the policy's candidates are scored on).
+        return {"action_space": "joint", "kinematics_task": task, "d_max_floor": D_MAX_FLOOR,
+                "d_max_fallback": D_MAX_FLOOR}
+
+    def _empty_dataset_message(self, progress: dict, tasks: list[str]) -> str:
+        (task,) = tasks
+        candidates = progress["tasks"][task]["candidates"]
+        return (
+            f"{task}: no candidate qualifies ({sum(r['success'] for r in candidates)} successes of "
+            f"{len(candidates)}); the dataset would be empty. Raise --candidate-factor or "
+            "--expert-retries, or pass --allow-failures."
+        )
+
+    def _episode_meta(self, task: str, record: dict) -> dict:
+        entry = {
+            "success": record["success"],
+            "first_success_step": record["first_success_step"] if record["success"] else None,
+            "layout": record["layout"],
+            "expert_seed": record["expert_seed"],
+        }
+        if "hammer_strike" in record:
+            entry["hammer_strike"] = record["hammer_strike"]
+        return entry
+
+    def _env_meta(self, tasks: list[str]) -> dict[str, Any]:
+        (task,) = tasks
+        return {"type": self.ENV_TYPE, "task": task, **self.config.env_kwargs()}
+
+    def _selection_meta(self) -> dict[str, Any]:
+        config = self.config
+        return {**super()._selection_meta(), "require_success": config.require_success,
+                "require_head_strike": config.require_head_strike, "expert_retries": config.expert_retries}
+
+    def _seeds_meta(self) -> dict[str, Any]:
+        return {**super()._seeds_meta(),
+                "expert_seed_rule": f"planner seed = layout seed + {RETRY_SEED_STRIDE} * attempt"}
+
+    def _suite_meta(self, tasks: list[str]) -> dict[str, Any]:
+        (task,) = tasks
+        config = self.config
+        cost_cls = TASK_COSTS[task]
+        return {
+            "kinematics": {
+                "module": "lerobot_geodiff.adroit_kinematics",
+                "class": "AdroitForwardKinematics",
+                "task": task,
+                "site": PALM_SITE,
+                "action_to_joint_target": "clamp(act_mean + clip(a, -1, 1) * act_rng, jnt_range) (actuator ctrlrange)",
+            },
+            "state_names": self._features(task)["observation.state"]["names"],
+            "expert": {
+                "type": "mppi",
+                "module": "lerobot_geodiff.data.adroit_expert",
+                "config": dataclasses.asdict(config.mppi) if config.expert is None else "custom expert",
+                "cost": cost_cls.__name__,
+                "cost_weights": {
+                    k: v for k, v in vars(cost_cls).items() if not k.startswith("_") and isinstance(v, (int, float))
+                },
+            },
+        }
 
     def _candidate_path(self, task: str, seed: int) -> Path:
         return self.episodes_dir / task / "candidates" / f"seed-{seed:06d}.npz"
@@ -465,7 +449,7 @@ class AdroitDemoGenerator(MetaworldDemoGenerator):
             "length": best.num_steps,
             "first_success_step": int(best.first_success_step) if best.success else best.num_steps,
             "final_progress": float(best.progress[-1]) if best.num_steps else 0.0,
-            "kappa": _kappa(fk_palm_path(task, best.actions, fk)),
+            "kappa": path_kappa(fk_palm_path(task, best.actions, fk)),
             "layout": [float(v) for v in layout],
             "layout_names": list(names),
             "wall_s": float(sum(e.wall_time_s for e in attempts)),
@@ -477,8 +461,6 @@ class AdroitDemoGenerator(MetaworldDemoGenerator):
 
     def _record_episode(self, task: str, env: AdroitPointCloudEnv, candidate: dict) -> tuple[int, float]:
         """Render the kept candidate's frames from its saved states and save them; (frames, seconds)."""
-        from lerobot_geodiff.geometry import geometric_feature_vector
-
         config, seed = self.config, candidate["seed"]
         started = time.perf_counter()
         with np.load(self._candidate_path(task, seed)) as saved:
@@ -493,21 +475,10 @@ class AdroitDemoGenerator(MetaworldDemoGenerator):
         worst_drift = 0.0
         for t in range(len(actions)):
             env.set_physics_state(states[t])
-            observation = env.observation()
-            cloud = observation["pointcloud"]
-            columns["observation.pointcloud"].append(cloud)
-            columns["observation.pointcloud_robot_mask"].append(observation["pointcloud_robot_mask"])
-            columns["observation.state"].append(observation["agent_pos"])
-            columns["observation.geometry"].append(
-                geometric_feature_vector(cloud[:, :3], observation["agent_pos"][:3], config.geometry_params).vector
-            )
-            if config.with_image:
-                columns["observation.image"].append(observation["pixels"])
+            generator.append_observation(columns, env.observation(), config.geometry_params)
             columns["action"].append(actions[t])
-            columns["label.target_position"].append(env.target_position().astype(np.float32))
-            columns["next.reward"].append(np.array([rewards[t]], dtype=np.float32))
-            columns["next.success"].append(np.array([successes[t]], dtype=bool))
-            columns["next.done"].append(np.array([t == len(actions) - 1], dtype=bool))
+            columns[LABEL_TARGET_POSITION].append(env.target_position().astype(np.float32))
+            generator.append_outcome(columns, rewards[t], successes[t], t == len(actions) - 1)
             if t + 1 < len(actions):
                 # Determinism check: the saved next state is what this action produces.
                 mujoco.mj_setState(env.model, scratch, states[t], STATE_SPEC)
@@ -520,66 +491,40 @@ class AdroitDemoGenerator(MetaworldDemoGenerator):
                 f"{task} seed {seed}: re-simulating a saved step differs from the next saved state by "
                 f"{worst_drift:.3g}; the simulation is not deterministic here."
             )
-        path = self._episode_path(task, seed)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_name(path.stem + ".tmp.npz")
-        np.savez(partial, **{key: np.stack(values) for key, values in columns.items()})
-        os.replace(partial, path)
+        self._save_episode(task, seed, columns)
         return len(actions), time.perf_counter() - started
 
-    def _run_task(self, task: str, progress: dict, report: TaskReport) -> None:
+    def _collect_candidates(self, task: str, env: AdroitPointCloudEnv, task_progress: dict) -> None:
+        """Run the expert from every candidate seed (each finished candidate is saved at once, so a
+        kill loses at most the one in progress), then select."""
         from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
 
         config = self.config
-        task_progress = progress["tasks"].setdefault(task, {})
         records = task_progress.setdefault("candidates", [])
-        env = AdroitPointCloudEnv(task, **config.env_kwargs())
-        try:
-            fk = AdroitForwardKinematics(task, model=env.model)
-            if "kept_seeds" not in task_progress:
-                done = {r["seed"] for r in records}
-                seeds = [config.base_seed + i for i in range(config.num_candidates)]
-                bar = tqdm(
-                    total=len(seeds), initial=len(done), desc=f"{task}: MPPI expert", unit="ep",
-                    leave=False, disable=not config.show_progress,
-                )
-                for seed in seeds:
-                    if seed in done:
-                        continue
-                    record = self._run_candidate(task, env, seed, fk)
-                    records.append(record)
-                    _write_json_atomic(self.progress_path, progress)
-                    bar.update()
-                    bar.set_postfix(success=f"{sum(r['success'] for r in records)}/{len(records)}")
-                bar.close()
-                kept, coverage = select_demos(
-                    records, config.episodes_per_task, config.tie_tolerance, config.require_success, task,
-                    config.require_head_strike,
-                )
-                task_progress.update(kept_seeds=kept, selection_order=kept, coverage=coverage)
-                _write_json_atomic(self.progress_path, progress)
-            candidates = {r["seed"]: r for r in records}
-            recorded = task_progress.setdefault("recorded", {})
-            pending = [s for s in task_progress["kept_seeds"] if not self._episode_path(task, s).is_file()]
-            bar = tqdm(
-                total=len(task_progress["kept_seeds"]), initial=len(task_progress["kept_seeds"]) - len(pending),
-                desc=f"{task}: recording", unit="ep", leave=False, disable=not config.show_progress,
-            )
-            for seed in pending:
-                frames, seconds = self._record_episode(task, env, candidates[seed])
-                recorded[str(seed)] = {"frames": frames, "seconds": seconds}
-                _write_json_atomic(self.progress_path, progress)
-                bar.update()
-            bar.close()
-        finally:
-            env.close()
-        report.candidates = len(records)
-        report.successes = sum(r["success"] for r in records)
-        report.candidate_rollout_s = float(sum(r["wall_s"] for r in records))
-        report.candidate_steps = int(sum(r["steps_planned"] for r in records))
-        report.kept = len(task_progress["kept_seeds"])
-        report.frames = sum(r["frames"] for r in recorded.values())
-        report.record_s = sum(r["seconds"] for r in recorded.values())
+        fk = AdroitForwardKinematics(task, model=env.model)
+        done = {r["seed"] for r in records}
+        seeds = [config.base_seed + i for i in range(config.num_candidates)]
+        bar = tqdm(
+            total=len(seeds), initial=len(done), desc=f"{task}: MPPI expert", unit="ep",
+            leave=False, disable=not config.show_progress,
+        )
+        for seed in seeds:
+            if seed in done:
+                continue
+            records.append(self._run_candidate(task, env, seed, fk))
+            write_json_atomic(self.progress_path, self._progress)
+            bar.update()
+            bar.set_postfix(success=f"{sum(r['success'] for r in records)}/{len(records)}")
+        bar.close()
+        kept, coverage = select_demos(
+            records, config.episodes_per_task, config.tie_tolerance, config.require_success, task,
+            config.require_head_strike,
+        )
+        task_progress.update(kept_seeds=kept, selection_order=kept, coverage=coverage,
+                             candidate_rollout_s=float(sum(r["wall_s"] for r in records)))
+
+    def _candidate_steps(self, task_progress: dict) -> int:
+        return int(sum(r["steps_planned"] for r in task_progress["candidates"]))
 
     def _task_meta(self, task: str, task_progress: dict) -> dict:
         records = task_progress["candidates"]
@@ -612,157 +557,6 @@ class AdroitDemoGenerator(MetaworldDemoGenerator):
             meta["head_strikes"] = sum(bool(r.get("hammer_strike", {}).get("head_strike")) for r in successes)
         return meta
 
-    def _assemble(self, progress: dict, new_tasks: list[str]) -> None:
-        """Write the LeRobotDataset and meta/geodiff.json, then swap it in (as the Meta-World generator)."""
-        import shutil
-
-        from lerobot.datasets import LeRobotDataset
-
-        from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
-        from lerobot_geodiff.physics import sigma_s_from_episodes
-
-        config, output = self.config, self.config.output
-        (task,) = new_tasks
-        task_progress = progress["tasks"][task]
-        if not task_progress["kept_seeds"]:
-            raise DatasetGenerationError(
-                f"{task}: no candidate qualifies ({sum(r['success'] for r in task_progress['candidates'])} successes of "
-                f"{len(task_progress['candidates'])}); the dataset would be empty. Raise --candidate-factor or "
-                "--expert-retries, or pass --allow-failures."
-            )
-        fk = AdroitForwardKinematics(task)
-        features = dataset_features(config, fk.model)
-        dataset = LeRobotDataset.create(
-            repo_id=config.repo_id,
-            fps=ADROIT_FPS,
-            features=features,
-            root=self.assemble_dir,
-            robot_type="adroit_hand",
-            use_videos=False,
-        )
-        candidates = {r["seed"]: r for r in task_progress["candidates"]}
-        description = task_description(task)
-        episodes_meta, commanded_paths, achieved_paths, start_to_target = [], [], [], []
-        bar = tqdm(total=len(task_progress["kept_seeds"]), desc="writing LeRobotDataset", unit="ep",
-                   leave=False, disable=not config.show_progress)
-        for seed in task_progress["kept_seeds"]:
-            with np.load(self._episode_path(task, seed)) as episode:
-                columns = {key: episode[key] for key in features}
-            for t in range(len(columns["action"])):
-                dataset.add_frame({**{key: columns[key][t] for key in features}, "task": description})
-            dataset.save_episode()
-            commanded_paths.append(fk_palm_path(task, columns["action"], fk))
-            achieved_paths.append(columns["observation.state"][:, :3].astype(np.float64))
-            start_to_target.append(
-                float(np.linalg.norm(columns["observation.state"][0, :3] - columns["label.target_position"][0]))
-            )
-            record = candidates[seed]
-            entry = {
-                "episode_index": len(episodes_meta),
-                "task": task,
-                "seed": seed,
-                "length": record["length"],
-                "success": record["success"],
-                "first_success_step": record["first_success_step"] if record["success"] else None,
-                "layout": record["layout"],
-                "expert_seed": record["expert_seed"],
-            }
-            if "hammer_strike" in record:
-                entry["hammer_strike"] = record["hammer_strike"]
-            episodes_meta.append(entry)
-            bar.update()
-        bar.close()
-        dataset.finalize()
-
-        dataset = LeRobotDataset(config.repo_id, root=self.assemble_dir)
-        horizon = config.sigma_s_horizon
-        sigma_window = sigma_s_from_episodes(commanded_paths, horizon) if horizon else None
-        sigma_episode = sigma_s_from_episodes(commanded_paths)
-        d_max = max(start_to_target)
-        d_max_source = "dataset"
-        if not (np.isfinite(d_max) and d_max >= D_MAX_FLOOR):
-            d_max, d_max_source = D_MAX_FLOOR, "floor"
-        physics = {
-            "sigma_s": sigma_window if sigma_window is not None else sigma_episode,
-            "sigma_s_window": sigma_window,
-            "sigma_s_episode": sigma_episode,
-            "sigma_s_achieved_palm_window": sigma_s_from_episodes(achieved_paths, horizon) if horizon else None,
-            "horizon": horizon,
-            "d_max": d_max,
-            "d_max_source": d_max_source,
-            "n_episodes": len(commanded_paths),
-            "positions": "AdroitForwardKinematics(task).positions(action): commanded palm (S_grasp) path",
-        }
-        tasks_meta = {task: self._task_meta(task, task_progress)}
-        total_frames = dataset.meta.total_frames
-        bytes_on_disk = directory_bytes(self.assemble_dir)
-        bytes_per_frame = bytes_on_disk / total_frames if total_frames else 0.0
-        tasks_meta[task]["bytes_estimate"] = int(round(tasks_meta[task]["frames"] * bytes_per_frame))
-        cost_cls = TASK_COSTS[task]
-        meta = {
-            "format_version": FORMAT_VERSION,
-            "generator": __name__,
-            "generation_signature": config.resume_signature(),
-            "env": {"type": "adroit_pc", "task": task, **config.env_kwargs()},
-            "num_points": config.num_points,
-            "camera": config.camera_names,
-            "fps": ADROIT_FPS,
-            "action_space": "joint",
-            "action_scale": None,
-            "kinematics": {
-                "module": "lerobot_geodiff.adroit_kinematics",
-                "class": "AdroitForwardKinematics",
-                "task": task,
-                "site": PALM_SITE,
-                "action_to_joint_target": "clamp(act_mean + clip(a, -1, 1) * act_rng, jnt_range) (actuator ctrlrange)",
-            },
-            "sigma_s": physics["sigma_s"],
-            "d_max": physics["d_max"],
-            "physics": physics,
-            "geometry_params": dataclasses.asdict(config.geometry_params),
-            "state_names": features["observation.state"]["names"],
-            "expert": {
-                "type": "mppi",
-                "module": "lerobot_geodiff.data.adroit_expert",
-                "config": dataclasses.asdict(config.mppi) if config.expert is None else "custom expert",
-                "cost": cost_cls.__name__,
-                "cost_weights": {
-                    k: v for k, v in vars(cost_cls).items() if not k.startswith("_") and isinstance(v, (int, float))
-                },
-            },
-            "selection": {
-                "rule": SELECTION_RULE,
-                "candidate_factor": config.candidate_factor,
-                "tie_tolerance": config.tie_tolerance,
-                "max_steps": config.max_steps,
-                "require_success": config.require_success,
-                "require_head_strike": config.require_head_strike,
-                "expert_retries": config.expert_retries,
-            },
-            "seeds": {
-                "base_seed": config.base_seed,
-                "candidate_seed_range": [config.base_seed, config.base_seed + config.num_candidates],
-                "expert_seed_rule": f"planner seed = layout seed + {RETRY_SEED_STRIDE} * attempt",
-                "note": "evaluate on layout seeds outside candidate_seed_range "
-                "(lerobot-eval --seed=S uses S..S+n_episodes-1; its default S=1000)",
-            },
-            "tasks": tasks_meta,
-            "episodes": episodes_meta,
-            "dataset": {
-                "total_episodes": dataset.meta.total_episodes,
-                "total_frames": total_frames,
-                "bytes_on_disk": bytes_on_disk,
-                "bytes_per_frame": bytes_per_frame,
-            },
-        }
-        _write_json_atomic(self.assemble_dir / GEODIFF_META_RELPATH, meta)
-        if output.exists():
-            os.replace(output, self.previous_dir)
-        output.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(self.assemble_dir, output)
-        if self.previous_dir.exists():
-            shutil.rmtree(self.previous_dir)
-
 
 def generate_adroit_dataset(config: AdroitDemoConfig) -> GenerationReport:
     """Generate (or resume) one Adroit task's dataset; see the module docstring."""
@@ -784,16 +578,8 @@ def generate_adroit_datasets(
 
 def push_adroit_dataset_to_hub(root: str | Path, repo_id: str, private: bool = False, tags: Sequence[str] = ()) -> None:
     """Upload a generated dataset with LeRobot's ``LeRobotDataset.push_to_hub`` (dataset card included)."""
-    from lerobot.datasets import LeRobotDataset
-
-    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
-        raise ValueError(f"--repo-id must look like ORG/NAME to push to the Hub, got {repo_id!r}")
     meta = load_geodiff_meta(root)
-    dataset = LeRobotDataset(repo_id, root=root)
-    dataset.push_to_hub(
-        tags=["lerobot", "geodiff", "adroit", f"adroit-{meta['env']['task']}", "point-cloud", *tags],
-        private=private,
-    )
+    generator.push_to_hub(root, repo_id, ["adroit", f"adroit-{meta['env']['task']}", "point-cloud", *tags], private=private)
 
 
 __all__ = [

@@ -73,13 +73,7 @@ import mujoco
 import numpy as np
 from lerobot.envs.configs import EnvConfig
 
-from lerobot_geodiff.envs.base import (  # noqa: F401 - OBS_POINTCLOUD, ROBOT_MASK_OBS re-exported
-    OBS_POINTCLOUD,
-    ROBOT_MASK_OBS,
-    MujocoPointCloudEnv,
-    PointCloudEnvConfig,
-    create_pointcloud_envs,
-)
+from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, create_pointcloud_envs, split_task_groups
 
 logger = logging.getLogger(__name__)
 
@@ -180,16 +174,7 @@ def normalize_task_name(task: str) -> str:
 
 def resolve_task_groups(task: str) -> dict[str, list[str]]:
     """``"door,pen"`` -> ``{"door": ["door"], "pen": ["pen"]}``; ``"all"`` -> ``{"all": [door, hammer, pen]}``."""
-    groups = [part.strip() for part in task.split(",") if part.strip()]
-    if not groups:
-        raise ValueError("`task` must name at least one Adroit task (door, hammer, pen) or 'all'.")
-    resolved: dict[str, list[str]] = {}
-    for group in groups:
-        if group.lower() in TASK_GROUPS:
-            resolved[group] = list(TASK_GROUPS[group.lower()])
-        else:
-            resolved[group] = [normalize_task_name(group)]
-    return resolved
+    return split_task_groups(task, TASK_GROUPS, normalize_task_name, "Adroit task (door, hammer, pen) or 'all'")
 
 
 def task_description(task: str) -> str:
@@ -258,38 +243,22 @@ class AdroitPointCloudEnv(MujocoPointCloudEnv):
     ROBOT_ROOT_BODY = ROBOT_ROOT_BODY
     TABLE_BODY = TABLE_BODY
 
-    def __init__(
-        self,
-        task: str,
-        *,
-        num_points: int = 512,
-        camera_names: Sequence[str] | str = ("fixed",),
-        depth_height: int = 128,
-        depth_width: int = 128,
-        workspace_low: Sequence[float] = (-0.5, -0.5, -0.1),
-        workspace_high: Sequence[float] = (0.5, 0.6, 0.9),
-        table_margin: float = 0.005,
-        pointcloud_rgb: bool = False,
-        use_pixels: bool = False,
-        image_height: int = 84,
-        image_width: int = 84,
-        render_height: int = 256,
-        render_width: int = 256,
-        episode_length: int = ADROIT_MAX_EPISODE_STEPS,
-        terminate_on_success: bool = True,
-        render_mode: str = "rgb_array",
-    ):
+    DEFAULTS = {
+        "camera_names": ("fixed",),
+        "workspace_low": (-0.5, -0.5, -0.1),
+        "workspace_high": (0.5, 0.6, 0.9),
+        "table_z": 0.0,  # the Adroit table top
+        "episode_length": ADROIT_MAX_EPISODE_STEPS,
+    }
+
+    def __init__(self, task: str, **kwargs):
+        """``task`` (module docstring) and the shared keyword arguments of
+        :class:`~lerobot_geodiff.envs.base.MujocoPointCloudEnv` (defaults: ``DEFAULTS``)."""
         self.task = normalize_task_name(task)
         self.spec_task = TASKS[self.task]
         self.task_description = self.spec_task.description
-        super().__init__(
-            action_dim=self.spec_task.action_dim, state_dim=3 + self.spec_task.action_dim, num_points=num_points,
-            camera_names=camera_names, depth_height=depth_height, depth_width=depth_width,
-            workspace_low=workspace_low, workspace_high=workspace_high, table_z=0.0, table_margin=table_margin,
-            pointcloud_rgb=pointcloud_rgb, use_pixels=use_pixels, image_height=image_height,
-            image_width=image_width, render_height=render_height, render_width=render_width,
-            episode_length=episode_length, terminate_on_success=terminate_on_success, render_mode=render_mode,
-        )
+        action_dim = self.spec_task.action_dim
+        super().__init__(action_dim=action_dim, state_dim=3 + action_dim, **{**self.DEFAULTS, **kwargs})
         self._elapsed_steps = 0
 
     # -- simulator -------------------------------------------------------------------------------

@@ -31,13 +31,30 @@ from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.envs.utils import _LazyAsyncVectorEnv
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
 
+from lerobot_geodiff.features import OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
 from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
 from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
 
-# The point-cloud feature and the self-filter mask, as LeRobot's preprocess_observation names them.
-OBS_POINTCLOUD = f"{OBS_STR}.pointcloud"
-ROBOT_MASK_OBS = "pointcloud_robot_mask"
-OBS_POINTCLOUD_ROBOT_MASK = f"{OBS_STR}.{ROBOT_MASK_OBS}"
+# The env's name of the self-filter mask (LeRobot maps it to features.OBS_POINTCLOUD_ROBOT_MASK).
+ROBOT_MASK_OBS = OBS_POINTCLOUD_ROBOT_MASK.removeprefix(f"{OBS_STR}.")
+
+
+def split_task_groups(
+    task: str, groups: dict[str, Sequence[str]], normalize: Callable[[str], str], what: str
+) -> dict[str, list[str]]:
+    """Parse an ``--env.task`` string the way LeRobot's metaworld env does: ``{group: [task names]}``.
+
+    A comma-separated list of task names (each its own group, normalized by ``normalize``) or
+    group names (keys of ``groups``, any case); ``what`` names the accepted values in the error.
+    """
+    parts = [part.strip() for part in task.split(",") if part.strip()]
+    if not parts:
+        raise ValueError(f"`task` must name at least one {what}.")
+    resolved: dict[str, list[str]] = {}
+    for part in parts:
+        members = groups.get(part, groups.get(part.lower()))
+        resolved[part] = [normalize(name) for name in members] if members is not None else [normalize(part)]
+    return resolved
 
 
 class MujocoPointCloudEnv(gym.Env):
@@ -57,29 +74,39 @@ class MujocoPointCloudEnv(gym.Env):
     # frame with software EGL); False keeps MuJoCo's default look.
     FAST_RGB: ClassVar[bool] = False
 
+    # The suite's defaults of the keyword arguments below (camera, crop box, horizon, ...).
+    DEFAULTS: ClassVar[dict[str, Any]] = {}
+
     def __init__(
         self,
         *,
         action_dim: int,
         state_dim: int,
-        num_points: int,
+        num_points: int = 512,
         camera_names: Sequence[str] | str,
-        depth_height: int,
-        depth_width: int,
+        depth_height: int = 128,
+        depth_width: int = 128,
         workspace_low: Sequence[float],
         workspace_high: Sequence[float],
-        table_z: float | None,
-        table_margin: float,
-        pointcloud_rgb: bool,
-        use_pixels: bool,
-        image_height: int,
-        image_width: int,
-        render_height: int,
-        render_width: int,
+        table_z: float | None = None,
+        table_margin: float = 0.005,
+        pointcloud_rgb: bool = False,
+        use_pixels: bool = False,
+        image_height: int = 84,
+        image_width: int = 84,
+        render_height: int = 256,
+        render_width: int = 256,
         episode_length: int,
-        terminate_on_success: bool,
-        render_mode: str,
+        terminate_on_success: bool = True,
+        render_mode: str = "rgb_array",
     ):
+        """Args (all keyword): action_dim, state_dim (the suite's sizes); num_points (P);
+        camera_names (MuJoCo cameras whose clouds are merged, a sequence or comma-separated);
+        depth_height / depth_width (pixels); workspace_low / workspace_high (crop box, m); table_z
+        (table top, m; None = estimated on the first frame); table_margin (surface cut above it, m);
+        pointcloud_rgb (P, 6 clouds); use_pixels + image_height / image_width (an RGB ``pixels``
+        observation); render_height / render_width (``render()`` frames); episode_length
+        (truncation); terminate_on_success; render_mode ("rgb_array")."""
         super().__init__()
         if isinstance(camera_names, str):
             camera_names = [name.strip() for name in camera_names.split(",") if name.strip()]
@@ -364,7 +391,8 @@ class PointCloudEnvConfig(EnvConfig):
     @property
     def gym_kwargs(self) -> dict:
         """Every field the env's constructor accepts (tuples for the crop box)."""
-        accepted = inspect.signature(self.env_class.__init__).parameters
+        accepted = set(inspect.signature(MujocoPointCloudEnv.__init__).parameters)
+        accepted |= set(inspect.signature(self.env_class.__init__).parameters)
         kwargs = {f.name: getattr(self, f.name) for f in fields(self) if f.name in accepted and f.name != "task"}
         for name in ("workspace_low", "workspace_high"):
             if name in kwargs:

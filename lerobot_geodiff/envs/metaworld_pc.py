@@ -98,14 +98,9 @@ import numpy as np
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, TASK_POLICY_MAPPING
 
-from lerobot_geodiff.envs.base import (  # noqa: F401 - OBS_POINTCLOUD, ROBOT_MASK_OBS re-exported
-    OBS_POINTCLOUD,
-    ROBOT_MASK_OBS,
-    MujocoPointCloudEnv,
-    PointCloudEnvConfig,
-    create_pointcloud_envs,
-)
+from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, create_pointcloud_envs, split_task_groups
 from lerobot_geodiff.patches import apply_metaworld_patches
+from lerobot_geodiff.physics import METAWORLD_ACTION_SCALE  # noqa: F401 - SawyerXYZEnv.action_scale
 
 logger = logging.getLogger(__name__)
 
@@ -115,8 +110,6 @@ AGENT_POS_DIM = 4
 METAWORLD_FPS = 80
 # SawyerXYZEnv.max_path_length: every v3 task's horizon.
 METAWORLD_MAX_PATH_LENGTH = 500
-# SawyerXYZEnv.action_scale: an action of 1 moves the mocap target 1 cm.
-METAWORLD_ACTION_SCALE = 0.01
 # LeRobot's MetaworldEnv (and DP3) move corner2 here: closer to the table than the xml default.
 LEROBOT_CORNER2_POSITION = (0.75, 0.075, 0.7)
 # Meta-World's MT1 benchmark seed used by LeRobot's MetaworldEnv; only fixes the first task's data.
@@ -153,16 +146,7 @@ def resolve_task_groups(task: str) -> dict[str, list[str]]:
     ``"pick-place-v3,push-v3"`` -> ``{"pick-place-v3": ["pick-place-v3"], "push-v3": ["push-v3"]}``;
     ``"easy"`` -> ``{"easy": [... the easy tasks ...]}``.
     """
-    groups = [part.strip() for part in task.split(",") if part.strip()]
-    if not groups:
-        raise ValueError("`task` must name at least one Meta-World task or difficulty group.")
-    resolved: dict[str, list[str]] = {}
-    for group in groups:
-        if group in DIFFICULTY_TO_TASKS:
-            resolved[group] = [normalize_task_name(name) for name in DIFFICULTY_TO_TASKS[group]]
-        else:
-            resolved[group] = [normalize_task_name(group)]
-    return resolved
+    return split_task_groups(task, DIFFICULTY_TO_TASKS, normalize_task_name, "Meta-World task or difficulty group")
 
 
 def task_description(task: str) -> str:
@@ -187,40 +171,19 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
     TABLE_BODY = TABLE_BODY
     FAST_RGB = True
 
-    def __init__(
-        self,
-        task: str,
-        *,
-        num_points: int = 512,
-        camera_names: Sequence[str] | str = ("corner2",),
-        depth_height: int = 128,
-        depth_width: int = 128,
-        workspace_low: Sequence[float] = (-0.7, 0.2, -0.1),
-        workspace_high: Sequence[float] = (0.7, 1.2, 0.8),
-        table_z: float | None = None,
-        table_margin: float = 0.005,
-        pointcloud_rgb: bool = False,
-        use_pixels: bool = False,
-        image_height: int = 84,
-        image_width: int = 84,
-        render_height: int = 256,
-        render_width: int = 256,
-        episode_length: int = METAWORLD_MAX_PATH_LENGTH,
-        lerobot_corner2_pose: bool = True,
-        hide_table_walls: bool = True,
-        terminate_on_success: bool = True,
-        render_mode: str = "rgb_array",
-    ):
+    DEFAULTS = {
+        "camera_names": ("corner2",),
+        "workspace_low": (-0.7, 0.2, -0.1),
+        "workspace_high": (0.7, 1.2, 0.8),
+        "episode_length": METAWORLD_MAX_PATH_LENGTH,
+    }
+
+    def __init__(self, task: str, *, lerobot_corner2_pose: bool = True, hide_table_walls: bool = True, **kwargs):
+        """``task`` (module docstring), Meta-World's camera options, and the shared keyword
+        arguments of :class:`~lerobot_geodiff.envs.base.MujocoPointCloudEnv` (defaults: ``DEFAULTS``)."""
         self.task = normalize_task_name(task)
         self.task_description = TASK_DESCRIPTIONS[self.task]
-        super().__init__(
-            action_dim=ACTION_DIM, state_dim=AGENT_POS_DIM, num_points=num_points, camera_names=camera_names,
-            depth_height=depth_height, depth_width=depth_width, workspace_low=workspace_low,
-            workspace_high=workspace_high, table_z=table_z, table_margin=table_margin,
-            pointcloud_rgb=pointcloud_rgb, use_pixels=use_pixels, image_height=image_height,
-            image_width=image_width, render_height=render_height, render_width=render_width,
-            episode_length=episode_length, terminate_on_success=terminate_on_success, render_mode=render_mode,
-        )
+        super().__init__(action_dim=ACTION_DIM, state_dim=AGENT_POS_DIM, **{**self.DEFAULTS, **kwargs})
         self.lerobot_corner2_pose = lerobot_corner2_pose
         self.hide_table_walls = hide_table_walls
         self._scene_option.geomgroup[HIDDEN_GEOM_GROUP] = 1  # images keep the table walls

@@ -1,0 +1,613 @@
+"""The suite-neutral demo generator: work directory, resume, recording, assembly, meta/geodiff.json.
+
+Both generators (:mod:`.metaworld_demos`, :mod:`.adroit_dataset`) follow one procedure per task:
+collect ``candidate_factor * N`` expert candidates from layout seeds ``base_seed + i`` (simulator
+only), keep N of them (:mod:`.selection`), record the kept ones with observations in the env
+``lerobot-eval`` evaluates on, then write one LeRobotDataset v3 and its ``meta/geodiff.json``
+(:mod:`lerobot_geodiff.dataset_meta`). :class:`DemoGenerator` owns everything but the
+suite's hooks:
+
+- :meth:`~DemoGenerator._make_env`, :meth:`~DemoGenerator._collect_candidates` (the rollouts and
+  the selection) and :meth:`~DemoGenerator._record_episode` (one kept episode's frames);
+- :meth:`~DemoGenerator._features`, :meth:`~DemoGenerator._task_meta`,
+  :meth:`~DemoGenerator._episode_meta` (episode meta) and :meth:`~DemoGenerator._physics_kwargs`
+  (how positions are rebuilt for sigma_s / d_max: physics meta);
+- class constants (``FPS``, ``ROBOT_TYPE``, ``ENV_TYPE``, ``ACTION_SPACE``, ``ACTION_SCALE``,
+  ``SELECTION_RULE``).
+
+Crash safety and ``--resume``
+-----------------------------
+LeRobot's writer keeps one parquet file open across episodes and buffers episode metadata until
+``finalize()``, so a recording killed mid-way loses or corrupts every episode of the open file
+(and ``aggregate_datasets`` cannot merge per-episode datasets with 2-D features such as the
+(P, 3) cloud). Work therefore happens in a sibling directory ``<output>.geodiff-work/``:
+
+- ``progress.json`` (replaced atomically) holds, per task, the candidates' outcomes, the selection
+  and the recorded episodes, so a resumed run never re-rolls, re-selects or re-records;
+- every kept episode's frames are saved to ``episodes/<task>/seed-<seed>.npz`` through a temporary
+  file and an atomic rename: an episode file exists complete or not at all;
+- when every task is recorded, the LeRobotDataset is assembled in ``assemble/`` with LeRobot's
+  writer (to extend an existing output, a copy of it is reopened with ``LeRobotDataset.resume``),
+  ``meta/geodiff.json`` is written there, and the directory is renamed to ``<output>`` (the
+  previous output is moved aside first and restored on the next start if a kill hit between the
+  two renames). The work directory is then removed.
+
+A rerun with ``resume=True`` skips recorded episodes, selected tasks and tasks already in the
+output; an existing output or work directory without ``resume``/``overwrite`` is an error and
+nothing is deleted; ``overwrite`` deletes both (only if the output looks like a LeRobot dataset).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from lerobot_geodiff.dataset_meta import (
+    GEODIFF_META_FORMAT_VERSION,
+    GEODIFF_META_RELPATH,
+    GeodiffMeta,
+    read_geodiff_meta,
+    write_geodiff_meta,
+    write_json_atomic,
+)
+from lerobot_geodiff.features import LABEL_TARGET_POSITION, OBS_GEOMETRY, OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
+
+WORK_SUFFIX = ".geodiff-work"
+SEED_NOTE = (
+    "same range for every task; evaluate on layout seeds outside candidate_seed_range "
+    "(lerobot-eval --seed=S uses S..S+n_episodes-1; its default S=1000)"
+)
+
+
+class DatasetGenerationError(RuntimeError):
+    """A problem with the requested generation (bad output path, existing output, settings)."""
+
+
+def directory_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+
+
+def load_geodiff_meta(root: str | Path) -> dict:
+    """The dataset's validated ``meta/geodiff.json`` (:func:`lerobot_geodiff.dataset_meta.read_geodiff_meta`).
+
+    Raises:
+        FileNotFoundError: with a clear message when the dataset has none.
+        GeodiffMetaError: invalid JSON or a field against the schema (file and field named).
+    """
+    return read_geodiff_meta(root)
+
+
+# ---------------------------------------------------------------------------------------------------
+# configuration
+
+
+@dataclass(kw_only=True)
+class DemoConfig:
+    """The settings every generator shares (each suite adds its own and its defaults).
+
+    Attributes:
+        output: dataset root directory (``LeRobotDataset(repo_id, root=output)``).
+        repo_id: dataset id (``ORG/NAME``), used for the Hub push and in the dataset's metadata.
+        episodes_per_task: N, demonstrations kept per task.
+        candidate_factor: candidates per kept demo (paper: 5, i.e. 5N candidates).
+        base_seed: first layout seed; candidate i uses ``base_seed + i``.
+        max_steps: episode cap; an episode ends at its first success.
+        num_points, camera_names, depth_size: point-cloud settings of the env.
+        with_image: also store an RGB ``observation.image`` of ``image_size`` x ``image_size``.
+        geometry_params: GeometryParams for ``observation.geometry`` (None: the suite's default).
+        tie_tolerance: relative distance slack of a near-tie in the coverage selection.
+        sigma_s_horizon: window length of the windowed kappa median stored (diagnostics only) as
+            ``physics["sigma_s_window"]``; ``sigma_s`` is the per-episode median
+            (:func:`lerobot_geodiff.physics.physics_stats_from_paths`). None: no windowed median.
+        resume / overwrite: see the module docstring.
+        keep_work_dir: keep ``<output>.geodiff-work`` (episode files, progress) after success.
+        show_progress: tqdm bars.
+    """
+
+    output: Path
+    repo_id: str = "local/geodiff_demos"
+    episodes_per_task: int = 10
+    candidate_factor: int = 5
+    base_seed: int = 0
+    max_steps: int = 200
+    num_points: int = 512
+    camera_names: str = ""
+    depth_size: int = 128
+    with_image: bool = False
+    image_size: int = 84
+    geometry_params: Any = None
+    tie_tolerance: float = 0.1
+    sigma_s_horizon: int | None = 15
+    resume: bool = False
+    overwrite: bool = False
+    keep_work_dir: bool = False
+    show_progress: bool = True
+
+    # Settings that change what a recorded episode contains: a resumed run must use the same ones.
+    RESUME_SENSITIVE: ClassVar[tuple[str, ...]] = (
+        "episodes_per_task", "candidate_factor", "base_seed", "max_steps", "num_points", "camera_names",
+        "depth_size", "with_image", "image_size", "tie_tolerance",
+    )
+
+    def _check_common(self) -> None:
+        self.output = Path(self.output).expanduser().absolute()
+        if self.episodes_per_task < 1:
+            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if self.candidate_factor < 1:
+            raise ValueError(f"candidate_factor must be >= 1, got {self.candidate_factor}")
+        if self.max_steps < 2:
+            raise ValueError(f"max_steps must be >= 2, got {self.max_steps}")
+        if self.resume and self.overwrite:
+            raise ValueError("Pass either resume or overwrite, not both.")
+
+    @property
+    def num_candidates(self) -> int:
+        return self.episodes_per_task * self.candidate_factor
+
+    @property
+    def work_dir(self) -> Path:
+        return self.output.with_name(self.output.name + WORK_SUFFIX)
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Kwargs of the point-cloud env episodes are recorded in."""
+        return {
+            "num_points": self.num_points,
+            "camera_names": self.camera_names,
+            "depth_height": self.depth_size,
+            "depth_width": self.depth_size,
+            "use_pixels": self.with_image,
+            "image_height": self.image_size,
+            "image_width": self.image_size,
+            "episode_length": self.max_steps,
+            "terminate_on_success": True,
+        }
+
+    def resume_signature(self) -> dict[str, Any]:
+        values = {name: getattr(self, name) for name in self.RESUME_SENSITIVE}
+        values["geometry_params"] = dataclasses.asdict(self.geometry_params)
+        return json.loads(json.dumps(values))
+
+
+def observation_features(config: DemoConfig, state_dim: int, state_names: list[str] | None) -> dict[str, dict]:
+    """The LeRobot feature spec of the recorded observations (both suites)."""
+    from lerobot_geodiff.geometry import geometric_feature_dim
+
+    features = {
+        OBS_POINTCLOUD: {"dtype": "float32", "shape": (config.num_points, 3), "names": None},
+        # 1.0 where the cloud point lies on the robot (its own geoms' poses; RobotBody.point_mask).
+        OBS_POINTCLOUD_ROBOT_MASK: {"dtype": "float32", "shape": (config.num_points,), "names": None},
+        "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": state_names},
+        OBS_GEOMETRY: {
+            "dtype": "float32",
+            "shape": (geometric_feature_dim(config.geometry_params.max_clusters),),
+            "names": None,
+        },
+    }
+    if config.with_image:
+        features["observation.image"] = {
+            "dtype": "image",
+            "shape": (config.image_size, config.image_size, 3),
+            "names": ["height", "width", "channels"],
+        }
+    return features
+
+
+def outcome_features() -> dict[str, dict]:
+    """``next.reward`` / ``next.success`` / ``next.done`` (both suites)."""
+    return {
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+
+
+def append_observation(columns: dict[str, list], observation: dict[str, np.ndarray], geometry_params) -> None:
+    """Append one env observation to the recorded columns (cloud, mask, state, geometry, image)."""
+    from lerobot_geodiff.geometry import geometric_feature_vector
+
+    cloud = observation["pointcloud"]
+    columns[OBS_POINTCLOUD].append(cloud)
+    columns[OBS_POINTCLOUD_ROBOT_MASK].append(observation["pointcloud_robot_mask"])
+    columns["observation.state"].append(observation["agent_pos"])
+    columns[OBS_GEOMETRY].append(
+        geometric_feature_vector(cloud[:, :3], observation["agent_pos"][:3], geometry_params).vector
+    )
+    if "observation.image" in columns:
+        columns["observation.image"].append(observation["pixels"])
+
+
+def append_outcome(columns: dict[str, list], reward: float, success: bool, done: bool) -> None:
+    columns["next.reward"].append(np.array([reward], dtype=np.float32))
+    columns["next.success"].append(np.array([success], dtype=bool))
+    columns["next.done"].append(np.array([done], dtype=bool))
+
+
+# ---------------------------------------------------------------------------------------------------
+# reports
+
+
+@dataclass
+class TaskReport:
+    task: str
+    candidates: int = 0
+    successes: int = 0
+    kept: int = 0
+    frames: int = 0
+    bytes_estimate: int = 0
+    candidate_rollout_s: float = 0.0
+    candidate_steps: int = 0
+    record_s: float = 0.0
+    skipped: bool = False
+
+    @property
+    def expert_success_rate(self) -> float:
+        return self.successes / self.candidates if self.candidates else float("nan")
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.record_s if self.record_s > 0 else float("nan")
+
+
+@dataclass
+class GenerationReport:
+    output: Path
+    tasks: list[TaskReport] = field(default_factory=list)
+    total_frames: int = 0
+    bytes_on_disk: int = 0
+    wall_s: float = 0.0
+
+    def table(self) -> str:
+        """Per-task summary: episodes generated, kept, expert success rate, frames, bytes, frames/s."""
+        header = (
+            f"{'task':<26} {'generated':>9} {'success':>8} {'kept':>5} {'frames':>7} "
+            f"{'MB':>7} {'rec fr/s':>8} {'cand st/s':>9}"
+        )
+        lines = [header, "-" * len(header)]
+        for r in self.tasks:
+            note = "  (already in output)" if r.skipped else ""
+            cand_rate = r.candidate_steps / r.candidate_rollout_s if r.candidate_rollout_s > 0 else float("nan")
+            lines.append(
+                f"{r.task:<26} {r.candidates:>9} {100 * r.expert_success_rate:>7.0f}% {r.kept:>5} {r.frames:>7} "
+                f"{r.bytes_estimate / 1e6:>7.2f} {r.frames_per_s:>8.1f} {cand_rate:>9.0f}{note}"
+            )
+        per_frame = self.bytes_on_disk / self.total_frames if self.total_frames else float("nan")
+        lines.append("-" * len(header))
+        lines.append(
+            f"dataset {self.output}: {self.total_frames} frames, {self.bytes_on_disk / 1e6:.2f} MB "
+            f"({per_frame:.0f} B/frame), wall {self.wall_s:.1f} s"
+        )
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the generator
+
+
+class DemoGenerator:
+    """Runs a :class:`DemoConfig` (module docstring); subclasses provide the suite's hooks."""
+
+    ENV_CLASS: ClassVar[type]
+    FPS: ClassVar[int]
+    ROBOT_TYPE: ClassVar[str]
+    ENV_TYPE: ClassVar[str]
+    ACTION_SPACE: ClassVar[str]
+    ACTION_SCALE: ClassVar[float | None] = None
+    SELECTION_RULE: ClassVar[str]
+
+    def __init__(self, config: DemoConfig):
+        self.config = config
+        self.work = config.work_dir
+        self.progress_path = self.work / "progress.json"
+        self.episodes_dir = self.work / "episodes"
+        self.assemble_dir = self.work / "assemble"
+        self.previous_dir = self.work / "previous-output"
+
+    # -- suite hooks -----------------------------------------------------------------------------
+
+    def _make_env(self, task: str):
+        return self.ENV_CLASS(task, **self.config.env_kwargs())
+
+    def _collect_candidates(self, task: str, env, task_progress: dict) -> None:
+        """Roll out the candidates and select: fills task_progress's ``candidates`` (records with
+        ``seed``, ``success``, ``length``), ``kept_seeds``, ``selection_order``, ``coverage`` and
+        ``candidate_rollout_s``."""
+        raise NotImplementedError
+
+    def _record_episode(self, task: str, env, candidate: dict) -> tuple[int, float]:
+        """Record one kept candidate's frames with :meth:`_save_episode`; (frames, seconds)."""
+        raise NotImplementedError
+
+    def _after_recording(self, task: str, env, task_progress: dict) -> None:
+        """Anything the task meta needs from the env once its episodes are recorded."""
+
+    def _candidate_steps(self, task_progress: dict) -> int:
+        return int(sum(c["length"] for c in task_progress["candidates"]))
+
+    def _features(self, task: str) -> dict[str, dict]:
+        raise NotImplementedError
+
+    def _task_meta(self, task: str, task_progress: dict) -> dict:
+        raise NotImplementedError
+
+    def _episode_meta(self, task: str, candidate: dict) -> dict:
+        """The suite's keys of one ``episodes`` entry (after episode_index / task / seed / length)."""
+        return {}
+
+    def _physics_kwargs(self, task: str) -> dict[str, Any]:
+        """Keyword arguments of :func:`~lerobot_geodiff.physics.physics_stats_from_dataset` that
+        rebuild the suite's end-effector paths from its actions."""
+        raise NotImplementedError
+
+    def _suite_meta(self, tasks: list[str]) -> dict[str, Any]:
+        """The suite's own top-level meta keys (``GeodiffMeta.extra``)."""
+        return {}
+
+    def _env_meta(self, tasks: list[str]) -> dict[str, Any]:
+        return {"type": self.ENV_TYPE, **self.config.env_kwargs()}
+
+    def _selection_meta(self) -> dict[str, Any]:
+        config = self.config
+        return {"rule": self.SELECTION_RULE, "candidate_factor": config.candidate_factor,
+                "tie_tolerance": config.tie_tolerance, "max_steps": config.max_steps}
+
+    def _seeds_meta(self) -> dict[str, Any]:
+        config = self.config
+        return {"base_seed": config.base_seed,
+                "candidate_seed_range": [config.base_seed, config.base_seed + config.num_candidates],
+                "note": SEED_NOTE}
+
+    def _empty_dataset_message(self, progress: dict, tasks: list[str]) -> str:
+        return "No successful expert rollout to write: the dataset would be empty."
+
+    # -- directory state -------------------------------------------------------------------------
+
+    def _prepare_directories(self) -> dict:
+        """Check the output path, apply resume/overwrite, and return the progress record."""
+        config, output, work = self.config, self.config.output, self.work
+        if output.exists() and not output.is_dir():
+            raise DatasetGenerationError(f"Output {output} exists and is not a directory.")
+        if output.parent.exists() and not output.parent.is_dir():
+            raise DatasetGenerationError(f"Output parent {output.parent} is not a directory.")
+        # A kill between "move old output aside" and "move new output in" left the old one aside.
+        if not output.exists() and self.previous_dir.exists():
+            os.replace(self.previous_dir, output)
+        existing = [p for p in (output, work) if p.exists()]
+        if existing and not (config.resume or config.overwrite):
+            raise DatasetGenerationError(
+                f"{' and '.join(map(str, existing))} already exist(s). Pass --resume to continue or "
+                "extend it, or --overwrite to delete and regenerate it. Nothing was deleted."
+            )
+        if config.overwrite:
+            if output.exists() and any(output.iterdir()) and not (output / "meta" / "info.json").is_file():
+                raise DatasetGenerationError(
+                    f"--overwrite refused: {output} is not empty and is not a LeRobot dataset "
+                    "(no meta/info.json). Remove it yourself or choose another --output."
+                )
+            for path in existing:
+                shutil.rmtree(path)
+        if config.resume and output.exists() and any(output.iterdir()):
+            if not (output / GEODIFF_META_RELPATH).is_file():
+                raise DatasetGenerationError(
+                    f"--resume: {output} exists but has no {GEODIFF_META_RELPATH}; it was not "
+                    "written by this generator. Use --overwrite or another --output."
+                )
+        try:
+            self.episodes_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise DatasetGenerationError(f"Cannot create the working directory {work}: {err}") from err
+        if self.assemble_dir.exists():
+            shutil.rmtree(self.assemble_dir)  # unfinished assembly of a killed run
+        for partial in self.episodes_dir.rglob("*.tmp.npz"):
+            partial.unlink()  # unfinished episode file of a killed run
+
+        progress = {"format_version": GEODIFF_META_FORMAT_VERSION, "signature": config.resume_signature(), "tasks": {}}
+        if self.progress_path.is_file():
+            progress = json.loads(self.progress_path.read_text())
+        signature_sources = [progress.get("signature")]
+        if (output / GEODIFF_META_RELPATH).is_file():
+            signature_sources.append(load_geodiff_meta(output).get("generation_signature"))
+        for recorded in signature_sources:
+            if recorded is not None and recorded != config.resume_signature():
+                differing = {
+                    k: (recorded.get(k), v) for k, v in config.resume_signature().items() if recorded.get(k) != v
+                }
+                raise DatasetGenerationError(
+                    f"--resume with settings that differ from the existing run (existing, requested): "
+                    f"{differing}. Use the original settings, or --overwrite."
+                )
+        write_json_atomic(self.progress_path, progress)
+        return progress
+
+    def _tasks_in_output(self) -> dict:
+        if (self.config.output / GEODIFF_META_RELPATH).is_file():
+            return load_geodiff_meta(self.config.output).get("tasks", {})
+        return {}
+
+    def _episode_path(self, task: str, seed: int) -> Path:
+        return self.episodes_dir / task / f"seed-{seed:06d}.npz"
+
+    def _save_episode(self, task: str, seed: int, columns: dict[str, list]) -> None:
+        path = self._episode_path(task, seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(path.stem + ".tmp.npz")
+        np.savez(partial, **{key: np.stack(values) for key, values in columns.items()})
+        os.replace(partial, path)  # atomic: an episode file is complete or absent
+
+    # -- per task --------------------------------------------------------------------------------
+
+    def _run_task(self, task: str, progress: dict, report: TaskReport) -> None:
+        config = self.config
+        self._progress = progress  # what a hook saves with write_json_atomic(self.progress_path, ...)
+        task_progress = progress["tasks"].setdefault(task, {})
+        env = self._make_env(task)
+        try:
+            if "kept_seeds" not in task_progress:
+                self._collect_candidates(task, env, task_progress)
+                write_json_atomic(self.progress_path, progress)
+            candidates = {c["seed"]: c for c in task_progress["candidates"]}
+            recorded = task_progress.setdefault("recorded", {})
+            kept = task_progress["kept_seeds"]
+            pending = [seed for seed in kept if not self._episode_path(task, seed).is_file()]
+            bar = tqdm(total=len(kept), initial=len(kept) - len(pending), desc=f"{task}: recording", unit="ep",
+                       leave=False, disable=not config.show_progress)
+            for seed in pending:
+                frames, seconds = self._record_episode(task, env, candidates[seed])
+                recorded[str(seed)] = {"frames": frames, "seconds": seconds}
+                write_json_atomic(self.progress_path, progress)
+                bar.update()
+            bar.close()
+            self._after_recording(task, env, task_progress)
+            write_json_atomic(self.progress_path, progress)
+        finally:
+            env.close()
+        report.candidates = len(candidates)
+        report.successes = sum(c["success"] for c in candidates.values())
+        report.candidate_rollout_s = task_progress["candidate_rollout_s"]
+        report.candidate_steps = self._candidate_steps(task_progress)
+        report.kept = len(kept)
+        report.frames = sum(r["frames"] for r in recorded.values())
+        report.record_s = sum(r["seconds"] for r in recorded.values())
+
+    # -- aggregation -----------------------------------------------------------------------------
+
+    def _assemble(self, progress: dict, new_tasks: list[str]) -> None:
+        """Write the LeRobotDataset (existing output + new episodes) and swap it in atomically."""
+        from lerobot.datasets import LeRobotDataset
+
+        from lerobot_geodiff.physics import physics_stats_from_dataset
+
+        config, output = self.config, self.config.output
+        previous_meta = load_geodiff_meta(output) if (output / GEODIFF_META_RELPATH).is_file() else None
+        if previous_meta is None and not any(progress["tasks"][task]["kept_seeds"] for task in new_tasks):
+            raise DatasetGenerationError(self._empty_dataset_message(progress, new_tasks))
+        features = self._features(new_tasks[0])
+        if previous_meta is not None:
+            # Extend a copy: the original stays intact until the final rename.
+            shutil.copytree(output, self.assemble_dir)
+            dataset = LeRobotDataset.resume(config.repo_id, root=self.assemble_dir)
+        else:
+            dataset = LeRobotDataset.create(
+                repo_id=config.repo_id, fps=self.FPS, features=features, root=self.assemble_dir,
+                robot_type=self.ROBOT_TYPE, use_videos=False,
+            )
+        episodes_meta = list(previous_meta["episodes"]) if previous_meta else []
+        tasks_meta = dict(previous_meta["tasks"]) if previous_meta else {}
+        total = sum(len(progress["tasks"][task]["kept_seeds"]) for task in new_tasks)
+        bar = tqdm(total=total, desc="writing LeRobotDataset", unit="ep", leave=False, disable=not config.show_progress)
+        for task in new_tasks:
+            task_progress = progress["tasks"][task]
+            candidates = {c["seed"]: c for c in task_progress["candidates"]}
+            description = self._task_description(task)
+            for seed in task_progress["kept_seeds"]:
+                with np.load(self._episode_path(task, seed)) as episode:
+                    columns = {key: episode[key] for key in features}
+                for t in range(len(columns["action"])):
+                    dataset.add_frame({**{key: columns[key][t] for key in features}, "task": description})
+                dataset.save_episode()
+                candidate = candidates[seed]
+                episodes_meta.append({"episode_index": len(episodes_meta), "task": task, "seed": seed,
+                                      "length": candidate["length"], **self._episode_meta(task, candidate)})
+                bar.update()
+            tasks_meta[task] = self._task_meta(task, task_progress)
+        bar.close()
+        dataset.finalize()
+
+        dataset = LeRobotDataset(config.repo_id, root=self.assemble_dir)
+        if len(episodes_meta) != dataset.meta.total_episodes:
+            raise RuntimeError(
+                f"episode bookkeeping out of sync: {len(episodes_meta)} recorded vs "
+                f"{dataset.meta.total_episodes} in the dataset"
+            )
+        physics = physics_stats_from_dataset(
+            dataset, horizon=config.sigma_s_horizon, target_key=LABEL_TARGET_POSITION,
+            **self._physics_kwargs(new_tasks[0]),
+        )
+        total_frames = dataset.meta.total_frames
+        bytes_on_disk = directory_bytes(self.assemble_dir)
+        bytes_per_frame = bytes_on_disk / total_frames if total_frames else 0.0
+        for task_meta in tasks_meta.values():
+            task_meta["bytes_estimate"] = int(round(task_meta["frames"] * bytes_per_frame))
+        meta = GeodiffMeta(
+            generator=type(self).__module__,
+            generation_signature=config.resume_signature(),
+            env=self._env_meta(new_tasks),
+            num_points=config.num_points,
+            camera=config.camera_names,
+            fps=self.FPS,
+            action_space=self.ACTION_SPACE,
+            action_scale=self.ACTION_SCALE,
+            physics=physics,
+            geometry_params=dataclasses.asdict(config.geometry_params),
+            selection=self._selection_meta(),
+            seeds=self._seeds_meta(),
+            tasks=tasks_meta,
+            episodes=episodes_meta,
+            dataset={"total_episodes": dataset.meta.total_episodes, "total_frames": total_frames,
+                     "bytes_on_disk": bytes_on_disk, "bytes_per_frame": bytes_per_frame},
+            extra=self._suite_meta(new_tasks),
+        )
+        write_geodiff_meta(self.assemble_dir, meta)
+        # Swap in: old output aside, new one in, old one deleted (recovered at start if killed between).
+        if output.exists():
+            os.replace(output, self.previous_dir)
+        output.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(self.assemble_dir, output)
+        if self.previous_dir.exists():
+            shutil.rmtree(self.previous_dir)
+
+    def _task_description(self, task: str) -> str:
+        raise NotImplementedError
+
+    # -- entry point -----------------------------------------------------------------------------
+
+    def run(self) -> GenerationReport:
+        started = time.perf_counter()
+        config = self.config
+        progress = self._prepare_directories()
+        already_in_output = self._tasks_in_output()
+        report = GenerationReport(output=config.output)
+        new_tasks = []
+        for task in tqdm(config.tasks, desc="tasks", unit="task", disable=not config.show_progress):
+            task_report = TaskReport(task=task)
+            report.tasks.append(task_report)
+            if task in already_in_output:
+                done = already_in_output[task]
+                task_report.skipped = True
+                task_report.candidates, task_report.successes = done["candidates"], done["successes"]
+                task_report.kept, task_report.frames = done["kept"], done["frames"]
+                task_report.bytes_estimate, task_report.record_s = done["bytes_estimate"], done["record_s"]
+                task_report.candidate_rollout_s = done["candidate_rollout_s"]
+                continue
+            self._run_task(task, progress, task_report)
+            new_tasks.append(task)
+        if new_tasks:
+            self._assemble(progress, new_tasks)
+            if not config.keep_work_dir:
+                shutil.rmtree(self.work)
+        elif self.work.exists() and not config.keep_work_dir:
+            shutil.rmtree(self.work)
+        meta = load_geodiff_meta(config.output)
+        for task_report in report.tasks:
+            task_report.bytes_estimate = meta["tasks"][task_report.task]["bytes_estimate"]
+        report.total_frames = meta["dataset"]["total_frames"]
+        report.bytes_on_disk = directory_bytes(config.output)
+        report.wall_s = time.perf_counter() - started
+        return report
+
+
+def push_to_hub(root: str | Path, repo_id: str, tags: list[str], private: bool = False) -> None:
+    """Upload a generated dataset with LeRobot's own ``LeRobotDataset.push_to_hub`` (card included)."""
+    from lerobot.datasets import LeRobotDataset
+
+    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+        raise ValueError(f"--repo-id must look like ORG/NAME to push to the Hub, got {repo_id!r}")
+    LeRobotDataset(repo_id, root=root).push_to_hub(tags=["lerobot", "geodiff", *tags], private=private)
