@@ -148,7 +148,8 @@ class GeodiffModel(DiffusionModel):
     """
 
     def __init__(self, config: GeodiffConfig):
-        # Not DiffusionModel.__init__: it sizes the U-Net conditioning for images/env state only.
+        # Not DiffusionModel.__init__: it sizes the U-Net for images/env state with no hook, so
+        # calling it would build (and draw the init RNG for) a second U-Net.
         nn.Module.__init__(self)
         self.config = config
         state_dim = config.robot_state_feature.shape[0]
@@ -223,17 +224,19 @@ class GeodiffModel(DiffusionModel):
         mode = cfg.normalization_mapping.get("ACTION", NormalizationMode.IDENTITY)
         if act_stats is None or mode is NormalizationMode.IDENTITY:
             return
-        if mode is NormalizationMode.MIN_MAX:
-            low = torch.as_tensor(act_stats["min"], dtype=torch.float32)
-            high = torch.as_tensor(act_stats["max"], dtype=torch.float32)
-            # LeRobot maps [min, max] -> [-1, 1] with denominator (max - min) clamped at eps.
-            self.action_scale.copy_((high - low).clamp_min(1e-8) / 2)
-            self.action_offset.copy_((high + low) / 2)
-        elif mode is NormalizationMode.MEAN_STD:
-            self.action_scale.copy_(torch.as_tensor(act_stats["std"], dtype=torch.float32).clamp_min(1e-8))
-            self.action_offset.copy_(torch.as_tensor(act_stats["mean"], dtype=torch.float32))
-        else:
-            raise ValueError(f"GeoDiff physics does not support ACTION normalization mode {mode}.")
+        # LeRobot's own unnormalizer (its eps rule, every mode it supports) is affine per channel:
+        # offset = unnorm(0), scale = unnorm(1) - unnorm(0).
+        from lerobot.configs import FeatureType
+        from lerobot.processor.normalize_processor import UnnormalizerProcessorStep
+
+        action_dim = self.action_offset.shape[0]
+        unnormalizer = UnnormalizerProcessorStep(
+            features={ACTION: cfg.action_feature}, norm_map={FeatureType.ACTION: mode}, stats={ACTION: act_stats}
+        )
+        probe = torch.stack([torch.zeros(action_dim), torch.ones(action_dim)])
+        zero, one = unnormalizer._apply_transform(probe, ACTION, FeatureType.ACTION, inverse=True).to(torch.float32)
+        self.action_offset.copy_(zero)
+        self.action_scale.copy_(one - zero)
 
     def normalize_positions(self, xyz: Tensor) -> Tensor:
         """(..., 3) metres -> [-1, 1] per channel using the cloud bounds."""
@@ -368,7 +371,11 @@ class GeodiffModel(DiffusionModel):
     def loss_terms(self, batch: dict[str, Any]) -> dict[str, Tensor]:
         """The unweighted terms of eq. 12: ``loss_recon`` and, with the physics loss active,
         ``loss_cont`` / ``loss_goal`` / ``loss_col`` (eqs. 15-17), plus the U-Net output ``pred``
-        (B, H, A) they all depend on (``benchmarks/bench_loss_scales.py`` reads its gradients)."""
+        (B, H, A) they all depend on (``benchmarks/bench_loss_scales.py`` reads its gradients).
+
+        LeRobot's ``DiffusionModel.compute_loss`` body, repeated because it asserts image or
+        env-state inputs and returns only the loss, while the physics terms need ``pred``, the noisy
+        sample and the timesteps."""
         cfg = self.config
         trajectory = batch[ACTION]  # (B, H, A)
         bsize = trajectory.shape[0]
@@ -381,7 +388,11 @@ class GeodiffModel(DiffusionModel):
 
         target = eps if cfg.prediction_type == "epsilon" else trajectory
         recon = F.mse_loss(pred, target, reduction="none")  # eq. 13
-        if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
+        if cfg.do_mask_loss_for_padding:
+            if "action_is_pad" not in batch:  # LeRobot's DiffusionModel.compute_loss refuses it too
+                raise ValueError(
+                    "GeoDiff needs 'action_is_pad' in the batch when do_mask_loss_for_padding=True."
+                )
             valid = (~batch["action_is_pad"]).unsqueeze(-1).to(recon.dtype)
             loss_recon = (recon * valid).sum() / (valid.sum() * recon.shape[-1]).clamp_min(1)
         else:
@@ -670,6 +681,7 @@ class GeodiffPolicy(DiffusionPolicy):
         dataset_meta: Any | None = None,
         **kwargs,
     ):
+        # Not DiffusionPolicy.__init__: it builds a DiffusionModel (a second U-Net, and other init RNG draws).
         PreTrainedPolicy.__init__(self, config)
         # GeoDiff's dataset reads go through the single-column query (lerobot_geodiff.patches).
         patch_dataset_reader_column_queries()
@@ -742,6 +754,8 @@ class GeodiffPolicy(DiffusionPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], noise: Tensor | None = None) -> Tensor:
+        # LeRobot's queue stacking, repeated: it keeps only tensor keys of the batch, and GeoDiff
+        # needs the task text (not queueable) and its report beside the actions.
         queues_populated = any(len(q) > 0 for q in self._queues.values())
         if queues_populated:
             stacked = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._queues if k != ACTION and self._queues[k]}
