@@ -1,4 +1,5 @@
 #!/usr/bin/env python
+
 """Cost of Meta-World point-cloud observations and of building the expert-demo datasets.
 
 Prints:
@@ -15,6 +16,19 @@ Prints:
    extrapolated from (2) and (3), or measured with ``--full``.
 
 Run (2 cores, software EGL here):  ``MUJOCO_GL=egl python benchmarks/bench_metaworld_data.py``
+
+Measured object visibility from ``corner2`` (nearest cloud point to ``obs[4:7]``, 3 seeds per task,
+at reset and every 10 scripted steps, all 50 tasks; moved here from ``envs/metaworld_pc.py``):
+
+- hidden at reset: **pick-out-of-hole** (16.8 cm): the peg starts inside the hole of the raised
+  table, below the table-surface cut; it enters the cloud once lifted out;
+- within 3 cm at reset for 44 other tasks (2.0 cm for the 2 cm-radius pucks of pick-place, push,
+  reach, sweep-into..., whose centre cannot be closer than their radius to any surface point);
+  3-5 cm where ``obs[4:7]`` is not on a visible surface: drawer-close (4.6-4.9 cm, inside the
+  drawer), peg-unplug-side (4.0-4.3 cm), window-open (3.4-3.5 cm), handle-press-side and door-open
+  (up to 3.5 cm);
+- occluded mid-episode: soccer once the ball is in the goal (16 cm, behind the goal frame),
+  hand-insert in a failed rollout (9 cm), window-close while the arm covers the handle (4-5 cm).
 """
 
 from __future__ import annotations

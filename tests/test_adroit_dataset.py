@@ -3,8 +3,8 @@
 push at the huggingface_hub boundary (no network).
 
 Budgets are tiny (MPPI horizon 4-8, 4-8 samples, episodes of 5-15 steps, 128-point clouds from
-64 x 64 depth) so the whole file runs in well under a minute; the real Door success test is
-marked slow.
+64 x 64 depth); the one full-budget run is the Door expert's success (~15 s), which must not be
+skipped: it is the only check that the MPPI expert solves a task.
 """
 
 from __future__ import annotations
@@ -141,7 +141,6 @@ def test_noise_is_zero_at_the_first_step_and_for_the_nominal_sample():
     np.testing.assert_allclose(filtered[0, :, 0], [0.5, 0.75, 0.875])
 
 
-@pytest.mark.slow
 def test_mppi_door_expert_succeeds():
     env = AdroitPointCloudEnv("door")
     try:
@@ -190,7 +189,20 @@ def test_tiny_dataset_round_trip(tiny_dataset):
                                state[:3], atol=1e-4)
 
     assert meta["action_space"] == "joint" and meta["fps"] == 100 and meta["env"]["type"] == "adroit_pc"
-    assert meta["sigma_s"] > 0 and meta["d_max"] >= adroit_dataset.D_MAX_FLOOR
+    # The Meta-World rule, recomputed here: per-episode median kappa of the FK palm paths of the
+    # stored actions (floored at 1e-4), d_max = max palm-to-handle distance (floored at D_MAX_FLOOR).
+    table = dataset.hf_dataset.with_format("numpy")[:]
+    episodes = np.asarray(table["episode_index"]).reshape(-1)
+    kappas, distances = [], []
+    for e in np.unique(episodes):
+        rows = episodes == e
+        path = fk.positions(torch.from_numpy(np.asarray(table["action"])[rows].astype(np.float64))).numpy()
+        kappas.append(np.linalg.norm(path[2:] - 2 * path[1:-1] + path[:-2], axis=1).mean() if len(path) >= 3 else 0.0)
+        states, targets = np.asarray(table["observation.state"])[rows], np.asarray(table["label.target_position"])[rows]
+        distances.append(np.linalg.norm(states[0, :3] - targets[0]))
+    assert meta["sigma_s"] == pytest.approx(max(float(np.median(kappas)), 1e-4), rel=1e-6)
+    assert meta["d_max"] == pytest.approx(max(max(distances), adroit_dataset.D_MAX_FLOOR), rel=1e-5)
+    assert meta["physics"]["sigma_s_mode"] == "episode"
     assert meta["geometry_params"]["eps"] == params.eps
     assert meta["kinematics"]["site"] == "S_grasp"
     assert meta["seeds"]["candidate_seed_range"] == [0, 4]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -78,6 +79,8 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
         cwd=tmp_path,
     )
     info = json.loads((eval_dir / "eval_info.json").read_text())
-    overall = info.get("overall", info.get("aggregated", info))
-    assert overall["n_episodes"] == 1
-    assert 0.0 <= overall["pc_success"] <= 100.0
+    overall = info["overall"]  # LeRobot 0.6's multi-task eval schema; no fallback to other layouts
+    assert overall["n_episodes"] == 1 and info["per_group"]["pick-place-v3"]["n_episodes"] == 1
+    # A 3-step policy cannot place the puck within 12 steps: an eval that reports success is broken.
+    assert overall["pc_success"] == 0.0
+    assert math.isfinite(overall["avg_sum_reward"]) and overall["avg_sum_reward"] > 0  # Meta-World's dense reward

@@ -117,7 +117,19 @@ def test_geodiff_meta(tiny_dataset):
     meta = load_geodiff_meta(tiny_dataset)
     assert meta["action_space"] == "ee_delta" and meta["action_scale"] == 0.01
     assert meta["num_points"] == 512 and meta["camera"] == "corner2" and meta["fps"] == 80
-    assert meta["sigma_s"] > 0 and meta["d_max"] > 0
+    # sigma_s / d_max recomputed here from the stored frames (eq. 7 by hand, not the package's code):
+    # the per-episode median kappa of the commanded path, and the max start-to-object distance.
+    table = LeRobotDataset(REPO_ID, root=tiny_dataset).hf_dataset.with_format("numpy")[:]
+    episodes = np.asarray(table["episode_index"]).reshape(-1)
+    kappas, distances = [], []
+    for e in np.unique(episodes):
+        rows = episodes == e
+        start = np.asarray(table["observation.state"])[rows][0, :3].astype(np.float64)
+        path = start + 0.01 * np.cumsum(np.clip(np.asarray(table["action"])[rows][:, :3].astype(np.float64), -1, 1), 0)
+        kappas.append(np.linalg.norm(path[2:] - 2 * path[1:-1] + path[:-2], axis=1).mean())
+        distances.append(np.linalg.norm(start - np.asarray(table["label.target_position"])[rows][0]))
+    assert meta["sigma_s"] == pytest.approx(max(float(np.median(kappas)), 1e-4), rel=1e-6)
+    assert meta["d_max"] == pytest.approx(max(distances), rel=1e-5)
     assert meta["geometry_params"] == json.loads(json.dumps(dataclasses.asdict(GeometryParams())))
     task = meta["tasks"][TASK]
     assert task["candidates"] == 4 and task["kept"] == 2 and len(task["kept_seeds"]) == 2

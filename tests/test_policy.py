@@ -162,11 +162,26 @@ def test_ablation_switches(switches, active_terms, rng):
     policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
     model = policy.diffusion
     assert hasattr(model, "pointcloud_encoder") == cfg.use_pointcloud
-    _, logs = policy.forward(_batch(cfg, rng))
+    batch = _batch(cfg, rng)
+    _, logs = policy.forward(batch)
+    for name in {"loss_cont", "loss_goal", "loss_col"} - active_terms:
+        assert logs[name] == 0.0
     if not active_terms:
         assert logs["loss_phys"] == 0.0
     else:
-        assert logs["loss_phys"] > 0.0
+        assert logs["loss_cont"] + logs["loss_goal"] + logs["loss_col"] > 0.0
+    # Each active term enters the loss with its weight: doubling its lambda (same noise and
+    # timesteps) adds exactly lambda_phys * lambda * term; an inactive one changes nothing.
+    for name, weight in (("loss_cont", "lambda_smooth"), ("loss_goal", "lambda_goal"), ("loss_col", "lambda_collision")):
+        torch.manual_seed(7)
+        base, terms = policy.forward(batch)
+        original = getattr(cfg, weight)
+        setattr(cfg, weight, 2 * original)
+        torch.manual_seed(7)
+        doubled, _ = policy.forward(batch)
+        setattr(cfg, weight, original)
+        expected = cfg.lambda_phys * original * terms[name] if name in active_terms else 0.0
+        assert doubled.item() - base.item() == pytest.approx(expected, rel=1e-3, abs=1e-6), name
     # Conditioning width follows the switches.
     state_dim = 4
     per_step = state_dim + (model.geometry_condition_dim(cfg.max_clusters) if cfg.use_clusters else 0)

@@ -62,21 +62,10 @@ table top is found from the first depth frame (the dominant horizontal plane, se
 hand-insert and sweep-into, 5.4 cm for pick-out-of-hole (tables with a hole); ``table_z`` fixes it. The robot arm is part of the cloud, as in the paper's
 Fig. 3.
 
-Object visibility from ``corner2`` (object = Meta-World ``obs[4:7]``, a reference point of the
-task's main object, test/diagnostics only): nearest cloud point to it, 3 seeds per task, measured
-on all 50 tasks at reset and every 10 scripted-policy steps (``tests/test_metaworld_env.py``
-asserts it on pick-place, push, reach and sweep-into; ``benchmarks/bench_metaworld_data.py``
-prints it for the ten Table III tasks):
-
-- hidden at reset: **pick-out-of-hole** (16.8 cm): the peg starts inside the hole of the raised
-  table, below the table-surface cut; it enters the cloud once lifted out;
-- within 3 cm at reset for 44 other tasks (2.0 cm for the 2 cm-radius pucks of pick-place, push,
-  reach, sweep-into..., whose centre cannot be closer than their radius to any surface point);
-  3-5 cm where ``obs[4:7]`` is not on a visible surface: drawer-close (4.6-4.9 cm, inside the
-  drawer), peg-unplug-side (4.0-4.3 cm), window-open (3.4-3.5 cm), handle-press-side and door-open
-  (up to 3.5 cm);
-- occluded mid-episode: soccer once the ball is in the goal (16 cm, behind the goal frame),
-  hand-insert in a failed rollout (9 cm), window-close while the arm covers the handle (4-5 cm).
+Object visibility from ``corner2``: the task object (Meta-World ``obs[4:7]``) has a cloud point
+within 3 cm at reset on 44 of 50 tasks; pick-out-of-hole's peg is hidden until lifted. Asserted
+by ``tests/test_metaworld_env.py`` (pick-place, push, reach, sweep-into); the per-task distances
+are measured and printed by ``benchmarks/bench_metaworld_data.py``.
 
 Compatibility
 -------------
