@@ -40,12 +40,13 @@ from lerobot.utils.constants import OBS_STATE
 from lerobot_geodiff import depth_cloud, geometry
 from lerobot_geodiff.calibration import CALIBRATION_RELPATH, Calibration
 from lerobot_geodiff.configuration_geodiff import GEOMETRY_CONFIG_FIELDS, GeodiffConfig, check_ee_source
+from lerobot_geodiff.features import OBS_GEOMETRY, OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
 from lerobot_geodiff.input_checks import GeodiffInputError, check_pointcloud_shape
 
 # (B, [S,] P) 0/1, the robot's own points in the cloud, from the env's self-filter (its own geoms
 # at its joint state, ``envs.robot_body``); datasets store it per frame. Not obstacles
 # (``geometry.obstacle_mask``).
-ROBOT_MASK_KEY = "observation.pointcloud_robot_mask"
+ROBOT_MASK_KEY = OBS_POINTCLOUD_ROBOT_MASK
 
 
 DEPTH_STEP_NAME = "geodiff_depth_to_pointcloud"
@@ -228,8 +229,8 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
             (needs placo: ``pip install 'lerobot[placo-dep]'``); translation of the frame's pose.
     """
 
-    pointcloud_key: str = "observation.pointcloud"
-    geometry_key: str = "observation.geometry"
+    pointcloud_key: str = OBS_POINTCLOUD
+    geometry_key: str = OBS_GEOMETRY
     state_position_slice: tuple[int, int] = (0, 3)
     # ``dataclasses.asdict(GeometryParams)``; saved with the checkpoint, so eval clusters exactly
     # like the dataset did.
