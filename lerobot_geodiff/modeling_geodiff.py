@@ -474,6 +474,9 @@ class GeodiffModel(DiffusionModel):
         scheduler = self.inference_scheduler
         scheduler.set_timesteps(self.num_inference_steps)
         guided = guide is not None and self.config.guidance_scale > 0
+        if guided:
+            with torch.inference_mode(False):
+                guide = guide.clone()  # tensors autograd may save (inference tensors cannot be)
         for t in scheduler.timesteps:
             model_output = self.unet(
                 sample, torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device), global_cond=global_cond
@@ -506,8 +509,9 @@ class GeodiffModel(DiffusionModel):
             clean = (sample - (1 - alpha_bar).sqrt() * model_output) / alpha_bar.sqrt()
         else:
             clean = model_output
-        with torch.enable_grad():
-            clean = clean.detach().requires_grad_(True)
+        # lerobot-eval samples under torch.inference_mode, where enable_grad alone records nothing.
+        with torch.inference_mode(False), torch.enable_grad():
+            clean = clean.clone().requires_grad_(True)
             (grad,) = torch.autograd.grad(self.guidance_cost(clean, scene).sum(), clean)
         # A step of guidance_scale (normalized action units) on the sample's most affected entry:
         # the collision term's gradient is ~1e3x the goal term's, a fixed step keeps both usable.
@@ -632,6 +636,12 @@ class Scene:
 
     def rows(self, rows: Tensor) -> Scene:
         return self._select(rows)
+
+    def clone(self) -> Scene:
+        return Scene(
+            self.target.clone(), self.target_valid.clone(), self.ee_position.clone(), self.points.clone(),
+            self.obstacle_mask.clone(), self.sdf_radius, self.grasp_offset.clone(),
+        )
 
     def repeat_interleave(self, repeats: int) -> Scene:
         """Each row ``repeats`` times in a row (the layout of :meth:`GeodiffModel.sample_candidates`)."""

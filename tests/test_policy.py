@@ -457,6 +457,14 @@ def test_guidance_lowers_the_collision_and_goal_cost_from_the_same_noise(rng):
         off = model.conditional_sample(8, global_cond=cond, noise=noise.clone(), guide=None)
     assert torch.equal(plain, off)
     assert model.guidance_cost(guided, scene).sum() < 0.9 * model.guidance_cost(plain, scene).sum()
+    # lerobot-eval samples under inference_mode: the guidance must still get its gradient there.
+    with torch.inference_mode():
+        scene_eval = model.scene_physics(batch).repeat_interleave(4)
+        cond_eval = model._prepare_global_conditioning(batch).repeat_interleave(4, dim=0)
+        in_eval = model.conditional_sample(8, global_cond=cond_eval, noise=noise.clone(), guide=scene_eval)
+        actions = policy.predict_action_chunk(batch)
+    torch.testing.assert_close(in_eval, guided)
+    assert torch.isfinite(actions).all()
     # Off by default: the paper's plain best-of-N.
     assert GeodiffConfig().guidance_scale == 0.0
 
