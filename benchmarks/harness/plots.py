@@ -43,7 +43,8 @@ def plot_convergence(res: dict[str, Any], path: Path) -> None:
     for ax, task in zip(axes[0], tasks, strict=True):
         drawn = False
         for method, per_task in res["results"].items():
-            conv = per_task.get(task, {}).get("convergence") or []
+            # Points without episodes (a profile with convergence_episodes=0) have no rate.
+            conv = [c for c in per_task.get(task, {}).get("convergence") or [] if c.get("success_rate") is not None]
             if not conv:
                 continue
             x = [c["epochs"] for c in conv]
