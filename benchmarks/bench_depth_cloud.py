@@ -30,23 +30,17 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import numpy as np
 import torch
+from bench_geometry import median_ms as _median_ms  # run as a script: benchmarks/ is on sys.path
 
 KEY = "observation.images.corner2_depth"
 
 
 def median_ms(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(samples)
+    """bench_geometry's timer with one warm-up call by default."""
+    return _median_ms(fn, repeats, warmup=warmup)
 
 
 def collect_frames(num_frames: int):
