@@ -7,7 +7,8 @@ Prints figures; not a test. Run (2 CPU threads, as on the eval machine)::
     .venv/bin/python benchmarks/bench_geometry.py --skip-accuracy   # timings only, no simulator
 
 Timings (median over repeats, per call):
-- features: clustering (eq. 1) + target selection + feature vector (eq. 2) for one 512-point cloud;
+- features: clustering (eq. 1) + target selection + feature vector (eq. 2) for one 512-point cloud
+  (without the robot mask); the old and the new target rule are also timed over sampled frames;
 - SDF build: obstacle mask + PointCloudSDF for one cloud;
 - scoring: 5 candidates x 16 steps, delta actions -> positions, eq. 6 (S, G, C) and argmax (eq. 11);
 - per decision: features + SDF build + scoring (what one policy decision adds on CPU);
@@ -38,6 +39,7 @@ import numpy as np
 import torch
 
 from lerobot_geodiff import geometry, physics
+from lerobot_geodiff.dataset_meta import LEGACY_GEOMETRY_PARAMS
 from lerobot_geodiff.geometry import GeometryParams
 
 import sys
@@ -71,7 +73,7 @@ def synthetic_cloud(rng: np.random.Generator, num_points: int = 512) -> tuple[np
 
 
 def collect_episodes(tasks: list[str], seeds: list[int], every: int, max_steps: int):
-    """(cloud, ee, object) frames of scripted episodes, per task."""
+    """(cloud, agent_pos, robot mask, object) frames of scripted episodes, per task."""
     from lerobot.envs.metaworld import TASK_POLICY_MAPPING
 
     from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnv
@@ -86,7 +88,10 @@ def collect_episodes(tasks: list[str], seeds: list[int], every: int, max_steps: 
             for step in range(max_steps):
                 raw = env.raw_observation
                 if step % every == 0:
-                    frames[task].append((observation["pointcloud"][:, :3].copy(), raw[:3].copy(), env.object_position()))
+                    frames[task].append((
+                        observation["pointcloud"][:, :3].copy(), observation["agent_pos"].copy(),
+                        observation["pointcloud_robot_mask"].copy(), env.object_position(),
+                    ))
                 observation, _, terminated, truncated, _ = env.step(expert.get_action(raw))
                 if terminated or truncated:
                     break
@@ -94,22 +99,38 @@ def collect_episodes(tasks: list[str], seeds: list[int], every: int, max_steps: 
     return frames
 
 
-def selection_accuracy(frames, params: GeometryParams) -> dict[str, dict[str, float]]:
+def features_of(cloud, agent, mask, params: GeometryParams, rule: str):
+    """The feature vector by the current rule ("new": robot mask + gripper opening) or the rule
+    before them ("old": exclusion sphere and arm heuristic, no support planes, no fixture parts)."""
+    if rule == "old":
+        old = dataclasses.replace(params, **LEGACY_GEOMETRY_PARAMS)
+        return geometry.geometric_feature_vector(cloud, agent[:3], old)
+    opening = None if params.gripper_state_index is None else float(agent[params.gripper_state_index])
+    return geometry.geometric_feature_vector(cloud, agent[:3], params, robot_mask=mask, gripper_opening=opening)
+
+
+def selection_accuracy(frames, params: GeometryParams, rule: str = "new") -> dict[str, dict[str, float]]:
+    """Per task: hit share by phase; "point" = share of frames whose target is a point (held /
+    at-gripper / nearest-point fallback, target_valid = 0) and the hit share among those."""
     table = {}
     for task, task_frames in frames.items():
         hits = {"approach": [], "contact": []}
-        fallbacks = []
-        for cloud, ee, obj in task_frames:
-            features = geometry.geometric_feature_vector(cloud, ee, params)
-            phase = "contact" if np.linalg.norm(ee - obj) <= CONTACT_DISTANCE else "approach"
-            hits[phase].append(np.linalg.norm(features.vector[:3] - obj) < HIT_RADIUS)
-            fallbacks.append(features.fallback)
+        point_hits = []
+        for cloud, agent, mask, obj in task_frames:
+            features = features_of(cloud, agent, mask, params, rule)
+            phase = "contact" if np.linalg.norm(agent[:3] - obj) <= CONTACT_DISTANCE else "approach"
+            hit = np.linalg.norm(features.vector[:3] - obj) < HIT_RADIUS
+            hits[phase].append(hit)
+            if features.fallback:
+                point_hits.append(hit)
         everything = hits["approach"] + hits["contact"]
         table[task] = {
             "all": float(np.mean(everything)),
             "approach": float(np.mean(hits["approach"])) if hits["approach"] else float("nan"),
             "contact": float(np.mean(hits["contact"])) if hits["contact"] else float("nan"),
-            "fallback": float(np.mean(fallbacks)),
+            "n_approach": len(hits["approach"]),
+            "point": len(point_hits) / len(everything),
+            "point_hit": float(np.mean(point_hits)) if point_hits else float("nan"),
             "frames": len(everything),
         }
     return table
@@ -208,7 +229,8 @@ def main() -> None:
         started = time.perf_counter()
         frames = collect_episodes(args.tasks.split(","), [int(s) for s in args.seeds.split(",")], args.every, args.max_steps)
         print(f"collected {sum(len(v) for v in frames.values())} frames in {time.perf_counter() - started:.0f} s")
-        cloud, ee, _ = next(iter(frames.values()))[0]
+        cloud, agent, _, _ = next(iter(frames.values()))[0]
+        ee = agent[:3]
         cloud_source = "first frame of " + next(iter(frames))
     else:
         cloud, ee = synthetic_cloud(np.random.default_rng(0))
@@ -221,19 +243,36 @@ def main() -> None:
 
     if frames is None:
         return
-    brief = dataclasses.replace(params, eps=0.02)
-    default_table = selection_accuracy(frames, params)
-    brief_table = selection_accuracy(frames, brief)
-    print(f"\nTarget selection: share of frames with c_target within {100 * HIT_RADIUS:.0f} cm of the true object")
-    print(f"{'task':20s} {'frames':>6s} {'all':>6s} {'approach':>9s} {'contact':>8s} {'fallback':>9s} {'eps=0.02':>9s}")
-    for task, row in default_table.items():
+    # Per-decision target-rule cost, old vs new, interleaved over the same frames (a ratio in one run).
+    sample = [frame for task_frames in frames.values() for frame in task_frames[::5]]
+    cost = {"old": [], "new": []}
+    for _ in range(3):
+        for cloud_f, agent_f, mask_f, _ in sample:
+            for rule in ("old", "new"):
+                start = time.perf_counter()
+                features_of(cloud_f, agent_f, mask_f, params, rule)
+                cost[rule].append(time.perf_counter() - start)
+    old_ms, new_ms = (1e3 * statistics.median(cost[r]) for r in ("old", "new"))
+    print(f"\nfeatures per decision over {len(sample)} frames x 3: old rule {old_ms:.2f} ms, new rule {new_ms:.2f} ms,"
+          f" new / old = {new_ms / old_ms:.2f}")
+
+    tables = {rule: selection_accuracy(frames, params, rule) for rule in ("old", "new")}
+    print(f"\nTarget selection: share of frames with c_target within {100 * HIT_RADIUS:.0f} cm of the true object;"
+          f" approach = hand > {100 * CONTACT_DISTANCE:.0f} cm from it, contact = within;"
+          " point = share of frames whose target is a point (held / fallback), hit = hits among those")
+    print(f"{'':20s} {'':6s} | {'old rule':^27s} | {'new rule (robot mask, gripper, planes, parts)':^45s}")
+    print(f"{'task':20s} {'frames':>6s} | {'approach':>8s} {'contact':>8s} {'all':>6s} | {'approach':>8s} {'(n)':>5s}"
+          f" {'contact':>8s} {'all':>6s} {'point':>6s} {'hit':>6s}")
+    for task, new in tables["new"].items():
+        old = tables["old"][task]
         print(
-            f"{task:20s} {row['frames']:6d} {row['all']:6.2f} {row['approach']:9.2f} {row['contact']:8.2f}"
-            f" {row['fallback']:9.2f} {brief_table[task]['all']:9.2f}"
+            f"{task:20s} {new['frames']:6d} | {old['approach']:8.2f} {old['contact']:8.2f} {old['all']:6.2f} |"
+            f" {new['approach']:8.2f} {new['n_approach']:5d} {new['contact']:8.2f} {new['all']:6.2f}"
+            f" {new['point']:6.2f} {new['point_hit']:6.2f}"
         )
-    mean = np.mean([row["all"] for row in default_table.values()])
-    mean_brief = np.mean([row["all"] for row in brief_table.values()])
-    print(f"{'mean over tasks':20s} {'':6s} {mean:6.2f} {'':9s} {'':8s} {'':9s} {mean_brief:9.2f}")
+    for key in ("approach", "contact", "all"):
+        means = {rule: np.nanmean([row[key] for row in tables[rule].values()]) for rule in tables}
+        print(f"mean over tasks, {key:8s}: old {means['old']:.3f}  new {means['new']:.3f}")
 
 
 if __name__ == "__main__":

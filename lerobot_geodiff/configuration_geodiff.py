@@ -110,7 +110,8 @@ class GeodiffConfig(DiffusionConfig):
         ee_exclusion_radius: points this close to the end-effector are removed before clustering.
         max_clusters: K, the number of non-target centroids kept in the feature vector.
         max_target_radius, arm_contact_margin, arm_height_margin, target_region_low,
-        target_region_high, grasp_offset: target-selection knobs, same names and meaning as in
+        target_region_high, grasp_offset, use_robot_mask, support_plane_max_z, fixture_part_radius,
+        gripper_state_index, held_opening, hold_distance: target-selection knobs, same names and meaning as in
             ``GeometryParams`` (defaults measured on metaworld_pc clouds). All of them must match
             the dataset's ``meta/geodiff.json`` when ``observation.geometry`` comes from the data.
 
@@ -194,7 +195,7 @@ class GeodiffConfig(DiffusionConfig):
     depth_keys: tuple[str, ...] = ()
     calibration_path: str | None = None
     depth_unit: str = "mm"
-    workspace_low: tuple[float, float, float] = (-0.7, 0.2, -0.1)
+    workspace_low: tuple[float, float, float] = (-0.7, 0.21, -0.1)
     workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
     support_plane_removal: bool = True
     support_plane_margin: float = 0.005
@@ -229,6 +230,12 @@ class GeodiffConfig(DiffusionConfig):
     target_region_low: tuple[float, float, float] = _GEOMETRY_DEFAULTS.target_region_low
     target_region_high: tuple[float, float, float] = _GEOMETRY_DEFAULTS.target_region_high
     grasp_offset: tuple[float, float, float] = _GEOMETRY_DEFAULTS.grasp_offset
+    use_robot_mask: bool = _GEOMETRY_DEFAULTS.use_robot_mask
+    support_plane_max_z: float = _GEOMETRY_DEFAULTS.support_plane_max_z
+    fixture_part_radius: float = _GEOMETRY_DEFAULTS.fixture_part_radius
+    gripper_state_index: int | None = _GEOMETRY_DEFAULTS.gripper_state_index
+    held_opening: float = _GEOMETRY_DEFAULTS.held_opening
+    hold_distance: float = _GEOMETRY_DEFAULTS.hold_distance
 
     # Physics-aware selection.
     num_candidates: int = 5
@@ -307,6 +314,8 @@ class GeodiffConfig(DiffusionConfig):
             raise ValueError(f"`action_space` must be one of {ACTION_SPACES}, got {self.action_space!r}.")
         if self.action_space == "joint" and not self.kinematics_task:
             raise ValueError("`action_space='joint'` needs `kinematics_task` (door, hammer or pen) for the FK.")
+        if self.action_space == "joint":
+            self.gripper_state_index = None  # Adroit's joint state has no gripper opening (held rule off)
         self.geometry_params()  # GeometryParams validates every clustering/selection field by name
         if self.inference_scheduler_type not in ("DDPM", "DDIM"):
             raise ValueError(

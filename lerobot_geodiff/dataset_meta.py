@@ -40,8 +40,15 @@ from pathlib import Path
 from typing import Any
 
 GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
-# Version the generators write (2: robot self-filter mask recorded; 1: without it).
-GEODIFF_META_FORMAT_VERSION = 2
+# Version the generators write (3: target rule with robot mask, gripper opening, support planes
+# and fixture parts; 2: robot self-filter mask recorded; 1: without it).
+GEODIFF_META_FORMAT_VERSION = 3
+# ``geometry_params`` fields a dataset written before they existed lacks, with the values that
+# reproduce the rule its observation.geometry was computed with (read fills them in, so the
+# policy's geometry check names what to set, or that the dataset needs rebuilding).
+LEGACY_GEOMETRY_PARAMS = {
+    "use_robot_mask": False, "support_plane_max_z": -1.0, "fixture_part_radius": 0.0, "gripper_state_index": None,
+}
 
 _OBJECT_FIELDS = ("env", "physics", "selection", "seeds", "dataset", "generation_signature")
 
@@ -155,7 +162,10 @@ def read_geodiff_meta(root: str | Path, *, required: bool = True) -> dict[str, A
         meta = json.loads(text)
     except json.JSONDecodeError as err:
         raise GeodiffMetaError(f"{path}: not valid JSON ({err}).") from err
-    return validate_geodiff_meta(meta, path)
+    meta = validate_geodiff_meta(meta, path)
+    if isinstance(meta.get("geometry_params"), dict):
+        meta["geometry_params"] = {**LEGACY_GEOMETRY_PARAMS, **meta["geometry_params"]}
+    return meta
 
 
 def write_json_atomic(path: str | Path, payload: Any) -> None:

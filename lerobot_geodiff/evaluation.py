@@ -184,9 +184,10 @@ class CollisionCriterion:
         """The obstacle SDF of one cloud (P, 3) seen from ``ee_position`` (3,), plus its masks."""
         points = torch.as_tensor(np.asarray(cloud, dtype=np.float32)[None, :, :3])
         ee = torch.as_tensor(np.asarray(ee_position, dtype=np.float32)[None])
-        features = geometry.geometric_features_batch(points, ee, self.geometry_params)
-        parts = geometry.split_geometric_features(features, self.geometry_params.max_clusters)
         robot = None if robot_mask is None else torch.as_tensor(np.asarray(robot_mask, dtype=np.float32)[None])
+        # No gripper opening here (a path check, not a decision): the held rule is off.
+        features = geometry.geometric_features_batch(points, ee, self.geometry_params, robot)
+        parts = geometry.split_geometric_features(features, self.geometry_params.max_clusters)
         mask = geometry.obstacle_mask(
             points,
             parts["target"],

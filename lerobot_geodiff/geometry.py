@@ -2,14 +2,17 @@
 
 Pipeline for one decision (all positions in the world frame, metres):
 
-1. :func:`cluster_point_cloud` drops non-finite points and the points within
-   ``ee_exclusion_radius`` of the end-effector (so the gripper never merges with the object it
-   touches), then runs DBSCAN (Sec. III-D) and computes each cluster's centroid, eq. (1).
-2. :func:`select_target` picks the target cluster from geometry only (never simulator state):
-   the compact cluster inside the target region, not attached to the arm, nearest to the grasp
-   point between the fingertips. When none qualifies (typically: the object is held or pushed
-   and was cut away with the fingers), c_target falls back to the grasp point, with
-   target_valid = 0 (see :func:`geometric_feature_vector`).
+1. :func:`cluster_point_cloud` drops non-finite points and the robot's own points (the env's
+   self-filter mask ``observation.pointcloud_robot_mask`` when given; otherwise the points within
+   ``ee_exclusion_radius`` of the end-effector, so the gripper never merges with the object it
+   touches), removes low horizontal support surfaces (:func:`support_plane_mask`: bin floors, the
+   lower level around a raised table), then runs DBSCAN (Sec. III-D) and computes each cluster's
+   centroid, eq. (1).
+2. :func:`choose_target` picks c_target from geometry and the gripper opening only (never
+   simulator state), in this order (the rule :func:`geometric_feature_vector` documents):
+   the compact cluster nearest the grasp point (:func:`select_target`); while the gripper is
+   closed on something, the grasp point (or the fixture part it holds); the part of a fixture
+   nearest the grasp point (a handle on a box); the grasp-point / nearest-point fallback.
 3. :func:`geometric_feature_vector` packs c_target, T_r, d = ||c_target - T_r|| (eq. 2) and a
    bounded set of K other centroids into a fixed-size float32 vector; the policy unpacks it with
    :func:`split_geometric_features`.
@@ -113,6 +116,25 @@ class GeometryParams:
             below. Target candidates are ranked by distance to this point, and it is the fallback
             target when the gripper holds or touches the object (see
             :func:`geometric_feature_vector`).
+        use_robot_mask: cluster without the points of the robot mask when one is given
+            (``observation.pointcloud_robot_mask``), instead of the exclusion sphere and the arm
+            heuristic (:func:`robot_cluster_flags`).
+        support_plane_max_z: horizontal support surfaces (:func:`support_plane_mask`) whose height
+            is at most this (m) are removed before clustering: the bin floors of bin-picking and
+            the lower table level around pick-out-of-hole's raised one, on which a small object
+            otherwise merges into one large cluster. Higher planes (a shelf board) stay. Negative:
+            no removal.
+        fixture_part_radius: when no compact cluster qualifies, the target is the part of the
+            nearest large cluster (a fixture) within this distance (m) of its point nearest the
+            grasp point: a handle protruding from its box. 0 disables the rule.
+        gripper_state_index: index of the gripper opening in ``observation.state`` (Meta-World's
+            ``obs[3]``: 1 open, about 0.3 closed on nothing, 0.3-0.5 around a held object), or
+            None when the state has none (joint-space Adroit).
+        held_opening: the gripper counts as closed on something when its opening is below this
+            (the state's own unit). Then, with no compact cluster left beside the fingers (the
+            held object is masked with the hand or occluded by it), the target is the grasp
+            point, or the fixture part within ``hold_distance`` of it (the grasped handle).
+        hold_distance: see ``held_opening`` (m).
     """
 
     eps: float = 0.05
@@ -125,6 +147,12 @@ class GeometryParams:
     target_region_low: tuple[float, float, float] = (-0.5, 0.35, -0.05)
     target_region_high: tuple[float, float, float] = (0.5, 0.95, 0.30)
     grasp_offset: tuple[float, float, float] = (0.0, 0.0, -0.045)
+    use_robot_mask: bool = True
+    support_plane_max_z: float = 0.03
+    fixture_part_radius: float = 0.04
+    gripper_state_index: int | None = 3
+    held_opening: float = 0.8
+    hold_distance: float = 0.05
 
     def __post_init__(self) -> None:
         for name in ("grasp_offset", "target_region_low", "target_region_high"):
@@ -143,7 +171,8 @@ class GeometryParams:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"GeometryParams.{name} must be a finite number > 0, got {value!r}")
-        non_negative = ("ee_exclusion_radius", "arm_contact_margin", "arm_height_margin")
+        non_negative = ("ee_exclusion_radius", "arm_contact_margin", "arm_height_margin", "fixture_part_radius",
+                        "hold_distance")
         for name in non_negative:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
@@ -152,6 +181,15 @@ class GeometryParams:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise ValueError(f"GeometryParams.{name} must be an int, got {value!r}")
+        for name in ("support_plane_max_z", "held_opening"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not np.isfinite(value):
+                raise ValueError(f"GeometryParams.{name} must be a finite number, got {value!r}")
+        index = self.gripper_state_index
+        if index is not None and (isinstance(index, bool) or not isinstance(index, (int, np.integer)) or index < 0):
+            raise ValueError(f"GeometryParams.gripper_state_index must be None or an int >= 0, got {index!r}")
+        if not isinstance(self.use_robot_mask, (bool, np.bool_)):
+            raise ValueError(f"GeometryParams.use_robot_mask must be a bool, got {self.use_robot_mask!r}")
         if self.min_samples < 1:
             raise ValueError(f"GeometryParams.min_samples must be >= 1, got {self.min_samples}")
         if self.max_clusters < 0:
@@ -244,18 +282,75 @@ def _empty_clusters(num_points: int) -> Clusters:
     )
 
 
+# Support-plane detection (:func:`support_plane_mask`): z-histogram bins of this size (m); the
+# points of a bin are split into xy-connected pieces (DBSCAN, the clustering eps); a piece with at
+# least SUPPORT_PLANE_MIN_POINTS points spanning SUPPORT_PLANE_MIN_EXTENT (m) in both x and y is
+# a horizontal surface, and the points within SUPPORT_PLANE_MARGIN (m) of its median height and
+# inside its xy bounding box are removed. A small object (5-15 of 512 points) or a thin handle
+# never makes such a piece.
+SUPPORT_PLANE_BIN = 0.004
+SUPPORT_PLANE_MIN_POINTS = 20
+SUPPORT_PLANE_MIN_EXTENT = 0.10
+SUPPORT_PLANE_MARGIN = 0.006
+
+
+def support_plane_mask(points: np.ndarray, max_z: float, eps: float) -> np.ndarray:
+    """(N,) bool: points on horizontal support surfaces at most ``max_z`` high (finite (N, 3)).
+
+    Rule and numbers in the ``SUPPORT_PLANE_*`` constants above (``eps``: xy connectivity, m);
+    ``max_z < 0`` or too few low points: nothing is removed.
+    """
+    removed = np.zeros(points.shape[0], dtype=bool)
+    if max_z < 0 or points.shape[0] < SUPPORT_PLANE_MIN_POINTS:
+        return removed
+    z = points[:, 2]
+    low = z <= max_z + SUPPORT_PLANE_BIN
+    if low.sum() < SUPPORT_PLANE_MIN_POINTS:
+        return removed
+    edges = np.arange(z[low].min(), max_z + 2 * SUPPORT_PLANE_BIN, SUPPORT_PLANE_BIN)
+    counts, edges = np.histogram(z[low], bins=edges)
+    for b in np.flatnonzero(counts >= SUPPORT_PLANE_MIN_POINTS):
+        in_bin = np.flatnonzero((z >= edges[b]) & (z < edges[b + 1]))
+        pieces = DBSCAN(eps=eps, min_samples=1).fit_predict(points[in_bin, :2])
+        for piece in np.unique(pieces):
+            members = in_bin[pieces == piece]
+            xy = points[members, :2]
+            lo, hi = xy.min(axis=0), xy.max(axis=0)
+            height = float(np.median(z[members]))
+            if members.size < SUPPORT_PLANE_MIN_POINTS or height > max_z or ((hi - lo) < SUPPORT_PLANE_MIN_EXTENT).any():
+                continue
+            inside = ((points[:, :2] >= lo) & (points[:, :2] <= hi)).all(axis=1)
+            removed |= inside & (np.abs(z - height) <= SUPPORT_PLANE_MARGIN)
+    return removed
+
+
+def _check_robot_mask(robot_mask: np.ndarray | None, num_points: int) -> np.ndarray | None:
+    if robot_mask is None:
+        return None
+    mask = np.asarray(robot_mask)
+    if mask.shape != (num_points,):
+        raise ValueError(f"robot_mask must have shape ({num_points},), got {tuple(mask.shape)}")
+    return mask > 0.5
+
+
 def cluster_point_cloud(
-    points: np.ndarray, params: GeometryParams, ee_position: np.ndarray | None = None
+    points: np.ndarray,
+    params: GeometryParams,
+    ee_position: np.ndarray | None = None,
+    robot_mask: np.ndarray | None = None,
 ) -> Clusters:
     """Segment a cloud into object instances with DBSCAN and compute centroids, eq. (1).
 
-    Non-finite points are ignored; points within ``params.ee_exclusion_radius`` of
-    ``ee_position`` are removed before clustering (label -1). Noise is dropped.
+    Removed before clustering (label -1): non-finite points; the robot's points -- those of
+    ``robot_mask`` when given, else those within ``params.ee_exclusion_radius`` of
+    ``ee_position``; and low support surfaces (:func:`support_plane_mask` with
+    ``params.support_plane_max_z``). Noise is dropped.
 
     Args:
         points: (P, 3) world-frame points (m).
         params: clustering parameters.
         ee_position: (3,) end-effector position, or None to skip the exclusion.
+        robot_mask: (P,) 1/True where a point lies on the robot (the env's self-filter), or None.
 
     Returns:
         :class:`Clusters` (possibly empty). Raises ValueError only for wrong shapes.
@@ -263,10 +358,14 @@ def cluster_point_cloud(
     points = _check_points(points)
     ee = _check_ee(ee_position)
     num_points = points.shape[0]
+    mask = _check_robot_mask(robot_mask, num_points)
     keep = np.isfinite(points).all(axis=1)
-    if ee is not None and np.isfinite(ee).all() and params.ee_exclusion_radius > 0:
+    if mask is not None:
+        keep &= ~mask
+    elif ee is not None and np.isfinite(ee).all() and params.ee_exclusion_radius > 0:
         keep &= np.linalg.norm(points - ee, axis=1) > params.ee_exclusion_radius
     kept_index = np.flatnonzero(keep)
+    kept_index = kept_index[~support_plane_mask(points[kept_index], params.support_plane_max_z, params.eps)]
     if kept_index.size < params.min_samples:
         return _empty_clusters(num_points)
 
@@ -329,9 +428,13 @@ def robot_cluster_flags(clusters: Clusters, ee_position: np.ndarray | None, para
 
 
 def target_candidate_flags(
-    clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams
+    clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams, robot_masked: bool = False
 ) -> np.ndarray:
-    """(N,) bool: clusters eligible as the target (compact, inside the target region, not the arm)."""
+    """(N,) bool: clusters eligible as the target (compact, inside the target region, not the arm).
+
+    ``robot_masked``: the robot's points were removed by its mask, so no cluster is the arm and
+    :func:`robot_cluster_flags` is not applied.
+    """
     if len(clusters) == 0:
         return np.zeros(0, dtype=bool)
     compact = clusters.radii <= params.max_target_radius
@@ -339,23 +442,27 @@ def target_candidate_flags(
         (clusters.centroids >= np.asarray(params.target_region_low))
         & (clusters.centroids <= np.asarray(params.target_region_high))
     ).all(axis=1)
-    return compact & in_region & ~robot_cluster_flags(clusters, ee_position, params)
+    flags = compact & in_region
+    return flags if robot_masked else flags & ~robot_cluster_flags(clusters, ee_position, params)
 
 
-def select_target(clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams) -> int:
+def select_target(
+    clusters: Clusters, ee_position: np.ndarray | None, params: GeometryParams, robot_masked: bool = False
+) -> int:
     """Index of the target cluster, or -1 when no cluster qualifies. Never reads simulator state.
 
     Heuristic (documented choice; the paper does not specify one):
 
     1. Candidates are compact (radius <= ``max_target_radius``) clusters with their centroid
        in the target region (``target_region_low/high``) that are not the arm
-       (:func:`robot_cluster_flags`). Walls, shelves, boxes and machine bodies are large; arm
-       links are attached to the gripper and high; rim fragments lie outside the region.
+       (:func:`robot_cluster_flags`, skipped when ``robot_masked``). Walls, shelves, boxes and
+       machine bodies are large; arm links are attached to the gripper and high; rim fragments lie
+       outside the region.
     2. Among candidates, the one whose nearest point is closest to the grasp point
        (``ee + grasp_offset``, between the fingertips) wins: the manipulated object is small and
        the fingertips approach it.
     """
-    flags = target_candidate_flags(clusters, ee_position, params)
+    flags = target_candidate_flags(clusters, ee_position, params, robot_masked)
     if not flags.any():
         return -1
     ee = _check_ee(ee_position)
@@ -368,47 +475,126 @@ def select_target(clusters: Clusters, ee_position: np.ndarray | None, params: Ge
     return int(np.argmin(cost))
 
 
-def _fallback_target(points: np.ndarray, ee: np.ndarray, params: GeometryParams) -> tuple[np.ndarray, bool]:
-    """Target when no cluster qualifies (see :func:`geometric_feature_vector`), and whether it
-    is the grasp point."""
+@dataclasses.dataclass(frozen=True)
+class TargetChoice:
+    """What :func:`choose_target` picked.
+
+    Attributes:
+        position: (3,) c_target (m).
+        radius: max distance of its points from ``position`` (0 for a point target).
+        valid: True when the target is a cluster or a fixture part (feature ``target_valid``).
+        cluster_index: index into the clusters of the chosen cluster (or of the fixture the part
+            belongs to), -1 for a point target.
+        kind: ``"cluster"``, ``"part"``, ``"held"`` (the grasp point, gripper closed on
+            something), ``"at_gripper"`` (the grasp point, points inside the exclusion sphere),
+            ``"nearest_point"`` or ``"end_effector"``.
+    """
+
+    position: np.ndarray
+    radius: float
+    valid: bool
+    cluster_index: int
+    kind: str
+
+
+def _fixture_part(
+    points: np.ndarray, clusters: Clusters, grasp_point: np.ndarray, params: GeometryParams, exclude: np.ndarray
+) -> tuple[int, np.ndarray, float, float] | None:
+    """(cluster, part centroid, part radius, distance to the grasp point) of the nearest fixture
+    part (rule in :func:`geometric_feature_vector`), or None."""
+    if params.fixture_part_radius <= 0:
+        return None
+    low, high = np.asarray(params.target_region_low), np.asarray(params.target_region_high)
+    best = None
+    for index in np.flatnonzero((clusters.radii > params.max_target_radius) & ~exclude):
+        members = points[clusters.labels == index]
+        distances = np.linalg.norm(members - grasp_point, axis=1)
+        nearest = members[int(np.argmin(distances))]
+        if not ((nearest >= low).all() and (nearest <= high).all()):
+            continue
+        if best is None or distances.min() < best[3]:
+            part = members[np.linalg.norm(members - nearest, axis=1) <= params.fixture_part_radius]
+            centroid = part.mean(axis=0)
+            best = (int(index), centroid, float(np.linalg.norm(part - centroid, axis=1).max()), float(distances.min()))
+    return best
+
+
+def choose_target(
+    points: np.ndarray,
+    clusters: Clusters,
+    ee: np.ndarray,
+    params: GeometryParams,
+    *,
+    robot_masked: bool = False,
+    gripper_opening: float | None = None,
+) -> TargetChoice:
+    """c_target of one cloud by the rule of :func:`geometric_feature_vector` (finite ``ee``)."""
+    grasp_point = ee + np.asarray(params.grasp_offset)
+    index = select_target(clusters, ee, params, robot_masked)
+    if index >= 0:
+        return TargetChoice(clusters.centroids[index].copy(), float(clusters.radii[index]), True, index, "cluster")
+    exclude = np.zeros(len(clusters), dtype=bool) if robot_masked else robot_cluster_flags(clusters, ee, params)
+    part = _fixture_part(points, clusters, grasp_point, params, exclude) if len(clusters) else None
+    held = gripper_opening is not None and np.isfinite(gripper_opening) and gripper_opening < params.held_opening
+    if held:
+        if part is not None and part[3] <= params.hold_distance:
+            return TargetChoice(part[1], part[2], True, part[0], "part")
+        return TargetChoice(grasp_point, 0.0, False, -1, "held")
+    if part is not None:
+        return TargetChoice(part[1], part[2], True, part[0], "part")
     finite = points[np.isfinite(points).all(axis=1)]
     if finite.shape[0] == 0:
-        return ee.copy(), False
+        return TargetChoice(ee.copy(), 0.0, False, -1, "end_effector")
     distances = np.linalg.norm(finite - ee, axis=1)
     if (distances <= params.ee_exclusion_radius).any():
         # Something is at the gripper: the object it holds or touches was removed with the
         # fingers, and sits between the fingertips.
-        return ee + np.asarray(params.grasp_offset), True
-    return finite[int(np.argmin(distances))].copy(), False
+        return TargetChoice(grasp_point, 0.0, False, -1, "at_gripper")
+    return TargetChoice(finite[int(np.argmin(distances))].copy(), 0.0, False, -1, "nearest_point")
 
 
 def geometric_feature_vector(
-    points: np.ndarray, ee_position: np.ndarray, params: GeometryParams
+    points: np.ndarray,
+    ee_position: np.ndarray,
+    params: GeometryParams,
+    *,
+    robot_mask: np.ndarray | None = None,
+    gripper_opening: float | None = None,
 ) -> GeometricFeatures:
     """Fixed-size geometric conditioning features of eq. (2) for one cloud.
 
-    Layout in the module docstring. Fallbacks (never raised, counted in
-    :data:`FALLBACK_COUNTS`, logged rate-limited):
+    Layout in the module docstring. Target rule (:func:`choose_target`, first that applies):
 
-    - non-finite points are dropped ("non_finite_points");
-    - empty cloud ("empty_cloud"), no DBSCAN cluster ("no_cluster") or no eligible cluster
-      ("no_target_candidate"): target_radius = 0, target_valid = 0 and c_target is
-      (a) the grasp point ``ee + grasp_offset`` if some cloud point lies inside the exclusion
-      sphere -- the gripper is visible, and an object it holds or touches was cut away with the
-      fingers. Measured on Meta-World scripted episodes: with the hand within 10 cm of the
-      object, the object centre is within 3 cm of this point in 86-97% of frames on 12 of 14
-      tasks (not soccer, where the ball is pushed ahead of the fingers, nor handle-pull). This
-      case, the normal state while holding an object, is also counted (and flagged in
-      ``warnings``) as "target_at_gripper" but not logged;
-      (b) otherwise the nearest finite point to the end-effector;
-      (c) the end-effector itself if the cloud has no finite point;
-    - a non-finite ``ee_position`` is replaced by zeros (the state is then meaningless anyway,
-      but the vector stays finite).
+    1. ``"cluster"``: the compact cluster nearest the grasp point (:func:`select_target`),
+       target_valid = 1.
+    2. ``"part"`` / ``"held"``: the gripper is closed on something (``gripper_opening <
+       params.held_opening``) and no compact cluster is left: the fixture part
+       (``fixture_part_radius``) within ``hold_distance`` of the grasp point if there is one
+       (a grasped handle, target_valid = 1), else the grasp point ``ee + grasp_offset`` (the held
+       object, masked with the hand or hidden by it; target_valid = 0).
+    3. ``"part"``: the part of the nearest large cluster within ``fixture_part_radius`` of its
+       point nearest the grasp point (a handle on its box), target_valid = 1.
+    4. Fallbacks (target_radius = 0, target_valid = 0): the grasp point if some cloud point lies
+       inside the exclusion sphere (the gripper is visible, an object it holds or touches sits
+       between the fingertips), else the nearest finite point to the end-effector, else the
+       end-effector itself.
+
+    Per-task hit rates of this rule (within 3 cm of the true object, by phase) are printed by
+    ``benchmarks/bench_geometry.py``. Never raised, counted in :data:`FALLBACK_COUNTS`, logged
+    rate-limited: non-finite points are dropped ("non_finite_points"); empty cloud
+    ("empty_cloud"), no DBSCAN cluster ("no_cluster") or no target cluster or part
+    ("no_target_candidate"); the grasp-point cases of 2 and 4 are the normal state while holding
+    an object: counted (and flagged in ``warnings``) as "target_at_gripper" but not logged; a
+    non-finite ``ee_position`` is replaced by zeros (the state is then meaningless anyway, but the
+    vector stays finite).
 
     Args:
         points: (P, 3) world-frame points (m).
         ee_position: (3,) end-effector translation T_r (m).
         params: geometry parameters (K = ``params.max_clusters``).
+        robot_mask: (P,) 1 where a point lies on the robot (``observation.pointcloud_robot_mask``),
+            or None: the exclusion sphere and :func:`robot_cluster_flags` stand in for it.
+        gripper_opening: ``observation.state[params.gripper_state_index]``, or None (rule 2 off).
 
     Raises:
         ValueError: only for wrong shapes.
@@ -428,28 +614,25 @@ def geometric_feature_vector(
         warnings.append("non_finite_points")
         _record_fallback("non_finite_points", f"{int((~finite).sum())} of {points.shape[0]} dropped")
 
-    clusters = cluster_point_cloud(points, params, ee)
-    target_index = select_target(clusters, ee, params)
+    if not params.use_robot_mask:
+        robot_mask = None
+    clusters = cluster_point_cloud(points, params, ee, robot_mask)
+    choice = choose_target(
+        points, clusters, ee, params, robot_masked=robot_mask is not None, gripper_opening=gripper_opening
+    )
+    target_index = choice.cluster_index if choice.kind == "cluster" else -1
     num_slots = params.max_clusters
     vector = np.zeros(geometric_feature_dim(num_slots), dtype=np.float64)
-
-    if target_index >= 0:
-        target = clusters.centroids[target_index]
-        target_radius = float(clusters.radii[target_index])
-        target_valid = 1.0
-    else:
-        target, at_gripper = _fallback_target(points, ee, params)
-        if points.shape[0] > 0 and finite.any():
-            reason = "no_cluster" if len(clusters) == 0 else "no_target_candidate"
-            warnings.append(reason)
-            if at_gripper:
-                # The normal state while holding or pushing an object: counted, not logged.
-                warnings.append("target_at_gripper")
-                FALLBACK_COUNTS["target_at_gripper"] += 1
-            else:
-                _record_fallback(reason)
-        target_radius = 0.0
-        target_valid = 0.0
+    target, target_radius, target_valid = choice.position, choice.radius, float(choice.valid)
+    if not choice.valid and points.shape[0] > 0 and finite.any():
+        reason = "no_cluster" if len(clusters) == 0 else "no_target_candidate"
+        warnings.append(reason)
+        if choice.kind in ("held", "at_gripper"):
+            # The normal state while holding or pushing an object: counted, not logged.
+            warnings.append("target_at_gripper")
+            FALLBACK_COUNTS["target_at_gripper"] += 1
+        else:
+            _record_fallback(reason)
 
     vector[_TARGET] = target
     vector[_EE] = ee
@@ -503,8 +686,15 @@ def split_geometric_features(vector: torch.Tensor, max_clusters: int) -> dict[st
     }
 
 
-def geometric_features_batch(points: torch.Tensor, ee_position: torch.Tensor, params: GeometryParams) -> torch.Tensor:
-    """Batched :func:`geometric_feature_vector`: (B, P, 3), (B, 3) -> (B, D) float32.
+def geometric_features_batch(
+    points: torch.Tensor,
+    ee_position: torch.Tensor,
+    params: GeometryParams,
+    robot_mask: torch.Tensor | None = None,
+    gripper_opening: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Batched :func:`geometric_feature_vector`: (B, P, 3), (B, 3) [, (B, P) robot mask, (B,)
+    gripper opening] -> (B, D) float32.
 
     Loops over the batch on CPU with numpy (DBSCAN has no batched form); the result is put on
     ``points.device``.
@@ -517,7 +707,21 @@ def geometric_features_batch(points: torch.Tensor, ee_position: torch.Tensor, pa
         )
     points_np = points.detach().to("cpu", torch.float64).numpy()
     ee_np = ee_position.detach().to("cpu", torch.float64).numpy()
-    results = [geometric_feature_vector(points_np[b], ee_np[b], params) for b in range(points_np.shape[0])]
+    batch = points_np.shape[0]
+    if robot_mask is not None and tuple(robot_mask.shape) != tuple(points.shape[:2]):
+        raise ValueError(f"robot_mask must have shape {tuple(points.shape[:2])}, got {tuple(robot_mask.shape)}")
+    if gripper_opening is not None and tuple(gripper_opening.shape) != (batch,):
+        raise ValueError(f"gripper_opening must have shape ({batch},), got {tuple(gripper_opening.shape)}")
+    masks = None if robot_mask is None else robot_mask.detach().to("cpu", torch.float32).numpy()
+    openings = None if gripper_opening is None else gripper_opening.detach().to("cpu", torch.float64).numpy()
+    results = [
+        geometric_feature_vector(
+            points_np[b], ee_np[b], params,
+            robot_mask=None if masks is None else masks[b],
+            gripper_opening=None if openings is None else float(openings[b]),
+        )
+        for b in range(batch)
+    ]
     dim = geometric_feature_dim(params.max_clusters)
     out = np.stack([r.vector for r in results]) if results else np.zeros((0, dim), dtype=np.float32)
     return torch.from_numpy(out).to(points.device)

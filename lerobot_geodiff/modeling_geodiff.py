@@ -878,8 +878,8 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
     meta = read_geodiff_meta(root, required=False) if root is not None else None  # schema-checked
     if meta is not None:
         stats = meta
-        _check_geometry_params(config, stats.get("geometry_params"))
         _check_action_space(config, stats)
+        _check_geometry_params(config, stats.get("geometry_params"))
     if config.sigma_s is not None and config.d_max is not None:
         return
     if not stats and root is not None and config.needs_geometry:

@@ -108,7 +108,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     pointcloud_key: str = "observation.pointcloud"
     geometry_key: str = "observation.geometry"
     num_points: int = 512
-    workspace_low: tuple[float, float, float] = (-0.7, 0.2, -0.1)
+    workspace_low: tuple[float, float, float] = (-0.7, 0.21, -0.1)
     workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
     support_plane_removal: bool = True
     # ``dataclasses.asdict(depth_cloud.SupportPlaneParams)``.
@@ -286,8 +286,25 @@ class GeometricFeaturesProcessorStep(ObservationProcessorStep):
         lead_shape, num_points = cloud.shape[:-2], cloud.shape[-2]
         rows = math.prod(lead_shape)  # explicit sizes: a 0-point cloud has 0 elements
         flat_cloud = cloud.reshape(rows, num_points, 3)
-        flat_ee = self.end_effector_positions(state.reshape(rows, state.shape[-1]))
-        features = geometry.geometric_features_batch(flat_cloud, flat_ee, self._params)
+        flat_state = state.reshape(rows, state.shape[-1])
+        flat_ee = self.end_effector_positions(flat_state)
+        robot_mask = observation.get(OBS_POINTCLOUD_ROBOT_MASK)
+        if robot_mask is not None:
+            robot_mask = torch.as_tensor(robot_mask)
+            if tuple(robot_mask.shape) != tuple(cloud.shape[:-1]):
+                raise GeodiffInputError(
+                    f"`{OBS_POINTCLOUD_ROBOT_MASK}` has shape {tuple(robot_mask.shape)}; it must be one flag per "
+                    f"point of `{self.pointcloud_key}` {tuple(cloud.shape)}: {tuple(cloud.shape[:-1])}."
+                )
+            robot_mask = robot_mask.reshape(rows, num_points)
+        index = self._params.gripper_state_index
+        if index is not None and index >= flat_state.shape[-1]:
+            raise GeodiffInputError(
+                f"gripper_state_index={index} but `{OBS_STATE}` has {flat_state.shape[-1]} entries; set "
+                "--policy.gripper_state_index to the gripper's entry, or null when the state has none."
+            )
+        opening = None if index is None else flat_state[:, index]
+        features = geometry.geometric_features_batch(flat_cloud, flat_ee, self._params, robot_mask, opening)
         observation = dict(observation)
         observation[self.geometry_key] = features.reshape(*lead_shape, features.shape[-1]).to(cloud.device)
         return observation

@@ -180,7 +180,9 @@ def test_tiny_dataset_round_trip(tiny_dataset):
     assert np.isfinite(cloud).all() and np.isfinite(state).all()
     params = adroit_dataset.adroit_geometry_params()
     np.testing.assert_allclose(
-        frame["observation.geometry"].numpy(), geometric_feature_vector(cloud, state[:3], params).vector, atol=1e-6
+        frame["observation.geometry"].numpy(),
+        geometric_feature_vector(cloud, state[:3], params, robot_mask=frame["observation.pointcloud_robot_mask"].numpy()).vector,
+        atol=1e-6,
     )
     assert np.abs(frame["action"].numpy()).max() <= 1.0
     # Frame t's observation is the state the expert chose action t in: the palm is the FK of the joints.
@@ -219,12 +221,13 @@ def test_default_geometry_preset_is_accepted_by_the_policy(tiny_dataset):
     from lerobot_geodiff.modeling_geodiff import _check_geometry_params
 
     recorded = load_geodiff_meta(tiny_dataset)["geometry_params"]
-    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10), recorded)
+    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, gripper_state_index=None), recorded)
+    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, action_space="joint", kinematics_task="door"), recorded)
     with pytest.raises(ValueError, match="ee_exclusion_radius"):
-        _check_geometry_params(GeodiffConfig(), recorded)
+        _check_geometry_params(GeodiffConfig(gripper_state_index=None), recorded)
     table = json.loads(json.dumps(dataclasses.asdict(adroit_dataset.adroit_geometry_params("table"))))
     with pytest.raises(ValueError, match="target_region"):
-        _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10), table)
+        _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, gripper_state_index=None), table)
 
 
 def test_policy_refuses_to_read_joint_actions_as_end_effector_deltas(tiny_dataset):

@@ -3,6 +3,7 @@ equality with the Meta-World env's own cloud, saved-pipeline (live) use, end-eff
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -14,6 +15,7 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_geodiff import depth_cloud
+from lerobot_geodiff.geometry import GeometryParams
 from lerobot_geodiff.calibration import Calibration, CalibrationError, CameraCalibration, mujoco_camera_calibration
 from lerobot_geodiff.input_checks import GeodiffInputError
 from lerobot_geodiff.processor_geodiff import (
@@ -391,10 +393,11 @@ def test_end_effector_from_kinematics_matches_the_state_path(tmp_path, monkeypat
     cloud, _ = synthetic_scene(rng)
     joints = np.array([[30.0, -60.0], [10.0, 20.0]])
     ee = np.stack([StubKinematics(None, "tip").forward_kinematics(q)[:3, 3] for q in joints])
-    by_state = GeometricFeaturesProcessorStep().observation(
+    no_gripper = {**dataclasses.asdict(GeometryParams()), "gripper_state_index": None}  # the state has none
+    by_state = GeometricFeaturesProcessorStep(geometry_params=no_gripper).observation(
         {"observation.pointcloud": torch.from_numpy(np.stack([cloud, cloud])), "observation.state": torch.from_numpy(ee).float()}
     )
-    by_fk = GeometricFeaturesProcessorStep(ee_from="kinematics", ee_urdf_path=str(urdf), ee_frame="tip",
+    by_fk = GeometricFeaturesProcessorStep(geometry_params=no_gripper, ee_from="kinematics", ee_urdf_path=str(urdf), ee_frame="tip",
                                            ee_joint_slice=(1, 3)).observation(
         {"observation.pointcloud": torch.from_numpy(np.stack([cloud, cloud])),
          "observation.state": torch.from_numpy(np.column_stack([np.zeros(2), joints])).float()}

@@ -21,6 +21,7 @@ from lerobot_geodiff.geometry import (
     obstacle_mask,
     robot_cluster_flags,
     select_target,
+    support_plane_mask,
     split_geometric_features,
 )
 
@@ -257,9 +258,10 @@ def test_no_cluster_falls_back_to_grasp_point_or_nearest_point():
     at_gripper = geometric_feature_vector(with_gripper, ee, PARAMS)
     _assert_fallback(at_gripper, grasp_point, "target_at_gripper")
     assert "no_cluster" in at_gripper.warnings
-    # Only fixtures: clusters exist, none eligible; the others are still reported.
+    # Only fixtures, the fixture-part rule off: clusters exist, none eligible; the others are
+    # still reported.
     wall = slab((-0.1, 0.75, 0.0), (0.1, 0.76, 0.25))
-    features = geometric_feature_vector(wall, ee, PARAMS)
+    features = geometric_feature_vector(wall, ee, dataclasses.replace(PARAMS, fixture_part_radius=0.0))
     assert features.fallback and "no_target_candidate" in features.warnings
     parts = split_geometric_features(torch.from_numpy(features.vector), PARAMS.max_clusters)
     assert parts["mask"].tolist() == [True, False, False, False]
@@ -371,3 +373,106 @@ def test_obstacle_mask_removes_robot_target_and_non_finite():
         obstacle_mask(points, target, torch.tensor([[0.02]]), target_margin=0.02)
     with pytest.raises(ValueError, match="robot_mask"):
         obstacle_mask(points, target, radius, target_margin=0.02, robot_mask=robot[:, :3])
+
+
+# ---------------------------------------------------------------- target rule: parts, planes, mask, held
+
+
+def _box_with_handle():
+    """A 20 cm box (a fixture) with a 2 cm thick bar protruding 12 cm towards -y (the handle)."""
+    box = slab((-0.1, 0.8, 0.0), (0.1, 1.0, 0.2), step=0.02)
+    handle = slab((-0.01, 0.68, 0.05), (0.01, 0.8, 0.07), step=0.01)
+    return np.concatenate([box, handle]), np.array([0.0, 0.68 + 0.06, 0.06])  # handle centre of its 4 cm tip
+
+
+def test_a_handle_on_its_box_is_the_target_part_of_the_fixture():
+    cloud, _ = _box_with_handle()
+    ee = np.array([0.0, 0.55, 0.105])  # grasp point (0, 0.55, 0.06): 13 cm in front of the handle tip
+    features = geometric_feature_vector(cloud, ee, PARAMS)
+    parts = split_geometric_features(torch.from_numpy(features.vector), PARAMS.max_clusters)
+    assert not features.fallback and features.target_index == -1  # a part, not a whole cluster
+    # The part: the handle points within 4 cm of its tip (0, 0.68, 0.06), y in [0.68, 0.72]
+    # (the box's centroid is at y = 0.9).
+    target = parts["target"].numpy()
+    np.testing.assert_allclose(target[[0, 2]], [0.0, 0.06], atol=1e-6)
+    assert 0.685 < target[1] < 0.715
+    assert float(parts["target_radius"]) <= PARAMS.fixture_part_radius + 1e-6
+    # Without the rule the box-and-handle is one large cluster: no target.
+    off = geometric_feature_vector(cloud, ee, dataclasses.replace(PARAMS, fixture_part_radius=0.0))
+    assert off.fallback
+
+
+def test_an_object_on_a_bin_floor_is_found_once_the_floor_is_removed():
+    floor = slab((-0.2, 0.6, 0.01), (0.0, 0.8, 0.01), step=0.015)  # 14 x 14 points, z = 1 cm
+    puck = np.array([[-0.1, 0.7, 0.02], [-0.09, 0.7, 0.03], [-0.1, 0.71, 0.03], [-0.11, 0.7, 0.03], [-0.1, 0.69, 0.04]])
+    cloud = np.concatenate([floor, puck])
+    ee = np.array([0.0, 0.6, 0.25])
+    features = geometric_feature_vector(cloud, ee, PARAMS)
+    assert not features.fallback
+    np.testing.assert_allclose(features.vector[:3], puck.mean(axis=0), atol=1e-9)
+    assert (features.clusters.labels[: len(floor)] == -1).all()
+    # A plane higher than support_plane_max_z (a shelf board) stays: the puck merges into it.
+    kept = geometric_feature_vector(cloud, ee, dataclasses.replace(PARAMS, support_plane_max_z=0.0))
+    assert kept.target_index == -1 and not np.allclose(kept.vector[:3], puck.mean(axis=0), atol=0.01)
+
+
+def test_separate_objects_at_one_height_are_not_a_plane():
+    blobs = [blob((x, 0.7, 0.02)) for x in (-0.15, 0.0, 0.15)]  # 30 cm apart in x, each 2 cm wide
+    cloud = np.concatenate(blobs)
+    assert not support_plane_mask(cloud, 0.03, PARAMS.eps).any()
+    floor = slab((-0.2, 0.6, 0.0), (0.0, 0.8, 0.0), step=0.02)
+    removed = support_plane_mask(np.concatenate([floor, cloud]), 0.03, PARAMS.eps)
+    assert removed[: len(floor)].all()
+
+
+def test_robot_mask_replaces_the_exclusion_sphere():
+    ee = np.array([0.0, 0.6, 0.1])
+    fingers = slab((-0.01, 0.58, 0.02), (0.01, 0.62, 0.09), step=0.01)  # the gripper, down to the object
+    cube = blob((0.0, 0.6, 0.0), half_width=0.01)  # touching the fingertips
+    far = blob((0.3, 0.8, 0.02))
+    cloud = np.concatenate([fingers, cube, far])
+    mask = np.zeros(len(cloud))
+    mask[: len(fingers)] = 1
+    features = geometric_feature_vector(cloud, ee, dataclasses.replace(PARAMS, ee_exclusion_radius=0.0), robot_mask=mask)
+    np.testing.assert_allclose(features.vector[:3], [0.0, 0.6, 0.0], atol=1e-9)
+    assert (features.clusters.labels[: len(fingers)] == -1).all()
+    # Without the mask and with no exclusion, fingers and cube are one cluster.
+    merged = geometric_feature_vector(cloud, ee, dataclasses.replace(PARAMS, ee_exclusion_radius=0.0))
+    assert not np.allclose(merged.vector[:3], [0.0, 0.6, 0.0], atol=0.01)
+    with pytest.raises(ValueError, match="robot_mask"):
+        geometric_feature_vector(cloud, ee, PARAMS, robot_mask=mask[:-1])
+
+
+def test_a_closed_gripper_targets_its_grasp_point_or_the_handle_it_holds():
+    wall = slab((-0.1, 0.85, 0.0), (0.1, 0.86, 0.25))
+    ee = np.array([0.0, 0.6, 0.2])
+    grasp_point = ee + np.asarray(PARAMS.grasp_offset)
+    opened = geometric_feature_vector(wall, ee, PARAMS, gripper_opening=1.0)
+    assert not opened.fallback and opened.vector[1] > 0.84  # the wall's nearest part
+    held = geometric_feature_vector(wall, ee, PARAMS, gripper_opening=0.4)
+    assert held.fallback and "target_at_gripper" in held.warnings
+    np.testing.assert_allclose(held.vector[:3], grasp_point, atol=1e-6)
+    # A compact object in view still wins over the held rule.
+    cube = blob((0.2, 0.7, 0.02))
+    with_cube = geometric_feature_vector(np.concatenate([wall, cube]), ee, PARAMS, gripper_opening=0.4)
+    np.testing.assert_allclose(with_cube.vector[:3], [0.2, 0.7, 0.02], atol=1e-9)
+    # Holding the handle: the part within hold_distance of the grasp point.
+    cloud, _ = _box_with_handle()
+    ee_at_handle = np.array([0.0, 0.66, 0.105])
+    no_robot = np.zeros(len(cloud))  # a mask instead of the exclusion sphere, which would cut the handle
+    grasped = geometric_feature_vector(cloud, ee_at_handle, PARAMS, robot_mask=no_robot, gripper_opening=0.3)
+    assert not grasped.fallback and 0.685 < grasped.vector[1] < 0.715
+
+
+def test_batch_passes_mask_and_gripper_per_item():
+    wall = slab((-0.1, 0.85, 0.0), (0.1, 0.86, 0.25))
+    ee = np.array([0.0, 0.6, 0.2])
+    points = torch.from_numpy(np.stack([wall, wall]))
+    mask = torch.zeros(2, len(wall))
+    mask[1, :] = 1.0  # everything is the robot in the second item
+    out = geometric_features_batch(
+        points, torch.from_numpy(np.stack([ee, ee])), PARAMS, robot_mask=mask, gripper_opening=torch.tensor([0.4, 1.0])
+    )
+    np.testing.assert_allclose(out[0].numpy(), geometric_feature_vector(wall, ee, PARAMS, robot_mask=mask[0].numpy(), gripper_opening=0.4).vector)
+    np.testing.assert_allclose(out[1].numpy(), geometric_feature_vector(wall, ee, PARAMS, robot_mask=mask[1].numpy(), gripper_opening=1.0).vector)
+    assert out[0, 8] == 0.0 and out[1, 8] == 0.0

@@ -102,7 +102,8 @@ def test_frame_t_observation_is_the_one_action_t_was_chosen_from(tiny_dataset):
             np.testing.assert_allclose(frame["observation.state"].numpy(), observation["agent_pos"], atol=1e-6)
             np.testing.assert_allclose(frame["observation.pointcloud"].numpy(), observation["pointcloud"], atol=1e-6)
             expected_geometry = geometric_feature_vector(
-                observation["pointcloud"], observation["agent_pos"][:3], GeometryParams()
+                observation["pointcloud"], observation["agent_pos"][:3], GeometryParams(),
+                robot_mask=observation["pointcloud_robot_mask"], gripper_opening=float(observation["agent_pos"][3]),
             ).vector
             np.testing.assert_allclose(frame["observation.geometry"].numpy(), expected_geometry, atol=1e-5)
             np.testing.assert_allclose(frame["label.target_position"].numpy(), env.object_position(), atol=1e-6)

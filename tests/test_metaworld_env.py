@@ -176,18 +176,20 @@ def test_raised_table_is_estimated_and_cut():
         # sweep-into's table top (with the hole the puck goes into) is at z = 5 cm.
         assert abs(env.table_height - 0.05) < 2e-3
         dense = env._cloud_renderer.cropped_points(env.unwrapped_metaworld.data)
-        assert (dense[:, 2] > 0.05).all() and len(dense) < 3000  # the table plane itself is gone
+        # The table plane itself is gone (what is below it, inside the hole, stays).
+        assert (np.abs(dense[:, 2] - env.table_height) > 0.005).all() and len(dense) < 3000
         assert nearest_cloud_distance(observation["pointcloud"], env.object_position()) < VISIBILITY_TOLERANCE
     finally:
         env.close()
 
 
-def test_pick_out_of_hole_hides_the_peg_at_reset():
-    """Documented in the env's module docstring: the peg sits below the raised table's surface cut."""
+def test_pick_out_of_hole_shows_the_peg_in_its_hole():
+    """The peg sits 3 cm below the raised table's top: the surface cut keeps what is below it."""
     env = MetaworldPointCloudEnv("pick-out-of-hole-v3", num_points=256)
     try:
         observation, _ = env.reset(seed=0)
-        assert nearest_cloud_distance(observation["pointcloud"], env.object_position()) > 0.1
+        assert env.object_position()[2] < env.table_height - 0.02
+        assert nearest_cloud_distance(observation["pointcloud"], env.object_position()) < VISIBILITY_TOLERANCE
     finally:
         env.close()
 

@@ -164,7 +164,10 @@ def adroit_geometry_params(preset: str = "policy"):
 
     if preset not in GEOMETRY_PRESETS:
         raise ValueError(f"geometry preset must be one of {GEOMETRY_PRESETS}, got {preset!r}")
-    wanted: dict[str, Any] = {"eps": 0.05, "min_samples": 3, "ee_exclusion_radius": 0.10, "max_clusters": 4}
+    # Adroit's state holds joint angles, no gripper opening: the held rule is off.
+    wanted: dict[str, Any] = {
+        "eps": 0.05, "min_samples": 3, "ee_exclusion_radius": 0.10, "max_clusters": 4, "gripper_state_index": None,
+    }
     if preset == "table":
         wanted.update(
             max_target_radius=0.15,

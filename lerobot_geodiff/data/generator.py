@@ -218,8 +218,14 @@ def append_observation(columns: dict[str, list], observation: dict[str, np.ndarr
     columns[OBS_POINTCLOUD].append(cloud)
     columns[OBS_POINTCLOUD_ROBOT_MASK].append(observation["pointcloud_robot_mask"])
     columns["observation.state"].append(observation["agent_pos"])
+    state = observation["agent_pos"]
+    index = geometry_params.gripper_state_index
+    opening = None if index is None else float(state[index])
     columns[OBS_GEOMETRY].append(
-        geometric_feature_vector(cloud[:, :3], observation["agent_pos"][:3], geometry_params).vector
+        geometric_feature_vector(
+            cloud[:, :3], state[:3], geometry_params,
+            robot_mask=observation["pointcloud_robot_mask"], gripper_opening=opening,
+        ).vector
     )
     if "observation.image" in columns:
         columns["observation.image"].append(observation["pixels"])

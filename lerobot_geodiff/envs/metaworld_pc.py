@@ -55,16 +55,19 @@ Depth only, 128 x 128, from Meta-World's ``corner2`` camera, moved by default to
 (0.75, 0.075, 0.7) as LeRobot's metaworld env (and DP3) do, which brings it closer to the table.
 Sites (goal markers) are not rendered, and neither is the table's 12 cm rim ("RetainingWall",
 moved to a hidden geom group; it would otherwise be about half of the cropped points and is static
-furniture, like the table top). The crop box is x in (-0.7, 0.7), y in (0.2, 1.2), z < 0.8 m and
-z > table top + 5 mm, a cut that removes the table surface, before farthest-point sampling. The
+furniture, like the table top). The crop box is x in (-0.7, 0.7), y in (0.21, 1.2) (the table's
+front face, at y = 0.2, is left out: it took 55-140 of the 512 points), z in (-0.1, 0.8) m, and the
+table surface, |z - table top| <= 5 mm, is cut (what lies below the top, the inside of
+pick-out-of-hole's hole, stays), before farthest-point sampling. The
 table top is found from the first depth frame (the dominant horizontal plane, see
 :func:`~lerobot_geodiff.envs.pointcloud.estimate_table_height`): z = 0 for most tasks, 5 cm for
 hand-insert and sweep-into, 5.4 cm for pick-out-of-hole (tables with a hole); ``table_z`` fixes it. The robot arm is part of the cloud, as in the paper's
 Fig. 3.
 
 Object visibility from ``corner2``: the task object (Meta-World ``obs[4:7]``) has a cloud point
-within 3 cm at reset on 44 of 50 tasks; pick-out-of-hole's peg is hidden until lifted. Asserted
-by ``tests/test_metaworld_env.py`` (pick-place, push, reach, sweep-into); the per-task distances
+within 3 cm at reset on 44 of 50 tasks (measured before the surface cut kept what lies below the
+table top; pick-out-of-hole's peg, inside its hole, is now visible too). Asserted by
+``tests/test_metaworld_env.py`` (pick-place, push, reach, sweep-into, pick-out-of-hole); the per-task distances
 are measured and printed by ``benchmarks/bench_metaworld_data.py``.
 
 Compatibility
@@ -162,7 +165,7 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
 
     DEFAULTS = {
         "camera_names": ("corner2",),
-        "workspace_low": (-0.7, 0.2, -0.1),
+        "workspace_low": (-0.7, 0.21, -0.1),
         "workspace_high": (0.7, 1.2, 0.8),
         "episode_length": METAWORLD_MAX_PATH_LENGTH,
     }
@@ -299,7 +302,7 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
     fps: int = METAWORLD_FPS
     episode_length: int = METAWORLD_MAX_PATH_LENGTH
     camera_names: str = "corner2"
-    workspace_low: tuple[float, float, float] = (-0.7, 0.2, -0.1)
+    workspace_low: tuple[float, float, float] = (-0.7, 0.21, -0.1)
     workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
     table_z: float | None = None
     lerobot_corner2_pose: bool = True

@@ -151,6 +151,15 @@ def farthest_point_sample(points: np.ndarray, num_points: int) -> np.ndarray:
     return points[indices].astype(np.float32)
 
 
+def off_table_mask(points_world: np.ndarray, table_z: float, margin: float) -> np.ndarray:
+    """(N,) bool: points more than ``margin`` above or below the table top ``table_z``.
+
+    The table surface is cut; what lies below it inside the crop box stays: the inside of a hole or
+    a sunken bin (pick-out-of-hole's peg sits 3 cm below its raised table top).
+    """
+    return np.abs(points_world[:, 2] - table_z) > margin
+
+
 def estimate_table_height(
     points_world: np.ndarray,
     low: Sequence[float],
@@ -191,11 +200,12 @@ class PointCloudCameraSpec:
         camera_names: MuJoCo camera names; clouds of several cameras are merged before sampling.
         height, width: depth image resolution in pixels (per camera).
         workspace_low, workspace_high: (3,) world-frame crop box, metres.
-        table_z: z of the table top, metres; points with z <= table_z + table_margin are removed.
+        table_z: z of the table top, metres; points with |z - table_z| <= table_margin are removed
+            (:func:`off_table_mask`; what lies below the top, inside a hole, stays).
             ``None``: estimated once from the first depth frame (:func:`estimate_table_height`),
             because Meta-World's table top is at z = 0 for most tasks but raised to 5 cm
             (hand-insert, sweep-into) or 5.4 cm (pick-out-of-hole) where the table has a hole.
-        table_margin: how far above the table top the surface cut sits, metres.
+        table_margin: half-width of the table-surface cut, metres.
         num_points: P, points per cloud after farthest-point sampling.
         use_rgb: also render colour and append rgb in [0, 1] to each point, giving (P, 6).
     """
@@ -259,18 +269,17 @@ class DepthPointCloudRenderer:
         return points_world, colors
 
     def cropped_points(self, data: mujoco.MjData) -> np.ndarray:
-        """All cameras' points inside the workspace box and above the table: (N, C), float64."""
+        """All cameras' points inside the workspace box and off the table surface: (N, C), float64."""
         rendered = [self.world_points(data, camera_id) for camera_id in self.camera_ids]
         if self.table_z is None:
             # The table is static: estimate its height once and reuse it for every frame.
             all_points = np.concatenate([points for points, _ in rendered], axis=0)
             estimate = estimate_table_height(all_points, self.spec.workspace_low, self.spec.workspace_high)
             self.table_z = 0.0 if estimate is None else estimate
-        low = np.array(self.spec.workspace_low, dtype=np.float64)
-        low[2] = max(low[2], self.table_z + self.spec.table_margin)
         kept = []
         for points_world, colors in rendered:
-            mask = workspace_mask(points_world, low, self.spec.workspace_high)
+            mask = workspace_mask(points_world, self.spec.workspace_low, self.spec.workspace_high)
+            mask &= off_table_mask(points_world, self.table_z, self.spec.table_margin)
             points = points_world[mask]
             if colors is not None:
                 points = np.concatenate([points, colors[mask]], axis=1)
