@@ -80,8 +80,8 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     root = Path(args.dataset)
     if not root.exists():
-        subprocess.run([sys.executable, "datasets_scripts/make_metaworld_dataset.py", "--tasks", "pick-place-v3",
-                        "--episodes", "10", "--output", str(root), "--repo-id", "local/bench"], check=True)
+        subprocess.run([sys.executable, "datasets_scripts/make_metaworld_dataset.py", "--tasks=pick-place-v3",
+                        "--episodes_per_task=10", f"--output={root}", "--repo_id=local/bench"], check=True)
     at = sorted({int(s) for s in args.at.split(",")})
     torch.manual_seed(0)
     print(f"dataset {root}; batch 64; lambdas as in GeodiffConfig unless --lambdas")

@@ -55,8 +55,8 @@ def main(argv: list[str] | None = None) -> dict:
     start = time.perf_counter()
     if not (dataset_root / "meta" / "info.json").is_file() or not (dataset_root / "meta" / "geodiff.json").is_file():
         run([sys.executable, str(REPO_ROOT / "datasets_scripts" / "make_metaworld_dataset.py"),
-             "--tasks", args.task, "--episodes", str(args.episodes), "--output", str(dataset_root),
-             "--repo-id", repo_id] + (["--resume"] if dataset_root.exists() else []))
+             f"--tasks={args.task}", f"--episodes_per_task={args.episodes}", f"--output={dataset_root}",
+             f"--repo_id={repo_id}"] + (["--resume=true"] if dataset_root.exists() else []))
     timings["dataset_s"] = time.perf_counter() - start
 
     start = time.perf_counter()

@@ -322,14 +322,14 @@ def test_existing_output_errors_overwrite_and_cli(tiny_dataset, tmp_path, capsys
     cli = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cli)
     # The CLI writes OUTPUT/<task>: the tiny dataset's parent makes OUTPUT/door exist already.
-    argv = ["--tasks", "door", "--output", str(tiny_dataset.parent), "--repo-id", "local/adroit_tiny_{task}", "--no-progress"]
+    argv = ["--tasks=door", f"--output={tiny_dataset.parent}", "--repo_id=local/adroit_tiny_{task}", "--show_progress=false"]
     assert cli.main(argv) == 2
     assert "already exist" in capsys.readouterr().err
-    assert cli.main(["--tasks", "relocate", "--output", str(tmp_path)]) == 2
-    assert cli.main(["--tasks", "door,pen", "--output", str(tmp_path), "--repo-id", "org/fixed"]) == 2
+    assert cli.main(["--tasks=relocate", f"--output={tmp_path}"]) == 2
+    assert cli.main(["--tasks=door,pen", f"--output={tmp_path}", "--repo_id=org/fixed"]) == 2
     assert "placeholder" in capsys.readouterr().err
 
-    # --overwrite regenerates (fake expert through the config: the CLI has no injection point).
+    # overwrite regenerates (fake expert through the config: the CLI has no injection point).
     fresh = tmp_path / "door"
     generate_adroit_dataset(tiny_config(fresh, expert=fake_expert({0})))
     generate_adroit_dataset(tiny_config(fresh, expert=fake_expert({0, 1}), overwrite=True))

@@ -141,9 +141,12 @@ def test_suites_name_tasks_and_dictate_policy_fields():
                     "geometry_params": json.loads(json.dumps(dataclasses.asdict(GeometryParams())))}
     assert METAWORLD.geodiff_overrides(default_meta) == {}
     cmd = ADROIT.dataset_command("adroit-door", Path("/d"), "local/x", demos=2, candidate_factor=1, max_steps=500,
-                                 num_points=64, extra={"samples": 8, "allow-failures": True, "resume": False})
-    assert cmd[cmd.index("--tasks") + 1] == "door" and cmd[cmd.index("--max-steps") + 1] == "200"
-    assert "--allow-failures" in cmd and cmd[cmd.index("--samples") + 1] == "8" and "--resume" not in cmd
+                                 num_points=64, extra={"mppi.num_samples": 8, "require_success": False, "resume": False})
+    assert "--tasks=door" in cmd and "--max_steps=200" in cmd and "--with_image=true" in cmd
+    assert "--require_success=false" in cmd and "--mppi.num_samples=8" in cmd and "--resume=false" in cmd
+    with pytest.raises(ValueError, match="num_points"):  # a profile field repeated in dataset_args
+        ADROIT.dataset_command("adroit-door", Path("/d"), "local/x", demos=2, candidate_factor=1, max_steps=500,
+                               num_points=64, extra={"num_points": 32})
 
 
 # ---------------------------------------------------------------------------------------------

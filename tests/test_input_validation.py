@@ -404,14 +404,14 @@ def test_ctrl_c_during_generation_says_rerun_with_resume(tmp_path, monkeypatch, 
 
     monkeypatch.setattr(lerobot_geodiff.data, "generate_metaworld_dataset", _interrupt)
     cli = _load_script("make_metaworld_dataset")
-    assert _main(cli, ["--tasks", "pick-place-v3", "--output", str(tmp_path / "mw"), "--no-progress"]) == 130
-    assert "interrupted: rerun the same command with --resume" in capsys.readouterr().err
+    assert _main(cli, ["--tasks=pick-place-v3", f"--output={tmp_path / 'mw'}", "--show_progress=false"]) == 130
+    assert "interrupted: rerun the same command with --resume=true" in capsys.readouterr().err
 
     monkeypatch.setattr(lerobot_geodiff.data.adroit_dataset, "generate_adroit_dataset", _interrupt)
     cli = _load_script("make_adroit_dataset")
-    assert _main(cli, ["--tasks", "door", "--output", str(tmp_path / "ad"), "--repo-id", "local/a_{task}",
-                       "--no-progress"]) == 130
-    assert "interrupted: rerun the same command with --resume" in capsys.readouterr().err
+    assert _main(cli, ["--tasks=door", f"--output={tmp_path / 'ad'}", "--repo_id=local/a_{task}",
+                       "--show_progress=false"]) == 130
+    assert "interrupted: rerun the same command with --resume=true" in capsys.readouterr().err
 
 
 # ---- fuzz ----------------------------------------------------------------------------------------

@@ -235,9 +235,9 @@ def test_cli_reports_errors_with_exit_code(tiny_dataset, capsys):
     spec = importlib.util.spec_from_file_location("make_metaworld_dataset", SCRIPT)
     cli = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cli)
-    assert cli.main(["--tasks", TASK, "--output", str(tiny_dataset), "--repo-id", REPO_ID, "--no-progress"]) == 2
+    assert cli.main([f"--tasks={TASK}", f"--output={tiny_dataset}", f"--repo_id={REPO_ID}", "--show_progress=false"]) == 2
     assert "already exist" in capsys.readouterr().err
-    assert cli.main(["--tasks", "nope-v3", "--output", str(tiny_dataset)]) == 2
+    assert cli.main(["--tasks=nope-v3", f"--output={tiny_dataset}"]) == 2
 
 
 def test_push_to_hub_goes_through_lerobot_to_huggingface_hub(tiny_dataset, monkeypatch):

@@ -58,8 +58,10 @@ class Profile:
         demos, candidate_factor, demo_max_steps, num_points: dataset generation
             (``datasets_scripts/make_metaworld_dataset.py`` / ``make_adroit_dataset.py``: best
             ``demos`` of ``candidate_factor * demos`` expert rollouts, ``num_points`` per cloud).
-        dataset_args: per suite (``metaworld`` / ``adroit``), extra generator flags, e.g.
-            ``{"adroit": {"samples": 8, "allow-failures": True}}`` (True = bare flag).
+        dataset_args: per suite (``metaworld`` / ``adroit``), extra fields of the generator's
+            config dataclass (its command-line flags, :meth:`Suite.dataset_command`), e.g.
+            ``{"adroit": {"mppi.num_samples": 8, "require_success": False}}``; part of the
+            dataset's cache name.
         batch_size: training batch.
         steps / epochs: training length; ``epochs`` (passes over the dataset's frames) wins when
             set, giving ``ceil(epochs * frames / batch_size)`` steps per task.
@@ -185,7 +187,7 @@ TINY_ADROIT = TINY.replace(
     candidate_factor=1,
     demo_max_steps=20,
     # A small, unfiltered planner: the test checks the plumbing, not the expert (benchmarks/bench_adroit.py).
-    dataset_args={"adroit": {"samples": 8, "horizon": 8, "expert-retries": 0, "allow-failures": True}},
+    dataset_args={"adroit": {"mppi.num_samples": 8, "mppi.horizon": 8, "expert_retries": 0, "require_success": False}},
 )
 
 SMOKE_SIZING = """Sizing of ``smoke`` (to fit 60 minutes on an idle 2-core CPU machine).

@@ -207,7 +207,7 @@ def load_dataset_info(task: str, name: str, root: Path) -> DatasetInfo | None:
 
 
 def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None]) -> tuple[DatasetInfo, dict]:
-    """The task's demos (the suite's generator with ``--image``; cached, resumable)."""
+    """The task's demos (the suite's generator with ``with_image=true``; cached by :func:`dataset_name`, resumable)."""
     suite = suite_for_task(task)
     name = dataset_name(profile, task)
     directory = output / "datasets" / name
@@ -220,7 +220,7 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
                                 candidate_factor=profile.candidate_factor, max_steps=profile.demo_max_steps,
                                 num_points=profile.num_points, extra=profile.dataset_args.get(suite.name, {}))
     if root.exists() or work.exists():
-        cmd.append("--resume")
+        cmd.append("--resume=true")
     log(f"[data] {task}: generating {profile.demos} demos -> {root}")
     result = run_logged(cmd, output / "datasets" / f"{name}.log")
     dataset = load_dataset_info(task, name, root)

@@ -63,17 +63,20 @@ class Suite:
 
     def dataset_command(self, task: str, directory: Path, repo_id: str, *, demos: int, candidate_factor: int,
                         max_steps: int, num_points: int, extra: dict[str, Any]) -> list[str]:
-        """The generator's command line (``extra``: ``--flag value`` pairs, True = bare flag)."""
-        cmd = [sys.executable, str(self.dataset_script), "--tasks", self.env_task(task), "--episodes", str(demos),
-               "--candidate-factor", str(candidate_factor), "--max-steps", str(min(max_steps, self.max_episode_length)),
-               "--num-points", str(num_points), "--image", "--output", str(directory), "--repo-id", repo_id,
-               "--no-progress"]
-        for flag, value in sorted(extra.items()):
-            if value is True:
-                cmd.append(f"--{flag}")
-            elif value not in (False, None):
-                cmd += [f"--{flag}", str(value)]
-        return cmd
+        """The generator's command line: ``--field=value`` of the generator's config dataclass
+        (:mod:`lerobot_geodiff.data.cli`). ``extra`` adds fields by name (dotted for nested ones,
+        e.g. ``{"mppi.num_samples": 8, "require_success": False}``); the fields set from the
+        arguments here cannot be repeated in it (ValueError)."""
+        from lerobot_geodiff.data.cli import config_args
+
+        values = {"tasks": self.env_task(task), "episodes_per_task": demos, "candidate_factor": candidate_factor,
+                  "max_steps": min(max_steps, self.max_episode_length), "num_points": num_points, "with_image": True,
+                  "output": directory, "repo_id": repo_id, "show_progress": False}
+        clash = sorted(set(values) & set(extra))
+        if clash:
+            raise ValueError(f"dataset_args of {self.name} set {clash}, which the profile's own fields "
+                             "(demos, candidate_factor, demo_max_steps, num_points) or the harness decide")
+        return [sys.executable, str(self.dataset_script), *config_args({**values, **extra})]
 
     def geodiff_overrides(self, meta: dict[str, Any]) -> dict[str, Any]:
         """``--policy.*`` values a geodiff-type policy needs for this suite's dataset.

@@ -23,8 +23,9 @@ nothing can be downloaded). For one task this module
    compared with the next saved state (a determinism check).
 
 Different tasks have different action sizes (28 / 26 / 24), so every task is its own dataset.
-:func:`generate_adroit_datasets` builds several: ``<output>/<task>`` with repo id
-``repo_id.format(task=task)``.
+:class:`AdroitDatasetsConfig` (what ``datasets_scripts/make_adroit_dataset.py`` parses) describes
+several, one :class:`AdroitDemoConfig` each, and :func:`generate_adroit_datasets` builds them:
+``<output>/<task>`` with repo id ``repo_id.format(task=task)``.
 
 Features
 --------
@@ -40,8 +41,8 @@ gymnasium-robotics' dense reward; ``next.success`` bool (1,); ``next.done`` bool
 
 Work directory, resume, overwrite, assembly: :class:`lerobot_geodiff.data.generator.DemoGenerator`
 (this module provides its Adroit hooks): ``<output>.geodiff-work/`` holds ``progress.json``, the
-saved candidates and per-episode ``.npz`` files written atomically; ``--resume`` continues, an
-existing output without ``--resume``/``--overwrite`` is an error.
+saved candidates and per-episode ``.npz`` files written atomically; ``resume`` continues, an
+existing output without ``resume``/``overwrite`` is an error.
 
 meta/geodiff.json
 -----------------
@@ -111,6 +112,7 @@ from lerobot_geodiff.envs.adroit_pc import (
     TASKS,
     AdroitPointCloudEnv,
     normalize_task_name,
+    resolve_task_groups,
     task_description,
 )
 from lerobot_geodiff.features import LABEL_TARGET_POSITION
@@ -184,32 +186,60 @@ def adroit_geometry_params(preset: str = "policy"):
 
 
 @dataclass(kw_only=True)
-class AdroitDemoConfig(DemoConfig):
-    """One Adroit task's dataset (see the module docstring; shared fields: :class:`DemoConfig`).
+class AdroitSettings(DemoConfig):
+    """The Adroit settings of one task's dataset, less the task (shared fields: :class:`DemoConfig`).
+
+    :class:`AdroitDemoConfig` (one task, what the generator runs) and :class:`AdroitDatasetsConfig`
+    (several tasks, what ``datasets_scripts/make_adroit_dataset.py`` parses) both extend it, so a
+    setting is declared once.
 
     Attributes:
-        task: ``door`` / ``hammer`` / ``pen``.
         repo_id: ``{task}`` is replaced by the task.
         max_steps: episode cap (gymnasium-robotics: 200); an episode ends at its first success.
-        expert_retries: extra reseeded planner attempts for a failed candidate.
-        mppi: the planner's settings.
+        expert_retries: extra reseeded planner attempts for a failed candidate (>= 0).
+        mppi: the planner's settings (``--mppi.num_samples=32``; checks: :class:`MPPIConfig`).
         geometry_params: for observation.geometry (None: ``adroit_geometry_params(geometry_preset)``).
-        geometry_preset: ``"policy"`` (default) or ``"table"``, see :func:`adroit_geometry_params`.
+        geometry_preset: ``"policy"`` or ``"table"`` (see :func:`adroit_geometry_params`); None =
+            ``"policy"``. Only for ``geometry_params=None``: passing both is an error.
         require_success: keep successes only (may keep fewer than N); False: fill with the best
             failures (lets tiny test budgets produce a dataset).
-        require_head_strike: hammer successes must be head strikes to count.
-        expert: replaces the MPPI expert (tests); not part of the resume signature.
+        require_head_strike: hammer successes must be head strikes to count (hammer only).
     """
 
-    task: str
     repo_id: str = "local/adroit_pc_{task}"
     max_steps: int = ADROIT_MAX_EPISODE_STEPS
     expert_retries: int = 2
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     camera_names: str = "fixed"
-    geometry_preset: str = "policy"
+    geometry_preset: str | None = None
     require_success: bool = True
     require_head_strike: bool = True
+
+    def _check_adroit(self) -> None:
+        """The checks of :class:`AdroitSettings`' own fields (after ``repo_id`` is formatted)."""
+        self._check_common()
+        if self.expert_retries < 0:
+            raise ValueError(f"expert_retries must be >= 0, got {self.expert_retries}")
+        if self.geometry_preset is not None and self.geometry_preset not in GEOMETRY_PRESETS:
+            raise ValueError(f"geometry_preset must be one of {GEOMETRY_PRESETS}, got {self.geometry_preset!r}")
+        if self.geometry_preset is not None and self.geometry_params is not None:
+            raise ValueError(
+                f"Pass geometry_params or geometry_preset, not both (geometry_preset={self.geometry_preset!r} "
+                "only chooses the GeometryParams when geometry_params is None)."
+            )
+
+
+@dataclass(kw_only=True)
+class AdroitDemoConfig(AdroitSettings):
+    """One Adroit task's dataset (see the module docstring and :class:`AdroitSettings`).
+
+    Attributes:
+        task: ``door`` / ``hammer`` / ``pen``.
+        expert: replaces the MPPI expert (tests; Python only, not a command-line flag); not part
+            of the resume signature.
+    """
+
+    task: str
     expert: ExpertFn | None = None
 
     RESUME_SENSITIVE: ClassVar[tuple[str, ...]] = DemoConfig.RESUME_SENSITIVE + (
@@ -218,12 +248,10 @@ class AdroitDemoConfig(DemoConfig):
 
     def __post_init__(self):
         self.task = normalize_task_name(self.task)
-        self._check_common()
         self.repo_id = self.repo_id.format(task=self.task)
-        if self.expert_retries < 0:
-            raise ValueError(f"expert_retries must be >= 0, got {self.expert_retries}")
+        self._check_adroit()
         if self.geometry_params is None:
-            self.geometry_params = adroit_geometry_params(self.geometry_preset)
+            self.geometry_params = adroit_geometry_params(self.geometry_preset or "policy")
 
     @property
     def tasks(self) -> list[str]:
@@ -235,6 +263,41 @@ class AdroitDemoConfig(DemoConfig):
         values["mppi"] = {k: v for k, v in dataclasses.asdict(self.mppi).items() if k != "nthread"}
         values["expert"] = "mppi" if self.expert is None else "custom"
         return json.loads(json.dumps(values))
+
+
+@dataclass(kw_only=True)
+class AdroitDatasetsConfig(AdroitSettings):
+    """Several Adroit tasks, one dataset each (action sizes differ): what
+    ``datasets_scripts/make_adroit_dataset.py`` parses (``--tasks=door,hammer,pen``).
+
+    Every field but ``tasks`` is :class:`AdroitSettings`' and applies to each task, except:
+
+    Attributes:
+        tasks: Adroit tasks (``door``, ``hammer``, ``pen``, gymnasium-robotics ids, or ``all``),
+            a list or a comma-separated string; a list of task names after ``__post_init__``.
+        output: parent directory: task ``T`` is written to ``output/T``.
+        repo_id: needs a ``{task}`` placeholder when there are several tasks.
+
+    ``__post_init__`` builds (and so checks) every task's :class:`AdroitDemoConfig`:
+    :attr:`task_configs`.
+    """
+
+    tasks: list[str] | str
+    task_configs: list[AdroitDemoConfig] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        names = self.tasks.split(",") if isinstance(self.tasks, str) else list(self.tasks)
+        names = [name for name in names if name.strip()]
+        if not names:
+            raise ValueError("No task given: tasks must name at least one of door, hammer, pen (or all).")
+        self.tasks = [task for group in resolve_task_groups(",".join(names)).values() for task in group]
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"Duplicate task in {self.tasks}")
+        if len(self.tasks) > 1 and "{task}" not in self.repo_id:
+            raise ValueError(f"repo_id {self.repo_id!r} needs a '{{task}}' placeholder for several tasks")
+        self._check_common()
+        settings = {f.name: getattr(self, f.name) for f in dataclasses.fields(AdroitSettings) if f.name != "output"}
+        self.task_configs = [AdroitDemoConfig(task=task, output=self.output / task, **settings) for task in self.tasks]
 
 
 def dataset_features(config: AdroitDemoConfig, model: mujoco.MjModel) -> dict[str, dict]:
@@ -347,13 +410,16 @@ class AdroitDemoGenerator(DemoGenerator):
         return {"action_space": "joint", "kinematics_task": task, "d_max_floor": D_MAX_FLOOR,
                 "d_max_fallback": D_MAX_FLOOR}
 
+    def _hub_tags(self) -> list[str]:
+        return adroit_hub_tags(self.config.task)
+
     def _empty_dataset_message(self, progress: dict, tasks: list[str]) -> str:
         (task,) = tasks
         candidates = progress["tasks"][task]["candidates"]
         return (
             f"{task}: no candidate qualifies ({sum(r['success'] for r in candidates)} successes of "
-            f"{len(candidates)}); the dataset would be empty. Raise --candidate-factor or "
-            "--expert-retries, or pass --allow-failures."
+            f"{len(candidates)}); the dataset would be empty. Raise candidate_factor or "
+            "expert_retries, or pass require_success=false (--require_success=false)."
         )
 
     def _episode_meta(self, task: str, record: dict) -> dict:
@@ -563,31 +629,32 @@ def generate_adroit_dataset(config: AdroitDemoConfig) -> GenerationReport:
     return AdroitDemoGenerator(config).run()
 
 
-def generate_adroit_datasets(
-    tasks: Sequence[str] | str, output: str | Path, repo_id: str = "local/adroit_pc_{task}", **kwargs
-) -> list[GenerationReport]:
-    """One dataset per task at ``<output>/<task>`` (action sizes differ), repo id ``repo_id.format(task=...)``."""
-    if isinstance(tasks, str):
-        tasks = [t for t in tasks.split(",") if t.strip()]
-    tasks = [normalize_task_name(t) for t in tasks]
-    if len(tasks) > 1 and "{task}" not in repo_id:
-        raise ValueError(f"repo_id {repo_id!r} needs a '{{task}}' placeholder for several tasks")
-    configs = [AdroitDemoConfig(task=t, output=Path(output) / t, repo_id=repo_id, **kwargs) for t in tasks]
-    return [generate_adroit_dataset(c) for c in configs]
+def generate_adroit_datasets(config: AdroitDatasetsConfig) -> list[GenerationReport]:
+    """One dataset per task of ``config`` at ``<output>/<task>`` (action sizes differ), repo id
+    ``repo_id.format(task=...)``, each uploaded when ``push_to_hub``."""
+    return [generate_adroit_dataset(task_config) for task_config in config.task_configs]
+
+
+def adroit_hub_tags(task: str) -> list[str]:
+    """The Hub tags of one Adroit task's dataset (after ``lerobot``, ``geodiff``)."""
+    return ["adroit", f"adroit-{task}", "point-cloud"]
 
 
 def push_adroit_dataset_to_hub(root: str | Path, repo_id: str, private: bool = False, tags: Sequence[str] = ()) -> None:
     """Upload a generated dataset with LeRobot's ``LeRobotDataset.push_to_hub`` (dataset card included)."""
     meta = load_geodiff_meta(root)
-    generator.push_to_hub(root, repo_id, ["adroit", f"adroit-{meta['env']['task']}", "point-cloud", *tags], private=private)
+    generator.push_to_hub(root, repo_id, [*adroit_hub_tags(meta["env"]["task"]), *tags], private=private)
 
 
 __all__ = [
+    "AdroitDatasetsConfig",
     "AdroitDemoConfig",
+    "AdroitSettings",
     "AdroitDemoGenerator",
     "D_MAX_FLOOR",
     "GEOMETRY_PRESETS",
     "adroit_geometry_params",
+    "adroit_hub_tags",
     "dataset_features",
     "generate_adroit_dataset",
     "generate_adroit_datasets",

@@ -71,7 +71,7 @@ class MPPIConfig:
     Attributes:
         horizon: H, control steps per rollout (16 = 0.16 s).
         num_samples: K rollouts per control step (sample 0 is the unperturbed plan).
-        noise_sigma: standard deviation of the knot noise, in normalized action units.
+        noise_sigma: standard deviation of the knot noise (normalized action units).
         num_knots: knots of the piecewise-linear noise over the horizon (knot 0 at t = 0 is zero).
         temperature: MPPI temperature as a fraction of the samples' cost spread.
         filter_alpha: low-pass weight of a new command (1 = no filter).

@@ -15,8 +15,8 @@ suite's hooks:
 - class constants (``FPS``, ``ROBOT_TYPE``, ``ENV_TYPE``, ``ACTION_SPACE``, ``ACTION_SCALE``,
   ``SELECTION_RULE``).
 
-Crash safety and ``--resume``
------------------------------
+Crash safety and ``--resume=true``
+----------------------------------
 LeRobot's writer keeps one parquet file open across episodes and buffers episode metadata until
 ``finalize()``, so a recording killed mid-way loses or corrupts every episode of the open file
 (and ``aggregate_datasets`` cannot merge per-episode datasets with 2-D features such as the
@@ -60,6 +60,7 @@ from lerobot_geodiff.dataset_meta import (
     write_json_atomic,
 )
 from lerobot_geodiff.features import LABEL_TARGET_POSITION, OBS_GEOMETRY, OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
+from lerobot_geodiff.geometry import GeometryParams
 
 WORK_SUFFIX = ".geodiff-work"
 SEED_NOTE = (
@@ -94,23 +95,34 @@ def load_geodiff_meta(root: str | Path) -> dict:
 class DemoConfig:
     """The settings every generator shares (each suite adds its own and its defaults).
 
+    The dataset CLIs (``datasets_scripts/make_*_dataset.py``) parse the suite's config class
+    itself with draccus (:func:`lerobot_geodiff.data.cli.parse_config`), so every field is a flag
+    of the same name (``--num_points=256``, ``--with_image=true``, nested dataclasses as
+    ``--geometry_params.eps=0.04``); a new field is a new flag. Every field therefore has a type
+    draccus can decode, and all checks live in ``__post_init__`` (ValueError naming the field).
+
     Attributes:
         output: dataset root directory (``LeRobotDataset(repo_id, root=output)``).
         repo_id: dataset id (``ORG/NAME``), used for the Hub push and in the dataset's metadata.
-        episodes_per_task: N, demonstrations kept per task.
-        candidate_factor: candidates per kept demo (paper: 5, i.e. 5N candidates).
+        episodes_per_task: N, demonstrations kept per task (>= 1).
+        candidate_factor: candidates per kept demo (paper: 5, i.e. 5N candidates; >= 1).
         base_seed: first layout seed; candidate i uses ``base_seed + i``.
-        max_steps: episode cap; an episode ends at its first success.
-        num_points, camera_names, depth_size: point-cloud settings of the env.
+        max_steps: episode cap (>= 2); an episode ends at its first success.
+        num_points, camera_names, depth_size: point-cloud settings of the env (``camera_names``
+            comma-separated).
         with_image: also store an RGB ``observation.image`` of ``image_size`` x ``image_size``.
         geometry_params: GeometryParams for ``observation.geometry`` (None: the suite's default).
         tie_tolerance: relative distance slack of a near-tie in the coverage selection.
-        sigma_s_horizon: window length of the windowed kappa median stored (diagnostics only) as
-            ``physics["sigma_s_window"]``; ``sigma_s`` is the per-episode median
-            (:func:`lerobot_geodiff.physics.physics_stats_from_paths`). None: no windowed median.
-        resume / overwrite: see the module docstring.
+        sigma_s_horizon: window length (>= 1) of the windowed kappa median stored (diagnostics
+            only) as ``physics["sigma_s_window"]``; ``sigma_s`` is the per-episode median
+            (:func:`lerobot_geodiff.physics.physics_stats_from_paths`). None (``null`` on the
+            command line): no windowed median.
+        resume / overwrite: see the module docstring; at most one of them.
         keep_work_dir: keep ``<output>.geodiff-work`` (episode files, progress) after success.
-        show_progress: tqdm bars.
+        show_progress: tqdm progress bars (false: none).
+        push_to_hub: after generating, upload with LeRobot's ``LeRobotDataset.push_to_hub``
+            (dataset card included); ``repo_id`` must then be ``ORG/NAME`` (checked up front).
+        private: the Hub repo is private (only with ``push_to_hub``).
     """
 
     output: Path
@@ -124,13 +136,15 @@ class DemoConfig:
     depth_size: int = 128
     with_image: bool = False
     image_size: int = 84
-    geometry_params: Any = None
+    geometry_params: GeometryParams | None = None
     tie_tolerance: float = 0.1
     sigma_s_horizon: int | None = 15
     resume: bool = False
     overwrite: bool = False
     keep_work_dir: bool = False
     show_progress: bool = True
+    push_to_hub: bool = False
+    private: bool = False
 
     # Settings that change what a recorded episode contains: a resumed run must use the same ones.
     RESUME_SENSITIVE: ClassVar[tuple[str, ...]] = (
@@ -146,8 +160,19 @@ class DemoConfig:
             raise ValueError(f"candidate_factor must be >= 1, got {self.candidate_factor}")
         if self.max_steps < 2:
             raise ValueError(f"max_steps must be >= 2, got {self.max_steps}")
+        if self.sigma_s_horizon is not None and self.sigma_s_horizon < 1:
+            raise ValueError(
+                f"sigma_s_horizon must be >= 1, or None (null on the command line) for no windowed median; "
+                f"got {self.sigma_s_horizon}"
+            )
         if self.resume and self.overwrite:
             raise ValueError("Pass either resume or overwrite, not both.")
+        if self.push_to_hub:
+            check_hub_repo_id(self.repo_id)
+        if self.private and not self.push_to_hub:
+            raise ValueError("private=true only applies to a Hub upload: pass push_to_hub=true too, or drop private.")
+        if self.geometry_params is not None and not isinstance(self.geometry_params, GeometryParams):
+            raise ValueError(f"geometry_params must be a GeometryParams or None, got {type(self.geometry_params).__name__}")
 
     @property
     def num_candidates(self) -> int:
@@ -302,6 +327,7 @@ class DemoGenerator:
     ACTION_SPACE: ClassVar[str]
     ACTION_SCALE: ClassVar[float | None] = None
     SELECTION_RULE: ClassVar[str]
+    HUB_TAGS: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: DemoConfig):
         self.config = config
@@ -368,6 +394,10 @@ class DemoGenerator:
     def _empty_dataset_message(self, progress: dict, tasks: list[str]) -> str:
         return "No successful expert rollout to write: the dataset would be empty."
 
+    def _hub_tags(self) -> list[str]:
+        """The suite's Hub tags (after ``lerobot``, ``geodiff``) of a ``push_to_hub`` upload."""
+        return list(self.HUB_TAGS)
+
     # -- directory state -------------------------------------------------------------------------
 
     def _prepare_directories(self) -> dict:
@@ -383,13 +413,13 @@ class DemoGenerator:
         existing = [p for p in (output, work) if p.exists()]
         if existing and not (config.resume or config.overwrite):
             raise DatasetGenerationError(
-                f"{' and '.join(map(str, existing))} already exist(s). Pass --resume to continue or "
-                "extend it, or --overwrite to delete and regenerate it. Nothing was deleted."
+                f"{' and '.join(map(str, existing))} already exist(s). Pass --resume=true to continue or "
+                "extend it, or --overwrite=true to delete and regenerate it. Nothing was deleted."
             )
         if config.overwrite:
             if output.exists() and any(output.iterdir()) and not (output / "meta" / "info.json").is_file():
                 raise DatasetGenerationError(
-                    f"--overwrite refused: {output} is not empty and is not a LeRobot dataset "
+                    f"--overwrite=true refused: {output} is not empty and is not a LeRobot dataset "
                     "(no meta/info.json). Remove it yourself or choose another --output."
                 )
             for path in existing:
@@ -397,8 +427,8 @@ class DemoGenerator:
         if config.resume and output.exists() and any(output.iterdir()):
             if not (output / GEODIFF_META_RELPATH).is_file():
                 raise DatasetGenerationError(
-                    f"--resume: {output} exists but has no {GEODIFF_META_RELPATH}; it was not "
-                    "written by this generator. Use --overwrite or another --output."
+                    f"--resume=true: {output} exists but has no {GEODIFF_META_RELPATH}; it was not "
+                    "written by this generator. Use --overwrite=true or another --output."
                 )
         try:
             self.episodes_dir.mkdir(parents=True, exist_ok=True)
@@ -421,8 +451,8 @@ class DemoGenerator:
                     k: (recorded.get(k), v) for k, v in config.resume_signature().items() if recorded.get(k) != v
                 }
                 raise DatasetGenerationError(
-                    f"--resume with settings that differ from the existing run (existing, requested): "
-                    f"{differing}. Use the original settings, or --overwrite."
+                    f"--resume=true with settings that differ from the existing run (existing, requested): "
+                    f"{differing}. Use the original settings, or --overwrite=true."
                 )
         write_json_atomic(self.progress_path, progress)
         return progress
@@ -570,6 +600,7 @@ class DemoGenerator:
     # -- entry point -----------------------------------------------------------------------------
 
     def run(self) -> GenerationReport:
+        """Generate (or resume) the dataset, then upload it when ``config.push_to_hub``."""
         started = time.perf_counter()
         config = self.config
         progress = self._prepare_directories()
@@ -601,13 +632,20 @@ class DemoGenerator:
         report.total_frames = meta["dataset"]["total_frames"]
         report.bytes_on_disk = directory_bytes(config.output)
         report.wall_s = time.perf_counter() - started
+        if config.push_to_hub:
+            push_to_hub(config.output, config.repo_id, self._hub_tags(), private=config.private)
         return report
+
+
+def check_hub_repo_id(repo_id: str) -> None:
+    """ValueError unless ``repo_id`` looks like ``ORG/NAME`` (what the Hub accepts)."""
+    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+        raise ValueError(f"repo_id must look like ORG/NAME to push to the Hub, got {repo_id!r}")
 
 
 def push_to_hub(root: str | Path, repo_id: str, tags: list[str], private: bool = False) -> None:
     """Upload a generated dataset with LeRobot's own ``LeRobotDataset.push_to_hub`` (card included)."""
     from lerobot.datasets import LeRobotDataset
 
-    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
-        raise ValueError(f"--repo-id must look like ORG/NAME to push to the Hub, got {repo_id!r}")
+    check_hub_repo_id(repo_id)
     LeRobotDataset(repo_id, root=root).push_to_hub(tags=["lerobot", "geodiff", *tags], private=private)

@@ -36,8 +36,8 @@ seeds are recorded per task and per episode. ``lerobot-eval --seed=S --eval.n_ep
 seeds ``S .. S+E-1`` for every task: with the default ``base_seed=0`` and LeRobot's default
 ``--seed=1000``, evaluation layouts are held out as long as 5N <= 1000.
 
-Work directory, ``--resume``, ``--overwrite``
----------------------------------------------
+Work directory, ``resume``, ``overwrite``
+-----------------------------------------
 As every generator: :mod:`lerobot_geodiff.data.generator` (atomic episode files and progress in
 ``<output>.geodiff-work/``, atomic swap-in of the assembled dataset).
 
@@ -111,6 +111,7 @@ from lerobot_geodiff.envs.metaworld_pc import (
     task_description,
 )
 from lerobot_geodiff.features import LABEL_TARGET_POSITION
+from lerobot_geodiff.geometry import GeometryParams
 
 logger = logging.getLogger(__name__)
 
@@ -125,12 +126,13 @@ class DemoGenerationConfig(DemoConfig):
 
     Attributes:
         tasks: Meta-World task names (``pick-place-v3``) or difficulty groups (``easy``, ...), a
-            list or a comma-separated string.
+            list or a comma-separated string (``--tasks=pick-place-v3,push-v3`` or
+            ``--tasks='[pick-place-v3,push-v3]'``); a list after ``__post_init__``.
         max_steps: episode cap (Meta-World's horizon is 500); rollouts stop at success.
-        geometry_params: None = ``GeometryParams()``.
+        geometry_params: ``GeometryParams()`` when None.
     """
 
-    tasks: list[str]
+    tasks: list[str] | str
     repo_id: str = "local/metaworld_pc"
     max_steps: int = METAWORLD_MAX_PATH_LENGTH
     camera_names: str = "corner2"
@@ -156,8 +158,6 @@ class DemoGenerationConfig(DemoConfig):
                     f"{', '.join(sorted(TASK_POLICY_MAPPING))})."
                 )
         if self.geometry_params is None:
-            from lerobot_geodiff.geometry import GeometryParams
-
             self.geometry_params = GeometryParams()
 
 
@@ -271,6 +271,7 @@ class MetaworldDemoGenerator(DemoGenerator):
     ACTION_SPACE = "ee_delta"
     ACTION_SCALE = METAWORLD_ACTION_SCALE
     SELECTION_RULE = SELECTION_RULE
+    HUB_TAGS = ("metaworld", "point-cloud")
 
     def _features(self, task: str) -> dict[str, dict]:
         return dataset_features(self.config)
@@ -384,7 +385,7 @@ def generate_metaworld_dataset(config: DemoGenerationConfig) -> GenerationReport
 
 def push_dataset_to_hub(root: str | Path, repo_id: str, private: bool = False, tags: Sequence[str] = ()) -> None:
     """Upload a generated dataset with LeRobot's own ``LeRobotDataset.push_to_hub`` (card included)."""
-    generator.push_to_hub(root, repo_id, ["metaworld", "point-cloud", *tags], private=private)
+    generator.push_to_hub(root, repo_id, [*MetaworldDemoGenerator.HUB_TAGS, *tags], private=private)
 
 
 __all__ = [
