@@ -22,12 +22,12 @@ sizes differ, so each task is its own dataset: ``<output>/<task>``, repo id ``--
 Then train with ``lerobot-train --policy.type=geodiff --dataset.repo_id=local/adroit_pc_door
 --dataset.root=data/adroit/door --env.type=adroit_pc --env.task=door``.
 
-Exit status: 0 done, 2 bad settings or a refused output (the problem on stderr), 130 interrupted.
+Exit status (:func:`lerobot_geodiff.data.cli.run_generator`): 0 done, 2 bad settings or a refused
+output (the problem on stderr), 130 interrupted.
 """
 
 from __future__ import annotations
 
-import logging
 import os
 import sys
 
@@ -35,28 +35,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from lerobot_geodiff.data.adroit_dataset import AdroitDatasetsConfig, generate_adroit_dataset
-    from lerobot_geodiff.data.cli import parse_config
-    from lerobot_geodiff.data.generator import DatasetGenerationError
+    from lerobot_geodiff.data import adroit_dataset
+    from lerobot_geodiff.data.cli import run_generator
 
-    output = None
-    try:
-        config = parse_config(AdroitDatasetsConfig, argv)
-        output = config.output
-        for task_config in config.task_configs:
-            report = generate_adroit_dataset(task_config)
-            print(report.table())
-            if task_config.push_to_hub:
-                print(f"pushed {task_config.output} to https://huggingface.co/datasets/{task_config.repo_id}")
-    except (ValueError, DatasetGenerationError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        # Recorded episodes are saved atomically in the work directory; nothing finished is lost.
-        print(f"interrupted: rerun the same command with --resume=true to continue ({output}).", file=sys.stderr)
-        return 130
-    return 0
+    return run_generator(adroit_dataset.AdroitDatasetsConfig, adroit_dataset.generate_adroit_dataset, argv,
+                         task_configs=lambda config: config.task_configs)
 
 
 if __name__ == "__main__":

@@ -19,12 +19,12 @@ of 50)::
 Then train with ``lerobot-train --policy.type=geodiff --dataset.repo_id=local/metaworld_pc
 --dataset.root=data/mw --env.type=metaworld_pc --env.task=pick-place-v3,push-v3``.
 
-Exit status: 0 done, 2 bad settings or a refused output (the problem on stderr), 130 interrupted.
+Exit status (:func:`lerobot_geodiff.data.cli.run_generator`): 0 done, 2 bad settings or a refused
+output (the problem on stderr), 130 interrupted.
 """
 
 from __future__ import annotations
 
-import logging
 import os
 import sys
 
@@ -32,26 +32,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from lerobot_geodiff.data import DatasetGenerationError, DemoGenerationConfig, generate_metaworld_dataset
-    from lerobot_geodiff.data.cli import parse_config
+    import lerobot_geodiff.data as data
+    from lerobot_geodiff.data.cli import run_generator
 
-    output = None
-    try:
-        config = parse_config(DemoGenerationConfig, argv)
-        output = config.output
-        report = generate_metaworld_dataset(config)
-        print(report.table())
-        if config.push_to_hub:
-            print(f"pushed {config.output} to https://huggingface.co/datasets/{config.repo_id}")
-    except (ValueError, DatasetGenerationError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        # Recorded episodes are saved atomically in the work directory; nothing finished is lost.
-        print(f"interrupted: rerun the same command with --resume=true to continue ({output}).", file=sys.stderr)
-        return 130
-    return 0
+    return run_generator(data.DemoGenerationConfig, data.generate_metaworld_dataset, argv)
 
 
 if __name__ == "__main__":

@@ -273,6 +273,18 @@ def test_push_to_hub_goes_through_lerobot_to_huggingface_hub(tiny_dataset, monke
         push_dataset_to_hub(tiny_dataset, "no-slash")
 
 
+def test_push_to_hub_setting_uploads_after_generating(tiny_dataset, monkeypatch):
+    from lerobot_geodiff.data import generator
+
+    pushed = []
+    monkeypatch.setattr(generator, "push_to_hub",
+                        lambda root, repo_id, tags, private=False: pushed.append((root, repo_id, tags, private)))
+    with pytest.raises(ValueError, match="ORG/NAME"):  # refused before anything runs
+        tiny_config(tiny_dataset, resume=True, push_to_hub=True, repo_id="no-slash")
+    generate_metaworld_dataset(tiny_config(tiny_dataset, resume=True, push_to_hub=True, private=True))
+    assert pushed == [(tiny_dataset, REPO_ID, ["metaworld", "point-cloud"], True)]
+
+
 def test_coverage_selection_keeps_the_spread_that_shortest_n_loses():
     rng = np.random.default_rng(0)
     layouts = np.c_[rng.uniform(-0.1, 0.1, 50), rng.uniform(0.6, 0.7, 50)]

@@ -9,14 +9,18 @@ class directly, the way LeRobot's own scripts do (``lerobot.configs.parser.wrap`
 ``--config_path=FILE.yaml`` for a file of the same keys. A field added to the config is a flag
 at once; there is no second list of options to keep in step.
 
-Errors: an unknown flag or an undecodable value ends the program through argparse (usage and the
-problem on stderr, exit status 2); a value the config's ``__post_init__`` refuses is raised as a
-ValueError carrying that check's own message.
+Errors: an unknown flag or a bad choice ends the program through argparse (usage and the
+problem on stderr, exit status 2); an undecodable value or one the config's ``__post_init__``
+refuses is raised as a ValueError carrying that check's own message. :func:`run_generator` is
+both scripts' ``main``: exit status 0 done, 2 bad settings or a refused output (``error: ...`` on
+stderr), 130 interrupted (rerun with ``--resume=true``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import logging
+import sys
+from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import draccus
@@ -71,3 +75,33 @@ def _format_value(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ",".join(_format_value(v) for v in value) + "]"
     return str(value)
+
+
+def run_generator(
+    config_class: type[T],
+    generate: Callable[[Any], Any],
+    argv: Sequence[str] | None = None,
+    task_configs: Callable[[T], Sequence[Any]] = lambda config: [config],
+) -> int:
+    """A dataset script's ``main``: parse ``config_class``, run ``generate`` on each of
+    ``task_configs(config)`` (one dataset each) and print its report table. Returns the exit
+    status (module docstring); ``generate`` uploads when the config says ``push_to_hub``."""
+    from lerobot_geodiff.data.generator import DatasetGenerationError
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    output = None
+    try:
+        config = parse_config(config_class, argv)
+        output = config.output
+        for dataset_config in task_configs(config):
+            print(generate(dataset_config).table())
+            if dataset_config.push_to_hub:
+                print(f"pushed {dataset_config.output} to https://huggingface.co/datasets/{dataset_config.repo_id}")
+    except (ValueError, DatasetGenerationError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        # Recorded episodes are saved atomically in the work directory; nothing finished is lost.
+        print(f"interrupted: rerun the same command with --resume=true to continue ({output}).", file=sys.stderr)
+        return 130
+    return 0
