@@ -103,6 +103,7 @@ def test_unknown_flags_stop_with_usage(tmp_path, capsys, old_flag):
     (["--output=/tmp/x", "--tasks=door,pen", "--repo_id=org/fixed"], "placeholder"),
     (["--output=/tmp/x", "--tasks=relocate"], "Unknown Adroit task 'relocate'"),
     (["--output=/tmp/x", "--tasks=door", "--mppi.num_samples=1"], "MPPIConfig needs"),
+    (["--output=/tmp/x", "--tasks=door", "--mppi.nthread=-2"], "nthread must be None or >= 0"),
     (["--output=/tmp/x", "--tasks=door", "--geometry_preset=flat"], "geometry_preset must be one of"),
     (["--output=/tmp/x", "--tasks=door", "--geometry_preset=table", "--geometry_params.eps=0.1"],
      "geometry_params or geometry_preset, not both"),

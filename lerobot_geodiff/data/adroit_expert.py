@@ -76,7 +76,7 @@ class MPPIConfig:
         temperature: MPPI temperature as a fraction of the samples' cost spread.
         filter_alpha: low-pass weight of a new command (1 = no filter).
         iterations: MPPI updates per control step (more = better plan, proportionally slower).
-        nthread: threads for ``mujoco.rollout`` (None = run in the calling thread).
+        nthread: threads for ``mujoco.rollout`` (None or 0 = run in the calling thread; >= 0).
     """
 
     horizon: int = 16
@@ -93,6 +93,8 @@ class MPPIConfig:
             raise ValueError(f"MPPIConfig needs horizon, num_samples, num_knots >= 2 and iterations >= 1: {self}")
         if not (0 < self.filter_alpha <= 1) or self.noise_sigma < 0 or self.temperature <= 0:
             raise ValueError(f"MPPIConfig: filter_alpha in (0, 1], noise_sigma >= 0, temperature > 0: {self}")
+        if self.nthread is not None and self.nthread < 0:
+            raise ValueError(f"MPPIConfig.nthread must be None or >= 0 (0 = the calling thread), got {self.nthread}")
 
 
 # ---------------------------------------------------------------------------------------------------
