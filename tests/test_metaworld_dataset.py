@@ -236,9 +236,9 @@ def test_cli_reports_errors_with_exit_code(tiny_dataset, capsys):
     spec = importlib.util.spec_from_file_location("make_metaworld_dataset", SCRIPT)
     cli = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cli)
-    assert cli.main(["--tasks", TASK, "--output", str(tiny_dataset), "--repo-id", REPO_ID, "--no-progress"]) == 2
+    assert cli.main([f"--tasks={TASK}", f"--output={tiny_dataset}", f"--repo_id={REPO_ID}", "--show_progress=false"]) == 2
     assert "already exist" in capsys.readouterr().err
-    assert cli.main(["--tasks", "nope-v3", "--output", str(tiny_dataset)]) == 2
+    assert cli.main(["--tasks=nope-v3", f"--output={tiny_dataset}"]) == 2
 
 
 def test_push_to_hub_goes_through_lerobot_to_huggingface_hub(tiny_dataset, monkeypatch):
@@ -272,6 +272,18 @@ def test_push_to_hub_goes_through_lerobot_to_huggingface_hub(tiny_dataset, monke
     assert calls["create_tag"][0]["tag"].startswith("v3")
     with pytest.raises(ValueError, match="ORG/NAME"):
         push_dataset_to_hub(tiny_dataset, "no-slash")
+
+
+def test_push_to_hub_setting_uploads_after_generating(tiny_dataset, monkeypatch):
+    from lerobot_geodiff.data import generator
+
+    pushed = []
+    monkeypatch.setattr(generator, "push_to_hub",
+                        lambda root, repo_id, tags, private=False: pushed.append((root, repo_id, tags, private)))
+    with pytest.raises(ValueError, match="ORG/NAME"):  # refused before anything runs
+        tiny_config(tiny_dataset, resume=True, push_to_hub=True, repo_id="no-slash")
+    generate_metaworld_dataset(tiny_config(tiny_dataset, resume=True, push_to_hub=True, private=True))
+    assert pushed == [(tiny_dataset, REPO_ID, ["metaworld", "point-cloud"], True)]
 
 
 def test_coverage_selection_keeps_the_spread_that_shortest_n_loses():
