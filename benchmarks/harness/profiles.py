@@ -80,6 +80,8 @@ class Profile:
         eval_jobs: evaluation processes run in parallel.
         warmup_steps: ``--policy.scheduler_warmup_steps`` (LeRobot's 500 exceeds short runs).
         policy_overrides: ``--policy.*`` for every method; ``type_overrides``: per policy type.
+        method_tasks: method -> the only tasks it runs on (methods not named run on every task).
+        task_seeds: task -> its training seeds (tasks not named use ``train_seeds``).
         sizing: how the profile was sized (measurements and arithmetic), copied into results.json.
     """
 
@@ -111,6 +113,8 @@ class Profile:
     log_freq: int = 100
     policy_overrides: dict[str, Any] = field(default_factory=dict)
     type_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    method_tasks: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    task_seeds: dict[str, tuple[int, ...]] = field(default_factory=dict)
     sizing: str = ""
 
     def __post_init__(self):
@@ -124,6 +128,14 @@ class Profile:
             raise ValueError(f"profile {self.name}: convergence_episodes must be <= eval_episodes")
         if self.checkpoints < 1:
             raise ValueError(f"profile {self.name}: checkpoints must be >= 1")
+
+    def seeds_for(self, task: str) -> tuple[int, ...]:
+        """Training seeds of ``task``: ``task_seeds[task]`` when given, else ``train_seeds``."""
+        return tuple(self.task_seeds.get(task, self.train_seeds))
+
+    def runs_on(self, method: str, task: str) -> bool:
+        """Whether ``method`` runs on ``task`` (``method_tasks`` restricts a method to some tasks)."""
+        return method not in self.method_tasks or task in self.method_tasks[method]
 
     def wants_convergence(self, task: str, method: str) -> bool:
         return (self.convergence_tasks is None or task in self.convergence_tasks) and (
@@ -355,7 +367,61 @@ TABLE4 = Profile(
     sizing=TABLE4_SIZING,
 )
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, PAPER)}
+TABLE3_SIZING = """Sizing of ``table3`` (about 6 hours of the 2-core CPU machine in all, run in parts).
+
+Runs: GeoDiff and DP3-style on the ten Table III Meta-World tasks with training seed 0, both again
+with seed 1 on pick-place and shelf-place (24 trainings); LeRobot's image ``diffusion`` (DP) on
+pick-place and shelf-place, seed 0 (2 trainings). 10 demos of 50 scripted rollouts per task.
+Every training: 1000 steps at batch 64 (56-104 epochs of the 10 demos' 518-1142 frames), the
+length of the ``table4`` runs, checkpoints every 250 steps.
+- training: ~0.4 s a GeoDiff / DP3-style step on the idle machine (``quick``: 0.38-0.41 s with 2
+  fork workers), ~7 min a run, 24 runs ~2.8 h; DP's ResNet-18 step is ~4.5x (``smoke``), ~32 min
+  a run, ~1.1 h.
+- evaluation: 20 held-out + 5 demo-layout episodes of Meta-World's 500 steps per (method, task,
+  seed), ~45 ms a step all-in (cloud render ~30 ms + decisions), a failed episode ~22 s: ~9 min
+  each, 26 ~ 4 CPU-h, ~2 h with 2 jobs in parallel; the convergence curve (10 held-out episodes
+  at steps 250, 500 and 750 for GeoDiff and DP3-style on pick-place and shelf-place, seed 0 and
+  1) adds ~0.5 h.
+Parts (each resumes from the run cache; one output directory)::
+
+    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3
+    python benchmarks/run_benchmark.py --profile table3 --tasks pick-out-of-hole-v3,sweep-into-v3,handle-pull-v3
+    python benchmarks/run_benchmark.py --profile table3 --tasks push-wall-v3,stick-pull-v3,hand-insert-v3
+    python benchmarks/run_benchmark.py --profile table3 --tasks soccer-v3,bin-picking-v3
+    python benchmarks/run_benchmark.py --profile table3 --stages report   # the table over every part
+"""
+
+TABLE3 = Profile(
+    name="table3",
+    label=(
+        "table3 (CPU scale, the paper's ten Table III Meta-World tasks: GeoDiff vs DP3-style on all ten, LeRobot's image "
+        "DP on pick-place and shelf-place; 10 demos, 1000 steps at batch 64 (56-104 epochs instead of the paper's 1000); "
+        "20 held-out + 5 demo-layout episodes of 500 steps per training seed; seed 0 everywhere, seed 1 on pick-place "
+        "and shelf-place) -- NOT comparable with the paper's numbers"
+    ),
+    tasks=TABLE_III_METAWORLD_TASKS,
+    methods=("geodiff", "dp3", "dp"),
+    train_seeds=(0,),
+    task_seeds={"pick-place-v3": (0, 1), "shelf-place-v3": (0, 1)},
+    method_tasks={"dp": ("pick-place-v3", "shelf-place-v3")},
+    demos=10,
+    batch_size=64,
+    steps=1000,
+    checkpoints=4,
+    eval_episodes=20,
+    demo_episodes=5,
+    convergence_episodes=10,
+    convergence_tasks=("pick-place-v3", "shelf-place-v3"),
+    convergence_methods=("geodiff", "dp3"),
+    episode_length=500,
+    num_workers=2,
+    eval_jobs=2,
+    warmup_steps=30,
+    log_freq=100,
+    sizing=TABLE3_SIZING,
+)
+
+PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE3, PAPER)}
 
 
 def get_profile(name: str) -> Profile:

@@ -142,7 +142,9 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
     for method in methods:
         per_task = {}
         for task in profile.tasks:
-            seeds_present = [s for s in profile.train_seeds if (method.train_key, task, s) in records]
+            if not profile.runs_on(method.key, task):
+                continue
+            seeds_present = [s for s in profile.seeds_for(task) if (method.train_key, task, s) in records]
             if not seeds_present:
                 continue
             heldout_eps, demo_eps, per_seed = [], [], []

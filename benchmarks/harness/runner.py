@@ -534,7 +534,9 @@ def run_benchmark(
         records: dict[tuple[str, str, int], tuple[TrainRun, dict]] = {}
         for task in profile.tasks:
             for method in to_train:
-                for seed in profile.train_seeds:
+                if not any(profile.runs_on(m.key, task) for m in methods if m.train_key == method.key):
+                    continue
+                for seed in profile.seeds_for(task):
                     run = plan_train_run(profile, method, datasets[task], seed, output)
                     if "train" in stages:
                         record, trained = ensure_trained(run, profile, log)
@@ -552,7 +554,9 @@ def run_benchmark(
         items: list[EvalItem] = []
         for task in profile.tasks:
             for method in methods:
-                for seed in profile.train_seeds:
+                if not profile.runs_on(method.key, task):
+                    continue
+                for seed in profile.seeds_for(task):
                     if (method.train_key, task, seed) not in records:
                         continue
                     run, record = records[(method.train_key, task, seed)]
