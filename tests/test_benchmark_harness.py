@@ -281,3 +281,25 @@ def test_tiny_adroit_profile_end_to_end(tmp_path):
     assert "| Dexterous Hand | adroit-door |" in md and "73.33" in md and "paper: Adroit" in md
     selection = np.load(next(output.rglob("heldout-step2-selection.npz")))
     assert selection["positions"].shape[1] == 5  # N candidates mapped to palm positions by FK
+
+
+def test_table_iii_comparison_prints_both_papers_the_mean_and_where_geodiff_loses():
+    from benchmarks.harness.report import _table_iii_comparison
+    from lerobot_geodiff.evaluation import summarize
+
+    def row(wins, n=20, seeds=(0,)):
+        episodes = [{"success": i < wins, "collided": False, "steps": 500} for i in range(n)]
+        return {"heldout": summarize(episodes), "per_seed": [{"seed": s} for s in seeds]}
+
+    res = {"results": {
+        "geodiff": {"pick-place-v3": row(10, 40, (0, 1)), "soccer-v3": row(2)},
+        "dp3": {"pick-place-v3": row(4, 40, (0, 1)), "soccer-v3": row(14)},
+    }}
+    lines = _table_iii_comparison(res, ["pick-place-v3", "soccer-v3"], {"geodiff": "GeoDiff", "dp3": "DP3-style"})
+    text = "\n".join(lines)
+    pick = next(line for line in lines if line.startswith("| pick-place |"))
+    # ours (pooled over seeds 0,1), the GeoDiff paper's 85.33 / 63.0 and DP3's own 12 +- 4
+    assert "| 0,1 | 25 [" in pick and "(40) | 10 [" in pick and "| 85.33 | 63.0 | 12 +- 4 |" in pick
+    assert "Mean over the 2 tasks, GeoDiff: 17.5 (pooled episodes 12/60" in text
+    assert "Mean over the 2 tasks, DP3-style: 40.0 (pooled episodes 18/60" in text
+    assert "GeoDiff loses (held-out SR below DP3-style's) on: soccer; with the intervals apart on: soccer." in text

@@ -30,6 +30,24 @@ TABLE_III = {
     "adroit-hammer": ("Dexterous Hand", {"dp": 42.33, "dp3": 85.67, "geodiff": 90.0}),
     "adroit-pen": ("Dexterous Hand", {"dp": 22.67, "dp3": 46.0, "geodiff": 49.0}),
 }
+# DP3's own paper (Ze et al. 2024, "3D Diffusion Policy", arXiv 2403.03954, Table XVIII), 10
+# demonstrations: success % as (mean, std) over 3 seeds, each seed the mean of its 5 best of the
+# evaluations (20 episodes every 200 epochs) -- an optimistic protocol, unlike our final-checkpoint
+# one. "dp3" is DP3, "dp" the image Diffusion Policy of the same table. It differs from the DP3 and
+# DP columns of the GeoDiff paper's Table III (TABLE_III above), so both are printed.
+DP3_PAPER_TABLE_XVIII = {
+    "pick-place-v3": {"dp3": (12, 4), "dp": (0, 0)},
+    "shelf-place-v3": {"dp3": (17, 10), "dp": (11, 3)},
+    "pick-out-of-hole-v3": {"dp3": (14, 9), "dp": (0, 0)},
+    "sweep-into-v3": {"dp3": (15, 5), "dp": (10, 4)},
+    "handle-pull-v3": {"dp3": (53, 11), "dp": (27, 22)},
+    "push-wall-v3": {"dp3": (49, 8), "dp": (20, 3)},
+    "stick-pull-v3": {"dp3": (27, 8), "dp": (11, 2)},
+    "hand-insert-v3": {"dp3": (14, 4), "dp": (9, 2)},
+    "soccer-v3": {"dp3": (18, 3), "dp": (14, 4)},
+    "bin-picking-v3": {"dp3": (34, 30), "dp": (15, 4)},
+}
+
 # Table II column of each benchmark suite (benchmarks.harness.suites).
 TABLE_II_COLUMN = {"metaworld": "Meta-World(50)", "adroit": "Adroit"}
 

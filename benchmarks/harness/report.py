@@ -290,6 +290,61 @@ def _cell(results, method, task, split="heldout", with_ci=True) -> str:
     return _pct(r["success_rate"], 0) + (_ci(r["success_ci95"]) if with_ci else "")
 
 
+def _table_iii_comparison(res: dict[str, Any], tasks: list[str], label: dict[str, str]) -> list[str]:
+    """GeoDiff vs DP3-style per task with both papers' figures, the mean over tasks, and the tasks
+    where GeoDiff loses (its held-out SR below DP3-style's; "clearly" when the intervals are apart)."""
+    results = res["results"]
+    if not ({"geodiff", "dp3"} <= set(results)) or not any(t in paper.DP3_PAPER_TABLE_XVIII for t in tasks):
+        return []
+    both = [t for t in tasks if (results["geodiff"].get(t) or {}).get("heldout") and (results["dp3"].get(t) or {}).get("heldout")]
+    if not both:
+        return []
+    lines = [
+        "## GeoDiff vs DP3: ours beside both papers", "",
+        "Ours: held-out success % [Wilson 95 %], pooled over training seeds (n episodes). GeoDiff paper: its "
+        "Table III. DP3 paper: Ze et al. 2024, Table XVIII, 10 demos, mean +- std over 3 seeds of each seed's 5 best "
+        "evaluations (optimistic; ours is the final checkpoint).", "",
+        "| Task | seeds | GeoDiff (ours) | DP3-style (ours) | GeoDiff paper | DP3 in GeoDiff paper | DP3 paper (own) | "
+        "DP (ours) | DP in GeoDiff paper | DP in DP3 paper |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    losses, clear_losses = [], []
+    for t in both:
+        g, d = results["geodiff"][t]["heldout"], results["dp3"][t]["heldout"]
+        p3 = paper.TABLE_III.get(t, ("", {}))[1]
+        own = paper.DP3_PAPER_TABLE_XVIII.get(t, {})
+        seeds = sorted({s["seed"] for s in results["geodiff"][t]["per_seed"]})
+        dp_cell = _cell(results, "dp", t) if "dp" in results and t in results["dp"] else "-"
+        fmt_own = lambda key: f"{own[key][0]} +- {own[key][1]}" if key in own else "-"  # noqa: E731
+        lines.append(
+            f"| {_short_task(t)} | {','.join(map(str, seeds))} | {_cell(results, 'geodiff', t)} ({g['n_episodes']}) | "
+            f"{_cell(results, 'dp3', t)} ({d['n_episodes']}) | {p3.get('geodiff', '-')} | {p3.get('dp3', '-')} | "
+            f"{fmt_own('dp3')} | {dp_cell} | {p3.get('dp', '-')} | {fmt_own('dp')} |"
+        )
+        if g["success_rate"] < d["success_rate"]:
+            losses.append(t)
+            if g["success_ci95"][1] < d["success_ci95"][0]:
+                clear_losses.append(t)
+    for key in ("geodiff", "dp3"):
+        rows = [results[key][t]["heldout"] for t in both]
+        wins, n = sum(r["successes"] for r in rows), sum(r["n_episodes"] for r in rows)
+        mean = float(np.mean([r["success_rate"] for r in rows]))
+        lines.append("")
+        lines.append(f"Mean over the {len(both)} tasks, {label[key]}: {_pct(mean)} (pooled episodes "
+                     f"{wins}/{n}{_ci(list(wilson_interval(wins, n)))})")
+    paper_g = [paper.TABLE_III[t][1]["geodiff"] for t in both if t in paper.TABLE_III]
+    paper_d = [paper.TABLE_III[t][1]["dp3"] for t in both if t in paper.TABLE_III]
+    own_d = [paper.DP3_PAPER_TABLE_XVIII[t]["dp3"][0] for t in both if t in paper.DP3_PAPER_TABLE_XVIII]
+    lines += ["", f"Papers over the same tasks: GeoDiff paper {np.mean(paper_g):.1f} (its DP3 {np.mean(paper_d):.1f}); "
+              f"DP3 paper {np.mean(own_d):.1f}.", ""]
+    lines.append("GeoDiff loses (held-out SR below DP3-style's) on: "
+                 + (", ".join(_short_task(t) for t in losses) if losses else "none")
+                 + "; with the intervals apart on: " + (", ".join(_short_task(t) for t in clear_losses) if clear_losses else "none")
+                 + ".")
+    lines.append("")
+    return lines
+
+
 def render_markdown(res: dict[str, Any]) -> str:
     prof = res["profile"]
     results, overall = res["results"], res["overall"]
@@ -346,6 +401,7 @@ def render_markdown(res: dict[str, Any]) -> str:
             cells += [_cell(results, m, t), _cell(results, m, t, "demo", with_ci=False), "-" if p is None else str(p)]
         lines.append(f"| {paper.table_iii_category(t)} | {_short_task(t)} | " + " | ".join(cells) + " |")
     lines.append("")
+    lines += _table_iii_comparison(res, tasks, label)
 
     # Table IV
     physics = [m for m in PHYSICS_METHODS if m in results]
