@@ -20,6 +20,20 @@ Conventions
 Shapes are written like (H, W) for images and (N, 3) / (N, 6) for clouds (xyz, then optional rgb in
 [0, 1]).
 
+Two ways to the same cropped points (``DepthPointCloudRenderer(..., fast=...)``):
+
+- reference (``fast=False``): render the whole scene's depth, unproject all H x W pixels, crop.
+- fast (the default): the depth of the geoms welded to the world (``body_weldid == 0``: table,
+  walls, shelves, the robot's base) is rendered once and kept until one of their poses, the
+  camera's pose or their groups / colours change (Meta-World moves some of them at reset); every
+  frame renders only the other geoms and takes the per-pixel minimum with the kept depth. The
+  depth test keeps the nearest surface per pixel, so the minimum of the two passes is the
+  one-pass depth bit for bit. Then only the pixels whose depth falls inside the crop box along
+  their own ray (the box slab interval of each pixel, from the fixed camera pose) are unprojected
+  and cropped exactly as in the reference. The cropped points are the reference's, in the same
+  row-major order (``tests/test_pointcloud_fast.py`` asserts equality to 1e-9 m on Meta-World and
+  Adroit tasks).
+
 Fewer points than requested after cropping: the sampled indices are repeated (``np.resize``) until
 the cloud has the requested size, so every observation has a fixed shape (P, C). Duplicated points
 do not change a cloud's geometry (centroids of repeated points are biased toward the repeated ones,
@@ -151,6 +165,41 @@ def farthest_point_sample(points: np.ndarray, num_points: int) -> np.ndarray:
     return points[indices].astype(np.float32)
 
 
+def table_cut_low(workspace_low: Sequence[float], table_z: float, table_margin: float) -> np.ndarray:
+    """(3,) lower corner of the crop box once the table surface is cut: the workspace box's, with
+    z raised to ``table_z + table_margin`` (points at or below it are dropped with the table top).
+
+    The one place the table-cut rule lives; both cloud paths crop with it, and the fast path's pixel
+    prefilter relies on the cut being a lower z bound of an axis-aligned box."""
+    low = np.array(workspace_low, dtype=np.float64)
+    low[2] = max(low[2], table_z + table_margin)
+    return low
+
+
+def ray_box_depth_interval(
+    directions: np.ndarray, origin: np.ndarray, low: np.ndarray, high: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per ray, the parameter interval ``(t_in, t_out)`` where ``origin + t * direction`` is inside
+    the box ``low..high`` (slab test; ``t_in >= 0``, empty where ``t_in >= t_out``).
+
+    With directions scaled to unit planar depth (camera-frame z component -1), t is the planar depth
+    the renderer reports, so a pixel's point lies in the box only if ``t_in < depth < t_out``.
+
+    Args:
+        directions: (N, 3) world-frame ray directions.
+        origin: (3,) ray origin (the camera position).
+        low, high: (3,) box corners.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_low = (np.asarray(low, dtype=np.float64) - origin) / directions
+        t_high = (np.asarray(high, dtype=np.float64) - origin) / directions
+    # An axis-parallel ray (0 component) gives +-inf when its origin is inside that slab and NaN on a
+    # slab boundary; fmax/fmin ignore the NaN, the infinities leave the other axes to decide.
+    t_in = np.fmax.reduce(np.fmin(t_low, t_high), axis=1)
+    t_out = np.fmin.reduce(np.fmax(t_low, t_high), axis=1)
+    return np.maximum(t_in, 0.0), t_out
+
+
 def estimate_table_height(
     points_world: np.ndarray,
     low: Sequence[float],
@@ -223,11 +272,22 @@ class DepthPointCloudRenderer:
 
     Sites (Meta-World's goal markers, end-effector markers) are hidden through the scene options,
     so they never show up in the depth image.
+
+    Args:
+        model: the MuJoCo model.
+        spec: cameras, resolution, crop.
+        fast: the fast path of the module docstring (same cropped points); False renders and
+            unprojects every pixel of the whole scene each frame (the reference).
     """
 
-    def __init__(self, model: mujoco.MjModel, spec: PointCloudCameraSpec):
+    # Slack of the fast path's pixel prefilter, metres of planar depth: it keeps every pixel whose
+    # point the exact crop could keep despite rounding in the slab intervals.
+    _PREFILTER_SLACK = 1e-6
+
+    def __init__(self, model: mujoco.MjModel, spec: PointCloudCameraSpec, fast: bool = True):
         self.model = model
         self.spec = spec
+        self.fast = fast
         self.camera_ids = []
         for name in spec.camera_names:
             camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
@@ -242,35 +302,147 @@ class DepthPointCloudRenderer:
         self._scene_option.sitegroup[:] = 0
         self._warned_empty = False
         self.table_z: float | None = spec.table_z
+        # Geoms welded to the world body: their pose changes only when the model is edited.
+        self._static_geoms = np.flatnonzero(model.body_weldid[model.geom_bodyid] == 0)
+        self._is_static_geom = np.zeros(model.ngeom, dtype=bool)
+        self._is_static_geom[self._static_geoms] = True
+        self._static_depth: dict[int, tuple[bytes, np.ndarray]] = {}
+        self._pixel_rays: dict[int, tuple[bytes, np.ndarray, np.ndarray]] = {}
+        self._prefilter: dict[int, tuple[bytes, np.ndarray, np.ndarray]] = {}
 
-    def world_points(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """Unprojected (H * W, 3) world points of one camera, and (H * W, 3) rgb in [0, 1] or None."""
+    # -- depth -------------------------------------------------------------------------------------
+
+    def _render_depth(self, data: mujoco.MjData, camera_id: int, keep_static: bool | None) -> np.ndarray:
+        """(H, W) float32 planar depth; ``keep_static`` True / False renders only the static / the
+        other scene geoms (the rest are set to ``mjGEOM_NONE``, which MuJoCo does not draw), None all."""
         renderer = self._renderer
         renderer.enable_depth_rendering()
         renderer.update_scene(data, camera=camera_id, scene_option=self._scene_option)
+        if keep_static is not None:
+            scene = renderer.scene
+            for index in range(scene.ngeom):
+                geom = scene.geoms[index]
+                static = geom.objtype == mujoco.mjtObj.mjOBJ_GEOM and self._is_static_geom[geom.objid]
+                if static != keep_static:
+                    geom.type = mujoco.mjtGeom.mjGEOM_NONE
         depth = renderer.render()
         renderer.disable_depth_rendering()
+        return depth
+
+    def _static_key(self, data: mujoco.MjData, camera_id: int) -> bytes:
+        """What the static geoms' depth depends on: their poses and visual fields, the camera pose."""
+        model, static = self.model, self._static_geoms
+        parts = (
+            data.geom_xpos[static], data.geom_xmat[static], model.geom_size[static], model.geom_rgba[static],
+            model.geom_group[static], model.geom_dataid[static], model.geom_type[static], model.geom_matid[static],
+            data.cam_xpos[camera_id], data.cam_xmat[camera_id], model.cam_fovy[camera_id : camera_id + 1],
+            np.asarray(self._scene_option.geomgroup),
+        )
+        return b"".join(np.ascontiguousarray(part).tobytes() for part in parts)
+
+    def depth(self, data: mujoco.MjData, camera_id: int) -> np.ndarray:
+        """(H, W) float32 planar metric depth of one camera (the fast path's two passes, or one)."""
+        if not self.fast:
+            return self._render_depth(data, camera_id, None)
+        key = self._static_key(data, camera_id)
+        cached = self._static_depth.get(camera_id)
+        if cached is None or cached[0] != key:
+            cached = (key, self._render_depth(data, camera_id, True).copy())
+            self._static_depth[camera_id] = cached
+        return np.minimum(cached[1], self._render_depth(data, camera_id, False))
+
+    # -- unprojection ------------------------------------------------------------------------------
+
+    def _camera_pose_key(self, data: mujoco.MjData, camera_id: int) -> bytes:
+        return data.cam_xpos[camera_id].tobytes() + data.cam_xmat[camera_id].tobytes() + self.model.cam_fovy[camera_id].tobytes()
+
+    def _rays(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per pixel (row-major): the world point at unit planar depth minus the camera position
+        (:func:`depth_to_camera_points` of an all-ones depth, rotated), and the camera position."""
+        key = self._camera_pose_key(data, camera_id)
+        cached = self._pixel_rays.get(camera_id)
+        if cached is None or cached[0] != key:
+            ones = np.ones((self.spec.height, self.spec.width), dtype=np.float32)
+            unit = depth_to_camera_points(ones, float(self.model.cam_fovy[camera_id]))
+            rotation = np.asarray(data.cam_xmat[camera_id], dtype=np.float64).reshape(3, 3)
+            cached = (key, unit @ rotation.T, np.array(data.cam_xpos[camera_id], dtype=np.float64))
+            self._pixel_rays[camera_id] = cached
+        return cached[1], cached[2]
+
+    def _depth_window(self, data: mujoco.MjData, camera_id: int, low: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H * W,) planar-depth window of each pixel's ray through the crop box, with slack."""
+        key = self._camera_pose_key(data, camera_id) + low.tobytes()
+        cached = self._prefilter.get(camera_id)
+        if cached is None or cached[0] != key:
+            directions, origin = self._rays(data, camera_id)
+            t_in, t_out = ray_box_depth_interval(directions, origin, low, np.asarray(self.spec.workspace_high))
+            cached = (key, t_in - self._PREFILTER_SLACK, t_out + self._PREFILTER_SLACK)
+            self._prefilter[camera_id] = cached
+        return cached[1], cached[2]
+
+    def world_points(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Unprojected (H * W, 3) world points of one camera, and (H * W, 3) rgb in [0, 1] or None
+        (every pixel, the reference path's unprojection)."""
+        depth = self.depth(data, camera_id)
         points_camera = depth_to_camera_points(depth, float(self.model.cam_fovy[camera_id]))
         points_world = camera_to_world(points_camera, data.cam_xpos[camera_id], data.cam_xmat[camera_id])
-        colors = None
-        if self.spec.use_rgb:
-            renderer.update_scene(data, camera=camera_id, scene_option=self._scene_option)
-            colors = renderer.render().reshape(-1, 3).astype(np.float64) / 255.0
-        return points_world, colors
+        return points_world, self._colors(data, camera_id)
+
+    def _colors(self, data: mujoco.MjData, camera_id: int) -> np.ndarray | None:
+        if not self.spec.use_rgb:
+            return None
+        renderer = self._renderer
+        renderer.update_scene(data, camera=camera_id, scene_option=self._scene_option)
+        return renderer.render().reshape(-1, 3).astype(np.float64) / 255.0
+
+    def _cropped_fast(self, data: mujoco.MjData, camera_id: int, low: np.ndarray) -> np.ndarray:
+        """One camera's cropped (N, C) points: only the pixels the prefilter keeps are unprojected,
+        with the reference's arithmetic (pinhole unprojection, then ``camera_to_world``)."""
+        depth = self.depth(data, camera_id).reshape(-1)
+        window_low, window_high = self._depth_window(data, camera_id, low)
+        pixels = np.flatnonzero((depth > window_low) & (depth < window_high))
+        height, width = self.spec.height, self.spec.width
+        fx, fy, cx, cy = mujoco_pinhole_intrinsics(float(self.model.cam_fovy[camera_id]), height, width)
+        z = depth[pixels].astype(np.float64)
+        rows, cols = np.divmod(pixels, width)
+        # pinhole_unproject on the kept pixels, then the OpenCV -> MuJoCo axis flip.
+        points_camera = np.stack([z * ((cols - cx) / fx), z * ((rows - cy) / fy), z], axis=-1)
+        points_camera *= np.diag(OPENCV_TO_MUJOCO_CAMERA)
+        points = camera_to_world(points_camera, data.cam_xpos[camera_id], data.cam_xmat[camera_id])
+        mask = self.crop_mask(points, low)
+        points = points[mask]
+        colors = self._colors(data, camera_id)
+        if colors is not None:
+            points = np.concatenate([points, colors[pixels[mask]]], axis=1)
+        return points
+
+    # -- crop --------------------------------------------------------------------------------------
+
+    def crop_low(self) -> np.ndarray:
+        """(3,) lower crop corner with the table cut (:func:`table_cut_low`); needs ``table_z``."""
+        return table_cut_low(self.spec.workspace_low, self.table_z, self.spec.table_margin)
+
+    def crop_mask(self, points_world: np.ndarray, low: np.ndarray) -> np.ndarray:
+        """(N,) bool: inside the workspace box above the table cut ``low`` (:meth:`crop_low`)."""
+        return workspace_mask(points_world, low, self.spec.workspace_high)
+
+    def _estimate_table(self, data: mujoco.MjData) -> None:
+        # The table is static: estimate its height once, from every pixel, and reuse it.
+        all_points = np.concatenate([self.world_points(data, camera_id)[0] for camera_id in self.camera_ids], axis=0)
+        estimate = estimate_table_height(all_points, self.spec.workspace_low, self.spec.workspace_high)
+        self.table_z = 0.0 if estimate is None else estimate
 
     def cropped_points(self, data: mujoco.MjData) -> np.ndarray:
         """All cameras' points inside the workspace box and above the table: (N, C), float64."""
-        rendered = [self.world_points(data, camera_id) for camera_id in self.camera_ids]
         if self.table_z is None:
-            # The table is static: estimate its height once and reuse it for every frame.
-            all_points = np.concatenate([points for points, _ in rendered], axis=0)
-            estimate = estimate_table_height(all_points, self.spec.workspace_low, self.spec.workspace_high)
-            self.table_z = 0.0 if estimate is None else estimate
-        low = np.array(self.spec.workspace_low, dtype=np.float64)
-        low[2] = max(low[2], self.table_z + self.spec.table_margin)
+            self._estimate_table(data)
+        low = self.crop_low()
+        if self.fast:
+            return np.concatenate([self._cropped_fast(data, camera_id, low) for camera_id in self.camera_ids], axis=0)
         kept = []
-        for points_world, colors in rendered:
-            mask = workspace_mask(points_world, low, self.spec.workspace_high)
+        for camera_id in self.camera_ids:
+            points_world, colors = self.world_points(data, camera_id)
+            mask = self.crop_mask(points_world, low)
             points = points_world[mask]
             if colors is not None:
                 points = np.concatenate([points, colors[mask]], axis=1)

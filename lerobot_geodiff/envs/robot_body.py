@@ -86,8 +86,9 @@ class RobotBody:
             return mask
         position = data.geom_xpos[self.geom_ids]  # (G, 3)
         rotation = data.geom_xmat[self.geom_ids].reshape(-1, 3, 3)  # (G, 3, 3) local -> world
-        # Local coordinates of every point in every geom frame: R^T (p - x), (G, P, 3).
-        local = np.einsum("gpi,gij->gpj", xyz[None, :, :] - position[:, None, :], rotation)
+        # Local coordinates of every point in every geom frame: R^T (p - x), (G, P, 3), as a batched
+        # matmul (row vector (p - x) times R); einsum without BLAS was 3x slower on 22 x 512 points.
+        local = np.matmul(xyz[None, :, :] - position[:, None, :], rotation)
         inside = (np.abs(local - self._centre[:, None, :]) <= self._half[:, None, :]).all(axis=-1)
         mask = inside.any(axis=0)
         return mask & np.isfinite(xyz).all(axis=1)
