@@ -5,9 +5,12 @@
   U-Net alone), the point-cloud encoder alone, GeoDiff without and with the physics loss.
   Target: GeoDiff within 1.2x of (DP + encoder).
 - ``select_action`` latency of one decision (a fresh action chunk: clustering, N candidates in one
-  DDIM-10 pass, scoring) for N = 1 and N = 5. Target: N=5 under 1.5x of N=1.
+  DDIM-10 pass, scoring) for N = 1 and N = 5, each with the eager U-Net and with the frozen
+  TorchScript U-Net (``GeodiffConfig.frozen_inference_unet``, the default), the four variants
+  interleaved decision by decision so that machine load hits them alike. Target: N=5 under 1.5x
+  of N=1.
 
-    python benchmarks/bench_policy.py [--threads 2] [--batch 64] [--points 512] [--repeats 10]
+    python benchmarks/bench_policy.py [--threads 2] [--batch 64] [--points 512] [--repeats 10] [--skip-train]
 """
 
 from __future__ import annotations
@@ -103,6 +106,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--points", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--skip-train", action="store_true", help="only the decision latencies")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -110,38 +114,40 @@ def main() -> None:
     batch = training_batch(rng, args.batch, args.points)
     rows = []
 
-    dp_cfg = DiffusionConfig(horizon=16, n_action_steps=8, down_dims=(64, 128, 256), device="cpu",
-                             pretrained_backbone_weights=None)
-    dp_cfg.input_features = {
-        "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
-        "observation.environment_state": PolicyFeature(FeatureType.ENV, (GEOMETRY_DIM,)),
-    }
-    dp_cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
-    dp = DiffusionPolicy(dp_cfg)
-    dp_batch = {k: batch[k] for k in ("observation.state", "observation.environment_state", "action", "action_is_pad")}
-    t_dp = time_it(train_step_fn(dp, dp_batch), args.repeats)
-    rows.append(("train step: LeRobot diffusion (U-Net only)", t_dp))
+    t_full = t_dp = t_enc = None
+    if not args.skip_train:
+        dp_cfg = DiffusionConfig(horizon=16, n_action_steps=8, down_dims=(64, 128, 256), device="cpu",
+                                 pretrained_backbone_weights=None)
+        dp_cfg.input_features = {
+            "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
+            "observation.environment_state": PolicyFeature(FeatureType.ENV, (GEOMETRY_DIM,)),
+        }
+        dp_cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+        dp = DiffusionPolicy(dp_cfg)
+        dp_batch = {k: batch[k] for k in ("observation.state", "observation.environment_state", "action", "action_is_pad")}
+        t_dp = time_it(train_step_fn(dp, dp_batch), args.repeats)
+        rows.append(("train step: LeRobot diffusion (U-Net only)", t_dp))
 
-    defaults = GeodiffConfig()
-    encoder = PointCloudEncoder(defaults.pointcloud_encoder_dims, defaults.pointcloud_feature_dim)
-    enc_opt = torch.optim.Adam(encoder.parameters())
-    clouds = batch["observation.pointcloud"][:, -defaults.pointcloud_obs_steps :]
+        defaults = GeodiffConfig()
+        encoder = PointCloudEncoder(defaults.pointcloud_encoder_dims, defaults.pointcloud_feature_dim)
+        enc_opt = torch.optim.Adam(encoder.parameters())
+        clouds = batch["observation.pointcloud"][:, -defaults.pointcloud_obs_steps :]
 
-    def encoder_step():
-        loss = encoder(clouds).square().mean()
-        enc_opt.zero_grad()
-        loss.backward()
-        enc_opt.step()
+        def encoder_step():
+            loss = encoder(clouds).square().mean()
+            enc_opt.zero_grad()
+            loss.backward()
+            enc_opt.step()
 
-    t_enc = time_it(encoder_step, args.repeats)
-    rows.append((f"train step: point-cloud encoder alone {defaults.pointcloud_encoder_dims}", t_enc))
-    for label, overrides in (("GeoDiff, no physics loss", dict(use_physics_loss=False)), ("GeoDiff (full)", {})):
-        policy = GeodiffPolicy(geodiff_config(args.points, **overrides), dataset_stats=stats(args.points))
-        t = time_it(train_step_fn(policy, batch), args.repeats)
-        rows.append((f"train step: {label}", t))
-    t_full = rows[-1][1]
+        t_enc = time_it(encoder_step, args.repeats)
+        rows.append((f"train step: point-cloud encoder alone {defaults.pointcloud_encoder_dims}", t_enc))
+        for label, overrides in (("GeoDiff, no physics loss", dict(use_physics_loss=False)), ("GeoDiff (full)", {})):
+            policy = GeodiffPolicy(geodiff_config(args.points, **overrides), dataset_stats=stats(args.points))
+            t = time_it(train_step_fn(policy, batch), args.repeats)
+            rows.append((f"train step: {label}", t))
+        t_full = rows[-1][1]
 
-    latencies = {}
+    deciders = {}
     for n in (1, 5):
         cfg = geodiff_config(args.points, num_candidates=n)
         policy = GeodiffPolicy(cfg, dataset_stats=stats(args.points))
@@ -152,23 +158,37 @@ def main() -> None:
             "observation.state": torch.tensor([[0.0, 0.6, 0.2, 0.5]]),
             "task": ["pick and place the puck"],
         }
+        for frozen in (False, True):
+            def decide(policy=policy, pre=pre, observation=observation, frozen=frozen):
+                policy.config.frozen_inference_unet = frozen
+                policy.reset()  # empty action queue -> a full decision every call
+                policy.select_action(pre(observation))
 
-        def decide():
-            policy.reset()  # empty action queue -> a full decision every call
-            policy.select_action(pre(observation))
-
-        latencies[n] = time_it(decide, args.repeats)
-        rows.append((f"select_action decision, N={n}", latencies[n]))
+            deciders[(n, frozen)] = decide
+    samples = {key: [] for key in deciders}
+    for decide in deciders.values():
+        decide(), decide()  # warm-up (and the frozen trace)
+    for _ in range(args.repeats):
+        for key, decide in deciders.items():
+            start = time.perf_counter()
+            decide()
+            samples[key].append(time.perf_counter() - start)
+    latencies = {key: float(np.median(values)) for key, values in samples.items()}
+    for (n, frozen), seconds in latencies.items():
+        rows.append((f"select_action decision, N={n}, {'frozen' if frozen else 'eager'} U-Net", seconds))
 
     print(f"# bench_policy: {platform.processor() or platform.machine()}, torch threads {args.threads}, "
           f"batch {args.batch}, {args.points} points, U-Net down_dims (64, 128, 256)")
     print(f"{'what':52s} {'ms':>9s}")
     for what, seconds in rows:
         print(f"{what:52s} {seconds * 1e3:9.1f}")
-    ratio_train = t_full / (t_dp + t_enc)
-    ratio_n = latencies[5] / latencies[1]
-    print(f"GeoDiff train step / (DP + encoder): {ratio_train:.2f} (target <= 1.2)")
-    print(f"select_action N=5 / N=1:             {ratio_n:.2f} (target < 1.5)")
+    if t_full is not None:
+        print(f"GeoDiff train step / (DP + encoder): {t_full / (t_dp + t_enc):.2f} (target <= 1.2)")
+    print(f"select_action N=5 / N=1, eager U-Net:  {latencies[5, False] / latencies[1, False]:.2f}")
+    print(f"select_action N=5 / N=1, frozen U-Net: {latencies[5, True] / latencies[1, True]:.2f} (target < 1.5)")
+    print(f"N=5 frozen / N=1 eager:                {latencies[5, True] / latencies[1, False]:.2f}")
+    print(f"frozen / eager U-Net decision, N=1: {latencies[1, True] / latencies[1, False]:.2f}, "
+          f"N=5: {latencies[5, True] / latencies[5, False]:.2f}")
 
 
 if __name__ == "__main__":

@@ -114,6 +114,13 @@ class GeodiffConfig(DiffusionConfig):
             ``GeometryParams`` (defaults measured on metaworld_pc clouds). All of them must match
             the dataset's ``meta/geodiff.json`` when ``observation.geometry`` comes from the data.
 
+    Inference speed:
+        frozen_inference_unet: on a CPU, sample with a frozen TorchScript trace of the U-Net
+            (``torch.jit.freeze`` + ``optimize_for_inference``: weights folded in as constants,
+            oneDNN convolutions), traced on the first decision and again whenever the weights
+            change; same outputs to float rounding (<= 2e-6 per U-Net output). Training, autograd,
+            GPUs and ``compile_model`` use the eager U-Net. False: always eager.
+
     Physics-aware selection (eqs. 6-11):
         num_candidates: N trajectories sampled in ONE batched denoising pass per decision.
         alpha, beta: weights of the smoothness S (eq. 8) and goal G (eq. 9) terms of J (eq. 6).
@@ -182,6 +189,7 @@ class GeodiffConfig(DiffusionConfig):
     # Inference sampler (the paper: DDIM with 10 steps; training keeps DDPM 100).
     inference_scheduler_type: str = "DDIM"
     num_inference_steps: int | None = 10
+    frozen_inference_unet: bool = True
 
     # Inputs.
     pointcloud_key: str = OBS_POINTCLOUD

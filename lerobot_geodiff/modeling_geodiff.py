@@ -23,6 +23,7 @@ import json
 import logging
 import math
 import re
+import warnings
 import zlib
 from collections import Counter, deque
 from dataclasses import dataclass
@@ -201,6 +202,7 @@ class GeodiffModel(DiffusionModel):
         # The horizon the U-Net was trained on: a 1-D conv net loads with any horizon, so an edited
         # config.json would silently change the actions; from_pretrained compares the two.
         self.register_buffer("trained_horizon", torch.tensor(config.horizon, dtype=torch.long))
+        self._frozen_unet = _FrozenUnetCache()
 
     @staticmethod
     def geometry_condition_dim(max_clusters: int) -> int:
@@ -478,13 +480,46 @@ class GeodiffModel(DiffusionModel):
             with torch.inference_mode(False):
                 guide = guide.clone()  # tensors autograd may save (inference tensors cannot be)
         for t in scheduler.timesteps:
-            model_output = self.unet(
-                sample, torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device), global_cond=global_cond
-            )
+            timestep = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)
+            model_output = self._sampling_unet(sample, timestep, global_cond)(sample, timestep, global_cond=global_cond)
             if guided:
                 model_output = self._guided_output(model_output, sample, int(t), guide)
             sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
         return sample
+
+    def _sampling_unet(self, sample: Tensor, timestep: Tensor, global_cond: Tensor | None) -> nn.Module:
+        """The U-Net that :meth:`conditional_sample` calls: the frozen trace of
+        ``GeodiffConfig.frozen_inference_unet`` where it applies (CPU, eval mode, no autograd, no
+        ``compile_model``), else ``self.unet``. The trace is rebuilt when a parameter or buffer of
+        the U-Net changed in place (optimizer steps, ``load_state_dict``) or the dtype changed."""
+        cfg = self.config
+        if not (cfg.frozen_inference_unet and not cfg.compile_model and not self.training
+                and not torch.is_grad_enabled() and sample.device.type == "cpu" and global_cond is not None):
+            return self.unet
+        tensors = [*self.unet.parameters(), *self.unet.buffers()]
+        key = (sample.dtype, tuple((t.data_ptr(), t._version) for t in tensors))
+        cache = self._frozen_unet
+        if cache.key != key:
+            cache.module = self._trace_frozen_unet(sample, timestep, global_cond)
+            cache.key = key if cache.module is not None else None
+        return cache.module if cache.module is not None else self.unet
+
+    def _trace_frozen_unet(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> nn.Module | None:
+        """``torch.jit.freeze(torch.jit.trace(unet))`` optimized for inference, or None (logged once)
+        if TorchScript cannot trace it. The trace holds no batch size: one trace serves every batch."""
+        # Traced outside inference mode on fresh tensors: inference tensors cannot enter a trace.
+        with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            example = (torch.zeros(sample.shape, dtype=sample.dtype), torch.zeros(timestep.shape, dtype=timestep.dtype),
+                       torch.zeros(global_cond.shape, dtype=global_cond.dtype))
+            try:
+                traced = torch.jit.trace(self.unet, example, check_trace=False)
+                return torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
+            except Exception as error:  # noqa: BLE001 - any TorchScript failure falls back to eager
+                if not getattr(self, "_warned_no_trace", False):
+                    logger.warning("GeoDiff: sampling with the eager U-Net, TorchScript could not freeze it: %s", error)
+                    self._warned_no_trace = True
+                return None
 
     def guidance_cost(self, clean: Tensor, scene: Scene) -> Tensor:
         """Per-sample cost the guidance descends, (B, H, A) normalized actions -> (B,):
@@ -604,6 +639,24 @@ class GeodiffModel(DiffusionModel):
     def _executed_part(self, actions: Tensor) -> Tensor:
         start = self.config.n_obs_steps - 1
         return actions[:, start : start + self.config.n_action_steps]
+
+
+class _FrozenUnetCache:
+    """The frozen U-Net trace and the weights it was traced from, kept outside the module tree (no
+    submodule, nothing in the state dict); deep copies and pickles start empty and trace again."""
+
+    def __init__(self):
+        self.key: tuple | None = None
+        self.module: nn.Module | None = None
+
+    def __deepcopy__(self, memo) -> _FrozenUnetCache:
+        return _FrozenUnetCache()
+
+    def __getstate__(self) -> dict:
+        return {}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__()
 
 
 @dataclass
