@@ -118,8 +118,9 @@ class GeodiffConfig(DiffusionConfig):
         frozen_inference_unet: on a CPU, sample with a frozen TorchScript trace of the U-Net
             (``torch.jit.freeze`` + ``optimize_for_inference``: weights folded in as constants,
             oneDNN convolutions), traced on the first decision and again whenever the weights
-            change; same outputs to float rounding (<= 2e-6 per U-Net output). Training, autograd,
-            GPUs and ``compile_model`` use the eager U-Net. False: always eager.
+            change; same outputs to float rounding (~1e-6 per U-Net output, <= 5e-5 after 10 DDIM
+            steps). Training, autograd, GPUs and ``compile_model`` use the eager U-Net. False:
+            always eager.
 
     Physics-aware selection (eqs. 6-11):
         num_candidates: N trajectories sampled in ONE batched denoising pass per decision.
