@@ -8,15 +8,15 @@ Per task, seeded random actions, a reset (new layout) every 50 steps. Every iter
 rotating order:
 
 - bare step: ``simulate_step`` (Meta-World's step, contact metric, no observation);
-- cloud step, reference: ``env.step`` with ``DepthPointCloudRenderer.fast = False`` (whole-scene
-  depth render, every pixel unprojected);
-- cloud step, fast: ``env.step`` with the default fast path (static depth kept, only the other
-  geoms rendered, only crop-window pixels unprojected).
+- cloud step, before: ``env.step`` with ``DepthPointCloudRenderer.fast = False`` (whole-scene
+  depth render, every pixel unprojected) and the einsum self-filter, i.e. the previous code path;
+- cloud step, fast: ``env.step`` as shipped (static depth kept, only the other geoms rendered,
+  only crop-window pixels unprojected, matmul self-filter).
 
 then, on the state reached, each stage of the observation alone: depth (reference / fast),
 unprojection + crop (reference / fast), farthest-point sampling, and the robot self-filter
 (``RobotBody.point_mask``, and the einsum form it had before, same mask). Medians over iterations.
-Ratios: cloud step / bare step, reference and fast.
+Ratios: cloud step / bare step, before and fast.
 """
 
 from __future__ import annotations
@@ -61,13 +61,18 @@ def bench_task(task: str, steps: int, seed: int) -> dict[str, float]:
     def bare():
         env.simulate_step(rng.uniform(-1, 1, 4).astype(np.float32))
 
+    point_mask = robot.point_mask
+
     def cloud_step(fast: bool):
         def step():
+            # Before: the reference cloud path and the einsum self-filter; after: both as shipped.
             renderer.fast = fast
+            robot.point_mask = point_mask if fast else (lambda data, points: einsum_point_mask(robot, data, points))
             env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+            robot.point_mask = point_mask
         return step
 
-    timings = [("bare step", bare), ("cloud step, reference", cloud_step(False)), ("cloud step, fast", cloud_step(True))]
+    timings = [("bare step", bare), ("cloud step, before", cloud_step(False)), ("cloud step, fast", cloud_step(True))]
     for index in range(steps):
         if index and index % 50 == 0:
             env.reset(seed=seed + index)
@@ -108,7 +113,7 @@ def main() -> None:
         for name, seconds in result.items():
             print(f"{name:44s} {seconds * 1e3:8.2f}")
         bare = result["bare step"]
-        for label in ("reference", "fast"):
+        for label in ("before", "fast"):
             print(f"cloud step / bare step, {label}: {result[f'cloud step, {label}'] / bare:.2f}")
 
 
