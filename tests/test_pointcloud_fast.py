@@ -61,13 +61,18 @@ def run_layouts(env, action_dim: int, moved_static: bool):
 
 
 @pytest.mark.parametrize(
-    "task, moved_static",
-    [("pick-place-v3", False), ("shelf-place-v3", True), ("sweep-into-v3", False)],  # sweep-into: raised table
+    "task, moved_static, kwargs",
+    [
+        ("pick-place-v3", False, {}),
+        ("pick-place-v3", False, {"pointcloud_rgb": True}),  # (N, 6): colours of the kept pixels
+        ("shelf-place-v3", True, {}),
+        ("sweep-into-v3", False, {}),  # raised table (estimated at 5 cm)
+    ],
 )
-def test_metaworld_fast_cloud_equals_reference(task, moved_static):
+def test_metaworld_fast_cloud_equals_reference(task, moved_static, kwargs):
     from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnv
 
-    env = MetaworldPointCloudEnv(task)
+    env = MetaworldPointCloudEnv(task, **kwargs)
     try:
         run_layouts(env, 4, moved_static)
     finally:
