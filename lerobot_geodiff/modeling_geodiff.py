@@ -500,8 +500,8 @@ class GeodiffModel(DiffusionModel):
         key = (sample.dtype, tuple((t.data_ptr(), t._version) for t in tensors))
         cache = self._frozen_unet
         if cache.key != key:
-            cache.module = self._trace_frozen_unet(sample, timestep, global_cond)
-            cache.key = key if cache.module is not None else None
+            # A failed trace is remembered too (module None): eager until the weights change.
+            cache.key, cache.module = key, self._trace_frozen_unet(sample, timestep, global_cond)
         return cache.module if cache.module is not None else self.unet
 
     def _trace_frozen_unet(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> nn.Module | None:
