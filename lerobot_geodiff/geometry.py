@@ -106,11 +106,12 @@ class GeometryParams:
             treated as the robot, not a target.
         arm_height_margin: see ``arm_contact_margin`` (m).
         target_region_low, target_region_high: (3,) world-frame box (m) that target
-            centroids must lie in. The default is Meta-World's hand workspace (x in +-0.5,
-            y in [0.35, 0.95]) up to z = 0.30 m (table top at z = 0): it keeps every object
-            position seen in the scripted episodes of the benchmark, and drops high arm links and
-            the table's 12 cm rim (y = 0.2, y = 0.98, x = -0.68) in clouds that show it, where
-            the sparse sampling breaks it into small compact fragments.
+            centroids must lie in. The default is the table in front of the robot (x in
+            +-0.65, y in [0.35, 0.95]) up to z = 0.30 m (table top at z = 0): wider than the hand's
+            +-0.5 m in x because a pushed object leaves it (soccer's ball, pushed past x = -0.6 on a
+            failed layout), and it drops high arm links and the table's 12 cm rim (y = 0.2,
+            y = 0.98, x = -0.68) in clouds that show it, where the sparse sampling breaks it into
+            small compact fragments.
         grasp_offset: (3,) offset from the end-effector position to the grasp point between the
             fingertips (m). Meta-World reports the hand body; its ``tcp_center`` is 4.5 cm
             below. Target candidates are ranked by distance to this point, and it is the fallback
@@ -144,8 +145,8 @@ class GeometryParams:
     max_target_radius: float = 0.08
     arm_contact_margin: float = 0.02
     arm_height_margin: float = 0.05
-    target_region_low: tuple[float, float, float] = (-0.5, 0.35, -0.05)
-    target_region_high: tuple[float, float, float] = (0.5, 0.95, 0.30)
+    target_region_low: tuple[float, float, float] = (-0.65, 0.35, -0.05)
+    target_region_high: tuple[float, float, float] = (0.65, 0.95, 0.30)
     grasp_offset: tuple[float, float, float] = (0.0, 0.0, -0.045)
     use_robot_mask: bool = True
     support_plane_max_z: float = 0.03
