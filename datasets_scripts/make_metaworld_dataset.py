@@ -27,6 +27,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    from lerobot_geodiff.features import GEOMETRY_OBS_MODES
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", required=True, help="comma-separated Meta-World v3 tasks or difficulty groups (easy, medium, hard, very_hard), "
                         "e.g. pick-place-v3,push-v3")
@@ -39,6 +41,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--num-points", type=int, default=512, help="points per cloud (P)")
     parser.add_argument("--camera", default="corner2", help="comma-separated MuJoCo camera name(s)")
     parser.add_argument("--depth-size", type=int, default=128, help="depth image side, pixels")
+    parser.add_argument("--geometry-obs", choices=GEOMETRY_OBS_MODES, default="cloud",
+                        help="record the point cloud, the raw depth frames (LeRobot depth features + "
+                        "meta/geodiff_calibration.json), or both")
     parser.add_argument("--image", action="store_true", help="also store an RGB observation.image")
     parser.add_argument("--image-size", type=int, default=84)
     parser.add_argument("--sigma-s-horizon", type=int, default=15,
@@ -76,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             num_points=args.num_points,
             camera_names=args.camera,
             depth_size=args.depth_size,
+            geometry_obs=args.geometry_obs,
             with_image=args.image,
             image_size=args.image_size,
             sigma_s_horizon=args.sigma_s_horizon or None,

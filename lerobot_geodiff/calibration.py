@@ -248,9 +248,30 @@ def mujoco_camera_calibration(model, data, camera: str | int, height: int, width
     camera_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
     if camera_id < 0 or camera_id >= model.ncam:
         raise ValueError(f"Unknown camera {camera!r}; this model has {[model.camera(i).name for i in range(model.ncam)]}.")
+    # One file holds one pose per camera: only a camera welded to the world has one.
+    if model.cam_mode[camera_id] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED or model.body_weldid[model.cam_bodyid[camera_id]] != 0:
+        raise ValueError(
+            f"Camera {camera!r} moves (mode {int(model.cam_mode[camera_id])}, or its body is not welded to the "
+            "world): a calibration file holds one static camera_to_base pose per camera."
+        )
     fx, fy, cx, cy = mujoco_pinhole_intrinsics(float(model.cam_fovy[camera_id]), height, width)
     transform = np.eye(4)
     transform[:3, :3] = np.asarray(data.cam_xmat[camera_id], dtype=np.float64).reshape(3, 3) @ OPENCV_TO_MUJOCO_CAMERA
     transform[:3, 3] = data.cam_xpos[camera_id]
     rows = tuple(tuple(float(v) for v in row) for row in transform)
     return CameraCalibration(int(width), int(height), fx, fy, cx, cy, rows)
+
+
+def mujoco_depth_calibration(model, data, camera_names, height: int, width: int) -> Calibration:
+    """The calibration file of MuJoCo cameras rendering (H, W) depth: one entry per camera,
+    keyed by its depth feature (``features.depth_feature_key``), base frame = MuJoCo's world.
+
+    The one writer of the simulators' calibration: the envs' ``depth_calibration`` (live frames)
+    and the generators' ``meta/geodiff_calibration.json`` (recorded frames) both call it.
+    ``data`` must be after ``mj_forward``/``mj_step`` (a reset env). Cameras must be static
+    (:func:`mujoco_camera_calibration` refuses a moving one).
+    """
+    from lerobot_geodiff.features import depth_feature_key
+
+    cameras = {depth_feature_key(name): mujoco_camera_calibration(model, data, name, height, width) for name in camera_names}
+    return Calibration(cameras, base_frame="mujoco_world")

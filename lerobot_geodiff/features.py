@@ -12,3 +12,22 @@ OBS_POINTCLOUD_ROBOT_MASK = "observation.pointcloud_robot_mask"
 OBS_GEOMETRY = "observation.geometry"
 # The task object's true position from the simulator (labels and d_max only; never a policy input).
 LABEL_TARGET_POSITION = "label.target_position"
+
+
+def depth_feature_key(camera_name: str) -> str:
+    """The depth-map feature of a MuJoCo camera, ``observation.images.<camera>_depth`` (the key
+    LeRobot gives a depth camera ``<camera>_depth``); the env observation is the same key without
+    the ``observation.`` prefix, which ``preprocess_observation`` adds."""
+    return f"observation.images.{camera_name}_depth"
+
+
+# Ways a point-cloud env shows the scene geometry and a generator records it: the (P, 3) cloud,
+# the raw depth frames (LeRobot depth features + the calibration file), or both.
+GEOMETRY_OBS_MODES = ("cloud", "depth", "both")
+
+
+def check_geometry_obs(mode: str) -> str:
+    """``mode`` if it is one of :data:`GEOMETRY_OBS_MODES`, else ValueError naming them."""
+    if mode not in GEOMETRY_OBS_MODES:
+        raise ValueError(f"`geometry_obs` must be one of {list(GEOMETRY_OBS_MODES)}, got {mode!r}.")
+    return mode

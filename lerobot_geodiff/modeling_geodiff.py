@@ -700,6 +700,7 @@ class GeodiffPolicy(DiffusionPolicy):
         PreTrainedPolicy.__init__(self, config)
         # GeoDiff's dataset reads go through the single-column query (lerobot_geodiff.patches).
         patch_dataset_reader_column_queries()
+        detect_depth_inputs(config, dataset_meta)
         config.validate_features()
         resolve_depth_inputs(config, dataset_meta)
         resolve_physics_constants(config, dataset_meta)
@@ -831,6 +832,46 @@ class GeodiffPolicy(DiffusionPolicy):
         return self.diffusion.compute_loss(batch)
 
 
+def detect_depth_inputs(config: GeodiffConfig, dataset_meta: Any | None) -> None:
+    """A depth-only dataset needs no ``--policy.depth_keys``: when the config names none and the
+    dataset has no ``pointcloud_key`` feature but depth maps (``LeRobotDatasetMetadata.depth_keys``),
+    those become ``depth_keys`` (in the dataset's feature order, the fusion order)."""
+    features = getattr(dataset_meta, "features", None) or {}
+    dataset_depth_keys = list(getattr(dataset_meta, "depth_keys", []) or [])
+    if config.use_pointcloud and not config.depth_keys and config.pointcloud_key not in features and dataset_depth_keys:
+        config.depth_keys = tuple(dataset_depth_keys)
+        logger.info("GeoDiff: no %s in the dataset; building it from its depth maps %s.", config.pointcloud_key,
+                    dataset_depth_keys)
+
+
+def check_stored_geometry_source(config: GeodiffConfig, meta: dict[str, Any] | None) -> None:
+    """A depth-only dataset's ``observation.geometry`` was computed from the clouds of the depth
+    step recorded in ``meta/geodiff.json["depth_cloud"]["geometry_from_depth_step"]``
+    (``data.generator.append_observation``); the policy's depth step must build the same clouds,
+    or the stored features would describe other clouds than the model sees. Compared: every field
+    of the step but ``cache_size`` and ``depth_unit`` (mm and m frames give the same cloud up to
+    float rounding), the calibration included."""
+    recorded = ((meta or {}).get("depth_cloud") or {}).get("geometry_from_depth_step")
+    if not recorded or not (config.use_pointcloud and config.depth_keys) or not config.needs_geometry:
+        return
+    from lerobot_geodiff.data.generator import depth_step_signature
+    from lerobot_geodiff.processor_geodiff import depth_step
+
+    ours = depth_step_signature(depth_step(config).get_config())
+    flag_of = {"num_points": "pointcloud_num_points", "workspace_low": "workspace_low", "workspace_high": "workspace_high",
+              "support_plane_removal": "support_plane_removal", "depth_keys": "depth_keys",
+              "calibration": "calibration_path"}
+    differing = {name: (ours.get(name), value) for name, value in recorded.items()
+                 if name not in ("depth_unit",) and ours.get(name) != value}
+    if differing:
+        flags = {flag_of.get(name, f"support_plane_* ({name})"): value for name, (_, value) in differing.items()}
+        raise ValueError(
+            "The dataset's observation.geometry was computed from the clouds of another depth step than this "
+            f"policy's (fields differing: {sorted(differing)}; dataset values: {json.dumps(flags)[:600]}). Use the "
+            "dataset's settings, the dataset's meta/geodiff_calibration.json, or regenerate the dataset."
+        )
+
+
 def resolve_depth_inputs(config: GeodiffConfig, dataset_meta: Any | None) -> None:
     """Depth configs: find the calibration and check it and the dataset's depth features.
 
@@ -879,6 +920,7 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
     if meta is not None:
         stats = meta
         _check_geometry_params(config, stats.get("geometry_params"))
+        check_stored_geometry_source(config, meta)
         _check_action_space(config, stats)
     if config.sigma_s is not None and config.d_max is not None:
         return

@@ -467,6 +467,7 @@ class AdroitDemoGenerator(DemoGenerator):
             actions, states = saved["actions"], saved["states"]
             successes, rewards = saved["successes"], saved["rewards"]
         env.reset(seed=seed)  # the layout lives in the model
+        depth_step = self._depth_step(env)
         features = dataset_features(config, env.model)
         columns: dict[str, list] = {key: [] for key in features}
         simulator = env.unwrapped_adroit
@@ -475,7 +476,7 @@ class AdroitDemoGenerator(DemoGenerator):
         worst_drift = 0.0
         for t in range(len(actions)):
             env.set_physics_state(states[t])
-            generator.append_observation(columns, env.observation(), config.geometry_params)
+            generator.append_observation(columns, env.observation(), config.geometry_params, depth_step)
             columns["action"].append(actions[t])
             columns[LABEL_TARGET_POSITION].append(env.target_position().astype(np.float32))
             generator.append_outcome(columns, rewards[t], successes[t], t == len(actions) - 1)

@@ -59,7 +59,14 @@ from lerobot_geodiff.dataset_meta import (
     write_geodiff_meta,
     write_json_atomic,
 )
-from lerobot_geodiff.features import LABEL_TARGET_POSITION, OBS_GEOMETRY, OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
+from lerobot_geodiff.features import (
+    LABEL_TARGET_POSITION,
+    OBS_GEOMETRY,
+    OBS_POINTCLOUD,
+    OBS_POINTCLOUD_ROBOT_MASK,
+    check_geometry_obs,
+    depth_feature_key,
+)
 
 WORK_SUFFIX = ".geodiff-work"
 SEED_NOTE = (
@@ -102,6 +109,10 @@ class DemoConfig:
         base_seed: first layout seed; candidate i uses ``base_seed + i``.
         max_steps: episode cap; an episode ends at its first success.
         num_points, camera_names, depth_size: point-cloud settings of the env.
+        geometry_obs: what the dataset holds of the scene geometry (module docstring "Depth
+            datasets"): ``"cloud"`` (``observation.pointcloud`` + robot mask), ``"depth"`` (the raw
+            depth frames as LeRobot depth features + ``meta/geodiff_calibration.json``, no cloud)
+            or ``"both"``.
         with_image: also store an RGB ``observation.image`` of ``image_size`` x ``image_size``.
         geometry_params: GeometryParams for ``observation.geometry`` (None: the suite's default).
         tie_tolerance: relative distance slack of a near-tie in the coverage selection.
@@ -122,6 +133,7 @@ class DemoConfig:
     num_points: int = 512
     camera_names: str = ""
     depth_size: int = 128
+    geometry_obs: str = "cloud"
     with_image: bool = False
     image_size: int = 84
     geometry_params: Any = None
@@ -135,7 +147,7 @@ class DemoConfig:
     # Settings that change what a recorded episode contains: a resumed run must use the same ones.
     RESUME_SENSITIVE: ClassVar[tuple[str, ...]] = (
         "episodes_per_task", "candidate_factor", "base_seed", "max_steps", "num_points", "camera_names",
-        "depth_size", "with_image", "image_size", "tie_tolerance",
+        "depth_size", "geometry_obs", "with_image", "image_size", "tie_tolerance",
     )
 
     def _check_common(self) -> None:
@@ -148,6 +160,7 @@ class DemoConfig:
             raise ValueError(f"max_steps must be >= 2, got {self.max_steps}")
         if self.resume and self.overwrite:
             raise ValueError("Pass either resume or overwrite, not both.")
+        check_geometry_obs(self.geometry_obs)
 
     @property
     def num_candidates(self) -> int:
@@ -164,6 +177,7 @@ class DemoConfig:
             "camera_names": self.camera_names,
             "depth_height": self.depth_size,
             "depth_width": self.depth_size,
+            "geometry_obs": self.geometry_obs,
             "use_pixels": self.with_image,
             "image_height": self.image_size,
             "image_width": self.image_size,
@@ -173,24 +187,51 @@ class DemoConfig:
 
     def resume_signature(self) -> dict[str, Any]:
         values = {name: getattr(self, name) for name in self.RESUME_SENSITIVE}
+        if values.get("geometry_obs") == "cloud":
+            del values["geometry_obs"]  # the signature of cloud datasets written before the option
         values["geometry_params"] = dataclasses.asdict(self.geometry_params)
         return json.loads(json.dumps(values))
+
+
+def camera_list(camera_names: str) -> list[str]:
+    """``"a, b"`` -> ``["a", "b"]`` (the env's comma-separated camera names)."""
+    return [name.strip() for name in camera_names.split(",") if name.strip()]
+
+
+def depth_features(config: DemoConfig) -> dict[str, dict]:
+    """LeRobot depth features of the env's cameras (``geometry_obs`` "depth" / "both"), ``{}`` else.
+
+    ``observation.images.<camera>_depth``: dtype "image", (H, W, 1), ``info.is_depth_map`` (what
+    ``hw_to_dataset_features`` gives a depth camera); frames are float32 metres, which LeRobot
+    writes as lossless 32-bit float TIFF (``depth_unit`` "m", inferred from the dtype) and
+    returns exactly, times 1000 in its default ``depth_output_unit`` "mm".
+    """
+    if config.geometry_obs == "cloud":
+        return {}
+    return {
+        depth_feature_key(name): {
+            "dtype": "image", "shape": (config.depth_size, config.depth_size, 1),
+            "names": ["height", "width", "channels"], "info": {"is_depth_map": True},
+        }
+        for name in camera_list(config.camera_names)
+    }
 
 
 def observation_features(config: DemoConfig, state_dim: int, state_names: list[str] | None) -> dict[str, dict]:
     """The LeRobot feature spec of the recorded observations (both suites)."""
     from lerobot_geodiff.geometry import geometric_feature_dim
 
-    features = {
-        OBS_POINTCLOUD: {"dtype": "float32", "shape": (config.num_points, 3), "names": None},
+    features = {}
+    if config.geometry_obs != "depth":
+        features[OBS_POINTCLOUD] = {"dtype": "float32", "shape": (config.num_points, 3), "names": None}
         # 1.0 where the cloud point lies on the robot (its own geoms' poses; RobotBody.point_mask).
-        OBS_POINTCLOUD_ROBOT_MASK: {"dtype": "float32", "shape": (config.num_points,), "names": None},
-        "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": state_names},
-        OBS_GEOMETRY: {
-            "dtype": "float32",
-            "shape": (geometric_feature_dim(config.geometry_params.max_clusters),),
-            "names": None,
-        },
+        features[OBS_POINTCLOUD_ROBOT_MASK] = {"dtype": "float32", "shape": (config.num_points,), "names": None}
+    features.update(depth_features(config))
+    features["observation.state"] = {"dtype": "float32", "shape": (state_dim,), "names": state_names}
+    features[OBS_GEOMETRY] = {
+        "dtype": "float32",
+        "shape": (geometric_feature_dim(config.geometry_params.max_clusters),),
+        "names": None,
     }
     if config.with_image:
         features["observation.image"] = {
@@ -210,13 +251,56 @@ def outcome_features() -> dict[str, dict]:
     }
 
 
-def append_observation(columns: dict[str, list], observation: dict[str, np.ndarray], geometry_params) -> None:
-    """Append one env observation to the recorded columns (cloud, mask, state, geometry, image)."""
+def depth_cloud_step(env):
+    """The GeoDiff preprocessor step that turns this env's recorded depth frames into the cloud:
+    its calibration (``env.depth_calibration()``), the env's P, crop box and table margin, frames
+    in millimetres (what LeRobotDataset returns by default). A policy with these settings
+    (``GeodiffConfig`` defaults on Meta-World) computes the clouds the stored geometry came from."""
+    from lerobot_geodiff.depth_cloud import SupportPlaneParams
+    from lerobot_geodiff.processor_geodiff import DepthToPointCloudProcessorStep
+
+    spec = env.cloud_spec
+    calibration = env.depth_calibration()
+    return DepthToPointCloudProcessorStep(
+        depth_keys=tuple(calibration.cameras), calibration=calibration.to_dict(), depth_unit="mm",
+        num_points=spec.num_points, workspace_low=spec.workspace_low, workspace_high=spec.workspace_high,
+        support_plane=dataclasses.asdict(SupportPlaneParams(margin=spec.table_margin)),
+    )
+
+
+def depth_step_signature(step_config: dict[str, Any]) -> dict[str, Any]:
+    """What of a depth step's ``get_config()`` fixes the cloud (not its cache), JSON values."""
+    return json.loads(json.dumps({k: v for k, v in step_config.items() if k != "cache_size"}))
+
+
+def append_observation(columns: dict[str, list], observation: dict[str, np.ndarray], geometry_params,
+                       depth_step=None) -> None:
+    """Append one env observation to the recorded columns (cloud + mask and/or depth frames,
+    state, geometry, image).
+
+    ``observation.geometry`` is computed from the cloud a policy trained on this dataset sees:
+    the env's cloud when the dataset stores it; for depth-only datasets (``depth_step`` given,
+    :func:`depth_cloud_step`), the depth step's cloud of the frames as LeRobotDataset returns
+    them (float32 metres x 1000, bit for bit).
+    """
     from lerobot_geodiff.geometry import geometric_feature_vector
 
-    cloud = observation["pointcloud"]
-    columns[OBS_POINTCLOUD].append(cloud)
-    columns[OBS_POINTCLOUD_ROBOT_MASK].append(observation["pointcloud_robot_mask"])
+    if OBS_POINTCLOUD in columns:
+        cloud = observation["pointcloud"]
+        columns[OBS_POINTCLOUD].append(cloud)
+        columns[OBS_POINTCLOUD_ROBOT_MASK].append(observation["pointcloud_robot_mask"])
+    depth_keys = [key for key in columns if key.startswith("observation.images.") and key.endswith("_depth")]
+    for key in depth_keys:
+        frame = observation[key.removeprefix("observation.")]
+        if frame.dtype != np.float32:
+            raise TypeError(f"{key}: depth frames are recorded as float32 (metres), got {frame.dtype}.")
+        columns[key].append(frame)
+    if OBS_POINTCLOUD not in columns:
+        if depth_step is None:
+            raise ValueError("A depth-only dataset needs the depth step (depth_cloud_step) for observation.geometry.")
+        # LeRobotDataset: float32 metres * MM_PER_METRE in float32 (torch), the same product here.
+        frames = {key: observation[key.removeprefix("observation.")][..., 0] * np.float32(1000.0) for key in depth_keys}
+        cloud = depth_step.frame_cloud(frames)
     columns["observation.state"].append(observation["agent_pos"])
     columns[OBS_GEOMETRY].append(
         geometric_feature_vector(cloud[:, :3], observation["agent_pos"][:3], geometry_params).vector
@@ -314,7 +398,13 @@ class DemoGenerator:
     # -- suite hooks -----------------------------------------------------------------------------
 
     def _make_env(self, task: str):
-        return self.ENV_CLASS(task, **self.config.env_kwargs())
+        # Depth frames in metres: float32 metres are what LeRobot stores losslessly (32-bit TIFF).
+        return self.ENV_CLASS(task, **self.config.env_kwargs(), depth_unit="m")
+
+    def _depth_step(self, env):
+        """:func:`depth_cloud_step` of ``env`` for depth-only datasets (None otherwise); the env
+        must be reset (its camera poses)."""
+        return depth_cloud_step(env) if self.config.geometry_obs == "depth" else None
 
     def _collect_candidates(self, task: str, env, task_progress: dict) -> None:
         """Roll out the candidates and select: fills task_progress's ``candidates`` (records with
@@ -466,6 +556,12 @@ class DemoGenerator:
                 bar.update()
             bar.close()
             self._after_recording(task, env, task_progress)
+            if config.geometry_obs != "cloud":
+                if env._raw_obs is None:
+                    env.reset(seed=config.base_seed)
+                task_progress["calibration"] = env.depth_calibration().to_dict()
+                if config.geometry_obs == "depth":
+                    task_progress["depth_step"] = depth_step_signature(depth_cloud_step(env).get_config())
             write_json_atomic(self.progress_path, progress)
         finally:
             env.close()
@@ -520,6 +616,7 @@ class DemoGenerator:
             tasks_meta[task] = self._task_meta(task, task_progress)
         bar.close()
         dataset.finalize()
+        depth_meta = self._write_calibration(progress, new_tasks)
 
         dataset = LeRobotDataset(config.repo_id, root=self.assemble_dir)
         if len(episodes_meta) != dataset.meta.total_episodes:
@@ -553,7 +650,7 @@ class DemoGenerator:
             episodes=episodes_meta,
             dataset={"total_episodes": dataset.meta.total_episodes, "total_frames": total_frames,
                      "bytes_on_disk": bytes_on_disk, "bytes_per_frame": bytes_per_frame},
-            extra=self._suite_meta(new_tasks),
+            extra={**self._suite_meta(new_tasks), **depth_meta},
         )
         write_geodiff_meta(self.assemble_dir, meta)
         # Swap in: old output aside, new one in, old one deleted (recovered at start if killed between).
@@ -566,6 +663,31 @@ class DemoGenerator:
 
     def _task_description(self, task: str) -> str:
         raise NotImplementedError
+
+    def _write_calibration(self, progress: dict, new_tasks: list[str]) -> dict[str, Any]:
+        """Depth datasets: write ``meta/geodiff_calibration.json`` into the assembly (one file for
+        every task: their cameras must agree, and agree with an extended output's file) and return
+        the ``depth_cloud`` meta entry; cloud datasets: ``{}``."""
+        from lerobot_geodiff.calibration import CALIBRATION_RELPATH, Calibration
+
+        if self.config.geometry_obs == "cloud":
+            return {}
+        path = self.assemble_dir / CALIBRATION_RELPATH
+        found = {task: progress["tasks"][task]["calibration"] for task in new_tasks}
+        if path.is_file():
+            found["existing output"] = Calibration.read(path).to_dict()
+        first_source, first = next(iter(found.items()))
+        for source, calibration in found.items():
+            if calibration != first:
+                raise DatasetGenerationError(
+                    f"The depth cameras of {source!r} and {first_source!r} differ; one dataset holds one "
+                    "calibration file. Generate the tasks into separate datasets."
+                )
+        Calibration.from_dict(first, "generated calibration").write(path)
+        meta: dict[str, Any] = {"geometry_obs": self.config.geometry_obs, "calibration": str(CALIBRATION_RELPATH)}
+        if self.config.geometry_obs == "depth":
+            meta["geometry_from_depth_step"] = progress["tasks"][new_tasks[0]]["depth_step"]
+        return {"depth_cloud": meta}
 
     # -- entry point -----------------------------------------------------------------------------
 

@@ -318,11 +318,12 @@ class MetaworldDemoGenerator(DemoGenerator):
         policy = TASK_POLICY_MAPPING[task]()
         observation, _ = env.reset(seed=seed)
         goal = env.goal_position().astype(np.float32)
+        depth_step = self._depth_step(env)
         columns: dict[str, list] = {key: [] for key in dataset_features(config)}
         while True:
             raw = env.raw_observation
             action = scripted_action(policy, raw)
-            generator.append_observation(columns, observation, config.geometry_params)
+            generator.append_observation(columns, observation, config.geometry_params, depth_step)
             columns["action"].append(action)
             columns[LABEL_TARGET_POSITION].append(raw[4:7].astype(np.float32))
             columns["label.goal_position"].append(goal)

@@ -31,12 +31,20 @@ from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.envs.utils import _LazyAsyncVectorEnv
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
 
-from lerobot_geodiff.features import OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
+from lerobot_geodiff.calibration import Calibration, mujoco_depth_calibration
+from lerobot_geodiff import depth_cloud  # a module object: depth_cloud imports envs.pointcloud
+from lerobot_geodiff.features import OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK, check_geometry_obs, depth_feature_key
 from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
 from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
 
 # The env's name of the self-filter mask (LeRobot maps it to features.OBS_POINTCLOUD_ROBOT_MASK).
 ROBOT_MASK_OBS = OBS_POINTCLOUD_ROBOT_MASK.removeprefix(f"{OBS_STR}.")
+
+
+def depth_obs_key(camera_name: str) -> str:
+    """The env observation of a camera's depth frame, ``images.<camera>_depth``:
+    ``preprocess_observation`` passes it through as ``features.depth_feature_key(camera)``."""
+    return depth_feature_key(camera_name).removeprefix(f"{OBS_STR}.")
 
 
 def split_task_groups(
@@ -91,6 +99,8 @@ class MujocoPointCloudEnv(gym.Env):
         table_z: float | None = None,
         table_margin: float = 0.005,
         pointcloud_rgb: bool = False,
+        geometry_obs: str = "cloud",
+        depth_unit: str = "mm",
         use_pixels: bool = False,
         image_height: int = 84,
         image_width: int = 84,
@@ -104,10 +114,17 @@ class MujocoPointCloudEnv(gym.Env):
         camera_names (MuJoCo cameras whose clouds are merged, a sequence or comma-separated);
         depth_height / depth_width (pixels); workspace_low / workspace_high (crop box, m); table_z
         (table top, m; None = estimated on the first frame); table_margin (surface cut above it, m);
-        pointcloud_rgb (P, 6 clouds); use_pixels + image_height / image_width (an RGB ``pixels``
+        pointcloud_rgb (P, 6 clouds); geometry_obs ("cloud": ``pointcloud`` + the robot mask,
+        "depth": the raw depth frames ``images.<camera>_depth`` (H, W, 1) float32 in
+        ``depth_unit`` instead, "both"); depth_unit ("mm", what LeRobotDataset returns by default
+        and GeoDiff's ``depth_unit`` default, or "m"); use_pixels + image_height / image_width (an RGB ``pixels``
         observation); render_height / render_width (``render()`` frames); episode_length
         (truncation); terminate_on_success; render_mode ("rgb_array")."""
         super().__init__()
+        self.geometry_obs = check_geometry_obs(geometry_obs)
+        if depth_unit not in depth_cloud.DEPTH_UNITS:
+            raise ValueError(f"`depth_unit` must be one of {sorted(depth_cloud.DEPTH_UNITS)}, got {depth_unit!r}.")
+        self.depth_unit = depth_unit
         if isinstance(camera_names, str):
             camera_names = [name.strip() for name in camera_names.split(",") if name.strip()]
         self.cloud_spec = PointCloudCameraSpec(
@@ -133,13 +150,17 @@ class MujocoPointCloudEnv(gym.Env):
         self.action_dim = action_dim
         self.state_dim = state_dim
 
-        observation_spaces = {
-            "pointcloud": spaces.Box(
+        observation_spaces = {"agent_pos": spaces.Box(low=-np.inf, high=np.inf, shape=(state_dim,), dtype=np.float32)}
+        if self.geometry_obs != "depth":
+            observation_spaces["pointcloud"] = spaces.Box(
                 low=-np.inf, high=np.inf, shape=(num_points, self.cloud_spec.channels), dtype=np.float32
-            ),
-            "agent_pos": spaces.Box(low=-np.inf, high=np.inf, shape=(state_dim,), dtype=np.float32),
-            ROBOT_MASK_OBS: spaces.Box(low=0.0, high=1.0, shape=(num_points,), dtype=np.float32),
-        }
+            )
+            observation_spaces[ROBOT_MASK_OBS] = spaces.Box(low=0.0, high=1.0, shape=(num_points,), dtype=np.float32)
+        if self.geometry_obs != "cloud":
+            for name in self.cloud_spec.camera_names:
+                observation_spaces[depth_obs_key(name)] = spaces.Box(
+                    low=0.0, high=np.inf, shape=(depth_height, depth_width, 1), dtype=np.float32
+                )
         if use_pixels:
             observation_spaces["pixels"] = spaces.Box(
                 low=0, high=255, shape=(image_height, image_width, 3), dtype=np.uint8
@@ -232,14 +253,41 @@ class MujocoPointCloudEnv(gym.Env):
         self._ensure_env()
         return self._contacts.hits(self._env.data)
 
+    def depth_frames(self, rendered: bool = False) -> dict[str, np.ndarray]:
+        """``images.<camera>_depth`` -> (H, W, 1) float32 planar depth in ``depth_unit`` of the
+        current state, the frames the cloud is unprojected from (``rendered``: the ones the last
+        :meth:`point_cloud` call rendered, no second render)."""
+        self._ensure_env()
+        renderer = self._cloud_renderer
+        scale = np.float32(1.0 / depth_cloud.DEPTH_UNITS[self.depth_unit])
+        frames = {}
+        for name, camera_id in zip(self.cloud_spec.camera_names, renderer.camera_ids, strict=True):
+            depth = renderer.last_depth[camera_id] if rendered else renderer.depth_frame(self._env.data, camera_id)
+            frames[depth_obs_key(name)] = (depth.astype(np.float32) * scale)[..., None]
+        return frames
+
+    def depth_calibration(self) -> Calibration:
+        """The calibration of the depth frames (``calibration.mujoco_depth_calibration``, keyed by
+        ``observation.images.<camera>_depth``, world frame): the file a depth dataset of this env
+        carries and a depth-trained policy's preprocessor holds. Needs a reset env."""
+        if self._raw_obs is None:
+            raise RuntimeError("Call reset() first: the camera poses are read from the simulator state.")
+        spec = self.cloud_spec
+        return mujoco_depth_calibration(self._env.model, self._env.data, spec.camera_names, spec.height, spec.width)
+
     def agent_pos(self) -> np.ndarray:
         """(state_dim,) float32 proprioception of the current state."""
         raise NotImplementedError
 
     def observation(self) -> dict[str, np.ndarray]:
-        """The observation dict of the current simulator state."""
-        cloud = self.point_cloud()
-        observation = {"pointcloud": cloud, "agent_pos": self.agent_pos(), ROBOT_MASK_OBS: self.robot_point_mask(cloud)}
+        """The observation dict of the current simulator state (``geometry_obs`` picks the cloud,
+        the depth frames or both; "both" renders once)."""
+        observation = {"agent_pos": self.agent_pos()}
+        if self.geometry_obs != "depth":
+            cloud = self.point_cloud()
+            observation.update({"pointcloud": cloud, ROBOT_MASK_OBS: self.robot_point_mask(cloud)})
+        if self.geometry_obs != "cloud":
+            observation.update(self.depth_frames(rendered=self.geometry_obs == "both"))
         if self.use_pixels:
             observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
         return observation
@@ -338,6 +386,11 @@ class PointCloudEnvConfig(EnvConfig):
         workspace_low, workspace_high: world-frame crop box, metres.
         table_margin: points less than this far above the table top are dropped, metres.
         pointcloud_rgb: append rgb in [0, 1] to every point, (P, 6).
+        geometry_obs: "cloud" (``observation.pointcloud`` + robot mask), "depth" (the raw depth
+            frames ``observation.images.<camera>_depth``, (H, W, 1) float32 in ``depth_unit``, for
+            a policy whose preprocessor builds the cloud, e.g. GeoDiff trained on a depth
+            dataset) or "both".
+        depth_unit: "mm" (LeRobotDataset's default depth output, GeoDiff's default) or "m".
         use_pixels: also return an RGB image ``pixels`` (-> ``observation.image``).
         image_height, image_width: size of that image.
         render_height, render_width: size of ``render()`` frames (lerobot-eval videos).
@@ -353,6 +406,8 @@ class PointCloudEnvConfig(EnvConfig):
     workspace_high: tuple[float, float, float] = (0.5, 0.5, 0.9)
     table_margin: float = 0.005
     pointcloud_rgb: bool = False
+    geometry_obs: str = "cloud"
+    depth_unit: str = "mm"
     use_pixels: bool = False
     image_height: int = 84
     image_width: int = 84
@@ -374,14 +429,23 @@ class PointCloudEnvConfig(EnvConfig):
         """Fill ``features`` / ``features_map`` (shapes depend on the other fields; a config
         reloaded from JSON arrives with them set and they are recomputed identically)."""
         channels = 6 if self.pointcloud_rgb else 3
+        check_geometry_obs(self.geometry_obs)
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
+        }
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+        if self.geometry_obs != "depth":
             # Not an image and not the robot state: LeRobot's dataset_to_policy_features types every
             # other "observation.*" key as STATE, so the env says the same.
-            "pointcloud": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, channels)),
-        }
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "pointcloud": OBS_POINTCLOUD}
+            self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, channels))
+            self.features_map["pointcloud"] = OBS_POINTCLOUD
+        if self.geometry_obs != "cloud":
+            for name in (n.strip() for n in self.camera_names.split(",") if n.strip()):
+                self.features[depth_obs_key(name)] = PolicyFeature(
+                    type=FeatureType.VISUAL, shape=(self.depth_height, self.depth_width, 1)
+                )
+                self.features_map[depth_obs_key(name)] = depth_feature_key(name)
         if self.use_pixels:
             self.features["pixels"] = PolicyFeature(
                 type=FeatureType.VISUAL, shape=(self.image_height, self.image_width, 3)

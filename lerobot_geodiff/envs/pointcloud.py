@@ -241,15 +241,23 @@ class DepthPointCloudRenderer:
         # robot would not see them.
         self._scene_option.sitegroup[:] = 0
         self._warned_empty = False
+        self.last_depth: dict[int, np.ndarray] = {}
         self.table_z: float | None = spec.table_z
 
-    def world_points(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """Unprojected (H * W, 3) world points of one camera, and (H * W, 3) rgb in [0, 1] or None."""
+    def depth_frame(self, data: mujoco.MjData, camera_id: int) -> np.ndarray:
+        """(H, W) float32 planar metric depth of one camera (top row first), as the cloud sees it."""
         renderer = self._renderer
         renderer.enable_depth_rendering()
         renderer.update_scene(data, camera=camera_id, scene_option=self._scene_option)
         depth = renderer.render()
         renderer.disable_depth_rendering()
+        return depth
+
+    def world_points(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Unprojected (H * W, 3) world points of one camera, and (H * W, 3) rgb in [0, 1] or None.
+        The depth image is kept in ``last_depth[camera_id]`` (until the next frame)."""
+        renderer = self._renderer
+        depth = self.last_depth[camera_id] = self.depth_frame(data, camera_id)
         points_camera = depth_to_camera_points(depth, float(self.model.cam_fovy[camera_id]))
         points_world = camera_to_world(points_camera, data.cam_xpos[camera_id], data.cam_xmat[camera_id])
         colors = None
