@@ -173,6 +173,21 @@ def check_env_features(config, env_features: dict[str, Any]) -> None:
                 f"The env's `{config.pointcloud_key}` has shape {env_shape}, the checkpoint was trained on "
                 f"({config.pointcloud_num_points}, 3). Set {' '.join(fixes) or 'an xyz (P, 3) cloud'}."
             )
+    if config.use_pointcloud and config.depth_keys:
+        # A depth-trained checkpoint builds its cloud from the env's raw depth frames.
+        missing = [key for key in config.depth_keys if key not in env_features]
+        if missing:
+            raise GeodiffInputError(
+                f"The checkpoint builds its cloud from the depth maps {list(config.depth_keys)}, but the env does not "
+                f"emit {missing} (its features: {sorted(env_features)}). Set --env.geometry_obs=depth (or both)."
+            )
+        for key in config.depth_keys:
+            ours, theirs = tuple(config.input_features[key].shape), tuple(env_features[key].shape)
+            if ours != theirs:
+                raise GeodiffInputError(
+                    f"The env's `{key}` has shape {theirs}, the checkpoint was trained on {ours} (--env.depth_height / "
+                    "--env.depth_width: the calibration holds only that size)."
+                )
     state = config.robot_state_feature
     if state is not None and OBS_STATE in env_features:
         env_shape = tuple(env_features[OBS_STATE].shape)

@@ -165,7 +165,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
         if missing:
             raise GeodiffInputError(
                 f"GeoDiff's depth step needs {missing} (depth_keys {list(self.depth_keys)}); observation keys: "
-                f"{sorted(k for k in observation if isinstance(k, str))}."
+                f"{sorted(k for k in observation if isinstance(k, str))}. In a point-cloud env: --env.geometry_obs=depth."
             )
         lead, frames = None, {}
         device = None

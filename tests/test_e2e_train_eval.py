@@ -84,3 +84,48 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
     # A 3-step policy cannot place the puck within 12 steps: an eval that reports success is broken.
     assert overall["pc_success"] == 0.0
     assert math.isfinite(overall["avg_sum_reward"]) and overall["avg_sum_reward"] > 0  # Meta-World's dense reward
+
+
+@pytest.mark.slow  # 65 s on 2 shared cores (generation, two CLI start-ups)
+def test_depth_only_dataset_trains_and_evaluates_from_depth(tmp_path):
+    """Depth-only Meta-World demos (no cloud in the data) -> lerobot-train with no depth flags (the
+    depth maps and meta/geodiff_calibration.json are found) -> lerobot-eval on an env that emits
+    raw depth frames and no cloud, so the checkpoint's preprocessor builds every cloud."""
+    from lerobot_geodiff.data import DemoGenerationConfig, generate_metaworld_dataset
+
+    root = tmp_path / "dataset"
+    generate_metaworld_dataset(DemoGenerationConfig(
+        tasks=["pick-place-v3"], output=root, repo_id="local/mw_depth", episodes_per_task=1, candidate_factor=1,
+        max_steps=60, geometry_obs="depth", show_progress=False,
+    ))
+    train_dir = tmp_path / "train"
+    _run(
+        [
+            str(BIN / "lerobot-train"), "--policy.type=geodiff", "--dataset.repo_id=local/mw_depth",
+            f"--dataset.root={root}", "--policy.device=cpu", "--policy.push_to_hub=false", "--steps=2",
+            "--batch_size=4", "--num_workers=0", "--log_freq=1", "--save_freq=2", "--wandb.enable=false",
+            f"--output_dir={train_dir}",
+        ],
+        cwd=tmp_path,
+    )
+    model_dir = train_dir / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((model_dir / "config.json").read_text())
+    assert config["depth_keys"] == ["observation.images.corner2_depth"]
+    assert "observation.pointcloud" not in json.loads((root / "meta" / "info.json").read_text())["features"]
+    steps = json.loads((model_dir / "policy_preprocessor.json").read_text())["steps"]
+    depth = next(step for step in steps if step.get("registry_name") == "geodiff_depth_to_pointcloud")
+    calibration = json.loads((root / "meta" / "geodiff_calibration.json").read_text())
+    assert depth["config"]["calibration"] == calibration  # the rollout needs no separate file
+
+    eval_dir = tmp_path / "eval"
+    _run(
+        [
+            str(BIN / "lerobot-eval"), f"--policy.path={model_dir}", "--policy.device=cpu",
+            "--env.type=metaworld_pc", "--env.task=pick-place-v3", "--env.geometry_obs=depth",
+            "--env.episode_length=12", "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={eval_dir}",
+        ],
+        cwd=tmp_path,
+    )
+    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    assert overall["n_episodes"] == 1 and overall["pc_success"] == 0.0
+    assert math.isfinite(overall["avg_sum_reward"]) and overall["avg_sum_reward"] > 0
