@@ -24,7 +24,8 @@ kinematics           object; ``task``, if present, a str (the Adroit FK hand mod
 env, physics,        object
 selection, seeds,
 dataset,
-generation_signature
+generation_signature,
+depth_cloud
 tasks                object of objects (per-task reports)
 episodes             list of objects
 ==================== ===============================================================
@@ -43,7 +44,7 @@ GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
 # Version the generators write (2: robot self-filter mask recorded; 1: without it).
 GEODIFF_META_FORMAT_VERSION = 2
 
-_OBJECT_FIELDS = ("env", "physics", "selection", "seeds", "dataset", "generation_signature")
+_OBJECT_FIELDS = ("env", "physics", "selection", "seeds", "dataset", "generation_signature", "depth_cloud")
 
 
 class GeodiffMetaError(ValueError):

@@ -278,3 +278,34 @@ def test_tiny_adroit_profile_end_to_end(tmp_path):
     assert "| Dexterous Hand | adroit-door |" in md and "73.33" in md and "paper: Adroit" in md
     selection = np.load(next(output.rglob("heldout-step2-selection.npz")))
     assert selection["positions"].shape[1] == 5  # N candidates mapped to palm positions by FK
+
+
+def test_depth_profile_trains_geodiff_on_the_depth_recording(tmp_path):
+    """``depth``: the quick profile's sizes; geodiff_depth trains on the same demos recorded with
+    --geometry-obs depth (no RGB) and is evaluated on env depth frames + cloud (geometry_obs=both)."""
+    from benchmarks.harness.methods import METHODS
+    from benchmarks.harness.profiles import PROFILES
+    from benchmarks.harness.runner import DatasetInfo, dataset_name, plan_evals, plan_train_run
+    from benchmarks.harness.suites import METAWORLD
+
+    depth, quick = PROFILES["depth"], PROFILES["quick"]
+    sizes = ("steps", "batch_size", "train_seeds", "eval_episodes", "demo_episodes", "convergence_episodes",
+             "episode_length", "demos", "candidate_factor", "eval_seed")
+    assert [getattr(depth, k) for k in sizes] == [getattr(quick, k) for k in sizes]
+    assert depth.methods == ("geodiff", "geodiff_depth") and METHODS["geodiff_depth"].config_file == "geodiff.json"
+    assert dataset_name(depth, "pick-place-v3", "depth") == dataset_name(depth, "pick-place-v3") + "-depth"
+    kwargs = dict(demos=10, candidate_factor=5, max_steps=500, num_points=512, extra={})
+    cmd = METAWORLD.dataset_command("pick-place-v3", Path("/d"), "local/x", geometry_obs="depth", **kwargs)
+    assert cmd[cmd.index("--geometry-obs") + 1] == "depth" and "--image" not in cmd
+    assert "--image" in METAWORLD.dataset_command("pick-place-v3", Path("/d"), "local/x", **kwargs)
+
+    meta = {"num_points": 512, "sigma_s": 0.002, "tasks": {"pick-place-v3": {"kept_seeds": [0, 3]}},
+            "seeds": {"candidate_seed_range": [0, 50]}, "env": {"camera_names": "corner2"},
+            "generation_signature": {"geometry_obs": "depth"}}
+    dataset = DatasetInfo("pick-place-v3", "x-depth", tmp_path, "local/x", meta, {"total_frames": 518, "total_episodes": 10})
+    run = plan_train_run(depth, METHODS["geodiff_depth"], dataset, 0, tmp_path)
+    assert f"--dataset.root={tmp_path}" in run.command
+    record = {"checkpoints": [1000, 2000]}
+    items = plan_evals(depth, METHODS["geodiff_depth"], run, record, dataset)
+    assert len(items) == 3 and {item.env_kwargs["geometry_obs"] for item in items} == {"both"}
+    assert all("geometry_obs" not in item.env_kwargs for item in plan_evals(depth, METHODS["geodiff"], run, record, dataset))

@@ -223,3 +223,50 @@ def test_calibration_refuses_a_moving_camera():
     assert (camera.cx, camera.cy) == (2.5, 1.5)
     with pytest.raises(ValueError, match="Camera 'wrist' moves"):
         mujoco_camera_calibration(model, data, "wrist", 4, 6)
+
+
+def test_live_camera_frames_through_the_saved_preprocessor(both_dataset, tmp_path):
+    """The camera boundary with recorded frames: a frame as a depth camera hands it over (uint16
+    millimetres, (H, W, 1)), through LeRobot's ``prepare_observation_for_inference`` and the
+    preprocessor of a depth-trained policy reloaded from disk with the calibration file gone.
+
+    Its cloud is the depth step's cloud of the same uint16 frame exactly, and close to the env's
+    own cloud: uint16 rounds depth to 1 mm, so FPS picks other points of the same surfaces; every
+    point lies within 2 cm of the env cloud and the mean distance (both ways) is under 5 mm
+    (FPS spacing of 512 points over the scene is ~2-3 cm).
+    """
+    import shutil
+
+    from lerobot.policies.utils import prepare_observation_for_inference
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+    from lerobot_geodiff.processor_geodiff import make_geodiff_pre_post_processors
+
+    dataset = LeRobotDataset("local/mw_both", root=both_dataset, depth_output_unit="m")
+    calibration_path = tmp_path / "calibration.json"
+    shutil.copy(both_dataset / CALIBRATION_RELPATH, calibration_path)
+    config = GeodiffConfig(depth_keys=(KEY,), calibration_path=str(calibration_path), sigma_s=0.005, d_max=0.6)
+    features = dataset_to_policy_features(dataset.meta.features)
+    config.input_features = {k: v for k, v in features.items() if k in (KEY, "observation.state")}
+    config.output_features = {"action": features["action"]}
+    config.validate_features()
+    pre, _ = make_geodiff_pre_post_processors(config)
+    pre.save_pretrained(tmp_path / "checkpoint")
+    calibration_path.unlink()
+    live = PolicyProcessorPipeline.from_pretrained(tmp_path / "checkpoint", config_filename="policy_preprocessor.json")
+    reference = env_crop_step(Calibration.read(both_dataset / CALIBRATION_RELPATH), "mm")
+    for index in (0, 26, 52):
+        item = dataset[index]
+        camera_frame = np.round(item[KEY][0].numpy() * 1000).astype(np.uint16)[..., None]  # what the camera reads
+        observation = prepare_observation_for_inference(
+            {KEY: camera_frame, "observation.state": item["observation.state"].numpy()}, torch.device("cpu"), TASK
+        )
+        assert observation[KEY].shape == (1, 1, 128, 128) and observation[KEY].dtype == torch.uint16
+        cloud = live(observation)["observation.pointcloud"][0].numpy()
+        direct = reference.observation({KEY: torch.from_numpy(camera_frame)[None]})["observation.pointcloud"][0]
+        np.testing.assert_array_equal(cloud, direct.numpy())
+        env_cloud = item["observation.pointcloud"].numpy()
+        there, back = nearest_distances(cloud, env_cloud), nearest_distances(env_cloud, cloud)
+        assert there.max() < 0.02 and back.max() < 0.02 and there.mean() < 0.005 and back.mean() < 0.005

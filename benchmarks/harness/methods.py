@@ -31,6 +31,11 @@ wo_physics_loss        "w/o physics loss": use_physics_loss=false (L = L_recon),
 geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated with
                        guidance_scale=GUIDANCE_SCALE (collision + goal gradient on the predicted
                        clean trajectory at every DDIM step, then the same best-of-N selection).
+geodiff_depth          GeoDiff trained on the same demos recorded as raw depth frames + calibration
+                       (``--geometry-obs depth``: no cloud in the data; the preprocessor builds it,
+                       issue 13) and evaluated on the env's depth frames (``geometry_obs=both``:
+                       the policy's depth step replaces the env cloud, which only the evaluator's
+                       collision metric reads). Same config as geodiff.
 =====================  ==========================================================================
 """
 
@@ -62,6 +67,8 @@ class Method:
             --policy.<field>=...``).
         paper_key: column of the paper's Tables II/III this method corresponds to.
         group: "main" (Tables II-III, Fig. 4) or "ablation" (Fig. 5, Table IV).
+        geometry_obs: which recording of the task's demos it trains on: "cloud" (the shared
+            dataset) or "depth" (the same demos as depth frames + calibration).
     """
 
     key: str
@@ -72,6 +79,7 @@ class Method:
     eval_overrides: dict[str, Any] = field(default_factory=dict)
     paper_key: str | None = None
     group: str = "ablation"
+    geometry_obs: str = "cloud"
 
     @property
     def config_path(self) -> Path:
@@ -113,6 +121,7 @@ METHODS: dict[str, Method] = {
             trained_as="geodiff",
             eval_overrides={"guidance_scale": GUIDANCE_SCALE},
         ),
+        Method("geodiff_depth", "GeoDiff (depth data)", "geodiff.json", geometry_obs="depth"),
     )
 }
 MAIN_METHODS = ("dp", "dp3", "geodiff")

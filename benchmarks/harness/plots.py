@@ -21,6 +21,7 @@ from benchmarks.harness.methods import ABLATION_METHODS, MAIN_METHODS  # noqa: E
 COLORS = {
     "geodiff": "#1b9e77", "dp": "#d95f02", "dp3": "#7570b3", "proprio_only": "#e7298a", "wo_cluster": "#66a61e",
     "wo_physics_selection": "#e6ab02", "wo_physics_loss": "#a6761d",
+    "geodiff_depth": "#666666",
 }
 
 

@@ -10,6 +10,8 @@
            the paper's 1000, 1 training seed; labelled as such.
 ``smoke``  every method (DP included) on 2 tasks within 60 minutes (measured: 34 min), but only
            ~11-19 epochs: a check of the whole protocol, whose success rates are all 0 here.
+``depth``  GeoDiff from the ``quick`` pick-place demos stored as clouds vs the same demos stored as
+           raw depth frames + calibration (issue 13), ``quick``'s training and evaluation sizes.
 ``paper``  the paper's settings for a GPU machine: the ten Meta-World and three Adroit tasks of
            Table III, 10 demos (best 10 of 50), 1000 epochs at batch 128, the 512-1024-2048
            U-Net, 3 training seeds, 50 held-out episodes per task and seed, each benchmark's own
@@ -274,6 +276,33 @@ QUICK = SMOKE.replace(
     sizing=QUICK_SIZING,
 )
 
+DEPTH_SIZING = """Sizing of ``depth`` (issue 13: GeoDiff from depth data vs from clouds; about 35 minutes on an
+idle 2-core CPU machine; not run here, estimated from these measurements).
+
+- data: the ``quick`` cloud dataset (10 of 50 pick-place demos with RGB, 24 s) and the same demos
+  as 128 x 128 depth frames + calibration (``--geometry-obs depth``, no RGB: see the README's
+  depth-dataset figures for its size and generation time).
+- training: 2 runs x 2000 steps at batch 64 (``quick``: 813 s for GeoDiff on clouds); the depth
+  run's steps cost DEPTH_TRAIN_RATIO x the cloud run's (benchmarks/bench_depth_training.py, README).
+- evaluation: 2 variants x (20 held-out + 5 demo-layout + 5 at step 1000) episodes of <= 150 steps,
+  2 jobs in parallel: ~3 min (the depth variant adds the depth step, ~3 ms, to each ~40 ms step).
+"""
+
+DEPTH = SMOKE.replace(
+    name="depth",
+    label=(
+        "depth (CPU scale, issue 13: GeoDiff trained on pick-place demos stored as clouds vs the same demos stored as "
+        "raw depth frames + calibration; the quick profile's 2000 steps at batch 64, 20 held-out + 5 demo-layout "
+        "episodes of at most 150 steps, 1 training seed) -- NOT comparable with the paper's numbers"
+    ),
+    tasks=("pick-place-v3",),
+    methods=("geodiff", "geodiff_depth"),
+    batch_size=64,
+    steps=2000,
+    eval_episodes=20,
+    sizing=DEPTH_SIZING,
+)
+
 PAPER_SIZING = """Rough cost of ``paper`` (an estimate from the CPU measurements, not measured on a GPU).
 
 Training: 1000 epochs at batch 128 are ceil(1000 * frames / 128) steps: 4047 (pick-place, 518
@@ -353,7 +382,7 @@ TABLE4 = Profile(
     sizing=TABLE4_SIZING,
 )
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, PAPER)}
+PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, DEPTH, PAPER)}
 
 
 def get_profile(name: str) -> Profile:

@@ -186,12 +186,13 @@ class DatasetInfo:
         }
 
 
-def dataset_name(profile: Profile, task: str) -> str:
+def dataset_name(profile: Profile, task: str, geometry_obs: str = "cloud") -> str:
     suite = suite_for_task(task)
     steps = min(profile.demo_max_steps, suite.max_episode_length)
     name = f"{task}-n{profile.demos}-c{profile.candidate_factor}-p{profile.num_points}-m{steps}"
     extra = profile.dataset_args.get(suite.name)
-    return name + (f"-x{stable_hash(extra, 6)}" if extra else "")
+    name += f"-x{stable_hash(extra, 6)}" if extra else ""
+    return name + ("" if geometry_obs == "cloud" else f"-{geometry_obs}")
 
 
 def dataset_dir(output: Path, task: str, name: str) -> Path:
@@ -206,10 +207,12 @@ def load_dataset_info(task: str, name: str, root: Path) -> DatasetInfo | None:
     return DatasetInfo(task, name, root, f"local/geodiff_bench_{name.replace('-', '_')}", meta, info)
 
 
-def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None]) -> tuple[DatasetInfo, dict]:
-    """The task's demos (the suite's generator with ``--image``; cached, resumable)."""
+def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None],
+                   geometry_obs: str = "cloud") -> tuple[DatasetInfo, dict]:
+    """The task's demos (the suite's generator with ``--image``; cached, resumable); with
+    ``geometry_obs="depth"`` the same demos (same seeds and expert) as depth frames."""
     suite = suite_for_task(task)
-    name = dataset_name(profile, task)
+    name = dataset_name(profile, task, geometry_obs)
     directory = output / "datasets" / name
     root = dataset_dir(output, task, name)
     cached = load_dataset_info(task, name, root)
@@ -218,7 +221,8 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
     work = root.parent / (root.name + ".geodiff-work")
     cmd = suite.dataset_command(task, directory, f"local/geodiff_bench_{name.replace('-', '_')}", demos=profile.demos,
                                 candidate_factor=profile.candidate_factor, max_steps=profile.demo_max_steps,
-                                num_points=profile.num_points, extra=profile.dataset_args.get(suite.name, {}))
+                                num_points=profile.num_points, extra=profile.dataset_args.get(suite.name, {}),
+                                geometry_obs=geometry_obs)
     if root.exists() or work.exists():
         cmd.append("--resume")
     log(f"[data] {task}: generating {profile.demos} demos -> {root}")
@@ -406,6 +410,9 @@ def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, da
     if overlap:
         raise BenchmarkError(f"held-out seeds overlap the demos' candidate range: {sorted(overlap)[:5]}...")
     env_kwargs = dataset.env_kwargs(method.needs_pixels, profile.episode_length)
+    if method.geometry_obs != "cloud":
+        # Depth frames for the policy's preprocessor, the env cloud for the evaluator's metric.
+        env_kwargs["geometry_obs"] = "both"
     criterion = criterion_dict(dataset)
     items = []
     plan = [(final, True, "heldout", heldout), (final, True, "demo", demo)]
@@ -516,17 +523,21 @@ def run_benchmark(
         # 1. datasets (needed by every later stage to know seeds, sigma_s and the frame counts)
         t0, c0 = time.perf_counter(), children_cpu_s()
         datasets: dict[str, DatasetInfo] = {}
+        # Other recordings of the same demos ((task, geometry_obs) -> dataset), for depth methods.
+        variants: dict[tuple[str, str], DatasetInfo] = {}
         for task in profile.tasks:
-            if "data" in stages:
-                dataset, info = ensure_dataset(profile, task, output, log)
-                inv.datasets_cached += int(info["cached"])
-                inv.datasets_generated += int(not info["cached"])
-            else:
-                name = dataset_name(profile, task)
-                dataset = load_dataset_info(task, name, dataset_dir(output, task, name))
-                if dataset is None:
-                    raise BenchmarkError(f"no dataset for {task} in {output}; run the 'data' stage")
-            datasets[task] = dataset
+            for geometry_obs in ["cloud"] + sorted({m.geometry_obs for m in to_train} - {"cloud"}):
+                if "data" in stages:
+                    dataset, info = ensure_dataset(profile, task, output, log, geometry_obs)
+                    inv.datasets_cached += int(info["cached"])
+                    inv.datasets_generated += int(not info["cached"])
+                else:
+                    name = dataset_name(profile, task, geometry_obs)
+                    dataset = load_dataset_info(task, name, dataset_dir(output, task, name))
+                    if dataset is None:
+                        raise BenchmarkError(f"no {geometry_obs} dataset for {task} in {output}; run the 'data' stage")
+                variants[(task, geometry_obs)] = dataset
+            datasets[task] = variants[(task, "cloud")]
         inv.cost["data"] = {"wall_s": time.perf_counter() - t0, "cpu_s": children_cpu_s() - c0}
 
         # 2. training
@@ -535,7 +546,7 @@ def run_benchmark(
         for task in profile.tasks:
             for method in to_train:
                 for seed in profile.train_seeds:
-                    run = plan_train_run(profile, method, datasets[task], seed, output)
+                    run = plan_train_run(profile, method, variants[(task, method.geometry_obs)], seed, output)
                     if "train" in stages:
                         record, trained = ensure_trained(run, profile, log)
                         inv.trained += int(trained)
@@ -556,7 +567,7 @@ def run_benchmark(
                     if (method.train_key, task, seed) not in records:
                         continue
                     run, record = records[(method.train_key, task, seed)]
-                    items += plan_evals(profile, method, run, record, datasets[task])
+                    items += plan_evals(profile, method, run, record, variants[(task, method.geometry_obs)])
         pending = [i for i in items if i.cached() is None]
         inv.eval_cached = len(items) - len(pending)
         if "eval" in stages and pending:

@@ -62,12 +62,13 @@ class Suite:
         return directory / self.env_task(task) if self.output_is_parent else directory
 
     def dataset_command(self, task: str, directory: Path, repo_id: str, *, demos: int, candidate_factor: int,
-                        max_steps: int, num_points: int, extra: dict[str, Any]) -> list[str]:
-        """The generator's command line (``extra``: ``--flag value`` pairs, True = bare flag)."""
+                        max_steps: int, num_points: int, extra: dict[str, Any], geometry_obs: str = "cloud") -> list[str]:
+        """The generator's command line (``extra``: ``--flag value`` pairs, True = bare flag).
+        ``geometry_obs="depth"``: the same demos as depth frames + calibration, no RGB image."""
         cmd = [sys.executable, str(self.dataset_script), "--tasks", self.env_task(task), "--episodes", str(demos),
                "--candidate-factor", str(candidate_factor), "--max-steps", str(min(max_steps, self.max_episode_length)),
-               "--num-points", str(num_points), "--image", "--output", str(directory), "--repo-id", repo_id,
-               "--no-progress"]
+               "--num-points", str(num_points), "--output", str(directory), "--repo-id", repo_id, "--no-progress"]
+        cmd += ["--image"] if geometry_obs == "cloud" else ["--geometry-obs", geometry_obs]
         for flag, value in sorted(extra.items()):
             if value is True:
                 cmd.append(f"--{flag}")

@@ -35,6 +35,25 @@ LeRobot's writer keeps one parquet file open across episodes and buffers episode
 A rerun with ``resume=True`` skips recorded episodes, selected tasks and tasks already in the
 output; an existing output or work directory without ``resume``/``overwrite`` is an error and
 nothing is deleted; ``overwrite`` deletes both (only if the output looks like a LeRobot dataset).
+
+Depth datasets
+--------------
+``geometry_obs`` picks what a frame holds of the scene (the env renders the same depth either way):
+
+- ``"cloud"`` (default): ``observation.pointcloud`` (P, 3) and ``observation.pointcloud_robot_mask``;
+- ``"depth"``: per camera ``observation.images.<camera>_depth`` (:func:`depth_features`: LeRobot's
+  depth feature, float32 metres stored as lossless 32-bit TIFF, read back bit for bit), no cloud,
+  no robot mask; ``observation.geometry`` comes from the cloud of GeoDiff's own depth step
+  (:func:`depth_cloud_step`: the env's calibration, P, crop box and table margin) on the frames as
+  LeRobotDataset returns them, so a policy with those settings can use the stored features;
+- ``"both"``: the cloud, its mask and the depth frames (a policy trained from the depth drops the
+  stored geometry and mask, which belong to the env's cloud, and recomputes them).
+
+Depth datasets carry ``meta/geodiff_calibration.json`` (``calibration.CALIBRATION_RELPATH``), written
+by ``calibration.mujoco_depth_calibration`` from the env's cameras (one file per dataset: every task
+must see the same cameras), and ``meta/geodiff.json["depth_cloud"]`` = ``{"geometry_obs",
+"calibration": <relative path>, "geometry_from_depth_step": <the depth step's config, "depth" only>}``,
+which policy creation checks against its own depth step (``modeling_geodiff.check_stored_geometry_source``).
 """
 
 from __future__ import annotations
