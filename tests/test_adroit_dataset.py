@@ -372,3 +372,39 @@ def test_push_to_hub_goes_through_lerobot_to_huggingface_hub(tiny_dataset, monke
     assert calls["create_tag"][0]["tag"].startswith("v3")
     with pytest.raises(ValueError, match="ORG/NAME"):
         push_adroit_dataset_to_hub(tiny_dataset, "no-slash")
+
+
+def test_depth_recording_gives_the_env_cloud_from_recorded_depth(tmp_path):
+    """``geometry_obs="both"`` on Adroit: the door's ``fixed`` camera as a LeRobot depth feature +
+    the env's calibration file; the processor's cloud from the recorded depth (read in metres, the
+    env's crop box, P and table margin) equals the stored env cloud bit for bit on every frame."""
+    import dataclasses
+
+    import torch
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_geodiff.calibration import CALIBRATION_RELPATH, Calibration
+    from lerobot_geodiff.depth_cloud import SupportPlaneParams
+    from lerobot_geodiff.processor_geodiff import DepthToPointCloudProcessorStep
+
+    root = tmp_path / "door"
+    generate_adroit_dataset(tiny_config(root, episodes_per_task=1, candidate_factor=1, geometry_obs="both",
+                                        expert=fake_expert({0})))
+    key = "observation.images.fixed_depth"
+    dataset = LeRobotDataset("local/adroit_tiny_door", root=root, depth_output_unit="m")
+    assert dataset.meta.depth_keys == [key] and tuple(dataset.meta.features[key]["shape"]) == (64, 64, 1)
+    env = AdroitPointCloudEnv("door", num_points=128, depth_height=64, depth_width=64)
+    env.reset(seed=0)
+    calibration, spec = env.depth_calibration(), env.cloud_spec
+    env.close()
+    assert Calibration.read(root / CALIBRATION_RELPATH) == calibration
+    step = DepthToPointCloudProcessorStep(
+        depth_keys=(key,), calibration=calibration.to_dict(), depth_unit="m", num_points=128,
+        workspace_low=spec.workspace_low, workspace_high=spec.workspace_high,
+        support_plane=dataclasses.asdict(SupportPlaneParams(margin=spec.table_margin)),
+    )
+    frames = [dataset[i] for i in range(len(dataset))]
+    clouds = step.observation({key: torch.stack([f[key] for f in frames])})["observation.pointcloud"]
+    assert len(frames) == 5
+    for cloud, frame in zip(clouds, frames, strict=True):
+        np.testing.assert_array_equal(cloud.numpy(), frame["observation.pointcloud"].numpy())

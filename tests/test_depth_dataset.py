@@ -270,3 +270,21 @@ def test_live_camera_frames_through_the_saved_preprocessor(both_dataset, tmp_pat
         env_cloud = item["observation.pointcloud"].numpy()
         there, back = nearest_distances(cloud, env_cloud), nearest_distances(env_cloud, cloud)
         assert there.max() < 0.02 and back.max() < 0.02 and there.mean() < 0.005 and back.mean() < 0.005
+
+
+def test_dataset_clis_take_the_geometry_obs_flag(capsys):
+    import importlib.util
+
+    for script in ("make_metaworld_dataset.py", "make_adroit_dataset.py"):
+        path = Path(__file__).resolve().parents[1] / "datasets_scripts" / script
+        spec = importlib.util.spec_from_file_location(script.removesuffix(".py"), path)
+        cli = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(cli)
+        base = ["--tasks", "door" if "adroit" in script else TASK, "--output", "/tmp/x"]
+        assert cli.parse_args(base).geometry_obs == "cloud"
+        assert cli.parse_args([*base, "--geometry-obs", "depth"]).geometry_obs == "depth"
+        with pytest.raises(SystemExit):
+            cli.parse_args([*base, "--geometry-obs", "rgbd"])
+        assert "invalid choice: 'rgbd'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="`geometry_obs` must be one of"):
+        DemoGenerationConfig(tasks=[TASK], output=Path("/tmp/x"), geometry_obs="rgbd")

@@ -277,13 +277,14 @@ QUICK = SMOKE.replace(
 )
 
 DEPTH_SIZING = """Sizing of ``depth`` (issue 13: GeoDiff from depth data vs from clouds; about 35 minutes on an
-idle 2-core CPU machine; not run here, estimated from these measurements).
+idle 2-core CPU machine: 1 + 14 + 15 + 3 min; not run yet, estimated from these measurements).
 
 - data: the ``quick`` cloud dataset (10 of 50 pick-place demos with RGB, 24 s) and the same demos
-  as 128 x 128 depth frames + calibration (``--geometry-obs depth``, no RGB: see the README's
-  depth-dataset figures for its size and generation time).
+  as 128 x 128 depth frames + calibration (``--geometry-obs depth``, no RGB).
 - training: 2 runs x 2000 steps at batch 64 (``quick``: 813 s for GeoDiff on clouds); the depth
-  run's steps cost DEPTH_TRAIN_RATIO x the cloud run's (benchmarks/bench_depth_training.py, README).
+  run's steps cost 1.10x the cloud run's (benchmarks/bench_depth_training.py, 200 steps of each on
+  the same demos, 2026-12-16; first epoch 1.32x, cold cloud cache): ~900 s.
+- depth data: 518 frames, 25.4 MB, 68 s to generate (the cloud dataset without RGB: 5.3 MB, 79 s).
 - evaluation: 2 variants x (20 held-out + 5 demo-layout + 5 at step 1000) episodes of <= 150 steps,
   2 jobs in parallel: ~3 min (the depth variant adds the depth step, ~3 ms, to each ~40 ms step).
 """
