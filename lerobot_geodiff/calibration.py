@@ -27,7 +27,8 @@ Fields:
         is the camera point ``((u - cx) z / fx, (v - cy) z / fy, z)``. This is the convention of
         OpenCV and of librealsense's ``rs.intrinsics`` (``fx, fy, ppx, ppy``), so RealSense
         intrinsics are copied as they are. MuJoCo cameras (-z forward, +y up) are converted by
-        :func:`mujoco_camera_calibration`.
+        :func:`mujoco_camera_calibration`; :func:`mujoco_depth_calibration` writes the file of
+        the simulators' depth datasets and depth env observations.
     base_frame: str, the name of the frame the points land in (documentation only). It must be the
         frame of the end-effector position GeoDiff reads (``observation.state`` or the URDF base);
         in the simulators it is MuJoCo's world frame.

@@ -67,7 +67,9 @@ class GeodiffConfig(DiffusionConfig):
     Depth inputs (recorded depth datasets, live depth cameras; ``depth_cloud``, ``calibration``):
         depth_keys: depth-map features (LeRobot's ``info["is_depth_map"]``, e.g.
             ``observation.images.front_depth``) that the preprocessor turns into ``pointcloud_key``
-            (``processor_geodiff.DepthToPointCloudProcessorStep``). ``()``: the data holds the cloud.
+            (``processor_geodiff.DepthToPointCloudProcessorStep``). ``()``: the data holds the cloud;
+            a dataset with depth maps and no ``pointcloud_key`` fills it at policy creation
+            (``modeling_geodiff.detect_depth_inputs``).
         calibration_path: the calibration JSON (``calibration`` module docstring). ``None``: the
             dataset's ``meta/geodiff_calibration.json`` at policy creation. Its content is saved
             in the preprocessor, so deployment needs no separate copy.

@@ -86,7 +86,7 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
     assert math.isfinite(overall["avg_sum_reward"]) and overall["avg_sum_reward"] > 0  # Meta-World's dense reward
 
 
-@pytest.mark.slow  # 65 s on 2 shared cores (generation, two CLI start-ups)
+@pytest.mark.slow  # 50-65 s on 2 shared cores (generation, two CLI start-ups)
 def test_depth_only_dataset_trains_and_evaluates_from_depth(tmp_path):
     """Depth-only Meta-World demos (no cloud in the data) -> lerobot-train with no depth flags (the
     depth maps and meta/geodiff_calibration.json are found) -> lerobot-eval on an env that emits
