@@ -173,6 +173,11 @@ def check_env_features(config, env_features: dict[str, Any]) -> None:
                 f"The env's `{config.pointcloud_key}` has shape {env_shape}, the checkpoint was trained on "
                 f"({config.pointcloud_num_points}, 3). Set {' '.join(fixes) or 'an xyz (P, 3) cloud'}."
             )
+    if config.use_pointcloud and not config.depth_keys and config.pointcloud_key not in env_features:
+        raise GeodiffInputError(
+            f"The checkpoint reads `{config.pointcloud_key}`, which the env does not emit (its features: "
+            f"{sorted(env_features)}). Set --env.geometry_obs=cloud (or both)."
+        )
     if config.use_pointcloud and config.depth_keys:
         # A depth-trained checkpoint builds its cloud from the env's raw depth frames.
         missing = [key for key in config.depth_keys if key not in env_features]

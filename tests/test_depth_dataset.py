@@ -288,3 +288,29 @@ def test_dataset_clis_take_the_geometry_obs_flag(capsys):
         assert "invalid choice: 'rgbd'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="`geometry_obs` must be one of"):
         DemoGenerationConfig(tasks=[TASK], output=Path("/tmp/x"), geometry_obs="rgbd")
+
+
+def test_checkpoint_and_env_geometry_must_match():
+    """evaluation.load_policy's env check: a cloud checkpoint on a depth-only env, a depth
+    checkpoint on a cloud-only env or at another depth size is refused with the flag to set."""
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.envs.utils import env_to_policy_features
+
+    from lerobot_geodiff.input_checks import GeodiffInputError, check_env_features
+    from tests.conftest import make_config
+
+    def env(**kwargs):
+        return env_to_policy_features(MetaworldPointCloudEnvConfig(num_points=64, **kwargs))
+
+    cloud_policy = make_config()
+    check_env_features(cloud_policy, env())
+    check_env_features(cloud_policy, env(geometry_obs="both"))
+    with pytest.raises(GeodiffInputError, match="Set --env.geometry_obs=cloud"):
+        check_env_features(cloud_policy, env(geometry_obs="depth"))
+    depth_policy = make_config(depth_keys=(KEY,))
+    depth_policy.input_features[KEY] = PolicyFeature(FeatureType.VISUAL, (1, 128, 128))
+    check_env_features(depth_policy, env(geometry_obs="depth"))
+    with pytest.raises(GeodiffInputError, match="does not emit \\['observation.images.corner2_depth'\\].*geometry_obs=depth"):
+        check_env_features(depth_policy, env())
+    with pytest.raises(GeodiffInputError, match=r"has shape \(1, 64, 64\), the checkpoint was trained on \(1, 128, 128\)"):
+        check_env_features(depth_policy, env(geometry_obs="depth", depth_height=64, depth_width=64))
