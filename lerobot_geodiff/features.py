@@ -14,6 +14,11 @@ OBS_GEOMETRY = "observation.geometry"
 LABEL_TARGET_POSITION = "label.target_position"
 
 
+def camera_list(camera_names: str) -> list[str]:
+    """``"a, b"`` -> ``["a", "b"]``: the envs' and generators' comma-separated MuJoCo camera names."""
+    return [name.strip() for name in camera_names.split(",") if name.strip()]
+
+
 def depth_feature_key(camera_name: str) -> str:
     """The depth-map feature of a MuJoCo camera, ``observation.images.<camera>_depth`` (the key
     LeRobot gives a depth camera ``<camera>_depth``); the env observation is the same key without

@@ -282,8 +282,8 @@ idle 2-core CPU machine: 1 + 14 + 15 + 3 min; not run yet, estimated from these 
 - data: the ``quick`` cloud dataset (10 of 50 pick-place demos with RGB, 24 s) and the same demos
   as 128 x 128 depth frames + calibration (``--geometry-obs depth``, no RGB).
 - training: 2 runs x 2000 steps at batch 64 (``quick``: 813 s for GeoDiff on clouds); the depth
-  run's steps cost 1.10x the cloud run's (benchmarks/bench_depth_training.py, 200 steps of each on
-  the same demos, 2026-12-16; first epoch 1.32x, cold cloud cache): ~900 s.
+  run's steps cost 1.08-1.10x the cloud run's (benchmarks/bench_depth_training.py, 200 steps of
+  each on the same demos, two runs on 2026-12-16; first epoch 1.24-1.32x, cold cloud cache): ~900 s.
 - depth data: 518 frames, 25.4 MB, 68 s to generate (the cloud dataset without RGB: 5.3 MB, 79 s).
 - evaluation: 2 variants x (20 held-out + 5 demo-layout + 5 at step 1000) episodes of <= 150 steps,
   2 jobs in parallel: ~3 min (the depth variant adds the depth step, ~3 ms, to each ~40 ms step).

@@ -83,6 +83,7 @@ from lerobot_geodiff.features import (
     OBS_GEOMETRY,
     OBS_POINTCLOUD,
     OBS_POINTCLOUD_ROBOT_MASK,
+    camera_list,
     check_geometry_obs,
     depth_feature_key,
 )
@@ -210,11 +211,6 @@ class DemoConfig:
             del values["geometry_obs"]  # the signature of cloud datasets written before the option
         values["geometry_params"] = dataclasses.asdict(self.geometry_params)
         return json.loads(json.dumps(values))
-
-
-def camera_list(camera_names: str) -> list[str]:
-    """``"a, b"`` -> ``["a", "b"]`` (the env's comma-separated camera names)."""
-    return [name.strip() for name in camera_names.split(",") if name.strip()]
 
 
 def depth_features(config: DemoConfig) -> dict[str, dict]:

@@ -33,7 +33,13 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
 
 from lerobot_geodiff.calibration import Calibration, mujoco_depth_calibration
 from lerobot_geodiff import depth_cloud  # a module object: depth_cloud imports envs.pointcloud
-from lerobot_geodiff.features import OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK, check_geometry_obs, depth_feature_key
+from lerobot_geodiff.features import (
+    OBS_POINTCLOUD,
+    OBS_POINTCLOUD_ROBOT_MASK,
+    camera_list,
+    check_geometry_obs,
+    depth_feature_key,
+)
 from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
 from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
 
@@ -126,7 +132,7 @@ class MujocoPointCloudEnv(gym.Env):
             raise ValueError(f"`depth_unit` must be one of {sorted(depth_cloud.DEPTH_UNITS)}, got {depth_unit!r}.")
         self.depth_unit = depth_unit
         if isinstance(camera_names, str):
-            camera_names = [name.strip() for name in camera_names.split(",") if name.strip()]
+            camera_names = camera_list(camera_names)
         self.cloud_spec = PointCloudCameraSpec(
             camera_names=tuple(camera_names),
             height=depth_height,
@@ -441,7 +447,7 @@ class PointCloudEnvConfig(EnvConfig):
             self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, channels))
             self.features_map["pointcloud"] = OBS_POINTCLOUD
         if self.geometry_obs != "cloud":
-            for name in (n.strip() for n in self.camera_names.split(",") if n.strip()):
+            for name in camera_list(self.camera_names):
                 self.features[depth_obs_key(name)] = PolicyFeature(
                     type=FeatureType.VISUAL, shape=(self.depth_height, self.depth_width, 1)
                 )
