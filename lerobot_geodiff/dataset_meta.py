@@ -24,7 +24,8 @@ kinematics           object; ``task``, if present, a str (the Adroit FK hand mod
 env, physics,        object
 selection, seeds,
 dataset,
-generation_signature
+generation_signature,
+depth_cloud
 tasks                object of objects (per-task reports)
 episodes             list of objects
 ==================== ===============================================================
@@ -43,14 +44,15 @@ GEODIFF_META_RELPATH = Path("meta") / "geodiff.json"
 # Version the generators write (3: target rule with robot mask, gripper opening, support planes
 # and fixture parts; 2: robot self-filter mask recorded; 1: without it).
 GEODIFF_META_FORMAT_VERSION = 3
-# ``geometry_params`` fields a dataset written before they existed lacks, with the values that
+# ``geometry_params`` fields a generator of format_version < 3 did not write, with the values that
 # reproduce the rule its observation.geometry was computed with (read fills them in, so the
-# policy's geometry check names what to set, or that the dataset needs rebuilding).
+# policy's geometry check names what to set, or that the dataset needs rebuilding). A hand-made
+# file without format_version is read as written (absent fields: not recorded).
 LEGACY_GEOMETRY_PARAMS = {
     "use_robot_mask": False, "support_plane_max_z": -1.0, "fixture_part_radius": 0.0, "gripper_state_index": None,
 }
 
-_OBJECT_FIELDS = ("env", "physics", "selection", "seeds", "dataset", "generation_signature")
+_OBJECT_FIELDS = ("env", "physics", "selection", "seeds", "dataset", "generation_signature", "depth_cloud")
 
 
 class GeodiffMetaError(ValueError):
@@ -163,7 +165,8 @@ def read_geodiff_meta(root: str | Path, *, required: bool = True) -> dict[str, A
     except json.JSONDecodeError as err:
         raise GeodiffMetaError(f"{path}: not valid JSON ({err}).") from err
     meta = validate_geodiff_meta(meta, path)
-    if isinstance(meta.get("geometry_params"), dict):
+    written_before = isinstance(meta.get("format_version"), int) and meta["format_version"] < 3
+    if written_before and isinstance(meta.get("geometry_params"), dict):
         meta["geometry_params"] = {**LEGACY_GEOMETRY_PARAMS, **meta["geometry_params"]}
     return meta
 

@@ -11,7 +11,8 @@ of the simulator. Per frame, in this order:
    and concatenate the cameras in the order given (fusion).
 2. Keep the points strictly inside the workspace box ``low < p < high`` (base frame, metres).
 3. Support-plane removal (:func:`fit_support_plane`): fit the plane of the table and drop the
-   points at most ``margin`` above it.
+   points within ``margin`` of it (what lies below it inside the box, the inside of a hole,
+   stays: the env's cut, ``envs.pointcloud.off_table_mask``).
 4. Farthest-point sample P points (fewer points: repeated; none: zeros, see ``envs.pointcloud``).
 
 With a MuJoCo camera's calibration (``calibration.mujoco_camera_calibration``) and metric depth,
@@ -28,7 +29,7 @@ Support-plane rule (:func:`fit_support_plane`), ``SupportPlaneParams`` holds the
     ``min(tolerance, max(min_threshold, 3 * 1.4826 * MAD(r)))`` (3 robust sigmas of the sensor
     noise, never wider than ``tolerance``). A fit tilted by more than ``max_tilt_degrees`` from
     horizontal, or with < 3 inliers, falls back to z = z0. Removal keeps points with
-    ``z - (a x + b y + c) > margin``. Unlike the env (which estimates the table once per episode),
+    ``|z - (a x + b y + c)| > margin``. Unlike the env (which estimates the table once per episode),
     the plane is fitted on every frame, so the step needs no state.
 """
 
@@ -59,7 +60,7 @@ class SupportPlaneParams:
     """Numbers of the support-plane rule (module docstring), metres / degrees.
 
     Attributes:
-        margin: points at most this high above the plane are removed (the env's ``table_margin``).
+        margin: points within this distance of the plane are removed (the env's ``table_margin``).
         tolerance: widest inlier band about the plane.
         min_threshold: narrowest inlier band (noise-free depth: simulated tables are flat to ~1e-7 m).
         search_range: (z_min, z_max) where the seed looks for the table, base frame.
@@ -138,10 +139,10 @@ def fit_support_plane(
     return float(plane[0]), float(plane[1]), float(plane[2])
 
 
-def above_plane_mask(points: np.ndarray, plane: tuple[float, float, float], margin: float) -> np.ndarray:
-    """(N,) bool: ``z - (a x + b y + c) > margin`` for (N, 3) points."""
+def off_plane_mask(points: np.ndarray, plane: tuple[float, float, float], margin: float) -> np.ndarray:
+    """(N,) bool: ``|z - (a x + b y + c)| > margin`` for (N, 3) points."""
     a, b, c = plane
-    return points[:, 2] - (a * points[:, 0] + b * points[:, 1] + c) > margin
+    return np.abs(points[:, 2] - (a * points[:, 0] + b * points[:, 1] + c)) > margin
 
 
 def cropped_base_points(
@@ -157,7 +158,7 @@ def cropped_base_points(
     plane = None if plane_params is None else fit_support_plane(points, low, high, plane_params)
     keep = workspace_mask(points, low, high)
     if plane is not None:
-        keep &= above_plane_mask(points, plane, plane_params.margin)
+        keep &= off_plane_mask(points, plane, plane_params.margin)
     return points[keep]
 
 

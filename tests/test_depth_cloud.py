@@ -142,8 +142,11 @@ def test_support_plane_is_fitted_not_a_fixed_height():
     params = depth_cloud.SupportPlaneParams(margin=0.005)
     a, b, c = depth_cloud.fit_support_plane(points, low, high, params)
     assert abs(a) < 1e-9 and abs(b - slope) < 1e-9 and abs(c - 0.02) < 1e-9
-    kept = depth_cloud.above_plane_mask(points, (a, b, c), params.margin)
+    kept = depth_cloud.off_plane_mask(points, (a, b, c), params.margin)
     assert not kept[:4000].any() and kept[4000:].all()
+    # What lies below the plane (inside a hole) stays, like the env's cut.
+    hole = np.array([[0.0, 0.5, slope * 0.5 + 0.02 - 0.03]])
+    assert depth_cloud.off_plane_mask(hole, (a, b, c), params.margin).all()
     # 1 mm sensor noise: the plane is still found to 0.5 mm.
     noisy = points + np.column_stack([np.zeros((len(points), 2)), rng.normal(0, 0.001, len(points))])
     a, b, c = depth_cloud.fit_support_plane(noisy, low, high, depth_cloud.SupportPlaneParams())

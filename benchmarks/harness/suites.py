@@ -62,16 +62,21 @@ class Suite:
         return directory / self.env_task(task) if self.output_is_parent else directory
 
     def dataset_command(self, task: str, directory: Path, repo_id: str, *, demos: int, candidate_factor: int,
-                        max_steps: int, num_points: int, extra: dict[str, Any]) -> list[str]:
+                        max_steps: int, num_points: int, extra: dict[str, Any], geometry_obs: str = "cloud") -> list[str]:
         """The generator's command line: ``--field=value`` of the generator's config dataclass
         (:mod:`lerobot_geodiff.data.cli`). ``extra`` adds fields by name (dotted for nested ones,
         e.g. ``{"mppi.num_samples": 8, "require_success": False}``); the fields set from the
-        arguments here cannot be repeated in it (ValueError)."""
+        arguments here cannot be repeated in it (ValueError). ``geometry_obs="depth"``: the same
+        demos as depth frames + calibration, no RGB image."""
         from lerobot_geodiff.data.cli import config_args
 
         values = {"tasks": self.env_task(task), "episodes_per_task": demos, "candidate_factor": candidate_factor,
-                  "max_steps": min(max_steps, self.max_episode_length), "num_points": num_points, "with_image": True,
+                  "max_steps": min(max_steps, self.max_episode_length), "num_points": num_points,
                   "output": directory, "repo_id": repo_id, "show_progress": False}
+        if geometry_obs == "cloud":
+            values["with_image"] = True
+        else:
+            values["geometry_obs"] = geometry_obs
         clash = sorted(set(values) & set(extra))
         if clash:
             raise ValueError(f"dataset_args of {self.name} set {clash}, which the profile's own fields "

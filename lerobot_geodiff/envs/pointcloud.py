@@ -300,6 +300,7 @@ class DepthPointCloudRenderer:
         # robot would not see them.
         self._scene_option.sitegroup[:] = 0
         self._warned_empty = False
+        self.last_depth: dict[int, np.ndarray] = {}
         self.table_z: float | None = spec.table_z
         # Geoms welded to the world body: their pose changes only when the model is edited.
         self._static_geoms = np.flatnonzero(model.body_weldid[model.geom_bodyid] == 0)
@@ -340,15 +341,22 @@ class DepthPointCloudRenderer:
         return b"".join(np.ascontiguousarray(part).tobytes() for part in parts)
 
     def depth(self, data: mujoco.MjData, camera_id: int) -> np.ndarray:
-        """(H, W) float32 planar metric depth of one camera (the fast path's two passes, or one)."""
+        """(H, W) float32 planar metric depth of one camera (the fast path's two passes, or one),
+        top row first, as the cloud sees it; also kept in ``last_depth[camera_id]`` until the next
+        frame."""
         if not self.fast:
-            return self._render_depth(data, camera_id, None)
-        key = self._static_key(data, camera_id)
-        cached = self._static_depth.get(camera_id)
-        if cached is None or cached[0] != key:
-            cached = (key, self._render_depth(data, camera_id, True).copy())
-            self._static_depth[camera_id] = cached
-        return np.minimum(cached[1], self._render_depth(data, camera_id, False))
+            depth = self._render_depth(data, camera_id, None)
+        else:
+            key = self._static_key(data, camera_id)
+            cached = self._static_depth.get(camera_id)
+            if cached is None or cached[0] != key:
+                cached = (key, self._render_depth(data, camera_id, True).copy())
+                self._static_depth[camera_id] = cached
+            depth = np.minimum(cached[1], self._render_depth(data, camera_id, False))
+        self.last_depth[camera_id] = depth
+        return depth
+
+    depth_frame = depth  # the name the env's depth observation uses
 
     # -- unprojection ------------------------------------------------------------------------------
 
