@@ -46,7 +46,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot_geodiff import geometry, physics
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
-from lerobot_geodiff.patches import patch_dataset_reader_column_queries
+from lerobot_geodiff.patches import patch_dataset_reads
 from lerobot_geodiff.input_checks import GeodiffInputError, check_finite_actions, check_policy_observation
 from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY
 
@@ -698,8 +698,8 @@ class GeodiffPolicy(DiffusionPolicy):
     ):
         # Not DiffusionPolicy.__init__: it builds a DiffusionModel (a second U-Net, and other init RNG draws).
         PreTrainedPolicy.__init__(self, config)
-        # GeoDiff's dataset reads go through the single-column query (lerobot_geodiff.patches).
-        patch_dataset_reader_column_queries()
+        # GeoDiff's dataset reads: single-column queries and the frame cache (lerobot_geodiff.patches).
+        patch_dataset_reads()
         config.validate_features()
         resolve_depth_inputs(config, dataset_meta)
         resolve_physics_constants(config, dataset_meta)

@@ -8,6 +8,9 @@ patch                                      applied by             upstream fix t
   (10x faster dataset reads)                 creation (training,   querying one column (``select_columns``)
                                              eval) and unpickled   instead of formatting every column of the
                                              datasets              queried rows
+:func:`patch_dataset_reader_frame_cache`   as the column queries  LeRobot caching the decoded, windowed items of
+  (items decoded and windowed once)                                a deterministic reader (or a batched
+                                                                   ``__getitems__``)
 :func:`patch_pretrained_config_checks`      package import        ``PreTrainedConfig.from_pretrained`` naming a
   (named checkpoint-path errors)                                   missing local path / unreadable config.json
 :func:`apply_metaworld_patches`             ``metaworld_pc``'s     metaworld > 3.0.0 writing only the weld
@@ -16,9 +19,10 @@ patch                                      applied by             upstream fix t
 
 A patch whose target version does not match, or whose target is missing, is not applied and a
 warning says so (the unpatched upstream code then runs). ``GEODIFF_NO_LEROBOT_PATCHES=1``
-disables the two LeRobot patches. A plain LeRobot ``diffusion`` training in the same environment
-imports this plugin (LeRobot imports every ``lerobot_policy_*`` package) but creates no
-``GeodiffPolicy``, so its dataset reads are LeRobot's own.
+disables the three LeRobot patches, ``GEODIFF_NO_FRAME_CACHE=1`` the frame cache alone. A plain
+LeRobot ``diffusion`` training in the same environment imports this plugin (LeRobot imports every
+``lerobot_policy_*`` package) but creates no ``GeodiffPolicy``, so its dataset reads are LeRobot's
+own.
 
 Dataset-read patch
 ------------------
@@ -31,6 +35,29 @@ cached single-column view (``hf_dataset.select_columns([key])``, same format tra
 an error in it falls back to LeRobot's code with a warning (once), and :data:`COLUMN_QUERY_STATS`
 counts both paths. lerobot-train's DataLoader workers are *spawned* (fresh interpreters), so
 pickled datasets carry a marker whose unpickling applies the patch in the worker too.
+
+Frame cache
+-----------
+``DatasetReader.get_item`` (the body of ``LeRobotDataset.__getitem__``) keeps, per process and
+per reader, a copy of every item it returned, by index, and serves later reads of that index as a
+fresh copy (``clone`` of each tensor, so a caller writing into its item changes nothing else). The
+first read of each index is LeRobot's own (with the column queries above), so a served item is
+LeRobot's item: same keys in the same order, dtypes, windows and ``*_is_pad`` masks. Rules:
+
+- the cache is renewed when the reader's ``hf_dataset`` object or ``delta_indices`` change;
+- a reader with image transforms (random augmentations) is never cached; neither is a
+  non-integer index (LeRobot's read runs: :data:`FRAME_CACHE_STATS` ``bypass``);
+- at most ``GEODIFF_FRAME_CACHE_MB`` (default :data:`FRAME_CACHE_MB` = 1024) MB of tensors per
+  process; items past it are read by LeRobot's code every time (``full``, one warning). 0 disables;
+  a value that is not a number >= 0 is an error when the patch is applied;
+- the cache is never pickled: each spawned DataLoader worker fills its own (with
+  ``persistent_workers``, LeRobot's default, it lives for the whole run; without, one epoch);
+- an error inside the cache warns once and reads through LeRobot's code.
+
+Per item on the 10-demo pick-place dataset (518 frames, 2 observation steps of 4 keys, 16 actions):
+~5 ms through LeRobot's read with the column queries, ~0.1 ms from the cache (8.4 MB for the
+whole dataset); a batch of 64 through lerobot-train's DataLoader with 0 workers, preprocessor
+included: 0.32 -> 0.017 s (``benchmarks/bench_training_step.py``).
 
 Config-path patch
 -----------------
@@ -49,8 +76,11 @@ the first 11 slots and leaves the rest at MuJoCo's defaults.
 
 from __future__ import annotations
 
+import copy
 import importlib.metadata
 import logging
+import math
+import operator
 import os
 from collections import Counter
 
@@ -64,6 +94,14 @@ LEROBOT_VERSIONS = ("0.6.",)
 METAWORLD_VERSIONS = ("3.0.0",)
 # How often the dataset-read patch took its fast path and how often it fell back to LeRobot's code.
 COLUMN_QUERY_STATS: Counter = Counter()
+# Frame-cache outcomes: "hit" (served from memory), "miss" (read by LeRobot, then kept), "full"
+# (read by LeRobot, not kept: over the budget), "bypass" (not cacheable: image transforms, a
+# non-integer index, an error in the cache).
+FRAME_CACHE_STATS: Counter = Counter()
+# Per-process budget of the frame cache in MB (env GEODIFF_FRAME_CACHE_MB overrides; 0 disables).
+FRAME_CACHE_MB = 1024
+# Reader attributes that hold per-process caches; never pickled (a spawned worker builds its own).
+_PER_PROCESS_ATTRS = ("_geodiff_column_views", "_geodiff_frame_cache")
 _warned: set[str] = set()
 
 
@@ -108,7 +146,7 @@ class _PatchMarker:
 
 
 def _restore_marker() -> _PatchMarker:
-    patch_dataset_reader_column_queries()
+    patch_dataset_reads()
     return _PatchMarker()
 
 
@@ -122,7 +160,8 @@ def _add_marker_to_pickles(cls) -> None:
         if not isinstance(state, dict):  # slots or custom state: leave LeRobot's pickling alone
             return state
         state = dict(state)
-        state.pop("_geodiff_column_views", None)  # rebuilt lazily where the object lands
+        for attr in _PER_PROCESS_ATTRS:  # rebuilt lazily where the object lands
+            state.pop(attr, None)
         state["_geodiff_patch_marker"] = _PatchMarker()
         return state
 
@@ -174,6 +213,135 @@ def patch_dataset_reader_column_queries() -> bool:
     _query_hf_dataset.__wrapped__ = original
     DatasetReader._query_hf_dataset = _query_hf_dataset
     return True
+
+
+def _frame_cache_budget_bytes() -> int:
+    raw = os.environ.get("GEODIFF_FRAME_CACHE_MB")
+    if raw is None:
+        return FRAME_CACHE_MB * 2**20
+    try:
+        megabytes = float(raw)
+    except ValueError:
+        megabytes = math.nan
+    if not (math.isfinite(megabytes) and megabytes >= 0):
+        raise ValueError(f"GEODIFF_FRAME_CACHE_MB must be a number of MB >= 0 (0 disables the frame cache), got {raw!r}.")
+    return int(megabytes * 2**20)
+
+
+class _FrameCache:
+    """The items one reader returned, by index, for the hf_dataset and delta_indices they came from."""
+
+    def __init__(self, reader, budget: int):
+        self.dataset = reader.hf_dataset
+        self.delta_indices = copy.deepcopy(reader.delta_indices)
+        self.budget = budget
+        self.nbytes = 0
+        self.items: dict[int, dict] = {}
+
+    def valid_for(self, reader) -> bool:
+        return reader.hf_dataset is self.dataset and reader.delta_indices == self.delta_indices
+
+    def store(self, index: int, item: dict) -> bool:
+        kept = _copy_item(item)
+        size = sum(v.numel() * v.element_size() for v in kept.values() if isinstance(v, torch.Tensor))
+        if self.nbytes + size > self.budget:
+            return False
+        self.items[index] = kept
+        self.nbytes += size
+        return True
+
+
+def _copy_item(item: dict) -> dict:
+    """A copy whose tensors share no memory with ``item``'s (callers may write into what they get)."""
+    return {k: v.clone() if isinstance(v, torch.Tensor) else copy.copy(v) for k, v in item.items()}
+
+
+def _frame_cache(reader) -> _FrameCache | None:
+    """``reader``'s frame cache (created or renewed here), or None where items must not be cached."""
+    if reader._image_transforms is not None:  # random augmentations: every read must run them
+        return None
+    cache = reader.__dict__.get("_geodiff_frame_cache")
+    if cache is None or not cache.valid_for(reader):
+        budget = _frame_cache_budget_bytes()
+        if budget == 0:
+            return None
+        cache = _FrameCache(reader, budget)
+        reader.__dict__["_geodiff_frame_cache"] = cache
+    return cache
+
+
+def _cache_error(err: Exception) -> None:
+    FRAME_CACHE_STATS["bypass"] += 1
+    _warn_once("cache-error", "lerobot_geodiff: the frame cache is bypassed (%s: %s); reads are LeRobot's own "
+               "(correct, slower).", type(err).__name__, err)
+
+
+def patch_dataset_reader_frame_cache() -> bool:
+    """Install the in-memory frame cache on ``DatasetReader.get_item`` (module docstring).
+
+    Returns True when the patch is active (idempotent), False when disabled or not applicable.
+    """
+    if (os.environ.get("GEODIFF_NO_LEROBOT_PATCHES") or os.environ.get("GEODIFF_NO_FRAME_CACHE")
+            or not _lerobot_version_supported("the frame cache")):
+        return False
+    _frame_cache_budget_bytes()  # a malformed GEODIFF_FRAME_CACHE_MB is an error at the start, not a silent bypass
+    try:
+        from lerobot.datasets import LeRobotDataset
+        from lerobot.datasets.dataset_reader import DatasetReader
+    except ImportError:
+        _warn_once("reader-cache", "lerobot_geodiff: no lerobot.datasets.dataset_reader.DatasetReader; "
+                   "the frame cache is not applied.")
+        return False
+    for cls in (LeRobotDataset, DatasetReader):
+        _add_marker_to_pickles(cls)
+    original = DatasetReader.get_item
+    if getattr(original, _PATCHED_ATTR, False):
+        return True
+
+    def get_item(self, idx) -> dict:
+        cache = None
+        try:
+            index = operator.index(idx)
+        except TypeError:  # not an integer index: LeRobot's read, uncached
+            index = None
+        if index is not None:
+            try:
+                cache = _frame_cache(self)
+            except Exception as err:  # an unexpected reader: LeRobot's read
+                _cache_error(err)
+        if cache is None:
+            FRAME_CACHE_STATS["bypass"] += 1
+            return original(self, idx)
+        kept = cache.items.get(index)
+        if kept is not None:
+            FRAME_CACHE_STATS["hit"] += 1
+            return _copy_item(kept)
+        item = original(self, idx)  # LeRobot's read (and its errors for a bad index)
+        try:
+            stored = cache.store(index, item)
+        except Exception as err:
+            _cache_error(err)
+            return item
+        if stored:
+            FRAME_CACHE_STATS["miss"] += 1
+        else:
+            FRAME_CACHE_STATS["full"] += 1
+            _warn_once("cache-full", "lerobot_geodiff: the frame cache is full (%d items, %.0f MB); further "
+                       "items are read by LeRobot's code each time (set GEODIFF_FRAME_CACHE_MB to raise it).",
+                       len(cache.items), cache.nbytes / 2**20)
+        return item
+
+    setattr(get_item, _PATCHED_ATTR, True)
+    get_item.__wrapped__ = original
+    get_item.__doc__ = original.__doc__
+    DatasetReader.get_item = get_item
+    return True
+
+
+def patch_dataset_reads() -> dict[str, bool]:
+    """Both dataset-read patches (what a ``GeodiffPolicy`` and a spawned DataLoader worker apply)."""
+    return {"column_queries": patch_dataset_reader_column_queries(),
+            "frame_cache": patch_dataset_reader_frame_cache()}
 
 
 def patch_pretrained_config_checks() -> bool:

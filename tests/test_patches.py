@@ -18,6 +18,8 @@ def test_patched_query_matches_lerobot(tmp_path, monkeypatch):
     assert patch_dataset_reader_column_queries()  # idempotent
     patched = DatasetReader._query_hf_dataset
     original = patched.__wrapped__
+    # Every read below must run the query (the frame cache, if applied, would serve the second read).
+    monkeypatch.setattr(DatasetReader, "get_item", getattr(DatasetReader.get_item, "__wrapped__", DatasetReader.get_item))
     make_synthetic_dataset(tmp_path / "ds", episodes=2, frames=12)
     deltas = {"observation.pointcloud": [-1 / 80, 0], "observation.state": [-1 / 80, 0],
               "action": [i / 80 for i in range(-1, 7)]}
@@ -70,7 +72,7 @@ def test_spawned_worker_gets_the_patch(tmp_path):
 
 def test_a_plain_diffusion_policy_is_not_patched_and_geodiff_is():
     """Importing the plugin (as lerobot-train does for every lerobot_policy_* package) leaves
-    LeRobot's dataset reads alone; creating a GeodiffPolicy installs the fast path."""
+    LeRobot's dataset reads alone; creating a GeodiffPolicy installs the fast path and the frame cache."""
     import subprocess
     import sys
 
@@ -85,12 +87,13 @@ def test_a_plain_diffusion_policy_is_not_patched_and_geodiff_is():
         "                    'observation.environment_state': PolicyFeature(FeatureType.ENV, (4,))},\n"
         "    output_features={'action': PolicyFeature(FeatureType.ACTION, (4,))})\n"
         "DiffusionPolicy(cfg)\n"
-        "flag = lambda: getattr(DatasetReader._query_hf_dataset, '_geodiff_column_query_patch', False)\n"
-        "assert not flag(), 'diffusion got patched'\n"
+        "flag = lambda: [getattr(f, '_geodiff_column_query_patch', False)\n"
+        "                for f in (DatasetReader._query_hf_dataset, DatasetReader.get_item)]\n"
+        "assert flag() == [False, False], 'diffusion got patched'\n"
         "from tests.conftest import make_config, make_stats\n"
         "from lerobot_geodiff.modeling_geodiff import GeodiffPolicy\n"
         "GeodiffPolicy(make_config(), dataset_stats=make_stats())\n"
-        "assert flag(), 'geodiff did not patch'\n"
+        "assert flag() == [True, True], 'geodiff did not patch'\n"
         "print('ok')\n"
     )
     from pathlib import Path
@@ -113,6 +116,7 @@ def test_patches_are_gated_on_their_versions_and_warn(monkeypatch, caplog):
     # Undo any earlier application so the gate is what decides.
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset",
                         getattr(DatasetReader._query_hf_dataset, "__wrapped__", DatasetReader._query_hf_dataset))
+    monkeypatch.setattr(DatasetReader, "get_item", getattr(DatasetReader.get_item, "__wrapped__", DatasetReader.get_item))
     welds = SawyerMocapBase.reset_mocap_welds
     monkeypatch.setattr(SawyerMocapBase, "reset_mocap_welds", getattr(welds, "__wrapped__", welds))
     from_pretrained = PreTrainedConfig.__dict__["from_pretrained"].__func__
@@ -120,12 +124,14 @@ def test_patches_are_gated_on_their_versions_and_warn(monkeypatch, caplog):
                         classmethod(getattr(from_pretrained, "__wrapped__", from_pretrained)))
     with caplog.at_level(logging.WARNING, logger="lerobot_geodiff.patches"):
         assert patch_dataset_reader_column_queries() is False
+        assert patches.patch_dataset_reader_frame_cache() is False
         assert patches.patch_pretrained_config_checks() is False
         assert patches.apply_metaworld_patches() is False
     assert not getattr(DatasetReader._query_hf_dataset, "_geodiff_column_query_patch", False)
+    assert not getattr(DatasetReader.get_item, "_geodiff_column_query_patch", False)
     assert not getattr(SawyerMocapBase.reset_mocap_welds, "_geodiff_patched", False)
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert sum("9.9.9" in w and "not applied" in w for w in warnings) == 3, warnings
+    assert sum("9.9.9" in w and "not applied" in w for w in warnings) == 4, warnings
 
 
 def test_a_failing_fast_path_warns_and_falls_back(tmp_path, monkeypatch, caplog):
