@@ -271,7 +271,6 @@ def _frame_cache(reader) -> _FrameCache | None:
 
 
 def _cache_error(err: Exception) -> None:
-    FRAME_CACHE_STATS["bypass"] += 1
     _warn_once("cache-error", "lerobot_geodiff: the frame cache is bypassed (%s: %s); reads are LeRobot's own "
                "(correct, slower).", type(err).__name__, err)
 
@@ -320,6 +319,7 @@ def patch_dataset_reader_frame_cache() -> bool:
         try:
             stored = cache.store(index, item)
         except Exception as err:
+            FRAME_CACHE_STATS["bypass"] += 1
             _cache_error(err)
             return item
         if stored:

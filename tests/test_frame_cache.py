@@ -140,8 +140,10 @@ def test_a_failing_cache_warns_and_reads_through_lerobot(dataset, monkeypatch, c
 
     monkeypatch.setattr(patches, "_frame_cache", broken)
     monkeypatch.setattr(patches, "_warned", set())
+    before = FRAME_CACHE_STATS["bypass"]
     with caplog.at_level(logging.WARNING, logger="lerobot_geodiff.patches"):
         item = dataset[4]
+    assert FRAME_CACHE_STATS["bypass"] == before + 1
     assert_same_item(item, lerobot_item(dataset, 4, monkeypatch))
     assert any("frame cache is bypassed" in r.getMessage() for r in caplog.records)
 
