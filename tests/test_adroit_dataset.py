@@ -180,7 +180,9 @@ def test_tiny_dataset_round_trip(tiny_dataset):
     assert np.isfinite(cloud).all() and np.isfinite(state).all()
     params = adroit_dataset.adroit_geometry_params()
     np.testing.assert_allclose(
-        frame["observation.geometry"].numpy(), geometric_feature_vector(cloud, state[:3], params).vector, atol=1e-6
+        frame["observation.geometry"].numpy(),
+        geometric_feature_vector(cloud, state[:3], params, robot_mask=frame["observation.pointcloud_robot_mask"].numpy()).vector,
+        atol=1e-6,
     )
     assert np.abs(frame["action"].numpy()).max() <= 1.0
     # Frame t's observation is the state the expert chose action t in: the palm is the FK of the joints.
@@ -219,12 +221,13 @@ def test_default_geometry_preset_is_accepted_by_the_policy(tiny_dataset):
     from lerobot_geodiff.modeling_geodiff import _check_geometry_params
 
     recorded = load_geodiff_meta(tiny_dataset)["geometry_params"]
-    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10), recorded)
+    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, gripper_state_index=None), recorded)
+    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, action_space="joint", kinematics_task="door"), recorded)
     with pytest.raises(ValueError, match="ee_exclusion_radius"):
-        _check_geometry_params(GeodiffConfig(), recorded)
+        _check_geometry_params(GeodiffConfig(gripper_state_index=None), recorded)
     table = json.loads(json.dumps(dataclasses.asdict(adroit_dataset.adroit_geometry_params("table"))))
     with pytest.raises(ValueError, match="target_region"):
-        _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10), table)
+        _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, gripper_state_index=None), table)
 
 
 def test_policy_refuses_to_read_joint_actions_as_end_effector_deltas(tiny_dataset):
@@ -322,14 +325,14 @@ def test_existing_output_errors_overwrite_and_cli(tiny_dataset, tmp_path, capsys
     cli = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cli)
     # The CLI writes OUTPUT/<task>: the tiny dataset's parent makes OUTPUT/door exist already.
-    argv = ["--tasks", "door", "--output", str(tiny_dataset.parent), "--repo-id", "local/adroit_tiny_{task}", "--no-progress"]
+    argv = ["--tasks=door", f"--output={tiny_dataset.parent}", "--repo_id=local/adroit_tiny_{task}", "--show_progress=false"]
     assert cli.main(argv) == 2
     assert "already exist" in capsys.readouterr().err
-    assert cli.main(["--tasks", "relocate", "--output", str(tmp_path)]) == 2
-    assert cli.main(["--tasks", "door,pen", "--output", str(tmp_path), "--repo-id", "org/fixed"]) == 2
+    assert cli.main(["--tasks=relocate", f"--output={tmp_path}"]) == 2
+    assert cli.main(["--tasks=door,pen", f"--output={tmp_path}", "--repo_id=org/fixed"]) == 2
     assert "placeholder" in capsys.readouterr().err
 
-    # --overwrite regenerates (fake expert through the config: the CLI has no injection point).
+    # overwrite regenerates (fake expert through the config: the CLI has no injection point).
     fresh = tmp_path / "door"
     generate_adroit_dataset(tiny_config(fresh, expert=fake_expert({0})))
     generate_adroit_dataset(tiny_config(fresh, expert=fake_expert({0, 1}), overwrite=True))

@@ -102,7 +102,8 @@ def test_frame_t_observation_is_the_one_action_t_was_chosen_from(tiny_dataset):
             np.testing.assert_allclose(frame["observation.state"].numpy(), observation["agent_pos"], atol=1e-6)
             np.testing.assert_allclose(frame["observation.pointcloud"].numpy(), observation["pointcloud"], atol=1e-6)
             expected_geometry = geometric_feature_vector(
-                observation["pointcloud"], observation["agent_pos"][:3], GeometryParams()
+                observation["pointcloud"], observation["agent_pos"][:3], GeometryParams(),
+                robot_mask=observation["pointcloud_robot_mask"], gripper_opening=float(observation["agent_pos"][3]),
             ).vector
             np.testing.assert_allclose(frame["observation.geometry"].numpy(), expected_geometry, atol=1e-5)
             np.testing.assert_allclose(frame["label.target_position"].numpy(), env.object_position(), atol=1e-6)
@@ -235,9 +236,9 @@ def test_cli_reports_errors_with_exit_code(tiny_dataset, capsys):
     spec = importlib.util.spec_from_file_location("make_metaworld_dataset", SCRIPT)
     cli = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cli)
-    assert cli.main(["--tasks", TASK, "--output", str(tiny_dataset), "--repo-id", REPO_ID, "--no-progress"]) == 2
+    assert cli.main([f"--tasks={TASK}", f"--output={tiny_dataset}", f"--repo_id={REPO_ID}", "--show_progress=false"]) == 2
     assert "already exist" in capsys.readouterr().err
-    assert cli.main(["--tasks", "nope-v3", "--output", str(tiny_dataset)]) == 2
+    assert cli.main(["--tasks=nope-v3", f"--output={tiny_dataset}"]) == 2
 
 
 def test_push_to_hub_goes_through_lerobot_to_huggingface_hub(tiny_dataset, monkeypatch):
@@ -271,6 +272,18 @@ def test_push_to_hub_goes_through_lerobot_to_huggingface_hub(tiny_dataset, monke
     assert calls["create_tag"][0]["tag"].startswith("v3")
     with pytest.raises(ValueError, match="ORG/NAME"):
         push_dataset_to_hub(tiny_dataset, "no-slash")
+
+
+def test_push_to_hub_setting_uploads_after_generating(tiny_dataset, monkeypatch):
+    from lerobot_geodiff.data import generator
+
+    pushed = []
+    monkeypatch.setattr(generator, "push_to_hub",
+                        lambda root, repo_id, tags, private=False: pushed.append((root, repo_id, tags, private)))
+    with pytest.raises(ValueError, match="ORG/NAME"):  # refused before anything runs
+        tiny_config(tiny_dataset, resume=True, push_to_hub=True, repo_id="no-slash")
+    generate_metaworld_dataset(tiny_config(tiny_dataset, resume=True, push_to_hub=True, private=True))
+    assert pushed == [(tiny_dataset, REPO_ID, ["metaworld", "point-cloud"], True)]
 
 
 def test_coverage_selection_keeps_the_spread_that_shortest_n_loses():

@@ -207,7 +207,7 @@ def load_dataset_info(task: str, name: str, root: Path) -> DatasetInfo | None:
 
 
 def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None]) -> tuple[DatasetInfo, dict]:
-    """The task's demos (the suite's generator with ``--image``; cached, resumable)."""
+    """The task's demos (the suite's generator with ``with_image=true``; cached by :func:`dataset_name`, resumable)."""
     suite = suite_for_task(task)
     name = dataset_name(profile, task)
     directory = output / "datasets" / name
@@ -220,7 +220,7 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
                                 candidate_factor=profile.candidate_factor, max_steps=profile.demo_max_steps,
                                 num_points=profile.num_points, extra=profile.dataset_args.get(suite.name, {}))
     if root.exists() or work.exists():
-        cmd.append("--resume")
+        cmd.append("--resume=true")
     log(f"[data] {task}: generating {profile.demos} demos -> {root}")
     result = run_logged(cmd, output / "datasets" / f"{name}.log")
     dataset = load_dataset_info(task, name, root)
@@ -534,7 +534,9 @@ def run_benchmark(
         records: dict[tuple[str, str, int], tuple[TrainRun, dict]] = {}
         for task in profile.tasks:
             for method in to_train:
-                for seed in profile.train_seeds:
+                if not any(profile.runs_on(m.key, task) for m in methods if m.train_key == method.key):
+                    continue
+                for seed in profile.seeds_for(task):
                     run = plan_train_run(profile, method, datasets[task], seed, output)
                     if "train" in stages:
                         record, trained = ensure_trained(run, profile, log)
@@ -552,7 +554,9 @@ def run_benchmark(
         items: list[EvalItem] = []
         for task in profile.tasks:
             for method in methods:
-                for seed in profile.train_seeds:
+                if not profile.runs_on(method.key, task):
+                    continue
+                for seed in profile.seeds_for(task):
                     if (method.train_key, task, seed) not in records:
                         continue
                     run, record = records[(method.train_key, task, seed)]
