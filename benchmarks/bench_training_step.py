@@ -61,8 +61,9 @@ def ensure_dataset(root: Path | None) -> Path:
         return root
     if not (DEFAULT_DATASET / "meta" / "info.json").is_file():
         subprocess.run([sys.executable, str(REPO_ROOT / "datasets_scripts" / "make_metaworld_dataset.py"),
-                        "--tasks", "pick-place-v3", "--episodes", "10", "--output", str(DEFAULT_DATASET),
-                        "--repo-id", REPO_ID], check=True)
+                        "--tasks=pick-place-v3", "--episodes_per_task=10", f"--output={DEFAULT_DATASET}",
+                        f"--repo_id={REPO_ID}"] + (["--resume=true"] if DEFAULT_DATASET.exists() else []),
+                       check=True)
     return DEFAULT_DATASET
 
 
