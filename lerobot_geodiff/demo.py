@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--output", type=Path, default=Path("outputs/demo"))
-    # 0: GeoDiff's frame cache (lerobot_geodiff.patches) serves batches in ~0.03 s in-process; DataLoader
+    # 0: GeoDiff's frame cache (lerobot_geodiff.patches) serves batches in 0.01-0.03 s in-process; DataLoader
     # workers only add processes, IPC and CPU beside the update (benchmarks/bench_training_step.py).
     parser.add_argument("--num-workers", type=int, default=0, help="lerobot-train --num_workers")
     args = parser.parse_args(argv)

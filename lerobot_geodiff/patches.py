@@ -57,7 +57,7 @@ LeRobot's item: same keys in the same order, dtypes, windows and ``*_is_pad`` ma
 Per item on the 10-demo pick-place dataset (518 frames, 2 observation steps of 4 keys, 16 actions):
 ~5 ms through LeRobot's read with the column queries, ~0.1 ms from the cache (8.4 MB for the
 whole dataset); a batch of 64 through lerobot-train's DataLoader with 0 workers, preprocessor
-included: 0.32 -> 0.017 s (``benchmarks/bench_training_step.py``).
+included: 0.35 -> 0.008 s (``benchmarks/bench_training_step.py``).
 
 Config-path patch
 -----------------
