@@ -169,6 +169,20 @@ def _add_marker_to_pickles(cls) -> None:
     cls.__getstate__ = __getstate__
 
 
+def _marked_dataset_reader(warn_key: str, what: str):
+    """LeRobot's ``DatasetReader`` with the patch marker on its and ``LeRobotDataset``'s pickles,
+    or None (warned once, naming ``what`` is not applied) when this LeRobot has none."""
+    try:
+        from lerobot.datasets import LeRobotDataset
+        from lerobot.datasets.dataset_reader import DatasetReader
+    except ImportError:
+        _warn_once(warn_key, f"lerobot_geodiff: no lerobot.datasets.dataset_reader.DatasetReader; {what} is not applied.")
+        return None
+    for cls in (LeRobotDataset, DatasetReader):
+        _add_marker_to_pickles(cls)
+    return DatasetReader
+
+
 def patch_dataset_reader_column_queries() -> bool:
     """Install the single-column query on ``lerobot.datasets.dataset_reader.DatasetReader``.
 
@@ -176,15 +190,9 @@ def patch_dataset_reader_column_queries() -> bool:
     """
     if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES") or not _lerobot_version_supported("the dataset-read patch"):
         return False
-    try:
-        from lerobot.datasets import LeRobotDataset
-        from lerobot.datasets.dataset_reader import DatasetReader
-    except ImportError:
-        _warn_once("reader", "lerobot_geodiff: no lerobot.datasets.dataset_reader.DatasetReader; "
-                   "the dataset-read patch is not applied.")
+    DatasetReader = _marked_dataset_reader("reader", "the dataset-read patch")
+    if DatasetReader is None:
         return False
-    for cls in (LeRobotDataset, DatasetReader):
-        _add_marker_to_pickles(cls)
     original = DatasetReader._query_hf_dataset
     if getattr(original, _PATCHED_ATTR, False):
         return True
@@ -284,15 +292,9 @@ def patch_dataset_reader_frame_cache() -> bool:
             or not _lerobot_version_supported("the frame cache")):
         return False
     _frame_cache_budget_bytes()  # a malformed GEODIFF_FRAME_CACHE_MB is an error at the start, not a silent bypass
-    try:
-        from lerobot.datasets import LeRobotDataset
-        from lerobot.datasets.dataset_reader import DatasetReader
-    except ImportError:
-        _warn_once("reader-cache", "lerobot_geodiff: no lerobot.datasets.dataset_reader.DatasetReader; "
-                   "the frame cache is not applied.")
+    DatasetReader = _marked_dataset_reader("reader-cache", "the frame cache")
+    if DatasetReader is None:
         return False
-    for cls in (LeRobotDataset, DatasetReader):
-        _add_marker_to_pickles(cls)
     original = DatasetReader.get_item
     if getattr(original, _PATCHED_ATTR, False):
         return True
