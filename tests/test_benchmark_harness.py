@@ -60,6 +60,9 @@ def test_collision_criterion_uses_obstacles_not_the_gripper():
     rng = np.random.default_rng(0)
     # A wall at x = 0.3 (a plate of points) and the end-effector at the origin, far from it.
     wall = np.c_[np.full(200, 0.3), rng.uniform(0.5, 0.8, 200), rng.uniform(0.0, 0.3, 200)]
+    # The target: a small object elsewhere (with no compact object, the wall's nearest part would
+    # be the target, geometry's fixture-part rule, and not an obstacle).
+    wall = np.concatenate([wall, np.array([-0.2, 0.65, 0.02]) + rng.normal(scale=0.005, size=(10, 3))])
     ee = np.array([0.0, 0.65, 0.15])
     criterion = CollisionCriterion()
     towards = np.linspace(ee, [0.3, 0.65, 0.15], 9)[1:]
