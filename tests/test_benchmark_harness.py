@@ -135,8 +135,9 @@ def test_suites_name_tasks_and_dictate_policy_fields():
             "geometry_params": json.loads(json.dumps(dataclasses.asdict(adroit_geometry_params("policy"))))}
     overrides = ADROIT.geodiff_overrides(meta)
     # (eps 0.05 / min_samples 3 / max_clusters 4 are also GeodiffConfig's defaults; the 10 cm palm
-    # exclusion is Adroit's own.)
-    assert overrides == {"action_space": "joint", "kinematics_task": "door", "ee_exclusion_radius": 0.10}
+    # exclusion is Adroit's own, and its joint state has no gripper opening.)
+    assert overrides == {"action_space": "joint", "kinematics_task": "door", "ee_exclusion_radius": 0.10,
+                         "gripper_state_index": None}
     # Meta-World datasets use GeodiffConfig's defaults: nothing to pass, command lines unchanged.
     from lerobot_geodiff.geometry import GeometryParams
 
