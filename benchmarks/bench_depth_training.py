@@ -7,8 +7,8 @@ Prints figures; not a test. Run (2 CPU cores; the datasets are generated once in
 What it does:
 
 1. generates the same demos twice (``datasets_scripts/make_metaworld_dataset.py``, Meta-World
-   pick-place, ``--episodes`` of 5x candidates, identical seeds and settings): ``--geometry-obs
-   cloud`` (stored cloud + robot mask + geometry) and ``--geometry-obs depth`` (128 x 128 float32
+   pick-place, ``--episodes`` of 5x candidates, identical seeds and settings): ``--geometry_obs=cloud``
+   (stored cloud + robot mask + geometry) and ``--geometry_obs=depth`` (128 x 128 float32
    depth TIFFs + calibration + geometry computed from the policy's depth step);
 2. runs the real ``lerobot-train --policy.type=geodiff`` on each, one after the other, with the
    same seed, steps, batch, ``--num_workers`` (fork workers, as the benchmark profiles) and
@@ -55,9 +55,12 @@ def generate(work: Path, mode: str, episodes: int) -> tuple[Path, float | None]:
     root = work / f"pick-place-{mode}"
     if (root / "meta" / "geodiff.json").is_file():
         return root, None
-    seconds = run([sys.executable, str(REPO_ROOT / "datasets_scripts" / "make_metaworld_dataset.py"), "--tasks",
-                   "pick-place-v3", "--episodes", str(episodes), "--output", str(root), "--repo-id",
-                   f"local/bench_{mode}", "--geometry-obs", mode, "--no-progress", "--overwrite"],
+    from lerobot_geodiff.data.cli import config_args
+
+    flags = config_args({"tasks": "pick-place-v3", "episodes_per_task": episodes, "output": root,
+                         "repo_id": f"local/bench_{mode}", "geometry_obs": mode, "show_progress": False,
+                         "overwrite": True})
+    seconds = run([sys.executable, str(REPO_ROOT / "datasets_scripts" / "make_metaworld_dataset.py"), *flags],
                   work / f"generate-{mode}.log")
     return root, seconds
 

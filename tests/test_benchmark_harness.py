@@ -311,7 +311,7 @@ def test_table_iii_comparison_prints_both_papers_the_mean_and_where_geodiff_lose
 
 def test_depth_profile_trains_geodiff_on_the_depth_recording(tmp_path):
     """``depth``: the quick profile's sizes; geodiff_depth trains on the same demos recorded with
-    --geometry-obs depth (no RGB) and is evaluated on env depth frames + cloud (geometry_obs=both)."""
+    --geometry_obs=depth (no RGB) and is evaluated on env depth frames + cloud (geometry_obs=both)."""
     from benchmarks.harness.methods import METHODS
     from benchmarks.harness.profiles import PROFILES
     from benchmarks.harness.runner import DatasetInfo, dataset_name, plan_evals, plan_train_run

@@ -32,7 +32,7 @@ geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated wit
                        guidance_scale=GUIDANCE_SCALE (collision + goal gradient on the predicted
                        clean trajectory at every DDIM step, then the same best-of-N selection).
 geodiff_depth          GeoDiff trained on the same demos recorded as raw depth frames + calibration
-                       (``--geometry-obs depth``: no cloud in the data; the preprocessor builds it,
+                       (``--geometry_obs=depth``: no cloud in the data; the preprocessor builds it,
                        issue 13) and evaluated on the env's depth frames (``geometry_obs=both``:
                        the policy's depth step replaces the env cloud, which only the evaluator's
                        collision metric reads). Same config as geodiff.

@@ -294,7 +294,7 @@ DEPTH_SIZING = """Sizing of ``depth`` (issue 13: GeoDiff from depth data vs from
 idle 2-core CPU machine: 1 + 14 + 15 + 3 min; not run yet, estimated from these measurements).
 
 - data: the ``quick`` cloud dataset (10 of 50 pick-place demos with RGB, 24 s) and the same demos
-  as 128 x 128 depth frames + calibration (``--geometry-obs depth``, no RGB).
+  as 128 x 128 depth frames + calibration (``--geometry_obs=depth``, no RGB).
 - training: 2 runs x 2000 steps at batch 64 (``quick``: 813 s for GeoDiff on clouds); the depth
   run's steps cost 1.08-1.10x the cloud run's (benchmarks/bench_depth_training.py, 200 steps of
   each on the same demos, two runs on 2026-12-16; first epoch 1.24-1.32x, cold cloud cache): ~900 s.
