@@ -479,9 +479,12 @@ class GeodiffModel(DiffusionModel):
         if guided:
             with torch.inference_mode(False):
                 guide = guide.clone()  # tensors autograd may save (inference tensors cannot be)
+        unet = None  # resolved once per sample (the frozen-trace cache key spans every U-Net tensor)
         for t in scheduler.timesteps:
             timestep = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)
-            model_output = self._sampling_unet(sample, timestep, global_cond)(sample, timestep, global_cond=global_cond)
+            if unet is None:
+                unet = self._sampling_unet(sample, timestep, global_cond)
+            model_output = unet(sample, timestep, global_cond=global_cond)
             if guided:
                 model_output = self._guided_output(model_output, sample, int(t), guide)
             sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample

@@ -342,8 +342,8 @@ def append_observation(columns: dict[str, list], observation: dict[str, np.ndarr
         # LeRobotDataset: float32 metres * MM_PER_METRE in float32 (torch), the same product here.
         frames = {key: observation[key.removeprefix("observation.")][..., 0] * np.float32(1000.0) for key in depth_keys}
         cloud = depth_step.frame_cloud(frames)
-    columns["observation.state"].append(observation["agent_pos"])
     state = observation["agent_pos"]
+    columns["observation.state"].append(state)
     index = geometry_params.gripper_state_index
     opening = None if index is None else float(state[index])
     # The env's self-filter mask belongs to the env's cloud; a depth-step cloud has none (nor at
