@@ -43,6 +43,7 @@ from typing import Any
 from benchmarks.harness.methods import METHODS, REPO_ROOT, Method, get_methods, trained_methods
 from benchmarks.harness.profiles import Profile
 from benchmarks.harness.suites import Suite, check_tasks, suite_for_task
+from lerobot_geodiff.data.cli import cli_value  # the one draccus flag format (dataset CLIs, lerobot-train)
 from lerobot_geodiff.dataset_meta import write_json_atomic
 
 BIN = Path(sys.executable).parent
@@ -102,16 +103,6 @@ def read_json(path: Path) -> Any | None:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-
-
-def cli_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if value is None:
-        return "null"
-    if isinstance(value, (list, tuple)):
-        return "[" + ",".join(cli_value(v) for v in value) + "]"
-    return str(value)
 
 
 class BenchmarkError(RuntimeError):

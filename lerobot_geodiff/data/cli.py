@@ -64,16 +64,17 @@ def config_args(values: dict[str, Any]) -> list[str]:
     values: ``--name=value`` each, booleans as ``true``/``false``, None as ``null``, lists and
     tuples as ``[a,b]``, anything else by ``str``. Order is kept.
     """
-    return [f"--{name}={_format_value(value)}" for name, value in values.items()]
+    return [f"--{name}={cli_value(value)}" for name, value in values.items()]
 
 
-def _format_value(value: Any) -> str:
+def cli_value(value: Any) -> str:
+    """One draccus flag value: booleans true / false, None null, sequences [a,b], else str."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if value is None:
         return "null"
     if isinstance(value, (list, tuple)):
-        return "[" + ",".join(_format_value(v) for v in value) + "]"
+        return "[" + ",".join(cli_value(v) for v in value) + "]"
     return str(value)
 
 
