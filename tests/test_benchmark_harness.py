@@ -262,6 +262,31 @@ def test_rollout_reproduces_lerobot_eval(tiny_run):
     assert theirs["sum_reward"] == pytest.approx(ours["episodes"][0]["sum_reward"], rel=1e-6, abs=1e-9)
 
 
+def test_report_only_runs_beside_a_running_part_and_names_what_is_missing(tiny_run, tmp_path):
+    """A profile run in parts: --stages report takes no lock, skips tasks with no data yet and says
+    which (method, task, seed) evaluations are missing; any other stage refuses a locked output."""
+    import fcntl
+    import shutil
+
+    output = tmp_path / "tiny"
+    shutil.copytree(tiny_run[0], output)
+    with open(output / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a part still running in this output
+        _cli(output, "--tasks", "pick-place-v3,shelf-place-v3", "--stages", "report")
+        env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+        busy = subprocess.run([sys.executable, str(CLI), "--profile", "tiny", "--output", str(output), "--stages",
+                               "eval,report"], capture_output=True, text=True, env=env, timeout=600)
+        assert busy.returncode != 0 and "another benchmark is running" in busy.stdout + busy.stderr
+    res = json.loads((output / "results.json").read_text())
+    assert res["coverage"]["planned"] == 6 and res["coverage"]["present"] == 3  # 3 variants x 2 tasks, 1 seed
+    assert {(m["method"], m["task"], m["missing"]) for m in res["coverage"]["missing"]} == {
+        (v, "shelf-place-v3", "dataset") for v in ("geodiff", "dp", "wo_physics_selection")}
+    assert res["suite_tasks"] == {"metaworld": ["pick-place-v3"]}  # means only over tasks with results
+    md = (output / "results.md").read_text()
+    assert "**Partial: 3 of the profile's 6 (method, task, training seed) held-out evaluations are here**" in md
+    assert "shelf-place seed 0 (dataset)" in md
+
+
 def test_tiny_adroit_profile_end_to_end(tmp_path):
     """Adroit door through the same harness: MPPI demos, GeoDiff on joint actions (FK), LeRobot DP."""
     output = tmp_path / "tiny-adroit"

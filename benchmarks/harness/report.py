@@ -215,10 +215,11 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
             "step_ms_mean": mean_of("heldout", "step_ms_mean"),
         }
 
-    # Per benchmark suite (the paper's Table II columns), and over every task.
+    # Per benchmark suite (the paper's Table II columns), and over every task with results.
     suite_tasks: dict[str, list[str]] = {}
     for task in profile.tasks:
-        suite_tasks.setdefault(suite_for_task(task).name, []).append(task)
+        if any(results[m.key].get(task, {}).get("heldout") for m in methods):
+            suite_tasks.setdefault(suite_for_task(task).name, []).append(task)
     overall = {m.key: o for m in methods if (o := overall_of(m.key, list(profile.tasks)))}
     overall_by_suite = {
         suite: {m.key: o for m in methods if (o := overall_of(m.key, tasks))} for suite, tasks in suite_tasks.items()
@@ -243,6 +244,22 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
             "wall_s": data.get("job_wall_s"), "cpu_s": data.get("job_cpu_s"), "load_avg": data.get("load_avg"),
         })
 
+    # What the profile plans and what is here (a profile run in parts reports what it has so far).
+    planned, missing = 0, []
+    for method in methods:
+        for task in profile.tasks:
+            if not profile.runs_on(method.key, task):
+                continue
+            for seed in profile.seeds_for(task):
+                planned += 1
+                entry = records.get((method.train_key, task, seed))
+                if entry is None:
+                    missing.append({"method": method.key, "task": task, "seed": seed,
+                                    "missing": "dataset" if task not in datasets else "training"})
+                elif not evals.get((method.key, task, seed, entry[1]["checkpoints"][-1], "heldout")):
+                    missing.append({"method": method.key, "task": task, "seed": seed, "missing": "evaluation"})
+    coverage = {"planned": planned, "present": planned - len(missing), "missing": missing}
+
     datasets_out = {}
     for task, dataset in datasets.items():
         datasets_out[task] = {**dataset.summary(), "expert_chunk_smoothness": expert_reference(dataset)}
@@ -264,6 +281,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
                             "needs_pixels": m.needs_pixels, "paper_key": m.paper_key} for m in methods},
         "datasets": datasets_out,
         "results": results,
+        "coverage": coverage,
         "overall": overall,
         "overall_by_suite": overall_by_suite,
         "suite_tasks": suite_tasks,
@@ -366,6 +384,14 @@ def render_markdown(res: dict[str, Any]) -> str:
         f"episodes of at most {prof['episode_length']} steps. Metric definitions: `results.json` -> `protocol`.",
         "",
     ]
+    coverage = res.get("coverage")
+    if coverage and coverage["missing"]:
+        by_method: dict[str, list[str]] = {}
+        for m in coverage["missing"]:
+            by_method.setdefault(m["method"], []).append(f"{_short_task(m['task'])} seed {m['seed']} ({m['missing']})")
+        lines += [f"**Partial: {coverage['present']} of the profile's {coverage['planned']} (method, task, training seed) "
+                  "held-out evaluations are here**; every mean below is over what is here. Not yet run: "
+                  + "; ".join(f"{label.get(k, k)}: {', '.join(v)}" for k, v in by_method.items()) + ".", ""]
 
     # Table II: one column group per benchmark suite (older results.json files have no suites)
     by_suite = res.get("overall_by_suite") or {"metaworld": overall}

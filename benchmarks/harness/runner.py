@@ -505,10 +505,15 @@ def run_benchmark(
     methods = get_methods(profile.methods)
     to_train = trained_methods(methods)
     inv = Invocation()
+    # A report-only invocation reads finished (atomically written) results and may run beside a
+    # running part; every other stage takes the output's lock.
+    report_only = set(stages) <= {"report"}
     lock = open(output / ".lock", "w")
     try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        if not report_only:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError as err:
+        lock.close()
         raise BenchmarkError(f"another benchmark is running in {output}") from err
     try:
         # 1. datasets (needed by every later stage to know seeds, sigma_s and the frame counts)
@@ -525,10 +530,14 @@ def run_benchmark(
                 else:
                     name = dataset_name(profile, task, geometry_obs)
                     dataset = load_dataset_info(task, name, dataset_dir(output, task, name))
+                    if dataset is None and report_only:
+                        log(f"[report] {task}: no {geometry_obs} dataset yet; reported as not run")
+                        continue
                     if dataset is None:
                         raise BenchmarkError(f"no {geometry_obs} dataset for {task} in {output}; run the 'data' stage")
                 variants[(task, geometry_obs)] = dataset
-            datasets[task] = variants[(task, "cloud")]
+            if (task, "cloud") in variants:
+                datasets[task] = variants[(task, "cloud")]
         inv.cost["data"] = {"wall_s": time.perf_counter() - t0, "cpu_s": children_cpu_s() - c0}
 
         # 2. training
@@ -538,6 +547,8 @@ def run_benchmark(
             for method in to_train:
                 if not any(profile.runs_on(m.key, task) for m in methods if m.train_key == method.key):
                     continue
+                if (task, method.geometry_obs) not in variants:
+                    continue  # report-only, no dataset yet
                 for seed in profile.seeds_for(task):
                     run = plan_train_run(profile, method, variants[(task, method.geometry_obs)], seed, output)
                     if "train" in stages:
