@@ -397,27 +397,36 @@ TABLE4 = Profile(
     sizing=TABLE4_SIZING,
 )
 
-TABLE3_SIZING = """Sizing of ``table3`` (about 6 hours of the 2-core CPU machine in all, run in parts).
+TABLE3_SIZING = """Sizing of ``table3`` (~8.5 hours of the 2-core CPU machine in all, run in parts; measured).
 
 Runs: GeoDiff and DP3-style on the ten Table III Meta-World tasks with training seed 0, both again
 with seed 1 on pick-place and shelf-place (24 trainings); LeRobot's image ``diffusion`` (DP) on
 pick-place and shelf-place, seed 0 (2 trainings). 10 demos of 50 scripted rollouts per task.
-Every training: 1000 steps at batch 64 (56-104 epochs of the 10 demos' 518-1142 frames), the
-length of the ``table4`` runs, checkpoints every 250 steps.
-- training: ~0.4 s a GeoDiff / DP3-style step on the idle machine (``quick``: 0.38-0.41 s with 2
-  fork workers), ~7 min a run, 24 runs ~2.8 h; DP's ResNet-18 step is ~4.5x (``smoke``), ~32 min
-  a run, ~1.1 h.
+Every training: 2000 steps at batch 64 (~110-250 epochs of the 10 demos' frames), checkpoints
+every 500 steps.
+Why 2000 steps, not 1000 (measured, commit d793a37, 2026-12-17): GeoDiff trained 1000 steps on
+pick-place reached 1/20 and 0/20 held-out successes (seeds 0 and 1; 0/10 at steps 250 and 500;
+final loss 0.140-0.142), while the 2000-step ``quick`` run on the same demos reached 10/20
+(loss 0.089; the same code reproduces its episodes exactly). The 500-step checkpoints give the
+curve on pick-place and shelf-place (10 held-out episodes each, GeoDiff and DP3-style, seeds 0
+and 1) to say whether 2000 is where success stops improving.
+- training (idle machine, 0 DataLoader workers, frame cache): 1000 steps took 325-422 s for
+  GeoDiff and DP3-style (0.33 s a step + start-up and checkpoints), so ~12-14 min a 2000-step
+  run, 24 runs ~5.2 h; DP's ResNet-18 step is ~4x (``smoke``), ~65 min a run, ~2.2 h.
 - evaluation: 20 held-out + 5 demo-layout episodes of Meta-World's 500 steps per (method, task,
-  seed), ~45 ms a step all-in (cloud render ~30 ms + decisions), a failed episode ~22 s: ~9 min
-  each, 26 ~ 4 CPU-h, ~2 h with 2 jobs in parallel; the convergence curve (10 held-out episodes
-  at steps 250, 500 and 750 for GeoDiff and DP3-style on pick-place and shelf-place, seed 0 and
-  1) adds ~0.5 h.
-Parts (each resumes from the run cache; one output directory)::
+  seed), 20-24 ms a step all-in (cloud render + decisions every 8 steps), a failed episode ~10 s:
+  <= 4.5 min per (method, task, seed), 26 ~ 1.9 CPU-h, ~1 h with 2 jobs in parallel; the
+  convergence curve adds ~0.3 h.
+Parts (each resumes from the run cache; one output directory; ``--stages report`` may run beside
+a running part and names what is not run yet)::
 
-    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3
-    python benchmarks/run_benchmark.py --profile table3 --tasks pick-out-of-hole-v3,sweep-into-v3,handle-pull-v3
-    python benchmarks/run_benchmark.py --profile table3 --tasks push-wall-v3,stick-pull-v3,hand-insert-v3
-    python benchmarks/run_benchmark.py --profile table3 --tasks soccer-v3,bin-picking-v3
+    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3 --methods geodiff,dp3 --seeds 0
+    python benchmarks/run_benchmark.py --profile table3 --tasks shelf-place-v3 --methods geodiff,dp3 --seeds 0
+    python benchmarks/run_benchmark.py --profile table3 --tasks pick-out-of-hole-v3,sweep-into-v3,handle-pull-v3 --methods geodiff,dp3
+    python benchmarks/run_benchmark.py --profile table3 --tasks push-wall-v3,stick-pull-v3,hand-insert-v3 --methods geodiff,dp3
+    python benchmarks/run_benchmark.py --profile table3 --tasks soccer-v3,bin-picking-v3 --methods geodiff,dp3
+    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3 --methods geodiff,dp3  # seed 1
+    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3 --methods dp
     python benchmarks/run_benchmark.py --profile table3 --stages report   # the table over every part
 """
 
@@ -425,7 +434,7 @@ TABLE3 = Profile(
     name="table3",
     label=(
         "table3 (CPU scale, the paper's ten Table III Meta-World tasks: GeoDiff vs DP3-style on all ten, LeRobot's image "
-        "DP on pick-place and shelf-place; 10 demos, 1000 steps at batch 64 (56-104 epochs instead of the paper's 1000); "
+        "DP on pick-place and shelf-place; 10 demos, 2000 steps at batch 64 (~110-250 epochs instead of the paper's 1000); "
         "20 held-out + 5 demo-layout episodes of 500 steps per training seed; seed 0 everywhere, seed 1 on pick-place "
         "and shelf-place) -- NOT comparable with the paper's numbers"
     ),
@@ -436,7 +445,7 @@ TABLE3 = Profile(
     method_tasks={"dp": ("pick-place-v3", "shelf-place-v3")},
     demos=10,
     batch_size=64,
-    steps=1000,
+    steps=2000,  # 1000 steps do not learn pick-place (TABLE3_SIZING)
     checkpoints=4,
     eval_episodes=20,
     demo_episodes=5,
