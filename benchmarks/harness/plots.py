@@ -38,7 +38,8 @@ def _caption(fig, res: dict[str, Any]) -> None:
 
 
 def plot_convergence(res: dict[str, Any], path: Path) -> None:
-    tasks = list(res["profile"]["tasks"])
+    # Only the tasks the profile evaluates at intermediate checkpoints (all when it names none).
+    tasks = [t for t in res["profile"]["tasks"] if t in (res["profile"].get("convergence_tasks") or res["profile"]["tasks"])]
     width = 4.5 * len(tasks) + 2.6
     fig, axes = plt.subplots(1, len(tasks), figsize=(width, 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
