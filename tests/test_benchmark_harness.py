@@ -287,6 +287,49 @@ def test_report_only_runs_beside_a_running_part_and_names_what_is_missing(tiny_r
     assert "shelf-place seed 0 (dataset)" in md
 
 
+def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, tmp_path):
+    """Run keys leave the checkout's path out; a run keyed by the earlier layout (which hashed the
+    absolute --config_path) is reused when every other setting matches, and only then."""
+    import shutil
+
+    from benchmarks.harness.methods import get_methods
+    from benchmarks.harness.profiles import get_profile
+    from benchmarks.harness.runner import dataset_dir, dataset_name, load_dataset_info, plan_train_run, stable_hash
+
+    output = tmp_path / "tiny"
+    shutil.copytree(tiny_run[0], output)
+    profile, method = get_profile("tiny"), get_methods(("geodiff",))[0]
+    name = dataset_name(profile, "pick-place-v3", "cloud")
+    dataset = load_dataset_info("pick-place-v3", name, dataset_dir(output, "pick-place-v3", name))
+    run = plan_train_run(profile, method, dataset, 0, output)
+    assert run.record() is not None and "config_path" not in run.key  # the tiny run itself
+
+    # Re-key it as the earlier layout would have from a checkout at /elsewhere.
+    record = json.loads(run.record_path.read_text())
+    other = "/elsewhere/configs/policy/geodiff.json"
+    args = [a for a in record["command"][1:] if not a.startswith(("--dataset.root=", "--output_dir="))]
+    args = [f"--config_path={other}" if a.startswith("--config_path=") else a for a in args]
+    legacy = stable_hash({"version": 2, "args": args, "config": method.config(),
+                          "dataset": dataset.meta.get("generation_signature")})
+    record["key"] = legacy
+    record["command"] = [f"--config_path={other}" if a.startswith("--config_path=") else a for a in record["command"]]
+    moved = run.run_dir.with_name(f"seed0-{legacy}")
+    run.run_dir.rename(moved)
+    (moved / "train.json").write_text(json.dumps(record))
+    found = plan_train_run(profile, method, dataset, 0, output)
+    assert found.run_dir == moved and found.key == legacy and found.record() is not None
+
+    # Keyed from other settings (one more training step), it is another run.
+    assert "--steps=2" in args
+    longer = stable_hash({"version": 2, "args": [a.replace("--steps=2", "--steps=3") for a in args],
+                          "config": method.config(), "dataset": dataset.meta.get("generation_signature")})
+    record["key"] = longer
+    (moved / "train.json").write_text(json.dumps(record))
+    moved.rename(moved.with_name(f"seed0-{longer}"))
+    again = plan_train_run(profile, method, dataset, 0, output)
+    assert again.run_dir.name == f"seed0-{run.key}" and again.record() is None
+
+
 def test_tiny_adroit_profile_end_to_end(tmp_path):
     """Adroit door through the same harness: MPPI demos, GeoDiff on joint actions (FK), LeRobot DP."""
     output = tmp_path / "tiny-adroit"

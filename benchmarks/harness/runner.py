@@ -289,14 +289,26 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
         # PNG-image datasets (no video decoder), so forked workers are safe and start ~20 s faster.
         args.append("--dataloader_multiprocessing_context=fork")
     args += [f"--policy.{k}={cli_value(v)}" for k, v in policy_overrides(profile, method, dataset).items()]
-    key_payload = {
-        "version": TRAIN_FORMAT_VERSION,
-        "args": [a for a in args if not a.startswith("--dataset.root=")],
-        "config": method.config(),
-        "dataset": dataset.meta.get("generation_signature"),
-    }
-    key = stable_hash(key_payload)
-    run_dir = output / "runs" / dataset.task / method.key / f"seed{seed}-{key}"
+    def train_key(config_path: str | None) -> str:
+        # The config's content is in the key; its path is the checkout's (None: left out).
+        kept = [a for a in args if not a.startswith(("--dataset.root=", "--config_path="))]
+        if config_path is not None:
+            kept.insert(0, f"--config_path={config_path}")
+        return stable_hash({"version": TRAIN_FORMAT_VERSION, "args": kept, "config": method.config(),
+                            "dataset": dataset.meta.get("generation_signature")})
+
+    key = train_key(None)
+    method_dir = output / "runs" / dataset.task / method.key
+    run_dir = method_dir / f"seed{seed}-{key}"
+    if not (run_dir / "train.json").is_file():
+        # A run keyed by an earlier layout that hashed the checkout's absolute config path: the
+        # same settings trained from another checkout (or before this layout) are the same run.
+        for record_path in sorted(method_dir.glob(f"seed{seed}-*/train.json")):
+            record = read_json(record_path) or {}
+            paths = [a.split("=", 1)[1] for a in record.get("command", []) if a.startswith("--config_path=")]
+            if paths and record.get("key") == record_path.parent.name.split("-", 1)[1] == train_key(paths[0]):
+                key, run_dir = record["key"], record_path.parent
+                break
     command = [str(BIN / "lerobot-train"), *args, f"--output_dir={run_dir / 'train'}"]
     return TrainRun(method, dataset.task, seed, steps, key, run_dir, command)
 
