@@ -78,7 +78,8 @@ def build_profile(args: argparse.Namespace):
         if value is not None:
             changes[attr] = value
     if args.seeds is not None:
-        changes["task_seeds"] = {}  # explicit seeds replace the profile's per-task ones too
+        changes["task_seeds"] = {}  # explicit seeds replace the profile's per-task and per-method ones too
+        changes["method_seeds"] = {}
     if args.steps is not None:
         changes.update(steps=args.steps, epochs=None)
     if args.epochs is not None:
@@ -88,7 +89,7 @@ def build_profile(args: argparse.Namespace):
     if "tasks" in changes or "methods" in changes or "train_seeds" in changes:
         pass  # the label still describes the scale; the tables list what was run
     if changes:
-        shown = {k: v for k, v in changes.items() if k not in ("tasks", "methods", "train_seeds", "task_seeds", "eval_jobs",
+        shown = {k: v for k, v in changes.items() if k not in ("tasks", "methods", "train_seeds", "task_seeds", "method_seeds", "eval_jobs",
                                                                "num_workers", "convergence_episodes")}
         label = profile.label + (f" [overridden: {shown}]" if shown else "")
         profile = profile.replace(label=label, **changes)

@@ -113,6 +113,19 @@ def test_method_configs_match_their_definitions():
     assert not PROFILES["paper"].wants_convergence("soccer-v3", "geodiff")
 
 
+def test_table3_plans_its_seeds_per_task_and_per_method():
+    """table3: seed 0 on every task, seed 1 too on pick-place and shelf-place, DP on those two with
+    seed 0 only: 12 + 12 + 2 = 26 trainings."""
+    from benchmarks.harness.profiles import get_profile
+
+    table3 = get_profile("table3")
+    assert table3.seeds_for("pick-place-v3", "geodiff") == (0, 1) and table3.seeds_for("soccer-v3", "dp3") == (0,)
+    assert table3.seeds_for("shelf-place-v3", "dp") == (0,) and table3.seeds_for("shelf-place-v3") == (0, 1)
+    assert not table3.runs_on("dp", "soccer-v3")
+    runs = [(m, t, s) for m in table3.methods for t in table3.tasks if table3.runs_on(m, t) for s in table3.seeds_for(t, m)]
+    assert len(runs) == 26 and table3.steps == 2000
+
+
 def test_suites_name_tasks_and_dictate_policy_fields():
     from benchmarks.harness.suites import ADROIT, METAWORLD, check_tasks, suite_for_task
 

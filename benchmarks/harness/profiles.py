@@ -84,6 +84,7 @@ class Profile:
         policy_overrides: ``--policy.*`` for every method; ``type_overrides``: per policy type.
         method_tasks: method -> the only tasks it runs on (methods not named run on every task).
         task_seeds: task -> its training seeds (tasks not named use ``train_seeds``).
+        method_seeds: method -> the only seeds it trains with (of its task's; methods not named: all).
         sizing: how the profile was sized (measurements and arithmetic), copied into results.json.
     """
 
@@ -117,6 +118,7 @@ class Profile:
     type_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     method_tasks: dict[str, tuple[str, ...]] = field(default_factory=dict)
     task_seeds: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    method_seeds: dict[str, tuple[int, ...]] = field(default_factory=dict)
     sizing: str = ""
 
     def __post_init__(self):
@@ -131,9 +133,13 @@ class Profile:
         if self.checkpoints < 1:
             raise ValueError(f"profile {self.name}: checkpoints must be >= 1")
 
-    def seeds_for(self, task: str) -> tuple[int, ...]:
-        """Training seeds of ``task``: ``task_seeds[task]`` when given, else ``train_seeds``."""
-        return tuple(self.task_seeds.get(task, self.train_seeds))
+    def seeds_for(self, task: str, method: str | None = None) -> tuple[int, ...]:
+        """Training seeds of ``task``: ``task_seeds[task]`` when given, else ``train_seeds``; for
+        ``method``, only those also in ``method_seeds[method]`` when it is named there."""
+        seeds = tuple(self.task_seeds.get(task, self.train_seeds))
+        if method in self.method_seeds:
+            seeds = tuple(s for s in seeds if s in self.method_seeds[method])
+        return seeds
 
     def runs_on(self, method: str, task: str) -> bool:
         """Whether ``method`` runs on ``task`` (``method_tasks`` restricts a method to some tasks)."""
@@ -426,7 +432,7 @@ a running part and names what is not run yet)::
     python benchmarks/run_benchmark.py --profile table3 --tasks push-wall-v3,stick-pull-v3,hand-insert-v3 --methods geodiff,dp3
     python benchmarks/run_benchmark.py --profile table3 --tasks soccer-v3,bin-picking-v3 --methods geodiff,dp3
     python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3 --methods geodiff,dp3  # seed 1
-    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3 --methods dp
+    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3 --methods dp  # seed 0 (method_seeds)
     python benchmarks/run_benchmark.py --profile table3 --stages report   # the table over every part
 """
 
@@ -443,6 +449,7 @@ TABLE3 = Profile(
     train_seeds=(0,),
     task_seeds={"pick-place-v3": (0, 1), "shelf-place-v3": (0, 1)},
     method_tasks={"dp": ("pick-place-v3", "shelf-place-v3")},
+    method_seeds={"dp": (0,)},  # DP's ResNet-18 run is ~4x a GeoDiff run (TABLE3_SIZING)
     demos=10,
     batch_size=64,
     steps=2000,  # 1000 steps do not learn pick-place (TABLE3_SIZING)

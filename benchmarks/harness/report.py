@@ -144,7 +144,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
         for task in profile.tasks:
             if not profile.runs_on(method.key, task):
                 continue
-            seeds_present = [s for s in profile.seeds_for(task) if (method.train_key, task, s) in records]
+            seeds_present = [s for s in profile.seeds_for(task, method.key) if (method.train_key, task, s) in records]
             if not seeds_present:
                 continue
             heldout_eps, demo_eps, per_seed = [], [], []
@@ -250,7 +250,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
         for task in profile.tasks:
             if not profile.runs_on(method.key, task):
                 continue
-            for seed in profile.seeds_for(task):
+            for seed in profile.seeds_for(task, method.key):
                 planned += 1
                 entry = records.get((method.train_key, task, seed))
                 if entry is None:

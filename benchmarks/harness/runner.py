@@ -561,7 +561,7 @@ def run_benchmark(
                     continue
                 if (task, method.geometry_obs) not in variants:
                     continue  # report-only, no dataset yet
-                for seed in profile.seeds_for(task):
+                for seed in profile.seeds_for(task, method.key):
                     run = plan_train_run(profile, method, variants[(task, method.geometry_obs)], seed, output)
                     if "train" in stages:
                         record, trained = ensure_trained(run, profile, log)
@@ -581,7 +581,7 @@ def run_benchmark(
             for method in methods:
                 if not profile.runs_on(method.key, task):
                     continue
-                for seed in profile.seeds_for(task):
+                for seed in profile.seeds_for(task, method.key):
                     if (method.train_key, task, seed) not in records:
                         continue
                     run, record = records[(method.train_key, task, seed)]
