@@ -152,7 +152,7 @@ def run_timings(cloud: np.ndarray, ee: np.ndarray, params: GeometryParams, repea
     def sdf_build():
         mask = geometry.obstacle_mask(
             cloud_t, parts["target"], parts["target_radius"], target_margin=0.02,
-            target_valid=parts["target_valid"] > 0.5, ee_position=parts["ee_position"], ee_radius=0.08,
+            ee_position=parts["ee_position"], ee_radius=0.08,
         )
         return geometry.PointCloudSDF(cloud_t, radius=0.01, mask=mask)
 

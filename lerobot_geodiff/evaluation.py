@@ -193,7 +193,6 @@ class CollisionCriterion:
             parts["target"],
             parts["target_radius"],
             target_margin=self.target_exclusion_margin,
-            target_valid=parts["target_valid"] > 0.5,
             robot_mask=robot,
             ee_position=ee,
             ee_radius=self.gripper_exclusion_radius,

@@ -844,7 +844,6 @@ def obstacle_mask(
     target_radius: torch.Tensor,
     *,
     target_margin: float,
-    target_valid: torch.Tensor | None = None,
     robot_mask: torch.Tensor | None = None,
     ee_position: torch.Tensor | None = None,
     ee_radius: float = 0.0,
@@ -860,9 +859,11 @@ def obstacle_mask(
       store it as ``observation.pointcloud_robot_mask``). Without a mask (a source that has none),
       the documented fallback is a ball of ``ee_radius`` about ``ee_position`` (B, 3): the
       gripper only, the arm stays an obstacle;
-    - the target: points within ``target_radius + target_margin`` of ``target_centroid`` (B, 3)
-      where ``target_valid`` (B,) is True (the gripper must reach and touch it; a fallback target
-      is not an object).
+    - the target: points within ``target_radius + target_margin`` of ``target_centroid`` (B, 3),
+      whichever rule of :func:`choose_target` chose it (the gripper must reach and touch it). This
+      holds for the fallbacks too (``target_valid`` = 0, radius 0): a grasp-point target marks
+      the object held or touched between the fingertips (it left the clusters with the gripper),
+      which the candidates all start in; a nearest-point target is the point approached.
 
     The table is not in the cloud (the env cuts it) and is not an obstacle here: grasps touch it.
     Pass ``floor_z`` to :class:`PointCloudSDF` to treat it as a half-space instead.
@@ -879,8 +880,6 @@ def obstacle_mask(
     obstacle = torch.isfinite(points).all(dim=-1)
     to_target = torch.linalg.vector_norm(points - target_centroid.unsqueeze(1), dim=-1)
     in_target = to_target <= (target_radius + target_margin).unsqueeze(1)
-    if target_valid is not None:
-        in_target = in_target & target_valid.to(torch.bool).reshape(batch, 1)
     obstacle = obstacle & ~in_target
     if robot_mask is not None:
         if tuple(robot_mask.shape) != tuple(points.shape[:2]):

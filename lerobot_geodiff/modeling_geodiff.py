@@ -324,7 +324,6 @@ class GeodiffModel(DiffusionModel):
             parts["target"],
             parts["target_radius"],
             target_margin=cfg.target_exclusion_margin,
-            target_valid=target_valid,
             robot_mask=robot_mask,
             ee_position=parts["ee_position"],
             ee_radius=cfg.gripper_exclusion_radius,

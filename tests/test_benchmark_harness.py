@@ -302,12 +302,15 @@ def test_report_only_runs_beside_a_running_part_and_names_what_is_missing(tiny_r
 
 def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, tmp_path):
     """Run keys leave the checkout's path out; a run keyed by the earlier layout (which hashed the
-    absolute --config_path) is reused when every other setting matches, and only then."""
+    absolute --config_path) is reused when every other setting matches, and only then; a GeoDiff
+    run trained with an earlier obstacle model (its key has none) is not."""
     import shutil
 
     from benchmarks.harness.methods import get_methods
     from benchmarks.harness.profiles import get_profile
-    from benchmarks.harness.runner import dataset_dir, dataset_name, load_dataset_info, plan_train_run, stable_hash
+    from benchmarks.harness.runner import (
+        OBSTACLE_MODEL_VERSION, dataset_dir, dataset_name, load_dataset_info, plan_train_run, stable_hash,
+    )
 
     output = tmp_path / "tiny"
     shutil.copytree(tiny_run[0], output)
@@ -322,10 +325,18 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
     other = "/elsewhere/configs/policy/geodiff.json"
     args = [a for a in record["command"][1:] if not a.startswith(("--dataset.root=", "--output_dir="))]
     args = [f"--config_path={other}" if a.startswith("--config_path=") else a for a in args]
-    legacy = stable_hash({"version": 2, "args": args, "config": method.config(),
-                          "dataset": dataset.meta.get("generation_signature")})
-    record["key"] = legacy
+    settings = {"version": 2, "config": method.config(), "dataset": dataset.meta.get("generation_signature")}
+    # Trained with the previous obstacle model (eq. 17's held object was an obstacle): not reused.
+    stale = stable_hash({**settings, "args": args})
+    record["key"] = stale
     record["command"] = [f"--config_path={other}" if a.startswith("--config_path=") else a for a in record["command"]]
+    run.run_dir.rename(run.run_dir.with_name(f"seed0-{stale}"))
+    (run.run_dir.with_name(f"seed0-{stale}") / "train.json").write_text(json.dumps(record))
+    assert plan_train_run(profile, method, dataset, 0, output).record() is None
+    run.run_dir.with_name(f"seed0-{stale}").rename(run.run_dir)
+
+    legacy = stable_hash({**settings, "args": args, "obstacle_model": OBSTACLE_MODEL_VERSION})
+    record["key"] = legacy
     moved = run.run_dir.with_name(f"seed0-{legacy}")
     run.run_dir.rename(moved)
     (moved / "train.json").write_text(json.dumps(record))
@@ -334,8 +345,8 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
 
     # Keyed from other settings (one more training step), it is another run.
     assert "--steps=2" in args
-    longer = stable_hash({"version": 2, "args": [a.replace("--steps=2", "--steps=3") for a in args],
-                          "config": method.config(), "dataset": dataset.meta.get("generation_signature")})
+    longer = stable_hash({**settings, "args": [a.replace("--steps=2", "--steps=3") for a in args],
+                          "obstacle_model": OBSTACLE_MODEL_VERSION})
     record["key"] = longer
     (moved / "train.json").write_text(json.dumps(record))
     moved.rename(moved.with_name(f"seed0-{longer}"))

@@ -363,8 +363,6 @@ def test_obstacle_mask_removes_robot_target_and_non_finite():
     robot = torch.tensor([[0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
     mask = obstacle_mask(points, target, radius, target_margin=0.02, robot_mask=robot)
     assert mask.tolist() == [[False, False, True, False, True, False, True]]
-    no_target = obstacle_mask(points, target, radius, target_margin=0.02, target_valid=torch.tensor([False]), robot_mask=robot)
-    assert no_target.tolist() == [[True, False, True, False, True, False, True]]
     # Without the env's robot mask: the documented fallback is a ball about the end-effector,
     # which keeps the arm as an obstacle.
     fallback = obstacle_mask(points, target, radius, target_margin=0.02, ee_position=ee, ee_radius=0.035)
@@ -373,6 +371,40 @@ def test_obstacle_mask_removes_robot_target_and_non_finite():
         obstacle_mask(points, target, torch.tensor([[0.02]]), target_margin=0.02)
     with pytest.raises(ValueError, match="robot_mask"):
         obstacle_mask(points, target, radius, target_margin=0.02, robot_mask=robot[:, :3])
+
+
+def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
+    """Two non-robot points between closed fingertips form no cluster, so the target is the grasp
+    point (rule "held": target_valid = 0, radius 0). They are the held object, not an obstacle;
+    a wall 6 cm beside them still is. The evaluator's criterion (no gripper opening: rule
+    "at_gripper") agrees: a hand that stays put does not collide, one that moves into the held
+    object's place from 6 cm away does not either, one that moves 5.5 cm into the wall does."""
+    from lerobot_geodiff.evaluation import CollisionCriterion
+
+    params = GeometryParams()
+    ee = np.array([0.0, 0.6, 0.3])
+    grasp = ee + np.asarray(params.grasp_offset)
+    robot = ee + np.array([[dx, 0.0, dz] for dx in (-0.02, 0.0, 0.02) for dz in (-0.03, 0.0, 0.05)])
+    held = grasp + np.array([[0.006, 0.0, 0.0], [-0.006, 0.004, -0.005]])
+    grid = np.linspace(-0.1, 0.1, 6)  # a 20 cm wall: not compact, and 6 cm > hold_distance away
+    wall = grasp + np.array([[0.06, dy, dz] for dy in grid for dz in grid])
+    cloud = torch.from_numpy(np.concatenate([robot, held, wall]).astype(np.float32))[None]
+    robot_mask = torch.cat([torch.ones(len(robot)), torch.zeros(len(held) + len(wall))])[None]
+    features = geometry.geometric_feature_vector(
+        cloud[0].numpy(), ee, params, robot_mask=robot_mask[0].numpy(), gripper_opening=0.3
+    )
+    parts = geometry.split_geometric_features(torch.from_numpy(features.vector)[None], params.max_clusters)
+    assert float(parts["target_valid"][0]) == 0.0 and float(parts["target_radius"][0]) == 0.0
+    np.testing.assert_allclose(parts["target"][0].numpy(), grasp, atol=1e-6)
+    mask = obstacle_mask(cloud, parts["target"], parts["target_radius"], target_margin=0.02, robot_mask=robot_mask)
+    assert mask[0].tolist() == [False] * (len(robot) + len(held)) + [True] * len(wall)
+
+    criterion = CollisionCriterion(geometry_params=params)
+    hand_and_held = cloud[0, : len(robot) + len(held)].numpy()
+    staying = np.repeat(ee[None], 8, axis=0)
+    assert criterion.check(hand_and_held, ee, staying, robot_mask[0, : len(hand_and_held)].numpy())[0] is False
+    toward = ee + np.linspace(0.0, 0.055, 8)[:, None] * np.array([1.0, 0.0, 0.0])
+    assert criterion.check(cloud[0].numpy(), ee, toward, robot_mask[0].numpy())[0] is True
 
 
 # ---------------------------------------------------------------- target rule: parts, planes, mask, held

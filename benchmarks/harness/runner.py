@@ -49,8 +49,12 @@ from lerobot_geodiff.dataset_meta import write_json_atomic
 BIN = Path(sys.executable).parent
 # Bumped when what a cached evaluation / training run measures changes (2: the robot self-filter
 # obstacle model, contact-based collisions, grasp-point goal, normalized physics loss).
-EVAL_FORMAT_VERSION = 2
+EVAL_FORMAT_VERSION = 3
 TRAIN_FORMAT_VERSION = 2
+# Bumped when geometry.obstacle_mask changes; in the keys of the runs that train with it (the
+# physics loss, eq. 17), so the others are kept (2: a grasp-point target's points, the held
+# object, are not obstacles). EVAL_FORMAT_VERSION 3 is the same change for every evaluation.
+OBSTACLE_MODEL_VERSION = 2
 STAGES = ("data", "train", "eval", "report")
 
 
@@ -289,13 +293,19 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
         # PNG-image datasets (no video decoder), so forked workers are safe and start ~20 s faster.
         args.append("--dataloader_multiprocessing_context=fork")
     args += [f"--policy.{k}={cli_value(v)}" for k, v in policy_overrides(profile, method, dataset).items()]
+    policy = method.config()["policy"]
+    trains_with_obstacles = policy["type"] == "geodiff" and policy.get("use_physics_loss", True)
+
     def train_key(config_path: str | None) -> str:
         # The config's content is in the key; its path is the checkout's (None: left out).
         kept = [a for a in args if not a.startswith(("--dataset.root=", "--config_path="))]
         if config_path is not None:
             kept.insert(0, f"--config_path={config_path}")
-        return stable_hash({"version": TRAIN_FORMAT_VERSION, "args": kept, "config": method.config(),
-                            "dataset": dataset.meta.get("generation_signature")})
+        payload = {"version": TRAIN_FORMAT_VERSION, "args": kept, "config": method.config(),
+                   "dataset": dataset.meta.get("generation_signature")}
+        if trains_with_obstacles:
+            payload["obstacle_model"] = OBSTACLE_MODEL_VERSION
+        return stable_hash(payload)
 
     key = train_key(None)
     method_dir = output / "runs" / dataset.task / method.key
