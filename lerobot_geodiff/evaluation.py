@@ -179,14 +179,22 @@ class CollisionCriterion:
     geometry_params: geometry.GeometryParams = field(default_factory=geometry.GeometryParams)
 
     def obstacle_field(
-        self, cloud: np.ndarray, ee_position: np.ndarray, robot_mask: np.ndarray | None = None
+        self,
+        cloud: np.ndarray,
+        ee_position: np.ndarray,
+        robot_mask: np.ndarray | None = None,
+        gripper_opening: float | None = None,
     ) -> dict[str, Any]:
-        """The obstacle SDF of one cloud (P, 3) seen from ``ee_position`` (3,), plus its masks."""
+        """The obstacle SDF of one cloud (P, 3) seen from ``ee_position`` (3,), plus its masks.
+
+        ``gripper_opening``: the decision-time ``state[geometry_params.gripper_state_index]``, so
+        the target (and with it the obstacles) is the one the policy's features name; None turns
+        the held rule off."""
         points = torch.as_tensor(np.asarray(cloud, dtype=np.float32)[None, :, :3])
         ee = torch.as_tensor(np.asarray(ee_position, dtype=np.float32)[None])
         robot = None if robot_mask is None else torch.as_tensor(np.asarray(robot_mask, dtype=np.float32)[None])
-        # No gripper opening here (a path check, not a decision): the held rule is off.
-        features = geometry.geometric_features_batch(points, ee, self.geometry_params, robot)
+        opening = None if gripper_opening is None else torch.tensor([float(gripper_opening)])
+        features = geometry.geometric_features_batch(points, ee, self.geometry_params, robot, opening)
         parts = geometry.split_geometric_features(features, self.geometry_params.max_clusters)
         mask = geometry.obstacle_mask(
             points,
@@ -206,14 +214,19 @@ class CollisionCriterion:
         }
 
     def check(
-        self, cloud: np.ndarray, ee_position: np.ndarray, path: np.ndarray, robot_mask: np.ndarray | None = None
+        self,
+        cloud: np.ndarray,
+        ee_position: np.ndarray,
+        path: np.ndarray,
+        robot_mask: np.ndarray | None = None,
+        gripper_opening: float | None = None,
     ) -> tuple[bool, float]:
         """(collides, min signed distance) of executed hand positions ``path`` (T, 3) and their
-        grasp points against the cloud."""
+        grasp points against the cloud (obstacles as in :meth:`obstacle_field`)."""
         path = np.asarray(path, dtype=np.float32)
         if path.size == 0:
             return False, float("inf")
-        sdf = self.obstacle_field(cloud, ee_position, robot_mask)["sdf"]
+        sdf = self.obstacle_field(cloud, ee_position, robot_mask, gripper_opening)["sdf"]
         hand = torch.from_numpy(path)[None]
         grasp = hand + torch.tensor(self.grasp_offset, dtype=hand.dtype)
         distances = torch.minimum(sdf(hand), sdf(grasp))[0]
@@ -233,6 +246,7 @@ class _Chunk:
     ee: np.ndarray
     cloud: np.ndarray | None
     robot_mask: np.ndarray | None
+    gripper_opening: float | None
     path: list[np.ndarray]
     decision_s: float
 
@@ -303,6 +317,7 @@ def rollout_episode(
     observation, _ = env.reset(seed=[int(seed)], options={NEW_ROLLOUT_OPTION: True})
     max_steps = int(env.call("_max_episode_steps")[0])
     stats_before = dict(getattr(policy, "selection_stats", {}) or {})
+    opening_index = criterion.geometry_params.gripper_state_index
 
     chunks: list[_Chunk] = []
     step_times: list[float] = []
@@ -319,6 +334,12 @@ def rollout_episode(
         ee = observation[OBS_STATE][0, :3].double().numpy()
         cloud = observation[POINTCLOUD_KEY][0, :, :3].numpy().copy() if POINTCLOUD_KEY in observation else None
         robot_mask = observation[ROBOT_MASK_KEY][0].numpy().copy() if ROBOT_MASK_KEY in observation else None
+        if opening_index is not None and opening_index >= observation[OBS_STATE].shape[-1]:
+            raise ValueError(
+                f"the criterion's geometry_params.gripper_state_index={opening_index} is outside the "
+                f"{observation[OBS_STATE].shape[-1]}-entry state; use the dataset's geometry params."
+            )
+        opening = None if opening_index is None else float(observation[OBS_STATE][0, opening_index])
         deciding = _will_decide(policy)
         if deciding and record_selection and hasattr(policy, "last_selection"):
             policy.last_selection = {}
@@ -337,7 +358,7 @@ def rollout_episode(
             raise ValueError(f"Action dimensions should be (batch, action_dim), got {action_numpy.shape}")
 
         if deciding:
-            chunks.append(_Chunk(step, ee, cloud, robot_mask, [ee], elapsed))
+            chunks.append(_Chunk(step, ee, cloud, robot_mask, opening, [ee], elapsed))
             if record_selection:
                 selection = getattr(policy, "last_selection", None) or {}
                 entry = {"step": step, "ee": ee, "cloud": cloud, "robot_mask": robot_mask}
@@ -367,7 +388,9 @@ def rollout_episode(
             smooth.append(value[0])
             kappas.append(value[1])
         if chunk.cloud is not None and len(path) > 1:
-            collides, clearance = criterion.check(chunk.cloud, chunk.ee, path[1:], chunk.robot_mask)
+            collides, clearance = criterion.check(
+                chunk.cloud, chunk.ee, path[1:], chunk.robot_mask, chunk.gripper_opening
+            )
             colliding += int(collides)
             clearances.append(clearance)
     stats_after = dict(getattr(policy, "selection_stats", {}) or {})

@@ -376,9 +376,8 @@ def test_obstacle_mask_removes_robot_target_and_non_finite():
 def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
     """Two non-robot points between closed fingertips form no cluster, so the target is the grasp
     point (rule "held": target_valid = 0, radius 0). They are the held object, not an obstacle;
-    a wall 6 cm beside them still is. The evaluator's criterion (no gripper opening: rule
-    "at_gripper") agrees: a hand that stays put does not collide, one that moves into the held
-    object's place from 6 cm away does not either, one that moves 5.5 cm into the wall does."""
+    a wall 6 cm beside them still is. The evaluator's criterion, given the same gripper opening,
+    agrees: a hand that stays put does not collide, one that moves 5.5 cm toward the wall does."""
     from lerobot_geodiff.evaluation import CollisionCriterion
 
     params = GeometryParams()
@@ -386,7 +385,7 @@ def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
     grasp = ee + np.asarray(params.grasp_offset)
     robot = ee + np.array([[dx, 0.0, dz] for dx in (-0.02, 0.0, 0.02) for dz in (-0.03, 0.0, 0.05)])
     held = grasp + np.array([[0.006, 0.0, 0.0], [-0.006, 0.004, -0.005]])
-    grid = np.linspace(-0.1, 0.1, 6)  # a 20 cm wall: not compact, and 6 cm > hold_distance away
+    grid = np.linspace(-0.09, 0.09, 7)  # an 18 cm wall: not compact, and 6 cm > hold_distance away
     wall = grasp + np.array([[0.06, dy, dz] for dy in grid for dz in grid])
     cloud = torch.from_numpy(np.concatenate([robot, held, wall]).astype(np.float32))[None]
     robot_mask = torch.cat([torch.ones(len(robot)), torch.zeros(len(held) + len(wall))])[None]
@@ -400,11 +399,12 @@ def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
     assert mask[0].tolist() == [False] * (len(robot) + len(held)) + [True] * len(wall)
 
     criterion = CollisionCriterion(geometry_params=params)
-    hand_and_held = cloud[0, : len(robot) + len(held)].numpy()
+    field = criterion.obstacle_field(cloud[0].numpy(), ee, robot_mask[0].numpy(), gripper_opening=0.3)
+    np.testing.assert_array_equal(field["obstacle_mask"], mask[0].numpy())
     staying = np.repeat(ee[None], 8, axis=0)
-    assert criterion.check(hand_and_held, ee, staying, robot_mask[0, : len(hand_and_held)].numpy())[0] is False
+    assert criterion.check(cloud[0].numpy(), ee, staying, robot_mask[0].numpy(), 0.3)[0] is False
     toward = ee + np.linspace(0.0, 0.055, 8)[:, None] * np.array([1.0, 0.0, 0.0])
-    assert criterion.check(cloud[0].numpy(), ee, toward, robot_mask[0].numpy())[0] is True
+    assert criterion.check(cloud[0].numpy(), ee, toward, robot_mask[0].numpy(), 0.3)[0] is True
 
 
 # ---------------------------------------------------------------- target rule: parts, planes, mask, held
