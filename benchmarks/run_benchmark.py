@@ -16,7 +16,9 @@ train (lerobot-train --config_path=configs/policy/<method>.json, one run per met
 seed) -> eval (lerobot_geodiff.evaluation: lerobot-eval's rollout with success, S(tau), collision
 rate and time per decision, on held-out layouts and on the demos' own layouts, final checkpoint
 plus intermediate ones for convergence) -> report (results.json, results.md, plots/*.png).
-Each training run and each evaluation is cached under --output; rerunning resumes.
+Each training run and each evaluation is cached under --output; rerunning resumes. A profile run
+in parts on machines that do not keep --output pools its parts through --export-records /
+--import-records (benchmarks/harness/records.py).
 On a shared machine run it under ``nice -n 10``.
 """
 
@@ -38,6 +40,7 @@ os.environ.setdefault("WANDB_MODE", "offline")
 
 from benchmarks.harness.methods import METHODS  # noqa: E402
 from benchmarks.harness.profiles import PROFILES, get_profile  # noqa: E402
+from benchmarks.harness.records import copy_records  # noqa: E402
 from benchmarks.harness.runner import STAGES, BenchmarkError, run_benchmark  # noqa: E402
 
 
@@ -63,6 +66,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--eval-jobs", type=int, help="parallel evaluation processes")
     parser.add_argument("--num-workers", type=int, help="lerobot-train dataloader workers")
     parser.add_argument("--stages", type=_csv, default=STAGES, help=f"subset of {','.join(STAGES)}")
+    parser.add_argument("--import-records", type=Path, metavar="DIR",
+                        help="first copy the records (benchmarks.harness.records) in DIR into --output where it lacks them")
+    parser.add_argument("--export-records", type=Path, metavar="DIR",
+                        help="last copy --output's records into DIR where it lacks them (e.g. benchmarks/results/<profile>/records)")
     parser.add_argument("--list", action="store_true", help="print profiles and methods, then exit")
     return parser.parse_args(argv)
 
@@ -109,8 +116,14 @@ def main(argv=None) -> int:
     output = args.output or REPO_ROOT / "results" / profile.name
     start = time.perf_counter()
     try:
+        if args.import_records:
+            copied = copy_records(args.import_records, output)
+            print(f"imported {len(copied)} record file(s) from {args.import_records}", flush=True)
         inv = run_benchmark(profile, output, stages=tuple(args.stages),
                             log=lambda msg: print(f"[{time.perf_counter() - start:7.0f}s] {msg}", flush=True))
+        if args.export_records:
+            copied = copy_records(output, args.export_records)
+            print(f"exported {len(copied)} record file(s) to {args.export_records}", flush=True)
     except (BenchmarkError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

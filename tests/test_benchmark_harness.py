@@ -354,6 +354,39 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
     assert again.run_dir.name == f"seed0-{run.key}" and again.record() is None
 
 
+def test_records_alone_render_the_same_report_and_never_overwrite(tiny_run, tmp_path):
+    """A part run on another machine: its records (no weights, no frames) exported, imported into
+    an empty output and rendered give the same results; a record that differs is refused."""
+    output = tiny_run[0]
+    records = tmp_path / "records"
+    _cli(output, "--stages", "report", "--export-records", str(records))
+    files = sorted(p.relative_to(records) for p in records.rglob("*") if p.is_file())
+    assert not [p for p in files if p.suffix in (".safetensors", ".parquet", ".png", ".mp4", ".log")]
+    assert {p.relative_to(output) for p in output.glob("runs/**/eval/*/*.json")} <= set(files)
+    assert len([p for p in files if p.name == "train.json"]) == 2
+    assert sum(p.stat().st_size for p in records.rglob("*") if p.is_file()) < 2_000_000
+
+    fresh = tmp_path / "fresh"
+    _cli(fresh, "--stages", "report", "--import-records", str(records))
+    assert not list(fresh.rglob("model.safetensors"))
+    ours, theirs = (json.loads((o / "results.json").read_text()) for o in (output, fresh))
+    assert theirs["results"] == ours["results"] and theirs["coverage"] == ours["coverage"]
+    task = "pick-place-v3"
+    expert = ours["datasets"][task]["expert_chunk_smoothness"]
+    assert expert is not None and theirs["datasets"][task]["expert_chunk_smoothness"] == expert
+    assert (fresh / "plots" / "candidates.png").is_file()
+
+    # Re-importing is a no-op; a record changed on one side is an error naming it.
+    again = subprocess.run([sys.executable, str(CLI), "--profile", "tiny", "--output", str(fresh), "--stages", "report",
+                            "--import-records", str(records)], capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "imported 0 record file(s)" in again.stdout
+    train_json = next(fresh.rglob("train.json"))
+    train_json.write_text(json.dumps({**json.loads(train_json.read_text()), "resumed": True}))
+    clash = subprocess.run([sys.executable, str(CLI), "--profile", "tiny", "--output", str(fresh), "--stages", "report",
+                            "--export-records", str(records)], capture_output=True, text=True, timeout=600)
+    assert clash.returncode == 2 and str(train_json.relative_to(fresh)) in clash.stderr
+
+
 def test_tiny_adroit_profile_end_to_end(tmp_path):
     """Adroit door through the same harness: MPPI demos, GeoDiff on joint actions (FK), LeRobot DP."""
     output = tmp_path / "tiny-adroit"

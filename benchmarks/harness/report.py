@@ -25,7 +25,9 @@ import numpy as np
 from benchmarks.harness import paper
 from benchmarks.harness.methods import ABLATION_METHODS, MAIN_METHODS, METHODS, PHYSICS_METHODS, REPO_ROOT, Method
 from benchmarks.harness.profiles import Profile
+from benchmarks.harness.runner import read_json
 from benchmarks.harness.suites import SUITES, suite_for_task
+from lerobot_geodiff.dataset_meta import write_json_atomic
 from lerobot_geodiff.evaluation import expert_chunk_smoothness, summarize, wilson_interval
 
 PROTOCOL = {
@@ -111,16 +113,30 @@ def git_info() -> dict[str, Any]:
     return {"commit": git("rev-parse", "HEAD"), "dirty_files": len((git("status", "--porcelain") or "").splitlines())}
 
 
-def expert_reference(dataset, chunk_steps: int = 8) -> dict[str, Any]:
-    """S of the demos' observed end-effector paths with the policies' chunking."""
+EXPERT_REFERENCE_FILE = "meta/expert_smoothness.json"  # a record (benchmarks.harness.records)
+
+
+def expert_reference(dataset, chunk_steps: int = 8) -> dict[str, Any] | None:
+    """S of the demos' observed end-effector paths with the policies' chunking; cached in the
+    dataset's ``meta/expert_smoothness.json`` (per chunk_steps and sigma_s), so a report rendered
+    from records alone (no frames) still has it. None when neither frames nor cache are there."""
     from lerobot.datasets import LeRobotDataset
 
+    path = dataset.root / EXPERT_REFERENCE_FILE
+    key = f"chunk{chunk_steps}-sigma{dataset.sigma_s!r}"
+    cache = read_json(path) or {}
+    if key in cache:
+        return cache[key]
+    if not (dataset.root / "data").is_dir():
+        return None
     ds = LeRobotDataset(dataset.repo_id, root=dataset.root)
     table = ds.hf_dataset.select_columns(["episode_index", "observation.state"]).with_format("numpy")[:]
     episodes = np.asarray(table["episode_index"]).reshape(-1)
     states = np.asarray(table["observation.state"], dtype=np.float64)[:, :3]
     paths = [states[episodes == e] for e in np.unique(episodes)]
-    return expert_chunk_smoothness(paths, chunk_steps, dataset.sigma_s)
+    result = expert_chunk_smoothness(paths, chunk_steps, dataset.sigma_s)
+    write_json_atomic(path, {**cache, key: result})
+    return result
 
 
 def _load_config(path: Path) -> dict | None:
@@ -439,7 +455,7 @@ def render_markdown(res: dict[str, Any]) -> str:
             p = paper.TABLE_IV.get(t)
             ps = f"{p['S'][0]} / {p['S'][1]}" if p else "-"
             pc = f"{p['CR'][0]} / {p['CR'][1]}" if p else "-"
-            expert = res["datasets"].get(t, {}).get("expert_chunk_smoothness", {}).get("smoothness")
+            expert = (res["datasets"].get(t, {}).get("expert_chunk_smoothness") or {}).get("smoothness")
             for i, m in enumerate(physics):
                 h = results.get(m, {}).get(t, {}).get("heldout")
                 if not h:

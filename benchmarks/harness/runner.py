@@ -254,11 +254,13 @@ class TrainRun:
         digits = max(6, len(str(self.steps)))
         return self.train_dir / "checkpoints" / f"{step:0{digits}d}" / "pretrained_model"
 
-    def record(self) -> dict | None:
+    def record(self, require_weights: bool = True) -> dict | None:
+        """The finished run's train.json record; None when absent, keyed otherwise, or (with
+        ``require_weights``) its final weights are not here (a run imported as records only)."""
         record = read_json(self.record_path)
         if not record or record.get("key") != self.key:
             return None
-        if not (self.checkpoint(self.steps) / "model.safetensors").is_file():
+        if require_weights and not (self.checkpoint(self.steps) / "model.safetensors").is_file():
             return None
         return record
 
@@ -578,7 +580,7 @@ def run_benchmark(
                         inv.trained += int(trained)
                         inv.train_cached += int(not trained)
                     else:
-                        record = run.record()
+                        record = run.record(require_weights="eval" in stages)
                         if record is None:
                             continue
                     records[(method.key, task, seed)] = (run, record)
