@@ -376,10 +376,20 @@ def test_records_alone_render_the_same_report_and_never_overwrite(tiny_run, tmp_
     assert expert is not None and theirs["datasets"][task]["expert_chunk_smoothness"] == expert
     assert (fresh / "plots" / "candidates.png").is_file()
 
-    # Re-importing is a no-op; a record changed on one side is an error naming it.
+    # Re-importing is a no-op.
     again = subprocess.run([sys.executable, str(CLI), "--profile", "tiny", "--output", str(fresh), "--stages", "report",
                             "--import-records", str(records)], capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "imported 0 record file(s)" in again.stdout
+    # The data stage generates the frames of a records-only dataset again (the same demos, checked)
+    # and keeps the imported meta files.
+    metas = sorted(p.relative_to(output) for n in ("info", "geodiff") for p in output.glob(f"datasets/*/meta/{n}.json"))
+    assert len(metas) == 2
+    _cli(fresh, "--stages", "data")
+    assert list(fresh.glob("datasets/*/data/*/*.parquet"))
+    for rel in metas:
+        assert (fresh / rel).read_bytes() == (output / rel).read_bytes(), rel
+
+    # A record changed on one side is an error naming it.
     train_json = next(fresh.rglob("train.json"))
     train_json.write_text(json.dumps({**json.loads(train_json.read_text()), "resumed": True}))
     clash = subprocess.run([sys.executable, str(CLI), "--profile", "tiny", "--output", str(fresh), "--stages", "report",

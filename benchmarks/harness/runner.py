@@ -211,8 +211,17 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
     directory = output / "datasets" / name
     root = dataset_dir(output, task, name)
     cached = load_dataset_info(task, name, root)
-    if cached is not None:
+    if cached is not None and (root / "data").is_dir():
         return cached, {"cached": True}
+    imported = {}
+    if cached is not None:
+        # Imported records (benchmarks.harness.records) without frames: generate the frames again,
+        # then keep the imported meta files, which the records' runs were keyed and evaluated on.
+        extra = [p for p in root.rglob("*") if p.is_file() and not (p.parent.name == "meta" and p.suffix == ".json")]
+        if extra:
+            raise BenchmarkError(f"{root} has meta files but no data/ (and {extra[0].name}); remove it or restore its frames")
+        imported = {p.relative_to(root): p.read_bytes() for p in root.rglob("*.json")}
+        shutil.rmtree(root)
     work = root.parent / (root.name + ".geodiff-work")
     cmd = suite.dataset_command(task, directory, f"local/geodiff_bench_{name.replace('-', '_')}", demos=profile.demos,
                                 candidate_factor=profile.candidate_factor, max_steps=profile.demo_max_steps,
@@ -225,7 +234,28 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
     dataset = load_dataset_info(task, name, root)
     if result["rc"] != 0 or dataset is None:
         raise BenchmarkError(f"dataset generation for {task} failed:\n{log_tail(output / 'datasets' / f'{name}.log')}")
+    for rel, old in imported.items():
+        path = root / rel
+        if path.is_file() and _without_costs(json.loads(path.read_bytes())) != _without_costs(json.loads(old)):
+            raise BenchmarkError(f"{path} generated again differs from the imported record (beyond generation times); "
+                                 "the records' runs were trained on other demos")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(old)
+    if imported:
+        dataset = load_dataset_info(task, name, root)
     return dataset, {"cached": False, **result}
+
+
+# The generators' wall times in meta/geodiff.json: the only fields two generations of the same demos differ in.
+GENERATION_COST_KEYS = frozenset({"candidate_rollout_s", "record_s", "mppi_s_per_step"})
+
+
+def _without_costs(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _without_costs(v) for k, v in value.items() if k not in GENERATION_COST_KEYS}
+    if isinstance(value, list):
+        return [_without_costs(v) for v in value]
+    return value
 
 
 # ---------------------------------------------------------------------------------------------
