@@ -305,7 +305,7 @@ def rollout_episode(
     collided, colliding_chunks, chunks, min_clearance, decision_ms (list), step_ms (mean),
     selection (counts of resamples / fallbacks when the policy reports them) and, with
     ``record_selection``, ``selection_record``: per decision the cloud, the end-effector, the
-    candidates' end-effector positions, scores, collision flags and the chosen index
+    gripper opening (None without ``gripper_state_index``), the candidates' end-effector positions, scores, collision flags and the chosen index
     (``GeodiffPolicy.last_selection``), and the executed path.
     """
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
@@ -361,7 +361,7 @@ def rollout_episode(
             chunks.append(_Chunk(step, ee, cloud, robot_mask, opening, [ee], elapsed))
             if record_selection:
                 selection = getattr(policy, "last_selection", None) or {}
-                entry = {"step": step, "ee": ee, "cloud": cloud, "robot_mask": robot_mask}
+                entry = {"step": step, "ee": ee, "cloud": cloud, "robot_mask": robot_mask, "gripper_opening": opening}
                 for key in ("positions", "chosen", "score", "collides", "smoothness", "goal"):
                     if key in selection:
                         entry[key] = selection[key][0].numpy()

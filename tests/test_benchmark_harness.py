@@ -225,6 +225,7 @@ def test_tiny_profile_end_to_end_writes_every_output(tiny_run):
     selection = next(output.rglob("heldout-step2-selection.npz"))
     data = np.load(selection)
     assert data["positions"].ndim == 4 and data["positions"].shape[1] == 5
+    assert data["gripper_opening"].shape == data["positions"].shape[:1]  # the evaluator's obstacle model needs it
     md = (output / "results.md").read_text()
     assert "Table II" in md and "Table III" in md and "Table IV" in md and "Fig. 5" in md and "Fig. 4" in md
 

@@ -41,6 +41,8 @@ def save_selection(path: Path, record: list[dict]) -> None:
     }
     if all(e.get("robot_mask") is not None for e in record):
         arrays["robot_mask"] = np.stack([e["robot_mask"] for e in record])
+    if all(e.get("gripper_opening") is not None for e in record):
+        arrays["gripper_opening"] = np.array([e["gripper_opening"] for e in record])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + f".tmp{os.getpid()}.npz")
     np.savez_compressed(tmp, **arrays)

@@ -177,7 +177,9 @@ def plot_candidates(res: dict[str, Any], items: list, path: Path) -> None:
     kwargs = dict(item.criterion)
     kwargs["geometry_params"] = GeometryParams(**kwargs["geometry_params"])
     robot_mask = data["robot_mask"][k] if "robot_mask" in data else None
-    field = CollisionCriterion(**kwargs).obstacle_field(cloud, ee, robot_mask)
+    # The evaluator's obstacle model at that decision (records written before the opening was kept: None).
+    opening = float(data["gripper_opening"][k]) if "gripper_opening" in data else None
+    field = CollisionCriterion(**kwargs).obstacle_field(cloud, ee, robot_mask, opening)
     obstacle = field["obstacle_mask"]
     robot = (robot_mask > 0.5) if robot_mask is not None else np.zeros_like(obstacle)
     other = ~obstacle & ~robot
