@@ -389,6 +389,10 @@ def test_records_alone_render_the_same_report_and_never_overwrite(tiny_run, tmp_
     assert list(fresh.glob("datasets/*/data/*/*.parquet"))
     for rel in metas:
         assert (fresh / rel).read_bytes() == (output / rel).read_bytes(), rel
+    # Rerunning the whole part there trains and evaluates nothing: every evaluation is in the records.
+    rerun = _cli(fresh)
+    assert (rerun["trained"], rerun["train_cached"], rerun["evaluated"], rerun["eval_cached"]) == (0, 2, 0, 9)
+    assert not list(fresh.rglob("model.safetensors"))
 
     # A record changed on one side is an error naming it.
     train_json = next(fresh.rglob("train.json"))

@@ -424,16 +424,18 @@ and 1) to say whether 2000 is where success stops improving.
   <= 4.5 min per (method, task, seed), 26 ~ 1.9 CPU-h, ~1 h with 2 jobs in parallel; the
   convergence curve adds ~0.3 h.
 Parts (each resumes from the run cache; one output directory; ``--stages report`` may run beside
-a running part and names what is not run yet)::
+a running part and names what is not run yet). On machines that do not keep the output between
+sessions, each part imports the committed records first and exports its own after
+(``benchmarks/harness/records.py``; R = ``--output results/table3 --import-records
+benchmarks/results/table3/records --export-records benchmarks/results/table3/records``); a part
+whose runs and evaluations are all in the records does nothing::
 
-    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3 --methods geodiff,dp3 --seeds 0
-    python benchmarks/run_benchmark.py --profile table3 --tasks shelf-place-v3 --methods geodiff,dp3 --seeds 0
-    python benchmarks/run_benchmark.py --profile table3 --tasks pick-out-of-hole-v3,sweep-into-v3,handle-pull-v3 --methods geodiff,dp3
-    python benchmarks/run_benchmark.py --profile table3 --tasks push-wall-v3,stick-pull-v3,hand-insert-v3 --methods geodiff,dp3
-    python benchmarks/run_benchmark.py --profile table3 --tasks soccer-v3,bin-picking-v3 --methods geodiff,dp3
-    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3 --methods geodiff,dp3  # seed 1
-    python benchmarks/run_benchmark.py --profile table3 --tasks pick-place-v3,shelf-place-v3 --methods dp  # seed 0 (method_seeds)
-    python benchmarks/run_benchmark.py --profile table3 --stages report   # the table over every part
+    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3 --methods geodiff,dp3 --seeds 0
+    # ... one such part per task: shelf-place, pick-out-of-hole, sweep-into, handle-pull, push-wall,
+    #     stick-pull, hand-insert, soccer, bin-picking (~35-45 min each on the 2-core machine)
+    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3,shelf-place-v3 --methods geodiff,dp3 --seeds 1
+    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3,shelf-place-v3 --methods dp --seeds 0
+    python benchmarks/run_benchmark.py --profile table3 R --stages report   # the table over every part
 """
 
 TABLE3 = Profile(

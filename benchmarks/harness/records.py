@@ -12,9 +12,10 @@ renders every part. What a record holds, relative to the output:
 - ``.../train/checkpoints/<final>/pretrained_model/{config,train_config}.json``: the settings;
 - ``.../eval/<variant>/*.json`` and ``*-selection.npz``: every evaluation with its episodes.
 
-A training run known only by its record has no weights: the report reads it, a later ``eval`` of a
-checkpoint that is not evaluated yet cannot (the run counts as not trained), and the ``train``
-stage trains it again.
+A training run known only by its record has no weights: the report reads it, and rerunning its
+part trains nothing while every evaluation the profile plans for it is in the records; one that is
+not (a new variant or more episodes) has no weights to run on, so the ``train`` stage trains the
+run again (an ``eval``-only stage counts it as not trained).
 """
 
 from __future__ import annotations

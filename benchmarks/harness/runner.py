@@ -606,7 +606,15 @@ def run_benchmark(
                 for seed in profile.seeds_for(task, method.key):
                     run = plan_train_run(profile, method, variants[(task, method.geometry_obs)], seed, output)
                     if "train" in stages:
-                        record, trained = ensure_trained(run, profile, log)
+                        record = run.record(require_weights=False)
+                        if record is None or run.record() is not None or not all(
+                                item.cached() for m in methods
+                                if m.train_key == method.key and profile.runs_on(m.key, task) and seed in profile.seeds_for(task, m.key)
+                                for item in plan_evals(profile, m, run, record, variants[(task, m.geometry_obs)])):
+                            # (a run known by its records alone, every evaluation of it done, is not trained again)
+                            record, trained = ensure_trained(run, profile, log)
+                        else:
+                            trained = False
                         inv.trained += int(trained)
                         inv.train_cached += int(not trained)
                     else:
