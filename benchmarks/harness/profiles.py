@@ -403,7 +403,7 @@ TABLE4 = Profile(
     sizing=TABLE4_SIZING,
 )
 
-TABLE3_SIZING = """Sizing of ``table3`` (~8.5 hours of the 2-core CPU machine in all, run in parts; measured).
+TABLE3_SIZING = """Sizing of ``table3`` (~8.5 hours of a 2-core CPU machine in all, ~13 h on a slower one; run in parts; measured).
 
 Runs: GeoDiff and DP3-style on the ten Table III Meta-World tasks with training seed 0, both again
 with seed 1 on pick-place and shelf-place (24 trainings); LeRobot's image ``diffusion`` (DP) on
@@ -423,6 +423,12 @@ and 1) to say whether 2000 is where success stops improving.
   seed), 20-24 ms a step all-in (cloud render + decisions every 8 steps), a failed episode ~10 s:
   <= 4.5 min per (method, task, seed), 26 ~ 1.9 CPU-h, ~1 h with 2 jobs in parallel; the
   convergence curve adds ~0.3 h.
+- measured again on 2026-12-17 (runs at 47d23e0, another 2-core machine, slower: a DP3-style
+  2000-step run took 1144 s wall / 1581 CPU-s idle there vs 781 / 1226 s here before): the
+  pick-place part (both methods, seed 0, with the convergence checkpoints) took 61 min: data
+  38 s, GeoDiff training 1461 s (beside a test run), DP3-style 1144 s, evaluations 14 min (two
+  parallel jobs of 20 + 5 + 30 episodes). On such a machine a task without convergence is
+  ~45-50 min and the whole profile ~13 h.
 Parts (each resumes from the run cache; one output directory; ``--stages report`` may run beside
 a running part and names what is not run yet). On machines that do not keep the output between
 sessions, each part imports the committed records first and exports its own after
