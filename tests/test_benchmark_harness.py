@@ -221,12 +221,17 @@ def test_tiny_profile_end_to_end_writes_every_output(tiny_run):
     assert runs["dp"]["policy_config"]["pretrained_backbone_weights"] is None
     assert runs["geodiff"]["policy_config"]["sigma_s"] == pytest.approx(dataset["sigma_s"])
     assert any("lerobot-train" in part for part in runs["geodiff"]["train"]["command"])
+    # Provenance: the commit every training run and evaluation was made at, named in results.md.
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True).stdout.strip()
+    assert runs["geodiff"]["train"]["git"]["commit"] == head
+    assert {e["git"]["commit"] for e in res["evaluations"]} == {head}
     # GeoDiff's candidates were recorded for the plot.
     selection = next(output.rglob("heldout-step2-selection.npz"))
     data = np.load(selection)
     assert data["positions"].ndim == 4 and data["positions"].shape[1] == 5
     assert data["gripper_opening"].shape == data["positions"].shape[:1]  # the evaluator's obstacle model needs it
     md = (output / "results.md").read_text()
+    assert f"runs trained at {head[:10]}, evaluated at {head[:10]}" in md
     assert "Table II" in md and "Table III" in md and "Table IV" in md and "Fig. 5" in md and "Fig. 4" in md
 
 

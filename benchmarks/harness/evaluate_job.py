@@ -95,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                                              "overrides", "env_kwargs", "sigma_s")},
                      "env_type": item.get("env_type", "metaworld_pc")},
             **json_ready(result),
+            "git": spec.get("git"),
             "job_wall_s": time.perf_counter() - start,
             "job_cpu_s": (usage1.ru_utime + usage1.ru_stime) - (usage0.ru_utime + usage0.ru_stime),
         }

@@ -15,7 +15,6 @@ import datetime as _dt
 import json
 import os
 import platform
-import subprocess
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,7 @@ import numpy as np
 from benchmarks.harness import paper
 from benchmarks.harness.methods import ABLATION_METHODS, MAIN_METHODS, METHODS, PHYSICS_METHODS, REPO_ROOT, Method
 from benchmarks.harness.profiles import Profile
-from benchmarks.harness.runner import read_json
+from benchmarks.harness.runner import git_info, read_json
 from benchmarks.harness.suites import SUITES, suite_for_task
 from lerobot_geodiff.dataset_meta import write_json_atomic
 from lerobot_geodiff.evaluation import expert_chunk_smoothness, summarize, wilson_interval
@@ -103,17 +102,13 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
-def git_info() -> dict[str, Any]:
-    def git(*args):
-        try:
-            return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return None
-
-    return {"commit": git("rev-parse", "HEAD"), "dirty_files": len((git("status", "--porcelain") or "").splitlines())}
-
-
 EXPERT_REFERENCE_FILE = "meta/expert_smoothness.json"  # a record (benchmarks.harness.records)
+
+
+def _commits(records) -> str:
+    """The commits a set of train / eval records were made at (records before provenance: unknown)."""
+    names = sorted({str((r.get("git") or {}).get("commit") or "unknown")[:10] for r in records})
+    return ", ".join(names) if names else "-"
 
 
 def expert_reference(dataset, chunk_steps: int = 8) -> dict[str, Any] | None:
@@ -258,6 +253,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
             "policy_overrides": data.get("policy_overrides"), "env": data["item"]["env_kwargs"],
             "criterion": data.get("criterion"), "sigma_s": data.get("sigma_s"),
             "wall_s": data.get("job_wall_s"), "cpu_s": data.get("job_cpu_s"), "load_avg": data.get("load_avg"),
+            "git": data.get("git"),
         })
 
     # What the profile plans and what is here (a profile run in parts reports what it has so far).
@@ -393,7 +389,8 @@ def render_markdown(res: dict[str, Any]) -> str:
         "",
         f"Generated {res['generated']} on {mach.get('cpu_model', mach['processor'])} ({mach['cpu_count']} cores"
         + (f", {mach['cuda']}" if mach.get("cuda") else "") + f"), torch {mach['torch']}, lerobot {mach.get('lerobot')}, "
-        f"commit {str(res['git'].get('commit'))[:10]}. Success rates in %, Wilson 95% interval in brackets; "
+        f"report at commit {str(res['git'].get('commit'))[:10]}; runs trained at {_commits(r['train'] for r in res['runs'])}, "
+        f"evaluated at {_commits(res['evaluations'])}. Success rates in %, Wilson 95% interval in brackets; "
         f"held-out layouts = seeds {prof['eval_seed']}..{prof['eval_seed'] + prof['eval_episodes'] - 1} "
         f"({prof['eval_episodes']} per training seed), demo layouts = the demos' own seeds "
         f"({prof['demo_episodes']} per training seed); training seeds {list(prof['train_seeds'])}; final checkpoint; "

@@ -109,6 +109,17 @@ def read_json(path: Path) -> Any | None:
         return None
 
 
+def git_info() -> dict[str, Any]:
+    """This checkout's commit and how many files differ from it (the provenance of a run or report)."""
+    def git(*args):
+        try:
+            return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return None
+
+    return {"commit": git("rev-parse", "HEAD"), "dirty_files": len((git("status", "--porcelain") or "").splitlines())}
+
+
 class BenchmarkError(RuntimeError):
     pass
 
@@ -402,6 +413,7 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) 
         "cpu_s": result["cpu_s"],
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "load_avg_end": os.getloadavg()[0],
+        "git": git_info(),
     }
     write_json_atomic(run.record_path, record)
     return record, True
@@ -493,11 +505,12 @@ def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Ca
     jobs_dir = output / "jobs"
     jobs_dir.mkdir(parents=True, exist_ok=True)
     threads = max(1, (os.cpu_count() or 1) // max(1, profile.eval_jobs))
+    git = git_info()
     pending = []
     for (variant, task, seed, _), group in groups.items():
         name = f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}"
         spec_path = jobs_dir / f"{name}.json"
-        write_json_atomic(spec_path, {"device": profile.device, "items": [i.spec() for i in group]})
+        write_json_atomic(spec_path, {"device": profile.device, "git": git, "items": [i.spec() for i in group]})
         cmd = [sys.executable, "-m", "benchmarks.harness.evaluate_job", str(spec_path)]
         pending.append((name, cmd, group))
     running: list[tuple[str, subprocess.Popen, Any, list[EvalItem], float]] = []
