@@ -305,8 +305,9 @@ def rollout_episode(
     collided, colliding_chunks, chunks, min_clearance, decision_ms (list), step_ms (mean),
     selection (counts of resamples / fallbacks when the policy reports them) and, with
     ``record_selection``, ``selection_record``: per decision the cloud, the end-effector, the
-    gripper opening (None without ``gripper_state_index``), the candidates' end-effector positions, scores, collision flags and the chosen index
-    (``GeodiffPolicy.last_selection``), and the executed path.
+    gripper opening (None without ``gripper_state_index``), the candidates' end-effector
+    positions, scores, collision flags and the chosen index (``GeodiffPolicy.last_selection``),
+    and the executed path.
     """
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
     from lerobot.utils.constants import ACTION, OBS_STATE
