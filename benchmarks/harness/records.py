@@ -23,7 +23,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from benchmarks.harness.runner import read_json
+from benchmarks.harness.runner import checkpoint_dir, read_json
 
 PATTERNS = (
     *(f"datasets/{level}meta/{name}.json" for level in ("*/", "*/*/") for name in ("info", "geodiff", "expert_smoothness")),
@@ -42,8 +42,7 @@ def record_files(output: Path) -> list[Path]:
         record = read_json(train_json) or {}
         if not record.get("checkpoints"):
             continue
-        digits = max(6, len(str(record["steps"])))
-        final = train_json.parent / "train" / "checkpoints" / f"{record['checkpoints'][-1]:0{digits}d}" / "pretrained_model"
+        final = checkpoint_dir(train_json.parent / "train", record["checkpoints"][-1], record["steps"])
         for name in ("config.json", "train_config.json"):
             if (final / name).is_file():
                 found.add((final / name).relative_to(output))

@@ -273,6 +273,11 @@ def _without_costs(value: Any) -> Any:
 # training
 
 
+def checkpoint_dir(train_dir: Path, step: int, steps: int) -> Path:
+    """lerobot-train's ``checkpoints/<step, zero-padded>/pretrained_model`` of a ``steps``-step run."""
+    return train_dir / "checkpoints" / f"{step:0{max(6, len(str(steps)))}d}" / "pretrained_model"
+
+
 @dataclass
 class TrainRun:
     method: Method
@@ -292,8 +297,7 @@ class TrainRun:
         return self.run_dir / "train.json"
 
     def checkpoint(self, step: int) -> Path:
-        digits = max(6, len(str(self.steps)))
-        return self.train_dir / "checkpoints" / f"{step:0{digits}d}" / "pretrained_model"
+        return checkpoint_dir(self.train_dir, step, self.steps)
 
     def record(self, require_weights: bool = True) -> dict | None:
         """The finished run's train.json record; None when absent, keyed otherwise, or (with
@@ -620,14 +624,14 @@ def run_benchmark(
                     run = plan_train_run(profile, method, variants[(task, method.geometry_obs)], seed, output)
                     if "train" in stages:
                         record = run.record(require_weights=False)
-                        if record is None or run.record() is not None or not all(
-                                item.cached() for m in methods
-                                if m.train_key == method.key and profile.runs_on(m.key, task) and seed in profile.seeds_for(task, m.key)
-                                for item in plan_evals(profile, m, run, record, variants[(task, m.geometry_obs)])):
-                            # (a run known by its records alone, every evaluation of it done, is not trained again)
+                        users = [m for m in methods if m.train_key == method.key and profile.runs_on(m.key, task)
+                                 and seed in profile.seeds_for(task, m.key)]
+                        # A run known by its records alone, every evaluation of it done, is not trained again.
+                        trained = (record is None or run.record() is not None or not all(
+                            item.cached() for m in users
+                            for item in plan_evals(profile, m, run, record, variants[(task, m.geometry_obs)])))
+                        if trained:
                             record, trained = ensure_trained(run, profile, log)
-                        else:
-                            trained = False
                         inv.trained += int(trained)
                         inv.train_cached += int(not trained)
                     else:
