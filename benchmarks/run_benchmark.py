@@ -119,11 +119,14 @@ def main(argv=None) -> int:
         if args.import_records:
             copied = copy_records(args.import_records, output)
             print(f"imported {len(copied)} record file(s) from {args.import_records}", flush=True)
-        inv = run_benchmark(profile, output, stages=tuple(args.stages),
-                            log=lambda msg: print(f"[{time.perf_counter() - start:7.0f}s] {msg}", flush=True))
-        if args.export_records:
-            copied = copy_records(output, args.export_records)
-            print(f"exported {len(copied)} record file(s) to {args.export_records}", flush=True)
+        try:
+            inv = run_benchmark(profile, output, stages=tuple(args.stages),
+                                log=lambda msg: print(f"[{time.perf_counter() - start:7.0f}s] {msg}", flush=True))
+        finally:
+            # Also when a later stage fails: what the run finished is exported (records are whole files).
+            if args.export_records and output.is_dir():
+                copied = copy_records(output, args.export_records)
+                print(f"exported {len(copied)} record file(s) to {args.export_records}", flush=True)
     except (BenchmarkError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

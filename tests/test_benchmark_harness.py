@@ -363,10 +363,21 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
 def test_records_alone_render_the_same_report_and_never_overwrite(tiny_run, tmp_path):
     """A part run on another machine: its records (no weights, no frames) exported, imported into
     an empty output and rendered give the same results; a record that differs is refused."""
+    import shutil
+
     output = tiny_run[0]
     records = tmp_path / "records"
-    _cli(output, "--stages", "report", "--export-records", str(records))
+    # A dataset being generated beside the report (assembled in its work directory) is not a record.
+    dataset = next(p for p in (output / "datasets").iterdir() if (p / "meta" / "info.json").is_file())
+    assembling = dataset.with_name(dataset.name + ".geodiff-work") / "assemble" / "meta"
+    assembling.mkdir(parents=True)
+    (assembling / "info.json").write_text("{}")
+    try:
+        _cli(output, "--stages", "report", "--export-records", str(records))
+    finally:
+        shutil.rmtree(assembling.parents[1])
     files = sorted(p.relative_to(records) for p in records.rglob("*") if p.is_file())
+    assert not [p for p in files if ".geodiff-work" in str(p)]
     assert not [p for p in files if p.suffix in (".safetensors", ".parquet", ".png", ".mp4", ".log")]
     assert {p.relative_to(output) for p in output.glob("runs/**/eval/*/*.json")} <= set(files)
     assert len([p for p in files if p.name == "train.json"]) == 2
@@ -430,6 +441,17 @@ def test_tiny_adroit_profile_end_to_end(tmp_path):
     assert "| Dexterous Hand | adroit-door |" in md and "73.33" in md and "paper: Adroit" in md
     selection = np.load(next(output.rglob("heldout-step2-selection.npz")))
     assert selection["positions"].shape[1] == 5  # N candidates mapped to palm positions by FK
+
+
+def test_a_part_without_convergence_tasks_still_draws_the_convergence_plot(tmp_path):
+    """A part run with --tasks on a task outside the profile's convergence tasks: the plot says
+    so (an empty figure), the report does not fail."""
+    from benchmarks.harness import plots
+
+    res = {"profile": {"tasks": ["soccer-v3"], "convergence_tasks": ["pick-place-v3"]}, "label": "table3 part",
+           "results": {"geodiff": {"soccer-v3": {"convergence": []}}}, "methods": {"geodiff": {"label": "GeoDiff"}}}
+    plots.plot_convergence(res, tmp_path / "convergence.png")
+    assert (tmp_path / "convergence.png").stat().st_size > 0
 
 
 def test_table_iii_comparison_prints_both_papers_the_mean_and_where_geodiff_loses():

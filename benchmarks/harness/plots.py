@@ -40,9 +40,12 @@ def _caption(fig, res: dict[str, Any]) -> None:
 def plot_convergence(res: dict[str, Any], path: Path) -> None:
     # Only the tasks the profile evaluates at intermediate checkpoints (all when it names none).
     tasks = [t for t in res["profile"]["tasks"] if t in (res["profile"].get("convergence_tasks") or res["profile"]["tasks"])]
-    width = 4.5 * len(tasks) + 2.6
-    fig, axes = plt.subplots(1, len(tasks), figsize=(width, 3.8), squeeze=False)
-    for ax, task in zip(axes[0], tasks, strict=True):
+    # A part run on other tasks (--tasks) has none: one empty panel says so.
+    width = 4.5 * max(1, len(tasks)) + 2.6
+    fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(width, 3.8), squeeze=False)
+    if not tasks:
+        _empty(axes[0][0], "no convergence task in this run")
+    for ax, task in zip(axes[0][:len(tasks)], tasks, strict=True):
         drawn = False
         for method, per_task in res["results"].items():
             # Points without episodes (a profile with convergence_episodes=0) have no rate.

@@ -24,6 +24,7 @@ import shutil
 from pathlib import Path
 
 from benchmarks.harness.runner import checkpoint_dir, read_json
+from lerobot_geodiff.data.generator import WORK_SUFFIX
 
 PATTERNS = (
     *(f"datasets/{level}meta/{name}.json" for level in ("*/", "*/*/") for name in ("info", "geodiff", "expert_smoothness")),
@@ -37,7 +38,9 @@ def record_files(output: Path) -> list[Path]:
     """The record files under ``output`` (relative paths), each training run's final settings
     included."""
     output = Path(output)
-    found = {p.relative_to(output) for pattern in PATTERNS for p in output.glob(pattern) if p.is_file()}
+    # A generation in progress (or killed) assembles its dataset in <name>.geodiff-work: not a record.
+    found = {p.relative_to(output) for pattern in PATTERNS for p in output.glob(pattern)
+             if p.is_file() and not any(part.endswith(WORK_SUFFIX) for part in p.relative_to(output).parts)}
     for train_json in output.glob("runs/*/*/*/train.json"):
         record = read_json(train_json) or {}
         if not record.get("checkpoints"):

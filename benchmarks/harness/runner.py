@@ -44,6 +44,7 @@ from benchmarks.harness.methods import METHODS, REPO_ROOT, Method, get_methods, 
 from benchmarks.harness.profiles import Profile
 from benchmarks.harness.suites import Suite, check_tasks, suite_for_task
 from lerobot_geodiff.data.cli import cli_value  # the one draccus flag format (dataset CLIs, lerobot-train)
+from lerobot_geodiff.data.generator import WORK_SUFFIX
 from lerobot_geodiff.dataset_meta import write_json_atomic
 
 BIN = Path(sys.executable).parent
@@ -233,7 +234,7 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
             raise BenchmarkError(f"{root} has meta files but no data/ (and {extra[0].name}); remove it or restore its frames")
         imported = {p.relative_to(root): p.read_bytes() for p in root.rglob("*.json")}
         shutil.rmtree(root)
-    work = root.parent / (root.name + ".geodiff-work")
+    work = root.parent / (root.name + WORK_SUFFIX)
     cmd = suite.dataset_command(task, directory, f"local/geodiff_bench_{name.replace('-', '_')}", demos=profile.demos,
                                 candidate_factor=profile.candidate_factor, max_steps=profile.demo_max_steps,
                                 num_points=profile.num_points, extra=profile.dataset_args.get(suite.name, {}),
