@@ -64,6 +64,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--episode-length", type=int)
     parser.add_argument("--device", help="cpu / cuda, for training and evaluation")
     parser.add_argument("--eval-jobs", type=int, help="parallel evaluation processes")
+    parser.add_argument("--train-jobs", type=int, help="parallel lerobot-train processes (cores shared among them)")
     parser.add_argument("--num-workers", type=int, help="lerobot-train dataloader workers")
     parser.add_argument("--stages", type=_csv, default=STAGES, help=f"subset of {','.join(STAGES)}")
     parser.add_argument("--import-records", type=Path, metavar="DIR",
@@ -80,7 +81,8 @@ def build_profile(args: argparse.Namespace):
     for name, attr in (("tasks", "tasks"), ("methods", "methods"), ("seeds", "train_seeds"),
                        ("batch_size", "batch_size"), ("eval_episodes", "eval_episodes"),
                        ("demo_episodes", "demo_episodes"), ("episode_length", "episode_length"),
-                       ("device", "device"), ("eval_jobs", "eval_jobs"), ("num_workers", "num_workers")):
+                       ("device", "device"), ("eval_jobs", "eval_jobs"), ("train_jobs", "train_jobs"),
+                       ("num_workers", "num_workers")):
         value = getattr(args, name)
         if value is not None:
             changes[attr] = value
@@ -96,8 +98,8 @@ def build_profile(args: argparse.Namespace):
     if "tasks" in changes or "methods" in changes or "train_seeds" in changes:
         pass  # the label still describes the scale; the tables list what was run
     if changes:
-        shown = {k: v for k, v in changes.items() if k not in ("tasks", "methods", "train_seeds", "task_seeds", "method_seeds", "eval_jobs",
-                                                               "num_workers", "convergence_episodes")}
+        shown = {k: v for k, v in changes.items() if k not in ("tasks", "methods", "train_seeds", "task_seeds", "method_seeds",
+                                                               "eval_jobs", "train_jobs", "num_workers", "convergence_episodes")}
         label = profile.label + (f" [overridden: {shown}]" if shown else "")
         profile = profile.replace(label=label, **changes)
     return profile

@@ -221,6 +221,14 @@ def test_tiny_profile_end_to_end_writes_every_output(tiny_run):
     assert runs["dp"]["policy_config"]["pretrained_backbone_weights"] is None
     assert runs["geodiff"]["policy_config"]["sigma_s"] == pytest.approx(dataset["sigma_s"])
     assert any("lerobot-train" in part for part in runs["geodiff"]["train"]["command"])
+    # train_jobs=2: both runs trained at once, each on its share of the cores, each with its own CPU time.
+    import datetime
+
+    trains = [runs[m]["train"] for m in ("geodiff", "dp")]
+    assert {(t["train_jobs"], t["threads"]) for t in trains} == {(2, max(1, (os.cpu_count() or 1) // 2))}
+    ends = [datetime.datetime.fromisoformat(t["finished"]).timestamp() for t in trains]
+    starts = [end - t["wall_s"] for end, t in zip(ends, trains, strict=True)]
+    assert min(ends) - max(starts) > 2 and all(0 < t["cpu_s"] < 4 * t["wall_s"] for t in trains)
     # Provenance: the commit every training run and evaluation was made at, named in results.md.
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True).stdout.strip()
     assert runs["geodiff"]["train"]["git"]["commit"] == head

@@ -80,6 +80,8 @@ class Profile:
         device: ``--policy.device`` for training and evaluation.
         num_workers: ``lerobot-train --num_workers``.
         eval_jobs: evaluation processes run in parallel.
+        train_jobs: ``lerobot-train`` processes run in parallel, each with the cores / train_jobs
+            threads (1: one at a time with torch's default threads). Not part of a run's key.
         warmup_steps: ``--policy.scheduler_warmup_steps`` (LeRobot's 500 exceeds short runs).
         policy_overrides: ``--policy.*`` for every method; ``type_overrides``: per policy type.
         method_tasks: method -> the only tasks it runs on (methods not named run on every task).
@@ -112,6 +114,7 @@ class Profile:
     device: str = "cpu"
     num_workers: int = 2
     eval_jobs: int = 1
+    train_jobs: int = 1
     warmup_steps: int = 500
     log_freq: int = 100
     policy_overrides: dict[str, Any] = field(default_factory=dict)
@@ -132,6 +135,8 @@ class Profile:
             raise ValueError(f"profile {self.name}: convergence_episodes must be <= eval_episodes")
         if self.checkpoints < 1:
             raise ValueError(f"profile {self.name}: checkpoints must be >= 1")
+        if self.eval_jobs < 1 or self.train_jobs < 1:
+            raise ValueError(f"profile {self.name}: eval_jobs and train_jobs must be >= 1")
 
     def seeds_for(self, task: str, method: str | None = None) -> tuple[int, ...]:
         """Training seeds of ``task``: ``task_seeds[task]`` when given, else ``train_seeds``; for
@@ -190,6 +195,7 @@ TINY = Profile(
     episode_length=20,
     num_workers=0,
     eval_jobs=2,
+    train_jobs=2,
     warmup_steps=1,
     log_freq=1,
     type_overrides={
@@ -429,6 +435,10 @@ and 1) to say whether 2000 is where success stops improving.
   38 s, GeoDiff training 1461 s (beside a test run), DP3-style 1144 s, evaluations 14 min (two
   parallel jobs of 20 + 5 + 30 episodes). On such a machine a task without convergence is
   ~45-50 min and the whole profile ~13 h.
+- training two runs at once (``train_jobs=2``, one thread each; from sweep-into's part on, commit
+  13bb5e7 and later; the earlier runs trained one at a time with torch's default 2 threads): alone,
+  a run kept 1.0-1.3 cores busy (CPU s / wall s: GeoDiff 1226-1481 / 1134-1461, DP3-style
+  1290-1581 / 882-1144), so the two methods of a part train side by side.
 Parts (each resumes from the run cache; one output directory; ``--stages report`` may run beside
 a running part and names what is not run yet). On machines that do not keep the output between
 sessions, each part imports the committed records first and exports its own after
@@ -470,6 +480,7 @@ TABLE3 = Profile(
     episode_length=500,
     num_workers=0,  # the frame cache (patches.py) makes 0 workers the fastest: 1.06x the in-process update
     eval_jobs=2,
+    train_jobs=2,  # a run keeps ~1-1.3 of the 2 cores busy alone (TABLE3_SIZING)
     warmup_steps=30,
     log_freq=100,
     sizing=TABLE3_SIZING,

@@ -519,12 +519,16 @@ def render_markdown(res: dict[str, Any]) -> str:
     lines += ["", f"Paper (Fig. 4): {paper.FIGURE_NOTES['fig4']}", ""]
 
     # Training cost
-    lines += ["## Training runs", "", "| Method | Task | seed | steps | epochs | wall s | CPU s |", "|---|---|---|---|---|---|---|"]
+    lines += ["## Training runs", "", "| Method | Task | seed | steps | epochs | wall s | CPU s | runs in parallel x threads |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
         frames = res["datasets"].get(r["task"], {}).get("frames") or 1
         tr = r["train"]
+        # Records from before train_jobs existed: one run at a time, torch's default threads.
+        parallel = f"{tr.get('train_jobs', 1)} x {tr.get('threads') or 'default'}"
         lines.append(f"| {label.get(r['method'], r['method'])} | {_short_task(r['task'])} | {r['seed']} | {tr['steps']} | "
-                     f"{tr['steps'] * prof['batch_size'] / frames:.0f} | {_num(tr.get('wall_s'), 0)} | {_num(tr.get('cpu_s'), 0)} |")
+                     f"{tr['steps'] * prof['batch_size'] / frames:.0f} | {_num(tr.get('wall_s'), 0)} | {_num(tr.get('cpu_s'), 0)} | "
+                     f"{parallel} |")
     cost = res["cost"]["all_runs"]
     lines += ["", f"All cached runs: training {cost['train_wall_s'] / 60:.1f} min wall ({cost['train_cpu_s'] / 60:.1f} CPU-min), "
               f"evaluation jobs {cost['eval_job_wall_s'] / 60:.1f} min wall ({cost['eval_job_cpu_s'] / 60:.1f} CPU-min; "

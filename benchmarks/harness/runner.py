@@ -88,12 +88,20 @@ def children_cpu_s() -> float:
 def run_logged(cmd: list[str], log_path: Path, env: dict[str, str] | None = None, append: bool = False) -> dict:
     """Run ``cmd`` with stdout+stderr into ``log_path``; returns rc, wall_s, cpu_s (children)."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    cpu0, wall0 = children_cpu_s(), time.perf_counter()
+    wall0 = time.perf_counter()
     with open(log_path, "a" if append else "w") as log:
         log.write("+ " + " ".join(cmd) + "\n")
         log.flush()
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env or subprocess_env(), cwd=REPO_ROOT).returncode
-    return {"rc": rc, "wall_s": time.perf_counter() - wall0, "cpu_s": children_cpu_s() - cpu0}
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env or subprocess_env(), cwd=REPO_ROOT)
+        try:
+            # This child's own CPU time (and its reaped children's), also while others run beside it.
+            _, status, usage = os.wait4(proc.pid, 0)
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    return {"rc": proc.returncode, "wall_s": time.perf_counter() - wall0, "cpu_s": usage.ru_utime + usage.ru_stime}
 
 
 def log_tail(path: Path, chars: int = 4000) -> str:
@@ -379,11 +387,18 @@ def existing_checkpoints(run: TrainRun) -> list[int]:
                   if p.name.isdigit() and (p / "pretrained_model" / "model.safetensors").is_file())
 
 
+def train_threads(profile: Profile) -> int | None:
+    """Threads of each lerobot-train process: the cores shared among ``train_jobs`` (None, torch's
+    default, when runs train one at a time)."""
+    return None if profile.train_jobs <= 1 else max(1, (os.cpu_count() or 1) // profile.train_jobs)
+
+
 def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) -> tuple[dict, bool]:
     """Train (or resume) one run; returns (train.json record, trained_now)."""
     record = run.record()
     if record is not None:
         return record, False
+    env = subprocess_env(train_threads(profile))
     run.run_dir.mkdir(parents=True, exist_ok=True)
     log_path = run.run_dir / "train.log"
     resume_config = run.train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
@@ -392,13 +407,13 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) 
     if resume_config.is_file():
         log(f"[train] {run.method.key} {run.task} seed {run.seed}: resuming from {resume_config.parent.parent.name}")
         cmd = [str(BIN / "lerobot-train"), f"--config_path={resume_config}", "--resume=true"]
-        result = run_logged(cmd, log_path, append=True)
+        result = run_logged(cmd, log_path, env=env, append=True)
         resumed = result["rc"] == 0
     if not resumed:
         if run.train_dir.exists():
             shutil.rmtree(run.train_dir)
         log(f"[train] {run.method.key} {run.task} seed {run.seed}: {run.steps} steps")
-        result = run_logged(run.command, log_path)
+        result = run_logged(run.command, log_path, env=env)
     if result["rc"] != 0 or not (run.checkpoint(run.steps) / "model.safetensors").is_file():
         raise BenchmarkError(f"lerobot-train failed for {run.run_dir}:\n{log_tail(log_path)}")
     checkpoints = existing_checkpoints(run)
@@ -416,12 +431,30 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) 
         "resumed": resumed,
         "wall_s": result["wall_s"],
         "cpu_s": result["cpu_s"],
+        "train_jobs": profile.train_jobs,  # runs trained beside each other, each with `threads`
+        "threads": train_threads(profile),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "load_avg_end": os.getloadavg()[0],
         "git": git_info(),
     }
     write_json_atomic(run.record_path, record)
     return record, True
+
+
+def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable[[str], None]) -> dict[Any, tuple[dict, bool]]:
+    """:func:`ensure_trained` on every ``(key, run)``, ``profile.train_jobs`` at a time; returns
+    key -> (record, trained_now). When one fails, the others still finish (their records are
+    kept), then the first failure is raised."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if profile.train_jobs <= 1:
+        return {key: ensure_trained(run, profile, log) for key, run in runs}
+    with ThreadPoolExecutor(max_workers=profile.train_jobs) as pool:
+        futures = [(key, pool.submit(ensure_trained, run, profile, log)) for key, run in runs]
+    errors = [f.exception() for _, f in futures if f.exception() is not None]
+    if errors:
+        raise errors[0]
+    return {key: f.result() for key, f in futures}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -614,7 +647,8 @@ def run_benchmark(
 
         # 2. training
         t0, c0 = time.perf_counter(), children_cpu_s()
-        records: dict[tuple[str, str, int], tuple[TrainRun, dict]] = {}
+        records: dict[tuple[str, str, int], tuple[TrainRun, dict | None]] = {}
+        untrained: list[tuple[tuple[str, str, int], TrainRun]] = []
         for task in profile.tasks:
             for method in to_train:
                 if not any(profile.runs_on(m.key, task) for m in methods if m.train_key == method.key):
@@ -632,14 +666,19 @@ def run_benchmark(
                             item.cached() for m in users
                             for item in plan_evals(profile, m, run, record, variants[(task, m.geometry_obs)])))
                         if trained:
-                            record, trained = ensure_trained(run, profile, log)
-                        inv.trained += int(trained)
-                        inv.train_cached += int(not trained)
+                            untrained.append(((method.key, task, seed), run))
+                            record = None  # filled in below
+                        else:
+                            inv.train_cached += 1
                     else:
                         record = run.record(require_weights="eval" in stages)
                         if record is None:
                             continue
                     records[(method.key, task, seed)] = (run, record)
+        for key, (record, trained) in train_runs(untrained, profile, log).items():
+            records[key] = (records[key][0], record)
+            inv.trained += int(trained)
+            inv.train_cached += int(not trained)
         inv.cost["train"] = {"wall_s": time.perf_counter() - t0, "cpu_s": children_cpu_s() - c0}
 
         # 3. evaluation
