@@ -435,8 +435,8 @@ and 1) to say whether 2000 is where success stops improving.
   38 s, GeoDiff training 1461 s (beside a test run), DP3-style 1144 s, evaluations 14 min (two
   parallel jobs of 20 + 5 + 30 episodes). On such a machine a task without convergence is
   ~45-50 min and the whole profile ~13 h.
-- training two runs at once (``train_jobs=2``, one thread each; from sweep-into's part on, commit
-  13bb5e7 and later; the earlier runs trained one at a time with torch's default 2 threads): alone,
+- training two runs at once (``train_jobs=2``, one thread each; from handle-pull's part on, commit
+  6a1fcab and later; the earlier runs trained one at a time with torch's default 2 threads): alone,
   a run kept 1.0-1.3 cores busy (CPU s / wall s: GeoDiff 1226-1481 / 1134-1461, DP3-style
   1290-1581 / 882-1144), so the two methods of a part train side by side.
 Parts (each resumes from the run cache; one output directory; ``--stages report`` may run beside
