@@ -445,12 +445,19 @@ def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable
     """:func:`ensure_trained` on every ``(key, run)``, ``profile.train_jobs`` at a time; returns
     key -> (record, trained_now). When one fails, the others still finish (their records are
     kept), then the first failure is raised."""
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     if profile.train_jobs <= 1:
         return {key: ensure_trained(run, profile, log) for key, run in runs}
+    lock = threading.Lock()
+
+    def one_line_at_a_time(msg: str) -> None:
+        with lock:
+            log(msg)
+
     with ThreadPoolExecutor(max_workers=profile.train_jobs) as pool:
-        futures = [(key, pool.submit(ensure_trained, run, profile, log)) for key, run in runs]
+        futures = [(key, pool.submit(ensure_trained, run, profile, one_line_at_a_time)) for key, run in runs]
     errors = [f.exception() for _, f in futures if f.exception() is not None]
     if errors:
         raise errors[0]
