@@ -399,6 +399,7 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) 
     if record is not None:
         return record, False
     env = subprocess_env(train_threads(profile))
+    git = git_info()  # the checkout lerobot-train starts from (HEAD may move while it trains)
     run.run_dir.mkdir(parents=True, exist_ok=True)
     log_path = run.run_dir / "train.log"
     resume_config = run.train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
@@ -435,7 +436,7 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) 
         "threads": train_threads(profile),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "load_avg_end": os.getloadavg()[0],
-        "git": git_info(),
+        "git": git,
     }
     write_json_atomic(run.record_path, record)
     return record, True
@@ -550,20 +551,19 @@ def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Ca
     jobs_dir = output / "jobs"
     jobs_dir.mkdir(parents=True, exist_ok=True)
     threads = max(1, (os.cpu_count() or 1) // max(1, profile.eval_jobs))
-    git = git_info()
     pending = []
     for (variant, task, seed, _), group in groups.items():
         name = f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}"
-        spec_path = jobs_dir / f"{name}.json"
-        write_json_atomic(spec_path, {"device": profile.device, "git": git, "items": [i.spec() for i in group]})
-        cmd = [sys.executable, "-m", "benchmarks.harness.evaluate_job", str(spec_path)]
-        pending.append((name, cmd, group))
+        pending.append((name, jobs_dir / f"{name}.json", group))
     running: list[tuple[str, subprocess.Popen, Any, list[EvalItem], float]] = []
     failures = []
     wall0 = time.perf_counter()
     while pending or running:
         while pending and len(running) < max(1, profile.eval_jobs):
-            name, cmd, group = pending.pop(0)
+            name, spec_path, group = pending.pop(0)
+            # Written at launch: "git" is the checkout the job starts from (HEAD may move meanwhile).
+            write_json_atomic(spec_path, {"device": profile.device, "git": git_info(), "items": [i.spec() for i in group]})
+            cmd = [sys.executable, "-m", "benchmarks.harness.evaluate_job", str(spec_path)]
             log(f"[eval] {group[0].variant} {group[0].task} seed {group[0].seed}: "
                 f"{len(group)} evaluation(s), {sum(len(i.seeds) for i in group)} episodes")
             handle = open(jobs_dir / f"{name}.log", "w")
