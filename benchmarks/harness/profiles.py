@@ -438,7 +438,10 @@ and 1) to say whether 2000 is where success stops improving.
 - training two runs at once (``train_jobs=2``, one thread each; from handle-pull's part on, commit
   6a1fcab and later; the earlier runs trained one at a time with torch's default 2 threads): alone,
   a run kept 1.0-1.3 cores busy (CPU s / wall s: GeoDiff 1226-1481 / 1134-1461, DP3-style
-  1290-1581 / 882-1144), so the two methods of a part train side by side.
+  1290-1581 / 882-1144), so the two methods of a part train side by side. Measured: handle-pull's
+  two runs side by side took 1181 s (GeoDiff, 1156 CPU-s) and 1131 s (DP3-style, 1101 CPU-s),
+  the training stage 1181 s, against 1230 + 921 = 2151 s for sweep-into's two runs one after the
+  other on the same machine an hour earlier (0.55x; every run is 2000 steps at batch 64).
 Parts (each resumes from the run cache; one output directory; ``--stages report`` may run beside
 a running part and names what is not run yet). On machines that do not keep the output between
 sessions, each part imports the committed records first and exports its own after
