@@ -451,7 +451,7 @@ whose runs and evaluations are all in the records does nothing::
 
     python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3 --methods geodiff,dp3 --seeds 0
     # ... one such part per task: shelf-place, pick-out-of-hole, sweep-into, handle-pull, push-wall,
-    #     stick-pull, hand-insert, soccer, bin-picking (~35-45 min each on the 2-core machine)
+    #     stick-pull, hand-insert, soccer, bin-picking (~28 min each on the 2-core machine, trainings side by side)
     python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3,shelf-place-v3 --methods geodiff,dp3 --seeds 1
     python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3,shelf-place-v3 --methods dp --seeds 0
     python benchmarks/run_benchmark.py --profile table3 R --stages report   # the table over every part
