@@ -124,11 +124,19 @@ def main(argv=None) -> int:
         try:
             inv = run_benchmark(profile, output, stages=tuple(args.stages),
                                 log=lambda msg: print(f"[{time.perf_counter() - start:7.0f}s] {msg}", flush=True))
-        finally:
-            # Also when a later stage fails: what the run finished is exported (records are whole files).
+        except BaseException:
+            # What the run finished is exported also when a later stage fails (records are whole
+            # files); an export problem then is a warning, the stage's error is the one raised.
             if args.export_records and output.is_dir():
-                copied = copy_records(output, args.export_records)
-                print(f"exported {len(copied)} record file(s) to {args.export_records}", flush=True)
+                try:
+                    copied = copy_records(output, args.export_records)
+                    print(f"exported {len(copied)} record file(s) to {args.export_records}", flush=True)
+                except (ValueError, OSError) as err:
+                    print(f"warning: records not exported: {err}", file=sys.stderr)
+            raise
+        if args.export_records:
+            copied = copy_records(output, args.export_records)
+            print(f"exported {len(copied)} record file(s) to {args.export_records}", flush=True)
     except (BenchmarkError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -225,10 +225,12 @@ def test_tiny_profile_end_to_end_writes_every_output(tiny_run):
     import datetime
 
     trains = [runs[m]["train"] for m in ("geodiff", "dp")]
-    assert {(t["train_jobs"], t["threads"]) for t in trains} == {(2, max(1, (os.cpu_count() or 1) // 2))}
-    ends = [datetime.datetime.fromisoformat(t["finished"]).timestamp() for t in trains]
+    assert {(t["train_jobs"], t["threads"]) for t in trains} == {(2, max(1, len(os.sched_getaffinity(0)) // 2))}
+    ends = [datetime.datetime.fromisoformat(t["finished"]).timestamp() for t in trains]  # whole seconds
     starts = [end - t["wall_s"] for end, t in zip(ends, trains, strict=True)]
-    assert min(ends) - max(starts) > 2 and all(0 < t["cpu_s"] < 4 * t["wall_s"] for t in trains)
+    assert min(ends) - max(starts) > 2
+    # Each run's own CPU time: together no more than the stage's (a shared counter would count one twice).
+    assert all(t["cpu_s"] > 0 for t in trains) and sum(t["cpu_s"] for t in trains) <= first["cost"]["train"]["cpu_s"] + 0.5
     # Provenance: the commit every training run and evaluation was made at, named in results.md.
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True).stdout.strip()
     assert runs["geodiff"]["train"]["git"]["commit"] == head
@@ -449,6 +451,32 @@ def test_tiny_adroit_profile_end_to_end(tmp_path):
     assert "| Dexterous Hand | adroit-door |" in md and "73.33" in md and "paper: Adroit" in md
     selection = np.load(next(output.rglob("heldout-step2-selection.npz")))
     assert selection["positions"].shape[1] == 5  # N candidates mapped to palm positions by FK
+
+
+def test_run_logged_measures_its_own_child_and_kill_children_stops_it(tmp_path):
+    """run_logged's CPU time is its child's alone (a busy neighbour does not count), and
+    kill_children (an interrupted side-by-side training) ends a running child at once."""
+    import threading
+    import time
+
+    from benchmarks.harness.runner import kill_children, run_logged
+
+    busy = [sys.executable, "-c", "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.6: pass"]
+    results = {}
+    neighbour = threading.Thread(target=lambda: results.setdefault("busy", run_logged(busy, tmp_path / "busy.log")))
+    neighbour.start()
+    idle = run_logged([sys.executable, "-c", "import time; time.sleep(2.5)"], tmp_path / "idle.log")
+    neighbour.join()
+    assert idle["rc"] == 0 and idle["cpu_s"] < 0.4 and results["busy"]["cpu_s"] >= 0.6
+
+    sleeper = threading.Thread(target=lambda: results.setdefault("killed", run_logged(
+        [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "sleep.log")))
+    t0 = time.perf_counter()
+    sleeper.start()
+    time.sleep(0.5)
+    kill_children()
+    sleeper.join(timeout=10)
+    assert not sleeper.is_alive() and results["killed"]["rc"] == -9 and time.perf_counter() - t0 < 10
 
 
 def test_a_part_without_convergence_tasks_still_draws_the_convergence_plot(tmp_path):

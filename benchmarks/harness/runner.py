@@ -34,6 +34,7 @@ import resource
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -85,6 +86,19 @@ def children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+# Children of run_logged still running (trainings side by side), for kill_children.
+_LIVE: set[subprocess.Popen] = set()
+_LIVE_LOCK = threading.Lock()
+
+
+def kill_children() -> None:
+    """Kill every run_logged child still running (an interrupted train_runs)."""
+    with _LIVE_LOCK:
+        live = list(_LIVE)
+    for proc in live:
+        proc.kill()
+
+
 def run_logged(cmd: list[str], log_path: Path, env: dict[str, str] | None = None, append: bool = False) -> dict:
     """Run ``cmd`` with stdout+stderr into ``log_path``; returns rc, wall_s, cpu_s (children)."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -93,6 +107,8 @@ def run_logged(cmd: list[str], log_path: Path, env: dict[str, str] | None = None
         log.write("+ " + " ".join(cmd) + "\n")
         log.flush()
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env or subprocess_env(), cwd=REPO_ROOT)
+        with _LIVE_LOCK:
+            _LIVE.add(proc)
         try:
             # This child's own CPU time (and its reaped children's), also while others run beside it.
             _, status, usage = os.wait4(proc.pid, 0)
@@ -100,6 +116,9 @@ def run_logged(cmd: list[str], log_path: Path, env: dict[str, str] | None = None
             proc.kill()
             proc.wait()
             raise
+        finally:
+            with _LIVE_LOCK:
+                _LIVE.discard(proc)
         proc.returncode = os.waitstatus_to_exitcode(status)
     return {"rc": proc.returncode, "wall_s": time.perf_counter() - wall0, "cpu_s": usage.ru_utime + usage.ru_stime}
 
@@ -387,18 +406,22 @@ def existing_checkpoints(run: TrainRun) -> list[int]:
                   if p.name.isdigit() and (p / "pretrained_model" / "model.safetensors").is_file())
 
 
-def train_threads(profile: Profile) -> int | None:
-    """Threads of each lerobot-train process: the cores shared among ``train_jobs`` (None, torch's
-    default, when runs train one at a time)."""
-    return None if profile.train_jobs <= 1 else max(1, (os.cpu_count() or 1) // profile.train_jobs)
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask; os.cpu_count ignores it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
-def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) -> tuple[dict, bool]:
-    """Train (or resume) one run; returns (train.json record, trained_now)."""
+def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], jobs: int = 1) -> tuple[dict, bool]:
+    """Train (or resume) one run; returns (train.json record, trained_now). ``jobs``: runs training
+    side by side with it (each gets the usable cores / jobs threads; 1: torch's default)."""
     record = run.record()
     if record is not None:
         return record, False
-    env = subprocess_env(train_threads(profile))
+    threads = None if jobs <= 1 else max(1, usable_cores() // jobs)
+    env = subprocess_env(threads)
     git = git_info()  # the checkout lerobot-train starts from (HEAD may move while it trains)
     run.run_dir.mkdir(parents=True, exist_ok=True)
     log_path = run.run_dir / "train.log"
@@ -432,8 +455,8 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) 
         "resumed": resumed,
         "wall_s": result["wall_s"],
         "cpu_s": result["cpu_s"],
-        "train_jobs": profile.train_jobs,  # runs trained beside each other, each with `threads`
-        "threads": train_threads(profile),
+        "train_jobs": jobs,  # runs trained side by side, each with `threads` (None: torch's default)
+        "threads": threads,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "load_avg_end": os.getloadavg()[0],
         "git": git,
@@ -443,13 +466,14 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None]) 
 
 
 def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable[[str], None]) -> dict[Any, tuple[dict, bool]]:
-    """:func:`ensure_trained` on every ``(key, run)``, ``profile.train_jobs`` at a time; returns
-    key -> (record, trained_now). When one fails, the others still finish (their records are
-    kept), then the first failure is raised."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
+    """:func:`ensure_trained` on every ``(key, run)``, up to ``profile.train_jobs`` at a time;
+    returns key -> (record, trained_now). When one fails, the others still finish (their records
+    are kept), then the first failure is raised; an interrupt (Ctrl-C) kills the running trainings
+    and starts no more."""
+    from concurrent.futures import ThreadPoolExecutor, wait
 
-    if profile.train_jobs <= 1:
+    jobs = min(profile.train_jobs, sum(run.record() is None for _, run in runs))
+    if jobs <= 1:
         return {key: ensure_trained(run, profile, log) for key, run in runs}
     lock = threading.Lock()
 
@@ -457,8 +481,16 @@ def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable
         with lock:
             log(msg)
 
-    with ThreadPoolExecutor(max_workers=profile.train_jobs) as pool:
-        futures = [(key, pool.submit(ensure_trained, run, profile, one_line_at_a_time)) for key, run in runs]
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    futures = [(key, pool.submit(ensure_trained, run, profile, one_line_at_a_time, jobs)) for key, run in runs]
+    try:
+        wait([f for _, f in futures])
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        kill_children()
+        raise
+    finally:
+        pool.shutdown(wait=True)
     errors = [f.exception() for _, f in futures if f.exception() is not None]
     if errors:
         raise errors[0]
@@ -550,7 +582,7 @@ def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Ca
         groups.setdefault((item.variant, item.task, item.seed, str(item.checkpoint.parents[3])), []).append(item)
     jobs_dir = output / "jobs"
     jobs_dir.mkdir(parents=True, exist_ok=True)
-    threads = max(1, (os.cpu_count() or 1) // max(1, profile.eval_jobs))
+    threads = max(1, usable_cores() // max(1, profile.eval_jobs))
     pending = []
     for (variant, task, seed, _), group in groups.items():
         name = f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}"
