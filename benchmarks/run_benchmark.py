@@ -105,6 +105,11 @@ def build_profile(args: argparse.Namespace):
     return profile
 
 
+def _export(output: Path, records: Path) -> None:
+    copied = copy_records(output, records)
+    print(f"exported {len(copied)} record file(s) to {records}", flush=True)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.list:
@@ -129,14 +134,12 @@ def main(argv=None) -> int:
             # files); an export problem then is a warning, the stage's error is the one raised.
             if args.export_records and output.is_dir():
                 try:
-                    copied = copy_records(output, args.export_records)
-                    print(f"exported {len(copied)} record file(s) to {args.export_records}", flush=True)
+                    _export(output, args.export_records)
                 except (ValueError, OSError) as err:
                     print(f"warning: records not exported: {err}", file=sys.stderr)
             raise
         if args.export_records:
-            copied = copy_records(output, args.export_records)
-            print(f"exported {len(copied)} record file(s) to {args.export_records}", flush=True)
+            _export(output, args.export_records)
     except (BenchmarkError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

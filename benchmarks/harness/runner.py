@@ -406,12 +406,14 @@ def existing_checkpoints(run: TrainRun) -> list[int]:
                   if p.name.isdigit() and (p / "pretrained_model" / "model.safetensors").is_file())
 
 
-def usable_cores() -> int:
-    """The cores this process may run on (its affinity mask; os.cpu_count ignores it)."""
+def threads_per_job(jobs: int) -> int:
+    """Threads of each of ``jobs`` processes sharing the cores this process may run on (its
+    affinity mask; os.cpu_count ignores it)."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, jobs))
 
 
 def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], jobs: int = 1) -> tuple[dict, bool]:
@@ -420,7 +422,7 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
     record = run.record()
     if record is not None:
         return record, False
-    threads = None if jobs <= 1 else max(1, usable_cores() // jobs)
+    threads = None if jobs <= 1 else threads_per_job(jobs)
     env = subprocess_env(threads)
     git = git_info()  # the checkout lerobot-train starts from (HEAD may move while it trains)
     run.run_dir.mkdir(parents=True, exist_ok=True)
@@ -582,7 +584,7 @@ def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Ca
         groups.setdefault((item.variant, item.task, item.seed, str(item.checkpoint.parents[3])), []).append(item)
     jobs_dir = output / "jobs"
     jobs_dir.mkdir(parents=True, exist_ok=True)
-    threads = max(1, usable_cores() // max(1, profile.eval_jobs))
+    threads = threads_per_job(profile.eval_jobs)
     pending = []
     for (variant, task, seed, _), group in groups.items():
         name = f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}"
@@ -701,10 +703,10 @@ def run_benchmark(
                         users = [m for m in methods if m.train_key == method.key and profile.runs_on(m.key, task)
                                  and seed in profile.seeds_for(task, m.key)]
                         # A run known by its records alone, every evaluation of it done, is not trained again.
-                        trained = (record is None or run.record() is not None or not all(
+                        needs_training = (record is None or run.record() is not None or not all(
                             item.cached() for m in users
                             for item in plan_evals(profile, m, run, record, variants[(task, m.geometry_obs)])))
-                        if trained:
+                        if needs_training:
                             untrained.append(((method.key, task, seed), run))
                             record = None  # filled in below
                         else:
