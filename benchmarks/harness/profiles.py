@@ -442,6 +442,10 @@ and 1) to say whether 2000 is where success stops improving.
   two runs side by side took 1181 s (GeoDiff, 1156 CPU-s) and 1131 s (DP3-style, 1101 CPU-s),
   the training stage 1181 s, against 1230 + 921 = 2151 s for sweep-into's two runs one after the
   other on the same machine an hour earlier (0.55x; every run is 2000 steps at batch 64).
+- parts with the trainings side by side, measured on 2026-12-17 (the 2-core machine, nothing else
+  running): hand-insert 30 min, soccer 26, bin-picking 26 (runs 982-1183 s each, two
+  evaluations of 25 episodes in parallel ~7-9 min); seed 1 with the convergence checkpoints
+  (2 x 55 episodes): pick-place 31 min, shelf-place 35.
 Parts (each resumes from the run cache; one output directory; ``--stages report`` may run beside
 a running part and names what is not run yet). On machines that do not keep the output between
 sessions, each part imports the committed records first and exports its own after
