@@ -689,7 +689,7 @@ def run_benchmark(
         # 2. training
         t0, c0 = time.perf_counter(), children_cpu_s()
         records: dict[tuple[str, str, int], tuple[TrainRun, dict | None]] = {}
-        untrained: list[tuple[tuple[str, str, int], TrainRun]] = []
+        to_ensure: list[tuple[tuple[str, str, int], TrainRun]] = []
         for task in profile.tasks:
             for method in to_train:
                 if not any(profile.runs_on(m.key, task) for m in methods if m.train_key == method.key):
@@ -703,20 +703,20 @@ def run_benchmark(
                         users = [m for m in methods if m.train_key == method.key and profile.runs_on(m.key, task)
                                  and seed in profile.seeds_for(task, m.key)]
                         # A run known by its records alone, every evaluation of it done, is not trained again.
-                        needs_training = (record is None or run.record() is not None or not all(
+                        records_only = (record is not None and run.record() is None and all(
                             item.cached() for m in users
                             for item in plan_evals(profile, m, run, record, variants[(task, m.geometry_obs)])))
-                        if needs_training:
-                            untrained.append(((method.key, task, seed), run))
-                            record = None  # filled in below
-                        else:
+                        if records_only:
                             inv.train_cached += 1
+                        else:  # train_runs trains it, or finds its weights and returns its record
+                            to_ensure.append(((method.key, task, seed), run))
+                            record = None  # filled in below
                     else:
                         record = run.record(require_weights="eval" in stages)
                         if record is None:
                             continue
                     records[(method.key, task, seed)] = (run, record)
-        for key, (record, trained) in train_runs(untrained, profile, log).items():
+        for key, (record, trained) in train_runs(to_ensure, profile, log).items():
             records[key] = (records[key][0], record)
             inv.trained += int(trained)
             inv.train_cached += int(not trained)
