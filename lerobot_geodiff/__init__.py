@@ -8,12 +8,17 @@ Importing this package registers with LeRobot's draccus registries:
 It also applies the checkpoint-path check of :mod:`lerobot_geodiff.patches` (named errors for a
 missing ``--policy.path`` or an unreadable config.json; valid ones load as before). The other
 patches there are applied where they are needed (a GeoDiff policy's dataset reads, the
-``metaworld_pc`` simulator).
+``metaworld_pc`` simulator); with ``GEODIFF_PATCH_DATASET_READS=1`` the dataset-read patches are
+applied at import, for any policy's training (the benchmark's LeRobot ``diffusion`` baseline).
 """
 
-from lerobot_geodiff.patches import patch_pretrained_config_checks
+import os
+
+from lerobot_geodiff.patches import patch_dataset_reads, patch_pretrained_config_checks
 
 patch_pretrained_config_checks()
+if os.environ.get("GEODIFF_PATCH_DATASET_READS") == "1":
+    patch_dataset_reads()
 
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig  # noqa: E402
 from lerobot_geodiff.processor_geodiff import (  # noqa: E402

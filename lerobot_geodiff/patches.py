@@ -22,7 +22,8 @@ warning says so (the unpatched upstream code then runs). ``GEODIFF_NO_LEROBOT_PA
 disables the three LeRobot patches, ``GEODIFF_NO_FRAME_CACHE=1`` the frame cache alone. A plain
 LeRobot ``diffusion`` training in the same environment imports this plugin (LeRobot imports every
 ``lerobot_policy_*`` package) but creates no ``GeodiffPolicy``, so its dataset reads are LeRobot's
-own.
+own unless ``GEODIFF_PATCH_DATASET_READS=1`` asks for both dataset-read patches at the package's
+import (the benchmark harness sets it for every training: the items are the same).
 
 Dataset-read patch
 ------------------

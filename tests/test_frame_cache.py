@@ -6,6 +6,7 @@ image transforms, and reaches spawned DataLoader workers."""
 from __future__ import annotations
 
 import logging
+import os
 import pickle
 import subprocess
 import sys
@@ -180,3 +181,18 @@ def test_pickles_carry_no_cache_and_spawned_workers_build_one(dataset, tmp_path)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().splitlines()[-1] == "1 1"
+
+
+@pytest.mark.parametrize("flag, patched", [(None, False), ("1", True)])
+def test_import_applies_read_patches_only_when_asked(flag, patched):
+    """A plain LeRobot training imports the plugin; GEODIFF_PATCH_DATASET_READS=1 (the harness's
+    baselines) makes that import install both dataset-read patches, and nothing else does."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("GEODIFF_")}
+    if flag is not None:
+        env["GEODIFF_PATCH_DATASET_READS"] = flag
+    code = ("import lerobot_geodiff\n"
+            "from lerobot.datasets.dataset_reader import DatasetReader as R\n"
+            "print(getattr(R.get_item, '_geodiff_column_query_patch', False),"
+            " getattr(R._query_hf_dataset, '_geodiff_column_query_patch', False))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [str(patched)] * 2

@@ -424,6 +424,8 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
         return record, False
     threads = None if jobs <= 1 else threads_per_job(jobs)
     env = subprocess_env(threads)
+    # The same items, read once (lerobot_geodiff.patches); for a GeoDiff policy already the default.
+    env["GEODIFF_PATCH_DATASET_READS"] = "1"
     git = git_info()  # the checkout lerobot-train starts from (HEAD may move while it trains)
     run.run_dir.mkdir(parents=True, exist_ok=True)
     log_path = run.run_dir / "train.log"
@@ -459,6 +461,7 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
         "cpu_s": result["cpu_s"],
         "train_jobs": jobs,  # runs trained side by side, each with `threads` (None: torch's default)
         "threads": threads,
+        "dataset_read_patches": True,  # GEODIFF_PATCH_DATASET_READS=1 (absent: only GeoDiff policies' reads)
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "load_avg_end": os.getloadavg()[0],
         "git": git,
