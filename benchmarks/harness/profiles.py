@@ -409,7 +409,7 @@ TABLE4 = Profile(
     sizing=TABLE4_SIZING,
 )
 
-TABLE3_SIZING = """Sizing of ``table3`` (~8.5 hours of a 2-core CPU machine in all, ~13 h on a slower one; run in parts; measured).
+TABLE3_SIZING = """Sizing of ``table3`` (~10 hours of a 2-core CPU machine in all, ~14 h on a slower one; run in parts; measured).
 
 Runs: GeoDiff and DP3-style on the ten Table III Meta-World tasks with training seed 0, both again
 with seed 1 on pick-place and shelf-place (24 trainings); LeRobot's image ``diffusion`` (DP) on
@@ -424,7 +424,11 @@ curve on pick-place and shelf-place (10 held-out episodes each, GeoDiff and DP3-
 and 1) to say whether 2000 is where success stops improving.
 - training (idle machine, 0 DataLoader workers, frame cache): 1000 steps took 325-422 s for
   GeoDiff and DP3-style (0.33 s a step + start-up and checkpoints), so ~12-14 min a 2000-step
-  run, 24 runs ~5.2 h; DP's ResNet-18 step is ~4x (``smoke``), ~65 min a run, ~2.2 h.
+  run, 24 runs ~5.2 h. DP's ResNet-18 run (measured 2026-12-17, commit 4cc7394, pick-place, alone
+  with torch's 2 threads): 6094 s wall, 10726 CPU-s, update ~3 s a step (2.1-2.4 s in-process on
+  an idle machine; 4.8-5.3 s with one thread), data 0.03 s a step with the dataset-read patches
+  the harness asks for (4.9 s without them); its evaluation (20 + 5 episodes) 11 min. Two runs
+  ~3.8 h one after the other; side by side with one thread each they would not be faster.
 - evaluation: 20 held-out + 5 demo-layout episodes of Meta-World's 500 steps per (method, task,
   seed), 20-24 ms a step all-in (cloud render + decisions every 8 steps), a failed episode ~10 s:
   <= 4.5 min per (method, task, seed), 26 ~ 1.9 CPU-h, ~1 h with 2 jobs in parallel; the
@@ -434,7 +438,7 @@ and 1) to say whether 2000 is where success stops improving.
   pick-place part (both methods, seed 0, with the convergence checkpoints) took 61 min: data
   38 s, GeoDiff training 1461 s (beside a test run), DP3-style 1144 s, evaluations 14 min (two
   parallel jobs of 20 + 5 + 30 episodes). On such a machine a task without convergence is
-  ~45-50 min and the whole profile ~13 h.
+  ~45-50 min and the whole profile ~14 h.
 - training two runs at once (``train_jobs=2``, one thread each; from handle-pull's part on, commit
   6a1fcab and later; the earlier runs trained one at a time with torch's default 2 threads): alone,
   a run kept 1.0-1.3 cores busy (CPU s / wall s: GeoDiff 1226-1481 / 1134-1461, DP3-style
@@ -457,7 +461,8 @@ whose runs and evaluations are all in the records does nothing::
     # ... one such part per task: shelf-place, pick-out-of-hole, sweep-into, handle-pull, push-wall,
     #     stick-pull, hand-insert, soccer, bin-picking (~28 min each on the 2-core machine, trainings side by side)
     python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3,shelf-place-v3 --methods geodiff,dp3 --seeds 1
-    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3,shelf-place-v3 --methods dp --seeds 0
+    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3 --methods dp --seeds 0    # ~1.9 h
+    python benchmarks/run_benchmark.py --profile table3 R --tasks shelf-place-v3 --methods dp --seeds 0   # ~1.9 h
     python benchmarks/run_benchmark.py --profile table3 R --stages report   # the table over every part
 """
 
@@ -474,7 +479,7 @@ TABLE3 = Profile(
     train_seeds=(0,),
     task_seeds={"pick-place-v3": (0, 1), "shelf-place-v3": (0, 1)},
     method_tasks={"dp": ("pick-place-v3", "shelf-place-v3")},
-    method_seeds={"dp": (0,)},  # DP's ResNet-18 run is ~4x a GeoDiff run (TABLE3_SIZING)
+    method_seeds={"dp": (0,)},  # a DP ResNet-18 run takes ~9x the CPU time of a GeoDiff run (TABLE3_SIZING)
     demos=10,
     batch_size=64,
     steps=2000,  # 1000 steps do not learn pick-place (TABLE3_SIZING)
