@@ -192,7 +192,7 @@ def test_import_applies_read_patches_only_when_asked(flag, patched):
         env["GEODIFF_PATCH_DATASET_READS"] = flag
     code = ("import lerobot_geodiff\n"
             "from lerobot.datasets.dataset_reader import DatasetReader as R\n"
-            "print(getattr(R.get_item, '_geodiff_column_query_patch', False),"
-            " getattr(R._query_hf_dataset, '_geodiff_column_query_patch', False))")
+            f"print(getattr(R.get_item, {patches._PATCHED_ATTR!r}, False),"
+            f" getattr(R._query_hf_dataset, {patches._PATCHED_ATTR!r}, False))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == [str(patched)] * 2
