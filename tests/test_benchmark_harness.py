@@ -512,6 +512,25 @@ def test_table_iii_comparison_prints_both_papers_the_mean_and_where_geodiff_lose
     assert "GeoDiff loses (held-out SR below DP3-style's) on: soccer; with the intervals apart on: soccer." in text
 
 
+def test_table_ii_says_when_a_method_has_fewer_of_the_suites_tasks():
+    """Table3's DP runs on 2 of the 10 tasks: its mean is over those 2, and its cell says so."""
+    from benchmarks.harness.report import _table_ii
+
+    def overall(rate, tasks):
+        return {"tasks": tasks, "heldout_success_rate": rate, "heldout_pooled_ci95": [0.0, 0.13],
+                "demo_success_rate": 0.0, "demo_pooled_ci95": [0.0, 0.28]}
+
+    tasks = [f"task{i}-v3" for i in range(10)]
+    res = {"overall_by_suite": {"metaworld": {"geodiff": overall(0.185, 10), "dp": overall(0.025, 2)}},
+           "suite_tasks": {"metaworld": tasks}}
+    lines = _table_ii(res, tasks, {"geodiff": "GeoDiff", "dp": "DP (image)"})
+    dp = next(line for line in lines if line.startswith("| DP (image) |"))
+    geodiff = next(line for line in lines if line.startswith("| GeoDiff |"))
+    assert dp.startswith("| DP (image) | 2.5 [0-13] (2 of 10 tasks) | 0.0 [0-28] |")
+    assert geodiff.startswith("| GeoDiff | 18.5 [0-13] | 0.0 [0-28] |")
+    assert any(line.startswith("Ours: Meta-World: mean over 10 task(s)") for line in lines)
+
+
 def test_depth_profile_trains_geodiff_on_the_depth_recording(tmp_path):
     """``depth``: the quick profile's sizes; geodiff_depth trains on the same demos recorded with
     --geometry_obs=depth (no RGB) and is evaluated on env depth frames + cloud (geometry_obs=both)."""

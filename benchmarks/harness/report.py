@@ -375,9 +375,38 @@ def _table_iii_comparison(res: dict[str, Any], tasks: list[str], label: dict[str
     return lines
 
 
+def _table_ii(res: dict[str, Any], tasks: list[str], label: dict[str, str]) -> list[str]:
+    """Table II layout: per suite, each method's mean over the suite's tasks it has results on; a method with
+    results on fewer of them (a profile's ``method_tasks``) says on how many, so its mean is not read as the
+    suite's."""
+    by_suite = res.get("overall_by_suite") or {"metaworld": res["overall"]}  # older results.json: no suites
+    suite_tasks = res.get("suite_tasks") or {"metaworld": tasks}
+    suites = [s for s in by_suite if by_suite[s]]
+    head = "| Method | " + " | ".join(
+        f"{SUITES[s].label} held-out SR | {SUITES[s].label} demo-layout SR | paper: {paper.TABLE_II_COLUMN[s]}"
+        for s in suites) + " |"
+    lines = ["## Overall success rate (Table II layout)", "", head, "|---" * (1 + 3 * len(suites)) + "|"]
+    for m in MAIN_METHODS:
+        if not any(m in by_suite[s] for s in suites):
+            continue
+        cells = []
+        for s in suites:
+            o = by_suite[s].get(m)
+            n_tasks = len(suite_tasks[s])
+            fewer = f" ({o['tasks']} of {n_tasks} tasks)" if o and o.get("tasks", n_tasks) < n_tasks else ""
+            cells += [f"{_pct(o['heldout_success_rate'])}{_ci(o['heldout_pooled_ci95'])}{fewer}" if o else "-",
+                      f"{_pct(o['demo_success_rate'])}{_ci(o['demo_pooled_ci95'])}" if o else "-",
+                      str(paper.TABLE_II[m][paper.TABLE_II_COLUMN[s]])]
+        lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
+    notes = [f"{SUITES[s].label}: mean over {len(suite_tasks[s])} task(s) "
+             f"({', '.join(_short_task(t) for t in suite_tasks[s])})" for s in suites]
+    return lines + ["", "Ours: " + "; ".join(notes) + ". The paper averages all 50 Meta-World tasks and the 3 Adroit "
+                    "tasks.", ""]
+
+
 def render_markdown(res: dict[str, Any]) -> str:
     prof = res["profile"]
-    results, overall = res["results"], res["overall"]
+    results = res["results"]
     tasks = [t for t in prof["tasks"] if any(t in results.get(m, {}) for m in results)]
     present = [m for m in res["methods"]]
     label = {k: v["label"] for k, v in res["methods"].items()}
@@ -406,28 +435,7 @@ def render_markdown(res: dict[str, Any]) -> str:
                   "held-out evaluations are here**; every mean below is over what is here. Not yet run: "
                   + "; ".join(f"{label.get(k, k)}: {', '.join(v)}" for k, v in by_method.items()) + ".", ""]
 
-    # Table II: one column group per benchmark suite (older results.json files have no suites)
-    by_suite = res.get("overall_by_suite") or {"metaworld": overall}
-    suite_tasks = res.get("suite_tasks") or {"metaworld": tasks}
-    suites = [s for s in by_suite if by_suite[s]]
-    head = "| Method | " + " | ".join(
-        f"{SUITES[s].label} held-out SR | {SUITES[s].label} demo-layout SR | paper: {paper.TABLE_II_COLUMN[s]}"
-        for s in suites) + " |"
-    lines += ["## Overall success rate (Table II layout)", "", head, "|---" * (1 + 3 * len(suites)) + "|"]
-    for m in MAIN_METHODS:
-        if not any(m in by_suite[s] for s in suites):
-            continue
-        cells = []
-        for s in suites:
-            o = by_suite[s].get(m)
-            cells += [f"{_pct(o['heldout_success_rate'])}{_ci(o['heldout_pooled_ci95'])}" if o else "-",
-                      f"{_pct(o['demo_success_rate'])}{_ci(o['demo_pooled_ci95'])}" if o else "-",
-                      str(paper.TABLE_II[m][paper.TABLE_II_COLUMN[s]])]
-        lines.append(f"| {label[m]} | " + " | ".join(cells) + " |")
-    notes = [f"{SUITES[s].label}: mean over {len(suite_tasks[s])} task(s) "
-             f"({', '.join(_short_task(t) for t in suite_tasks[s])})" for s in suites]
-    lines += ["", "Ours: " + "; ".join(notes) + ". The paper averages all 50 Meta-World tasks and the 3 Adroit "
-              "tasks.", ""]
+    lines += _table_ii(res, tasks, label)
 
     # Table III
     main = [m for m in MAIN_METHODS if m in results]
