@@ -427,8 +427,9 @@ and 1) to say whether 2000 is where success stops improving.
   run, 24 runs ~5.2 h. DP's ResNet-18 run (measured 2026-12-17, commit 4cc7394, pick-place, alone
   with torch's 2 threads): 6094 s wall, 10726 CPU-s, update ~3 s a step (2.1-2.4 s in-process on
   an idle machine; 4.8-5.3 s with one thread), data 0.03 s a step with the dataset-read patches
-  the harness asks for (4.9 s without them); its evaluation (20 + 5 episodes) 11 min. Two runs
-  ~3.8 h one after the other; side by side with one thread each they would not be faster.
+  the harness asks for (4.9 s without them); its evaluation (20 + 5 episodes) 11 min. Shelf-place
+  (commit 1fa6406, alone, 2 threads): 4173 s wall, 7583 CPU-s (1.8-2.9 s a step), evaluation 7.5 min.
+  Two runs ~3 h one after the other; side by side with one thread each they would not be faster.
 - evaluation: 20 held-out + 5 demo-layout episodes of Meta-World's 500 steps per (method, task,
   seed), 20-24 ms a step all-in (cloud render + decisions every 8 steps), a failed episode ~10 s:
   <= 4.5 min per (method, task, seed), 26 ~ 1.9 CPU-h, ~1 h with 2 jobs in parallel; the
@@ -461,8 +462,8 @@ whose runs and evaluations are all in the records does nothing::
     # ... one such part per task: shelf-place, pick-out-of-hole, sweep-into, handle-pull, push-wall,
     #     stick-pull, hand-insert, soccer, bin-picking (~28 min each on the 2-core machine, trainings side by side)
     python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3,shelf-place-v3 --methods geodiff,dp3 --seeds 1
-    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3 --methods dp --seeds 0    # ~1.9 h
-    python benchmarks/run_benchmark.py --profile table3 R --tasks shelf-place-v3 --methods dp --seeds 0   # ~1.9 h
+    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3 --methods dp --seeds 0    # ~1.5-1.9 h
+    python benchmarks/run_benchmark.py --profile table3 R --tasks shelf-place-v3 --methods dp --seeds 0   # ~1.5-1.9 h
     python benchmarks/run_benchmark.py --profile table3 R --stages report   # the table over every part
 """
 
