@@ -462,8 +462,8 @@ whose runs and evaluations are all in the records does nothing::
     # ... one such part per task: shelf-place, pick-out-of-hole, sweep-into, handle-pull, push-wall,
     #     stick-pull, hand-insert, soccer, bin-picking (~28 min each on the 2-core machine, trainings side by side)
     python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3,shelf-place-v3 --methods geodiff,dp3 --seeds 1
-    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3 --methods dp --seeds 0    # ~1.5-1.9 h
-    python benchmarks/run_benchmark.py --profile table3 R --tasks shelf-place-v3 --methods dp --seeds 0   # ~1.5-1.9 h
+    python benchmarks/run_benchmark.py --profile table3 R --tasks pick-place-v3 --methods dp --seeds 0    # ~1.9 h (measured: 6094 s training + 11 min evaluation)
+    python benchmarks/run_benchmark.py --profile table3 R --tasks shelf-place-v3 --methods dp --seeds 0   # ~1.3 h (measured: 4620 s for the part)
     python benchmarks/run_benchmark.py --profile table3 R --stages report   # the table over every part
 """
 
