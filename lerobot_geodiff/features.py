@@ -6,7 +6,9 @@ record the same keys, and the policy reads them.
 """
 
 OBS_POINTCLOUD = "observation.pointcloud"
-# 1.0 where a cloud point lies on the robot itself (the env's self-filter, envs/robot_body.py).
+# (B, [S,] P) 0/1: 1 where a cloud point lies on the robot itself, from the env's self-filter (its
+# own geoms at its joint state, envs/robot_body.py); datasets store it per frame. Not obstacles
+# (geometry.obstacle_mask).
 OBS_POINTCLOUD_ROBOT_MASK = "observation.pointcloud_robot_mask"
 # The geometric feature vector of eq. 2 (geometry.geometric_feature_vector).
 OBS_GEOMETRY = "observation.geometry"

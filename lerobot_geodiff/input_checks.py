@@ -23,6 +23,8 @@ from torch import Tensor
 
 from lerobot.utils.constants import OBS_STATE
 
+from lerobot_geodiff.features import OBS_POINTCLOUD_ROBOT_MASK
+
 
 class GeodiffInputError(ValueError):
     """An observation the GeoDiff policy refuses (wrong shape, missing or non-finite feature)."""
@@ -142,15 +144,13 @@ def check_policy_observation(batch: dict[str, Any], config, *, stacked: bool) ->
                 f"`{geo_key}` is not finite in batch rows {_rows(~torch.isfinite(geo))}; the preprocessor's "
                 "features are always finite: recompute them with the policy's preprocessor."
             )
-    from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY
-
-    if ROBOT_MASK_KEY in batch:
-        mask_shape = _shape(batch[ROBOT_MASK_KEY])
+    if OBS_POINTCLOUD_ROBOT_MASK in batch:
+        mask_shape = _shape(batch[OBS_POINTCLOUD_ROBOT_MASK])
         want = tuple(cloud.shape[:-1])
-        mask = batch[ROBOT_MASK_KEY]
+        mask = batch[OBS_POINTCLOUD_ROBOT_MASK]
         if mask_shape != want or not ((mask == 0) | (mask == 1)).all():
             raise GeodiffInputError(
-                f"`{ROBOT_MASK_KEY}` has shape {mask_shape}; expected {want} with 0/1 (or bool) entries "
+                f"`{OBS_POINTCLOUD_ROBOT_MASK}` has shape {mask_shape}; expected {want} with 0/1 (or bool) entries "
                 "(the env's robot self-filter, one entry per cloud point)."
             )
     return bsize

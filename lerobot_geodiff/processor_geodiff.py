@@ -43,9 +43,7 @@ from lerobot_geodiff.configuration_geodiff import GEOMETRY_CONFIG_FIELDS, Geodif
 from lerobot_geodiff.features import OBS_GEOMETRY, OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
 from lerobot_geodiff.input_checks import GeodiffInputError, check_pointcloud_shape
 
-# (B, [S,] P) 0/1, the robot's own points in the cloud, from the env's self-filter (its own geoms
-# at its joint state, ``envs.robot_body``); datasets store it per frame. Not obstacles
-# (``geometry.obstacle_mask``).
+# The name modeling_geodiff.py imports until it reads features.OBS_POINTCLOUD_ROBOT_MASK itself.
 ROBOT_MASK_KEY = OBS_POINTCLOUD_ROBOT_MASK
 
 
@@ -184,7 +182,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
         ])
         observation = dict(observation)
         if self.pointcloud_key in observation:
-            observation.pop(ROBOT_MASK_KEY, None)
+            observation.pop(OBS_POINTCLOUD_ROBOT_MASK, None)
             observation.pop(self.geometry_key, None)
         observation[self.pointcloud_key] = torch.from_numpy(clouds).reshape(*lead, self.num_points, 3).to(device or "cpu")
         return observation
@@ -415,7 +413,7 @@ def make_geodiff_pre_post_processors(
 ]:
     """Builds GeoDiff's pipelines (see the module docstring for the step order)."""
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    metric_keys = {config.pointcloud_key, config.geometry_key, ROBOT_MASK_KEY, *config.depth_keys}
+    metric_keys = {config.pointcloud_key, config.geometry_key, OBS_POINTCLOUD_ROBOT_MASK, *config.depth_keys}
     steps.normalize = NormalizerProcessorStep(
         features={k: v for k, v in {**config.input_features, **config.output_features}.items() if k not in metric_keys},
         norm_map=config.normalization_mapping,

@@ -13,9 +13,10 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.features import OBS_POINTCLOUD_ROBOT_MASK
 from lerobot_geodiff.geometry import GeometryParams, geometric_feature_vector
 from lerobot_geodiff.modeling_geodiff import GeodiffPolicy, HashedTextEmbedding
-from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY, make_geodiff_pre_post_processors
+from lerobot_geodiff.processor_geodiff import make_geodiff_pre_post_processors
 
 from .conftest import make_config, make_stats, synthetic_scene
 
@@ -306,8 +307,8 @@ def test_select_action_computes_geometry_from_the_cloud(rng):
     assert torch.allclose(processed["observation.geometry"], batch["observation.geometry"][:, -1])
     # The env's robot mask passes through un-normalized (0/1), for the obstacle field.
     robot = (torch.rand(2, cfg.pointcloud_num_points, generator=torch.Generator().manual_seed(0)) > 0.5).float()
-    processed = pre({**_observation(batch), ROBOT_MASK_KEY: robot})
-    assert torch.equal(processed[ROBOT_MASK_KEY], robot)
+    processed = pre({**_observation(batch), OBS_POINTCLOUD_ROBOT_MASK: robot})
+    assert torch.equal(processed[OBS_POINTCLOUD_ROBOT_MASK], robot)
     for _ in range(cfg.n_action_steps + 1):
         action = post(policy.select_action(pre(_observation(batch))))
         assert action.shape == (2, 4) and torch.isfinite(action).all()
@@ -324,7 +325,7 @@ def test_robot_points_are_not_obstacles_and_a_wall_beside_the_gripper_is(rng):
     cloud[0, :, -16:-8] = ee + torch.tensor([0.03, 0.0, -0.045])
     robot = torch.zeros(1, cfg.n_obs_steps, cfg.pointcloud_num_points)
     robot[:, :, -8:] = 1.0
-    scene = policy.diffusion.scene_physics({**batch, "observation.pointcloud": cloud, ROBOT_MASK_KEY: robot})
+    scene = policy.diffusion.scene_physics({**batch, "observation.pointcloud": cloud, OBS_POINTCLOUD_ROBOT_MASK: robot})
     assert not scene.obstacle_mask[0, -8:].any()
     assert scene.obstacle_mask[0, -16:-8].all()
     # The fingertips (grasp point) 3 cm from the wall are clear; moving them 3 cm into it collides.
