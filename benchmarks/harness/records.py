@@ -23,7 +23,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from benchmarks.harness.runner import checkpoint_dir, read_json
+from benchmarks.harness.jsonio import read_json
+from benchmarks.harness.runner import checkpoint_dir
 from lerobot_geodiff.data.generator import WORK_SUFFIX
 
 PATTERNS = (

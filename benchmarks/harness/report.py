@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
-import platform
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -22,9 +20,10 @@ from typing import Any
 import numpy as np
 
 from benchmarks.harness import paper
+from benchmarks.harness.jsonio import read_json
 from benchmarks.harness.methods import ABLATION_METHODS, MAIN_METHODS, METHODS, PHYSICS_METHODS, REPO_ROOT, Method
 from benchmarks.harness.profiles import Profile
-from benchmarks.harness.runner import git_info, read_json
+from benchmarks.harness.provenance import git_info, machine_info
 from benchmarks.harness.suites import SUITES, suite_for_task
 from lerobot_geodiff.dataset_meta import write_json_atomic
 from lerobot_geodiff.evaluation import expert_chunk_smoothness, summarize, wilson_interval
@@ -74,34 +73,6 @@ def _short_task(task: str) -> str:
     return task.removesuffix("-v3")
 
 
-def machine_info() -> dict[str, Any]:
-    import torch
-
-    info = {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "load_avg_at_report": os.getloadavg()[0],
-    }
-    try:
-        import lerobot
-
-        info["lerobot"] = getattr(lerobot, "__version__", None)
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        if names:
-            info["cpu_model"] = names[0]
-    except OSError:
-        pass
-    return info
-
-
 EXPERT_REFERENCE_FILE = "meta/expert_smoothness.json"  # a record (benchmarks.harness.records)
 
 
@@ -132,13 +103,6 @@ def expert_reference(dataset, chunk_steps: int = 8) -> dict[str, Any] | None:
     result = expert_chunk_smoothness(paths, chunk_steps, dataset.sigma_s)
     write_json_atomic(path, {**cache, key: result})
     return result
-
-
-def _load_config(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
 
 
 def build_results(profile: Profile, output: Path, methods: list[Method], datasets: dict, records: dict,
@@ -241,8 +205,8 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
         final = run.checkpoint(record["steps"])
         runs.append({
             "method": key, "task": task, "seed": seed, "run_dir": str(run.run_dir), "train": record,
-            "policy_config": _load_config(final / "config.json"),
-            "train_config": _load_config(final / "train_config.json"),
+            "policy_config": read_json(final / "config.json"),
+            "train_config": read_json(final / "train_config.json"),
         })
 
     evaluations = []

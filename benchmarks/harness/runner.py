@@ -41,8 +41,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from benchmarks.harness.jsonio import read_json
 from benchmarks.harness.methods import METHODS, REPO_ROOT, Method, get_methods, trained_methods
 from benchmarks.harness.profiles import Profile
+from benchmarks.harness.provenance import git_info
 from benchmarks.harness.suites import Suite, check_tasks, suite_for_task
 from lerobot_geodiff.data.cli import cli_value  # the one draccus flag format (dataset CLIs, lerobot-train)
 from lerobot_geodiff.data.generator import WORK_SUFFIX
@@ -128,24 +130,6 @@ def log_tail(path: Path, chars: int = 4000) -> str:
         return path.read_text(errors="replace")[-chars:]
     except OSError:
         return ""
-
-
-def read_json(path: Path) -> Any | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def git_info() -> dict[str, Any]:
-    """This checkout's commit and how many files differ from it (the provenance of a run or report)."""
-    def git(*args):
-        try:
-            return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return None
-
-    return {"commit": git("rev-parse", "HEAD"), "dirty_files": len((git("status", "--porcelain") or "").splitlines())}
 
 
 class BenchmarkError(RuntimeError):
