@@ -29,6 +29,12 @@ GEOMETRY_CONFIG_FIELDS = {
 }
 
 
+# What eqs. 10 and 17 check at every step of an end-effector action chunk (joint actions always use
+# the hand's forward-kinematics sites): the Sawyer gripper's boxes (lerobot_geodiff.gripper_model)
+# or the hand and grasp points only.
+COLLISION_BODIES = ("sawyer_gripper", "grasp_points")
+
+
 def check_ee_source(ee_from: str, urdf_path: str | None, joint_slice: Any) -> None:
     """Raise ValueError naming the field unless the end-effector source is complete."""
     if ee_from not in ("state", "kinematics"):
@@ -141,11 +147,17 @@ class GeodiffConfig(DiffusionConfig):
             the end-effector are the gripper, not obstacles (``geometry.obstacle_mask``).
         target_exclusion_margin: cloud points within target radius + this margin of c_target are
             not obstacles (the target is meant to be touched).
-        guidance_scale: beyond the paper: at every DDIM step the predicted clean trajectory moves
-            down the gradient of the collision and goal terms (``GeodiffModel.guidance_cost``),
-            its most affected entry by ``guidance_scale`` normalized action units (0.1 = 1 mm per
-            Meta-World step per DDIM step), before the candidates are scored; 0 = plain
-            best-of-N (the paper).
+        guidance_scale: beyond the paper: at every DDIM step but the last the predicted clean
+            trajectory moves by -guidance_scale * grad / max(1, peak |grad|) of the collision and
+            goal terms (``GeodiffModel.guidance_cost``): proportional to the gradient, capped at
+            ``guidance_scale`` normalized action units an entry (0.1 = 1 mm per Meta-World step per
+            DDIM step), before the candidates are scored; 0 = plain best-of-N (the paper).
+        collision_body: what eq. 10 / 17 check at every step of an end-effector chunk:
+            ``"sawyer_gripper"``: the hand base, claws and pads as boxes
+            (``lerobot_geodiff.gripper_model``, from Meta-World's MJCF), fingers opened by the
+            candidate's gripper channel; ``"grasp_points"``: the hand and grasp points only (the
+            model before issue 26, for other robots). Joint actions (Adroit) check the palm and
+            the five fingertips (forward kinematics) whatever this says.
 
     Action space (physics runs on end-effector positions, eq. 3):
         action_space: ``"ee_delta"`` (Meta-World: mocap moves ``action_position_scale`` metres
@@ -260,6 +272,7 @@ class GeodiffConfig(DiffusionConfig):
     gripper_exclusion_radius: float = 0.08
     target_exclusion_margin: float = 0.02
     guidance_scale: float = 0.0
+    collision_body: str = "sawyer_gripper"
 
     # Action space.
     action_space: str = "ee_delta"
@@ -309,6 +322,8 @@ class GeodiffConfig(DiffusionConfig):
                      "max_clusters", "gripper_exclusion_radius", "target_exclusion_margin",
                      "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision", "guidance_scale"):
             non_negative(name)
+        if self.collision_body not in COLLISION_BODIES:
+            raise ValueError(f"`collision_body` must be one of {COLLISION_BODIES}, got {self.collision_body!r}.")
         if self.physics_loss_units not in ("normalized", "metres"):
             raise ValueError(f"`physics_loss_units` must be 'normalized' or 'metres', got {self.physics_loss_units!r}.")
         if not 1 <= self.pointcloud_obs_steps <= self.n_obs_steps:

@@ -837,6 +837,121 @@ class PointCloudSDF:
             signed = torch.minimum(signed, flat[..., 2] - self.floor_z)
         return signed.reshape(out_shape)
 
+    def box_distance(self, centres: torch.Tensor, halves: torch.Tensor) -> torch.Tensor:
+        """Signed clearance of a body made of axis-aligned boxes (eq. 10 / 17 over the whole body):
+        (B, ..., K, 3) box centres and half sizes (broadcastable) -> (B, ...) (batched field) or
+        (..., K, 3) -> (...) (unbatched).
+
+        D = min over boxes k and obstacle points m of dist(p_m, box_k) - r, with dist the exact
+        point-box distance (||max(|p - c| - h, 0)|| outside, max(|p - c| - h) <= 0 inside); the
+        soft min of ``smoothing`` applies over boxes and points together. ``floor_z``: the lowest
+        box face against the half-space. Memory O(B * Q * K * M * 3) for Q box sets per field.
+        """
+        if centres.shape[-1] != 3 or centres.ndim < 2:
+            raise ValueError(f"box centres must have shape (..., K, 3), got {tuple(centres.shape)}")
+        halves = halves.to(centres.dtype).expand(centres.shape)
+        num_fields = self.points.shape[0]
+        out_shape = centres.shape[:-2]
+        if self.batched:
+            if centres.ndim < 3 or centres.shape[0] != num_fields:
+                raise ValueError(f"batched SDF with B={num_fields} needs boxes (B, ..., K, 3), got {tuple(centres.shape)}")
+            lead = (num_fields, -1)
+        else:
+            lead = (1, -1)
+        num_boxes = centres.shape[-2]
+        flat_c = centres.reshape(*lead, num_boxes, 3)  # (B, Q, K, 3)
+        flat_h = halves.reshape(*lead, num_boxes, 3)
+        points = self.points.to(device=centres.device, dtype=centres.dtype)  # (B, M, 3)
+        valid = self.valid.to(centres.device)
+        excess = (points[:, None, None] - flat_c[:, :, :, None]).abs() - flat_h[:, :, :, None]  # (B, Q, K, M, 3)
+        outside = torch.linalg.vector_norm(excess.clamp_min(0.0), dim=-1)
+        inside = excess.amax(dim=-1).clamp_max(0.0)
+        distances = outside + inside  # (B, Q, K, M)
+        far = 1e6
+        distances = torch.where(valid[:, None, None, :], distances, torch.full_like(distances, far))
+        distances = distances.flatten(-2)  # (B, Q, K*M)
+        if self.smoothing > 0:
+            nearest = -self.smoothing * torch.logsumexp(-distances / self.smoothing, dim=-1)
+        else:
+            nearest = distances.min(dim=-1).values
+        signed = nearest - self.radius
+        has_obstacle = self.has_obstacle.to(centres.device).unsqueeze(1)
+        signed = torch.where(has_obstacle, signed, torch.full_like(signed, EMPTY_SDF_DISTANCE))
+        if self.floor_z is not None:
+            bottom = (flat_c[..., 2] - flat_h[..., 2]).amin(dim=-1)
+            signed = torch.minimum(signed, bottom - self.floor_z)
+        return signed.reshape(out_shape)
+
+
+# The held or touched object (:func:`obstacle_mask`): the target is in the hand when c_target lies
+# within IN_HAND_DISTANCE (m) of the grasp point. The object's visible residue is then the non-robot
+# points out to its extent R about the grasp point: every point within IN_HAND_DISTANCE, and outward
+# from there every point less than HELD_RADIAL_GAP (m) farther out than one already in, up to
+# ``max_target_radius``. A carried puck leaves 1-4 rim points 2-3.5 cm out (its middle is masked
+# with the pads); a wall 3 cm beside the fingers starts >= 2 cm beyond them, past the gap. A radial
+# gap, not a chain of links: a fixture sampled sparser than the link (the clouds' median nearest
+# neighbour is 1.3-1.9 cm) would break into free pieces.
+IN_HAND_DISTANCE = 0.03
+HELD_RADIAL_GAP = 0.015
+
+
+def in_hand(target_centroid: torch.Tensor, grasp_point: torch.Tensor, distance: float = IN_HAND_DISTANCE) -> torch.Tensor:
+    """(B,) bool: the target is held or touched, ||c_target - grasp point|| <= ``distance`` (B, 3) each.
+
+    The held rule's target (:func:`choose_target`, kind "held") is the grasp point itself (0 m)."""
+    return torch.linalg.vector_norm(target_centroid - grasp_point, dim=-1) <= distance
+
+
+def phase_goal(
+    target: torch.Tensor,
+    target_valid: torch.Tensor,
+    grasp_point: torch.Tensor,
+    given_goal: torch.Tensor | None = None,
+    *,
+    distance: float = IN_HAND_DISTANCE,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The goal point of G (eq. 9) and L_goal (eq. 16) in the current phase: (B, 3) goal, (B,) active.
+
+    - Reaching (c_target (B, 3) not within ``distance`` of the (B, 3) grasp point): c_target,
+      active where ``target_valid`` (B,) (a cluster or fixture part, not a fallback point).
+    - Holding or touching (c_target within ``distance``: :func:`in_hand`): the object is already in
+      the hand, and eq. 9 would pull the chunk to where it is (the candidate that moves least won
+      53 % of such decisions). The goal is ``given_goal`` (B, 3) where its row is finite (a place
+      goal the policy is given; none is yet), else the term is off (active False, goal = c_target).
+
+    Never the object already held. Eq. 9 names one c_target for every phase; this is the deviation.
+    """
+    holding = in_hand(target, grasp_point, distance)
+    active = (target_valid > 0.5) & ~holding
+    goal = target
+    if given_goal is not None:
+        if tuple(given_goal.shape) != tuple(target.shape):
+            raise ValueError(f"given_goal must have shape {tuple(target.shape)}, got {tuple(given_goal.shape)}")
+        given = torch.isfinite(given_goal).all(dim=-1) & holding
+        goal = torch.where(given.unsqueeze(-1), given_goal.to(target.dtype), target)
+        active = active | given
+    return goal, active
+
+
+def held_object_mask(
+    points: torch.Tensor, candidates: torch.Tensor, grasp_point: torch.Tensor, radius: float,
+    core: float = IN_HAND_DISTANCE, gap: float = HELD_RADIAL_GAP,
+) -> torch.Tensor:
+    """(B, P) bool: the points of the object in the hand (rule at :data:`IN_HAND_DISTANCE`):
+    ``candidates`` (B, P) bool (finite, not the robot's) within the extent R of (B, 3)
+    ``grasp_point``: R starts at ``core`` and grows to any candidate distance <= R + ``gap``,
+    never beyond ``radius``."""
+    distance = torch.linalg.vector_norm(points - grasp_point.unsqueeze(1), dim=-1)
+    distance = torch.where(candidates & (distance <= radius), distance, torch.full_like(distance, torch.inf))
+    extent = torch.full(distance.shape[:1], min(core, radius), dtype=distance.dtype, device=distance.device)
+    while True:
+        reach = torch.where(distance <= (extent + gap).unsqueeze(1), distance, torch.zeros_like(distance))
+        grown = torch.maximum(extent, reach.amax(dim=1))
+        if torch.equal(grown, extent):
+            break
+        extent = grown
+    return distance <= extent.unsqueeze(1)
+
 
 def obstacle_mask(
     points: torch.Tensor,
@@ -847,6 +962,8 @@ def obstacle_mask(
     robot_mask: torch.Tensor | None = None,
     ee_position: torch.Tensor | None = None,
     ee_radius: float = 0.0,
+    grasp_offset: tuple[float, float, float] | torch.Tensor | None = None,
+    held_radius: float | None = None,
 ) -> torch.Tensor:
     """(B, P) bool, True = obstacle point: the one obstacle model of selection (eq. 10), the
     collision loss (eq. 17) and the evaluator's model-based collision rate.
@@ -864,6 +981,15 @@ def obstacle_mask(
       holds for the fallbacks too (``target_valid`` = 0, radius 0): a grasp-point target marks
       the object held or touched between the fingertips (it left the clusters with the gripper),
       which the candidates all start in; a nearest-point target is the point approached.
+    - the held or touched object, whole: when c_target lies within :data:`IN_HAND_DISTANCE` (3 cm)
+      of the grasp point ``ee_position + grasp_offset`` (default ``GeometryParams().grasp_offset``),
+      the non-robot points within ``held_radius`` (default ``GeometryParams().max_target_radius``,
+      8 cm, the largest target) of the grasp point out to the object's extent
+      (:func:`held_object_mask`, radial-gap rule at :data:`IN_HAND_DISTANCE`). The residue of a
+      carried puck (rim points 2-3.5 cm from the grasp point, the rest masked with the pads) is
+      free; a wall 3 cm beside the fingers is not. Needs ``ee_position``; ``held_radius=0`` turns
+      the rule off. A fixture radially continuous with the held object (no 1.5 cm gap) is freed
+      with it, out to 8 cm.
 
     The table is not in the cloud (the env cuts it) and is not an obstacle here: grasps touch it.
     Pass ``floor_z`` to :class:`PointCloudSDF` to treat it as a half-space instead.
@@ -890,4 +1016,18 @@ def obstacle_mask(
             raise ValueError(f"ee_position must have shape {(batch, 3)}, got {tuple(ee_position.shape)}")
         near_gripper = torch.linalg.vector_norm(points - ee_position.unsqueeze(1), dim=-1) <= ee_radius
         obstacle = obstacle & ~near_gripper
+    if ee_position is not None:
+        if tuple(ee_position.shape) != (batch, 3):
+            raise ValueError(f"ee_position must have shape {(batch, 3)}, got {tuple(ee_position.shape)}")
+        defaults = GeometryParams()
+        radius = defaults.max_target_radius if held_radius is None else float(held_radius)
+        offset = torch.as_tensor(defaults.grasp_offset if grasp_offset is None else grasp_offset,
+                                 dtype=points.dtype, device=points.device)
+        grasp_point = ee_position.to(points.dtype) + offset
+        rows = in_hand(target_centroid.to(points.dtype), grasp_point)
+        if radius > 0 and rows.any():
+            index = rows.nonzero().squeeze(1)
+            held = held_object_mask(points[index], obstacle[index], grasp_point[index], radius)
+            obstacle = obstacle.clone()
+            obstacle[index] = obstacle[index] & ~held
     return obstacle

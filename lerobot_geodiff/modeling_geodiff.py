@@ -44,7 +44,7 @@ from lerobot.policies.diffusion.modeling_diffusion import (
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_geodiff import geometry, physics
+from lerobot_geodiff import geometry, gripper_model, physics
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
 from lerobot_geodiff.patches import patch_dataset_reads
@@ -191,6 +191,10 @@ class GeodiffModel(DiffusionModel):
             from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
 
             self.joint_kinematics = AdroitForwardKinematics(config.kinematics_task)
+            # The collision body of a joint-space hand: its palm and five fingertips (FK sites).
+            from lerobot_geodiff.adroit_kinematics import FINGERTIP_SITES, PALM_SITE
+
+            self.collision_kinematics = AdroitForwardKinematics(config.kinematics_task, sites=(PALM_SITE, *FINGERTIP_SITES))
 
         self.register_buffer("pointcloud_low", torch.full((3,), -1.0))
         self.register_buffer("pointcloud_high", torch.full((3,), 1.0))
@@ -304,8 +308,10 @@ class GeodiffModel(DiffusionModel):
 
         Obstacles are ``geometry.obstacle_mask`` of the current cloud: every point but the robot's
         own (``observation.pointcloud_robot_mask``, the env's self-filter; without it the
-        documented fallback is a ball of ``gripper_exclusion_radius`` about the end-effector) and
-        the target's.
+        documented fallback is a ball of ``gripper_exclusion_radius`` about the end-effector), the
+        target's and, while the target is in the hand, the whole held object's. The goal of G and
+        L_goal (eqs. 9, 16) is ``geometry.phase_goal`` with :meth:`place_goal`: c_target while
+        reaching, off while holding or touching (no place goal is given yet).
         """
         cfg = self.config
         parts = geometry.split_geometric_features(self._current(batch, cfg.geometry_key), cfg.max_clusters)
@@ -327,11 +333,51 @@ class GeodiffModel(DiffusionModel):
             robot_mask=robot_mask,
             ee_position=parts["ee_position"],
             ee_radius=cfg.gripper_exclusion_radius,
+            grasp_offset=self.goal_point_offset(points),
+            held_radius=cfg.max_target_radius,
+        )
+        offset = self.goal_point_offset(points)
+        goal, goal_active = geometry.phase_goal(
+            parts["target"], target_valid, parts["ee_position"] + offset, self.place_goal(batch)
         )
         return Scene(
             parts["target"], target_valid, parts["ee_position"], points, mask, cfg.sdf_point_radius,
-            self.goal_point_offset(points),
+            offset, goal, goal_active, self.collision_body,
         )
+
+    def place_goal(self, batch: dict[str, Any]) -> Tensor | None:
+        """(B, 3) goal point while the object is in the hand (rows of NaN: none), or None.
+
+        The hook for a place-goal observation feature (a later issue); no policy input carries one
+        yet, so the goal terms are off while holding (``geometry.phase_goal``)."""
+        return None
+
+    @property
+    def collision_body(self) -> str:
+        """What eq. 10 / 17 check at every step: "fk_sites" (joint actions: palm and fingertips),
+        else ``config.collision_body`` ("sawyer_gripper" boxes or the "grasp_points")."""
+        return "fk_sites" if self.joint_kinematics is not None else self.config.collision_body
+
+    def future_raw_actions(self, normalized_actions: Tensor) -> Tensor:
+        """(..., H, A) normalized -> (..., T, A) raw actions from the current step on."""
+        return self.unnormalize_actions(normalized_actions[..., self.config.n_obs_steps - 1 :, :])
+
+    def body_clearance(self, normalized_actions: Tensor, positions: Tensor, scene: Scene) -> Tensor:
+        """Signed clearance D of the robot's collision body at each step (eqs. 10, 17): (B, ..., H, A)
+        normalized actions and their (B, ..., T, 3) end-effector positions -> (B, ..., T).
+
+        "sawyer_gripper": ``gripper_model`` boxes (hand base, claws, pads) at the hand position,
+        the fingers opened by the candidate's gripper channel (``opening_from_commands``);
+        "grasp_points": the hand and the grasp point; "fk_sites": Adroit's palm and five fingertips
+        by forward kinematics. One function for selection, L_col and guidance."""
+        body = self.collision_body
+        if body == "fk_sites":
+            sites = self.collision_kinematics.site_positions(self.future_raw_actions(normalized_actions))
+            return scene.sdf(sites).amin(dim=-1)
+        openings = None
+        if body == "sawyer_gripper" and normalized_actions.shape[-1] >= 4:
+            openings = gripper_model.opening_from_commands(self.future_raw_actions(normalized_actions)[..., 3])
+        return scene.gripper_sdf(positions, openings)
 
     def goal_point_offset(self, like: Tensor) -> Tensor:
         """(3,) offset from the scored end-effector position to the grasp point (eqs. 9, 16).
@@ -347,7 +393,7 @@ class GeodiffModel(DiffusionModel):
     def future_positions(self, normalized_actions: Tensor, ee_position: Tensor) -> Tensor:
         """(..., H, A) normalized actions -> (..., T, 3) end-effector positions in metres (eq. 3)."""
         cfg = self.config
-        future = self.unnormalize_actions(normalized_actions[..., cfg.n_obs_steps - 1 :, :])
+        future = self.future_raw_actions(normalized_actions)
         if self.joint_kinematics is not None:
             # Absolute joint targets -> palm positions of the commanded configuration.
             return self.joint_kinematics.positions(future)
@@ -420,7 +466,8 @@ class GeodiffModel(DiffusionModel):
             weight = weight * (~batch["action_is_pad"][:, cfg.n_obs_steps - 1 :].any(-1)).to(weight.dtype)
         scene = self.scene_physics(batch)
         positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
-        terms["loss_cont"], terms["loss_goal"], terms["loss_col"] = self.physics_terms(positions, scene, weight)
+        clearance = self.body_clearance(clean, positions, scene)
+        terms["loss_cont"], terms["loss_goal"], terms["loss_col"] = self.physics_terms(positions, scene, weight, clearance)
         return terms
 
     def loss_scales(self) -> tuple[float, float, float]:
@@ -433,17 +480,22 @@ class GeodiffModel(DiffusionModel):
             return 1.0, 1.0, 1.0
         return (cfg.sigma_s or 1.0), (cfg.d_max or 1.0), cfg.sdf_point_radius
 
-    def physics_terms(self, positions: Tensor, scene: Scene, weight: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    def physics_terms(
+        self, positions: Tensor, scene: Scene, weight: Tensor | None, clearance: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """L_cont, L_goal, L_col (eqs. 15-17) of (B, T, 3) end-effector positions, in the units of
-        :meth:`loss_scales`; L_goal at the grasp point, L_col at the hand and the grasp point."""
+        :meth:`loss_scales`; L_goal at the grasp point toward the phase goal (``scene.goal``, rows
+        with ``goal_active``), L_col on ``clearance`` (B, T) (:meth:`body_clearance`; None: the
+        scene's body with open fingers)."""
         smooth_unit, goal_unit, col_unit = self.loss_scales()
         grasp = positions + scene.grasp_offset
         loss_cont = physics.continuity_loss(positions / smooth_unit, weight=weight)  # eq. 15
-        goal_weight = None if weight is None else weight * scene.target_valid.to(weight.dtype)
-        if goal_weight is None:
-            goal_weight = scene.target_valid.to(positions.dtype)
-        loss_goal = physics.goal_loss(grasp / goal_unit, scene.target / goal_unit, weight=goal_weight)  # eq. 16
-        loss_col = physics.collision_loss(scene.gripper_sdf(positions) / col_unit, weight=weight)  # eq. 17
+        active = scene.goal_active.to(positions.dtype)
+        goal_weight = active if weight is None else weight * active
+        loss_goal = physics.goal_loss(grasp / goal_unit, scene.goal / goal_unit, weight=goal_weight)  # eq. 16
+        if clearance is None:
+            clearance = scene.gripper_sdf(positions)
+        loss_col = physics.collision_loss(clearance / col_unit, weight=weight)  # eq. 17
         return loss_cont, loss_goal, loss_col
 
     # ---- inference (Algorithm 1) -------------------------------------------------------------
@@ -461,8 +513,8 @@ class GeodiffModel(DiffusionModel):
         LeRobot's ``DiffusionModel.conditional_sample`` loop, repeated here because it always
         steps ``self.noise_scheduler`` (the DDPM training schedule) and has no hook on the
         predicted clean trajectory. With ``guide`` (a :class:`Scene` with one row per sample) and
-        ``guidance_scale > 0``, every step moves the predicted clean trajectory down the gradient
-        of the collision and goal terms (:meth:`guidance_cost`) before the scheduler step.
+        ``guidance_scale > 0``, every step but the last moves the predicted clean trajectory down the
+        gradient of the collision and goal terms (:meth:`guidance_cost`) before the scheduler step.
         """
         sample = noise
         if sample is None:
@@ -479,12 +531,13 @@ class GeodiffModel(DiffusionModel):
             with torch.inference_mode(False):
                 guide = guide.clone()  # tensors autograd may save (inference tensors cannot be)
         unet = None  # resolved once per sample (the frozen-trace cache key spans every U-Net tensor)
-        for t in scheduler.timesteps:
+        last = len(scheduler.timesteps) - 1
+        for step, t in enumerate(scheduler.timesteps):
             timestep = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)
             if unet is None:
                 unet = self._sampling_unet(sample, timestep, global_cond)
             model_output = unet(sample, timestep, global_cond=global_cond)
-            if guided:
+            if guided and step < last:  # none at the last step: what is scored is the model's own x0
                 model_output = self._guided_output(model_output, sample, int(t), guide)
             sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
         return sample
@@ -525,21 +578,25 @@ class GeodiffModel(DiffusionModel):
 
     def guidance_cost(self, clean: Tensor, scene: Scene) -> Tensor:
         """Per-sample cost the guidance descends, (B, H, A) normalized actions -> (B,):
-        lambda_c * sum_t min(0, (D - margin)/r)^2 (eq. 17 with the eq. 10 margin, at the hand and
-        the grasp point) + lambda_g * (||grasp_T - c_target|| / D_max)^2 (eq. 16, valid targets)."""
+        lambda_c * sum_t min(0, (D - margin)/r)^2 (eq. 17 with the eq. 10 margin, D of
+        :meth:`body_clearance`) + lambda_g * (||grasp_T - goal|| / D_max)^2 (eq. 16 toward the
+        phase goal, ``scene.goal_active`` rows)."""
         cfg = self.config
         _, goal_unit, col_unit = self.loss_scales()
         positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
-        penetration = torch.clamp(scene.gripper_sdf(positions) - cfg.collision_margin, max=0.0) / col_unit
+        clearance = self.body_clearance(clean, positions, scene)
+        penetration = torch.clamp(clearance - cfg.collision_margin, max=0.0) / col_unit
         cost = cfg.lambda_collision * (penetration**2).sum(dim=-1)
-        end_error = (positions[:, -1] + scene.grasp_offset - scene.target) / goal_unit
-        goal = (end_error**2).sum(dim=-1) * scene.target_valid.to(cost.dtype)
+        end_error = (positions[:, -1] + scene.grasp_offset - scene.goal) / goal_unit
+        goal = (end_error**2).sum(dim=-1) * scene.goal_active.to(cost.dtype)
         return cost + cfg.lambda_goal * goal
 
     def _guided_output(self, model_output: Tensor, sample: Tensor, t: int, scene: Scene) -> Tensor:
-        """Shift the predicted clean trajectory x0 (B, H, A) against grad(cost)(x0), scaled so that
-        its largest entry moves by ``guidance_scale``, then return the model output (epsilon or x0)
-        that predicts the shifted x0 from the same x_t."""
+        """Shift the predicted clean trajectory x0 (B, H, A) by -s * grad(cost)(x0) / max(1, peak),
+        s = ``guidance_scale``, peak = the sample's largest |gradient| entry: proportional to the
+        gradient while it is below 1 (a small cost moves x0 little, zero cost not at all), capped at
+        s normalized units per entry above; then return the model output (epsilon or x0) that
+        predicts the shifted x0 from the same x_t."""
         cfg = self.config
         alpha_bar = self.alphas_cumprod[t].to(sample.dtype)
         if cfg.prediction_type == "epsilon":
@@ -550,11 +607,11 @@ class GeodiffModel(DiffusionModel):
         with torch.inference_mode(False), torch.enable_grad():
             clean = clean.clone().requires_grad_(True)
             (grad,) = torch.autograd.grad(self.guidance_cost(clean, scene).sum(), clean)
-        # A step of guidance_scale (normalized action units) on the sample's most affected entry:
-        # the collision term's gradient is ~1e3x the goal term's, a fixed step keeps both usable.
+        # Proportional below a unit peak gradient, capped at guidance_scale per entry above it (the
+        # collision term's gradient is ~1e3x the goal term's; the cap keeps a deep penetration from
+        # throwing x0 out of the data).
         peak = grad.abs().amax(dim=(-2, -1), keepdim=True)
-        step = torch.where(peak > 0, grad / peak.clamp_min(1e-12), torch.zeros_like(grad))
-        shifted = clean.detach() - cfg.guidance_scale * step
+        shifted = clean.detach() - cfg.guidance_scale * grad / peak.clamp_min(1.0)
         if cfg.prediction_type == "epsilon":
             return (sample - alpha_bar.sqrt() * shifted) / (1 - alpha_bar).sqrt()
         return shifted
@@ -615,16 +672,18 @@ class GeodiffModel(DiffusionModel):
     def _score(self, candidates: Tensor, scene: Scene) -> dict[str, Tensor]:
         """Eq. 6 for (B, N, H, A) candidates -> dict of (B, N) tensors (+ positions (B, N, T, 3)).
 
-        S on the end-effector path, G at the grasp point, C at the hand and the grasp point."""
+        S on the end-effector path, G at the grasp point toward the phase goal (rows with
+        ``scene.goal_active``; G counts 0 elsewhere), C on :meth:`body_clearance` at every step."""
         cfg = self.config
         positions = self.future_positions(candidates, scene.ee_position)  # (B, N, T, 3)
         grasp = positions + scene.grasp_offset
+        clearance = self.body_clearance(candidates, positions, scene)
         result = physics.trajectory_score(
             grasp,
-            scene.target.unsqueeze(1),
-            lambda q: scene.gripper_sdf(q - scene.grasp_offset),
+            scene.goal.unsqueeze(1),
+            clearance,
             alpha=cfg.alpha,
-            beta=cfg.beta * scene.target_valid.to(positions.dtype).unsqueeze(1),
+            beta=cfg.beta * scene.goal_active.to(positions.dtype).unsqueeze(1),
             sigma_s=cfg.sigma_s,
             d_max=cfg.d_max,
             margin=cfg.collision_margin,
@@ -665,7 +724,9 @@ class _FrozenUnetCache:
 class Scene:
     """Per-observation physics inputs in metres: target (B, 3), target_valid (B,), ee_position (B, 3),
     cloud points (B, P, 3), their obstacle mask (B, P) (``geometry.obstacle_mask``), the SDF
-    point radius and the grasp offset (3,) from the end-effector to the grasp point."""
+    point radius, the grasp offset (3,) from the end-effector to the grasp point, the phase goal
+    (B, 3) and whether it is on (B,) (``geometry.phase_goal``), and the collision body
+    ("sawyer_gripper", "grasp_points" or "fk_sites", :meth:`GeodiffModel.body_clearance`)."""
 
     target: Tensor
     target_valid: Tensor
@@ -674,19 +735,31 @@ class Scene:
     obstacle_mask: Tensor
     sdf_radius: float
     grasp_offset: Tensor
+    goal: Tensor | None = None
+    goal_active: Tensor | None = None
+    collision_body: str = "sawyer_gripper"
 
     def __post_init__(self):
+        if self.goal is None:
+            self.goal = self.target
+        if self.goal_active is None:
+            self.goal_active = self.target_valid > 0.5
         self.sdf = geometry.PointCloudSDF(self.points, radius=self.sdf_radius, mask=self.obstacle_mask)
 
-    def gripper_sdf(self, positions: Tensor) -> Tensor:
-        """(B, ..., T, 3) end-effector positions -> (B, ..., T): the smaller signed distance of the
-        hand and of the grasp point (the fingertips) at each step."""
+    def gripper_sdf(self, positions: Tensor, openings: Tensor | None = None) -> Tensor:
+        """(B, ..., T, 3) end-effector positions [, (B, ..., T) finger openings, None: open] ->
+        (B, ..., T) signed clearance of the collision body: the Sawyer gripper's boxes
+        (``gripper_model.gripper_boxes``) or, for "grasp_points" / "fk_sites" (a point body), the
+        smaller distance of the hand and of the grasp point."""
+        if self.collision_body == "sawyer_gripper":
+            return self.sdf.box_distance(*gripper_model.gripper_boxes(positions, openings))
         return torch.minimum(self.sdf(positions), self.sdf(positions + self.grasp_offset))
 
     def _select(self, index: Tensor) -> Scene:
         return Scene(
             self.target[index], self.target_valid[index], self.ee_position[index],
             self.points[index], self.obstacle_mask[index], self.sdf_radius, self.grasp_offset,
+            self.goal[index], self.goal_active[index], self.collision_body,
         )
 
     def rows(self, rows: Tensor) -> Scene:
@@ -695,7 +768,8 @@ class Scene:
     def clone(self) -> Scene:
         return Scene(
             self.target.clone(), self.target_valid.clone(), self.ee_position.clone(), self.points.clone(),
-            self.obstacle_mask.clone(), self.sdf_radius, self.grasp_offset.clone(),
+            self.obstacle_mask.clone(), self.sdf_radius, self.grasp_offset.clone(), self.goal.clone(),
+            self.goal_active.clone(), self.collision_body,
         )
 
     def repeat_interleave(self, repeats: int) -> Scene:

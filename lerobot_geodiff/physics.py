@@ -36,6 +36,14 @@ SIGMA_S_FLOOR = 1e-4
 METAWORLD_WORKSPACE_LOW = (-0.5, 0.40, 0.0)
 METAWORLD_WORKSPACE_HIGH = (0.5, 1.0, 0.5)
 
+# Eq. (8) divides kappa by SMOOTHNESS_SCALE * sigma_s, not sigma_s: with sigma_s the median expert
+# kappa, eq. 8 as printed scores the median expert chunk 0 and any chunk rougher than it 0 too.
+# Measured on the Table III records (seed 0, 5 candidates a decision): candidate kappas are 1.2-4.3x
+# sigma_s (chosen, median), the mean candidate S was 0.01-0.08 and S differed by > 0.1 between the
+# candidates of 14-54 % of decisions; at 2 sigma_s, 21 % (pick-place), 44 % (soccer) and 85-100 %
+# (shelf-place, push-wall, hand-insert, bin-picking). The median expert chunk scores 0.5.
+SMOOTHNESS_SCALE = 2.0
+
 SDFCallable = Callable[[torch.Tensor], torch.Tensor]
 
 
@@ -61,10 +69,15 @@ def kappa(positions: torch.Tensor) -> torch.Tensor:
 
 
 def smoothness_score(positions: torch.Tensor, sigma_s: float) -> torch.Tensor:
-    """S(tau) = max(0, 1 - kappa/sigma_s), eq. (8): (..., T, 3) -> (...), in [0, 1]."""
+    """S(tau) = max(0, 1 - kappa / (SMOOTHNESS_SCALE * sigma_s)), eq. (8): (..., T, 3) -> (...), in [0, 1].
+
+    Deviation from eq. 8's literal text (kappa / sigma_s): the factor :data:`SMOOTHNESS_SCALE` = 2
+    puts the median expert chunk (kappa = sigma_s, the median expert kappa) at S = 0.5 instead of
+    0, so S ranks candidates rougher than the median expert (the measurements at the constant).
+    """
     if not sigma_s > 0:
         raise ValueError(f"sigma_s must be > 0, got {sigma_s!r}")
-    return torch.clamp(1 - kappa(positions) / sigma_s, min=0.0)
+    return torch.clamp(1 - kappa(positions) / (SMOOTHNESS_SCALE * sigma_s), min=0.0)
 
 
 def goal_score(positions: torch.Tensor, target: torch.Tensor, d_max: float) -> torch.Tensor:
@@ -102,7 +115,7 @@ class TrajectoryScores(NamedTuple):
 def trajectory_score(
     positions: torch.Tensor,
     target: torch.Tensor,
-    sdf: SDFCallable,
+    sdf: SDFCallable | torch.Tensor,
     *,
     alpha: float,
     beta: float,
@@ -116,9 +129,11 @@ def trajectory_score(
         positions: (..., T, 3) end-effector positions of the candidates (m), T >= 3.
         target: (..., 3) target centroid c_target, broadcast against positions[..., -1, :].
         sdf: signed distance field, (..., T, 3) -> (..., T) (e.g. a batched PointCloudSDF
-            called on (B, N, T, 3)).
+            called on (B, N, T, 3)), or the (..., T) signed clearances themselves (a body larger
+            than a point: ``GeodiffModel.body_clearance``).
         alpha, beta: weights of S and G.
-        sigma_s: eq. (8) scale (median expert kappa, see :func:`physics_stats_from_dataset`).
+        sigma_s: eq. (8) scale (median expert kappa, see :func:`physics_stats_from_dataset`);
+            S = max(0, 1 - kappa / (SMOOTHNESS_SCALE * sigma_s)) (:func:`smoothness_score`).
         d_max: eq. (9) normaliser (m).
         margin: safety margin epsilon of eq. (10) (m).
 
@@ -128,9 +143,9 @@ def trajectory_score(
     if not sigma_s > 0:
         raise ValueError(f"sigma_s must be > 0, got {sigma_s!r}")
     curvature = kappa(positions)
-    smoothness = torch.clamp(1 - curvature / sigma_s, min=0.0)  # eq. (8)
+    smoothness = torch.clamp(1 - curvature / (SMOOTHNESS_SCALE * sigma_s), min=0.0)  # eq. (8), smoothness_score
     goal = goal_score(positions, target, d_max)
-    sdf_values = sdf(positions)
+    sdf_values = sdf if isinstance(sdf, torch.Tensor) else sdf(positions)
     if sdf_values.shape != positions.shape[:-1]:
         raise ValueError(f"sdf must map {tuple(positions.shape)} to {tuple(positions.shape[:-1])}, got {tuple(sdf_values.shape)}")
     collides = collision_mask(sdf_values, margin)
@@ -233,6 +248,27 @@ def collision_loss(sdf_values: torch.Tensor, weight: torch.Tensor | None = None)
 # --------------------------------------------------------------------------- actions -> positions
 
 
+class _ClampInward(torch.autograd.Function):
+    """clamp(x, -1, 1) whose gradient also reaches a clipped entry when descending it moves the entry
+    back inside (x > 1 with grad > 0, x < -1 with grad < 0); zero where it would push it further out."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        return x.clamp(-1.0, 1.0)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        passes = ((x >= -1.0) & (x <= 1.0)) | ((x > 1.0) & (grad > 0)) | ((x < -1.0) & (grad < 0))
+        return torch.where(passes, grad, torch.zeros_like(grad))
+
+
+def clamp_unit_inward(x: torch.Tensor) -> torch.Tensor:
+    """clamp(x, -1, 1) with the inward gradient of :class:`_ClampInward`."""
+    return _ClampInward.apply(x)
+
+
 def delta_actions_to_positions(
     actions: torch.Tensor, start_position: torch.Tensor, scale: float = METAWORLD_ACTION_SCALE
 ) -> torch.Tensor:
@@ -242,12 +278,16 @@ def delta_actions_to_positions(
     each action (the start itself is not included). Mirrors Meta-World's ``set_xyz_action``
     (clip to [-1, 1], times action_scale = 1/100 m); it ignores the mocap workspace clip and the
     lag between mocap and hand, so it is the commanded, not the achieved, path.
+
+    Gradient (L_goal, L_col, guidance): a clipped action still gets the gradient that pulls it back
+    inside [-1, 1] (:func:`clamp_unit_inward`); a plain clamp gives it none, so a saturated chunk
+    could never be steered.
     """
     if actions.ndim < 2 or actions.shape[-1] < 3:
         raise ValueError(f"actions must have shape (..., T, A>=3), got {tuple(actions.shape)}")
     if start_position.shape[-1] != 3:
         raise ValueError(f"start_position must have shape (..., 3), got {tuple(start_position.shape)}")
-    deltas = scale * torch.clamp(actions[..., :3], -1.0, 1.0)
+    deltas = scale * clamp_unit_inward(actions[..., :3])
     return start_position.unsqueeze(-2) + torch.cumsum(deltas, dim=-2)
 
 

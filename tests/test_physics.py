@@ -60,10 +60,13 @@ def test_kappa_needs_three_steps():
 
 
 def test_smoothness_score_equation_8():
+    """S = max(0, 1 - kappa / (2 sigma_s)): a chunk as rough as the median expert (kappa = sigma_s)
+    scores 0.5 (eq. 8 as printed: 0), twice as rough 0."""
     path = zig_zag()  # kappa = 0.02
-    assert smoothness_score(path, sigma_s=0.04).item() == pytest.approx(0.5)
-    assert smoothness_score(path, sigma_s=0.02).item() == pytest.approx(0.0, abs=1e-12)
-    assert smoothness_score(path, sigma_s=0.01).item() == 0.0  # clipped at 0, not -1
+    assert smoothness_score(path, sigma_s=0.02).item() == pytest.approx(0.5)
+    assert smoothness_score(path, sigma_s=0.04).item() == pytest.approx(0.75)
+    assert smoothness_score(path, sigma_s=0.01).item() == pytest.approx(0.0, abs=1e-12)
+    assert smoothness_score(path, sigma_s=0.005).item() == 0.0  # clipped at 0, not -1
     assert smoothness_score(straight_line(), sigma_s=0.01).item() == pytest.approx(1.0)
     with pytest.raises(ValueError):
         smoothness_score(path, sigma_s=0.0)
@@ -140,7 +143,7 @@ def test_trajectory_score_zero_exactly_when_colliding_and_argmax():
     expected = 1.0 * result.smoothness + 2.0 * result.goal
     torch.testing.assert_close(result.score[1:], expected[1:])
     assert result.goal[2].item() == pytest.approx(1 - 0.1 / 1.0)
-    assert result.smoothness[1].item() == pytest.approx(1 - 0.02 / 0.04)
+    assert result.smoothness[1].item() == pytest.approx(1 - 0.02 / (2 * 0.04))  # eq. 8 at 2 sigma_s
     chosen, all_collide = select_best(result.score, result.collides, result.min_clearance)
     assert chosen.item() == 2 and not all_collide.item()
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import textwrap
@@ -315,24 +316,35 @@ def test_select_action_computes_geometry_from_the_cloud(rng):
 
 
 def test_robot_points_are_not_obstacles_and_a_wall_beside_the_gripper_is(rng):
+    """The collision body is the whole Sawyer gripper (gripper_model boxes): a wall 3 cm beside the
+    open right claw's outer face (y = -0.053 m from the hand) is 2 cm clear (3 cm - the 1 cm point
+    radius) although the hand and grasp points are 8 cm from it; closed, the claws move 3.65 cm away."""
     cfg = make_config()
     policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
     batch = _batch(cfg, rng, batch_size=1, with_action=False)
     ee = batch["observation.geometry"][0, -1, 3:6]
     cloud = batch["observation.pointcloud"].clone()
-    # Last 8 points: the gripper's own (on the robot); 8 before them: a wall 3 cm beside it.
+    # Last 8 points: the gripper's own (on the robot); 8 before them: a wall 3 cm beside the claw.
     cloud[0, :, -8:] = ee + torch.tensor([0.0, 0.0, -0.03])
-    cloud[0, :, -16:-8] = ee + torch.tensor([0.03, 0.0, -0.045])
+    # z from -4 cm to 0: beside the claws (z within +-4.5 cm), below the gripper base (z >= 3.2 cm).
+    wall = torch.tensor([[0.0, -0.083, dz] for dz in np.linspace(-0.04, 0.0, 8)], dtype=torch.float32)
+    cloud[0, :, -16:-8] = ee + wall
+    cloud[0, :, :-16] = ee + torch.tensor([0.0, 0.0, 1.0])  # everything else 1 m away
     robot = torch.zeros(1, cfg.n_obs_steps, cfg.pointcloud_num_points)
     robot[:, :, -8:] = 1.0
     scene = policy.diffusion.scene_physics({**batch, "observation.pointcloud": cloud, OBS_POINTCLOUD_ROBOT_MASK: robot})
     assert not scene.obstacle_mask[0, -8:].any()
     assert scene.obstacle_mask[0, -16:-8].all()
-    # The fingertips (grasp point) 3 cm from the wall are clear; moving them 3 cm into it collides.
     still = ee.expand(1, 4, 3)
-    into_wall = ee + torch.tensor([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.02, 0.0, 0.0], [0.03, 0.0, 0.0]])
     assert scene.gripper_sdf(still).min().item() == pytest.approx(0.02, abs=1e-5)
+    # Closed, the claw is 3.65 cm farther in; the base's lower corner (dy 2.94 cm, dz 3.21 cm) is nearest.
+    closed = torch.full((1, 4), 0.27)
+    assert scene.gripper_sdf(still, closed).min().item() == pytest.approx(float(np.hypot(0.0294, 0.0321)) - 0.01, abs=1e-4)
+    into_wall = ee - torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, 0.02, 0.0], [0.0, 0.03, 0.0]])
     assert scene.gripper_sdf(into_wall[None]).min().item() < cfg.collision_margin
+    # The hand and grasp points alone ("grasp_points", the model before) see 7.3 cm of clearance.
+    points_only = dataclasses.replace(scene, collision_body="grasp_points")
+    assert points_only.gripper_sdf(into_wall[None]).min().item() > 0.04
 
 
 def test_goal_is_scored_at_the_grasp_point(rng, monkeypatch):
@@ -438,36 +450,72 @@ def test_joint_actions_are_scored_through_forward_kinematics(rng):
     assert torch.isfinite(loss) and logs["loss_cont"] > 0
 
 
-def test_guidance_lowers_the_collision_and_goal_cost_from_the_same_noise(rng):
-    """guidance_scale > 0 descends GeodiffModel.guidance_cost on the predicted clean trajectory."""
-    # A 10 cm margin puts the obstacles of the synthetic scene within reach of the candidates.
+def test_guidance_step_follows_the_cost_capped_and_none_at_the_last_step(rng, monkeypatch):
+    """x0 moves by -s * grad / max(1, peak|grad|) (s = guidance_scale): proportional to a small
+    gradient, capped at s an entry for a large one, zero for zero cost, and not at the last DDIM step."""
+    cfg = make_config(num_candidates=4, guidance_scale=0.1)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    model = policy.diffusion
+    batch = _batch(cfg, rng, batch_size=2, with_action=False)
+    scene = model.scene_physics(batch).repeat_interleave(4)
+    slope = torch.zeros(cfg.horizon, 4)
+    monkeypatch.setattr(model, "guidance_cost", lambda clean, scene: (clean * slope).sum(dim=(-2, -1)))
+    sample = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
+    output = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(1))
+    t = 10  # a low-noise step: the x0 -> epsilon -> x0 round trip keeps float32 precision
+    alpha_bar = model.alphas_cumprod[t]
+
+    def x0(model_output):
+        return (sample - (1 - alpha_bar).sqrt() * model_output) / alpha_bar.sqrt()
+
+    for peak, expected_step in ((0.0, 0.0), (0.3, 0.1 * 0.3), (1.0, 0.1), (40.0, 0.1)):
+        slope.zero_()
+        slope[3, 0] = peak
+        slope[5, 1] = -peak / 2
+        shift = x0(model._guided_output(output, sample, t, scene)) - x0(output)
+        torch.testing.assert_close(shift[:, 3, 0], torch.full((8,), -expected_step), atol=1e-5, rtol=0)
+        torch.testing.assert_close(shift[:, 5, 1], torch.full((8,), expected_step / 2), atol=1e-5, rtol=0)
+        others = torch.ones_like(shift, dtype=torch.bool)
+        others[:, 3, 0] = others[:, 5, 1] = False
+        assert shift[others].abs().max() < 1e-5
+    # The last DDIM step is never guided: one inference step = no guidance at all.
+    slope[3, 0] = 40.0
+    cond = model._prepare_global_conditioning(batch).repeat_interleave(4, dim=0)
+    model.num_inference_steps = 1
+    with torch.no_grad():
+        plain = model.conditional_sample(8, global_cond=cond, noise=sample.clone())
+        guided = model.conditional_sample(8, global_cond=cond, noise=sample.clone(), guide=scene)
+    torch.testing.assert_close(guided, plain, atol=0, rtol=0)
+    model.num_inference_steps = 2
+    with torch.no_grad():
+        guided = model.conditional_sample(8, global_cond=cond, noise=sample.clone(), guide=scene)
+        plain = model.conditional_sample(8, global_cond=cond, noise=sample.clone())
+    assert not torch.equal(guided, plain)
+    # lerobot-eval samples under inference_mode: the guidance must still get its gradient there.
+    with torch.inference_mode():
+        in_eval = model.conditional_sample(8, global_cond=cond, noise=sample.clone(), guide=scene)
+    torch.testing.assert_close(in_eval, guided)
+    # Off by default: the paper's plain best-of-N.
+    assert GeodiffConfig().guidance_scale == 0.0
+
+
+def test_guidance_lowers_the_collision_cost_of_the_whole_gripper(rng):
+    """With the real cost (body_clearance of the gripper boxes), guided samples collide less."""
     cfg = make_config(num_candidates=4, guidance_scale=0.1, collision_margin=0.1)
     policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
     policy.eval()
     model = policy.diffusion
     batch = _batch(cfg, rng, batch_size=2, with_action=False)
-    geometry_vec = batch["observation.geometry"].clone()
-    geometry_vec[..., 8] = 1.0  # a valid target, so the goal term acts too
-    batch = {**batch, "observation.geometry": geometry_vec}
     scene = model.scene_physics(batch).repeat_interleave(4)
     cond = model._prepare_global_conditioning(batch).repeat_interleave(4, dim=0)
     noise = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         plain = model.conditional_sample(8, global_cond=cond, noise=noise.clone())
         guided = model.conditional_sample(8, global_cond=cond, noise=noise.clone(), guide=scene)
-        off = model.conditional_sample(8, global_cond=cond, noise=noise.clone(), guide=None)
-    assert torch.equal(plain, off)
-    assert model.guidance_cost(guided, scene).sum() < 0.9 * model.guidance_cost(plain, scene).sum()
-    # lerobot-eval samples under inference_mode: the guidance must still get its gradient there.
-    with torch.inference_mode():
-        scene_eval = model.scene_physics(batch).repeat_interleave(4)
-        cond_eval = model._prepare_global_conditioning(batch).repeat_interleave(4, dim=0)
-        in_eval = model.conditional_sample(8, global_cond=cond_eval, noise=noise.clone(), guide=scene_eval)
         actions = policy.predict_action_chunk(batch)
-    torch.testing.assert_close(in_eval, guided)
+    assert model.guidance_cost(guided, scene).sum() < model.guidance_cost(plain, scene).sum()
     assert torch.isfinite(actions).all()
-    # Off by default: the paper's plain best-of-N.
-    assert GeodiffConfig().guidance_scale == 0.0
 
 
 def test_the_policy_imports_when_a_simulator_is_broken():
