@@ -7,7 +7,6 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
-export WANDB_MODE ?= offline
 export PYTHONUNBUFFERED := 1
 # Sleeping (not spinning) OpenMP threads: with DataLoader workers or any other job on the 2 cores,
 # spinning torch threads made training steps 10-40x slower here.

@@ -41,7 +41,7 @@ STEP_LINE = re.compile(r"step:(\d+) .*?updt_s:([0-9.]+) data_s:([0-9.]+)")
 
 def run(cmd: list[str], log: Path) -> float:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "OMP_WAIT_POLICY": "PASSIVE", "WANDB_MODE": "offline",
+           "OMP_WAIT_POLICY": "PASSIVE",
            "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])}
     started = time.perf_counter()
     with open(log, "w") as handle:
@@ -73,7 +73,7 @@ def train(work: Path, root: Path, mode: str, args) -> list[tuple[float, float]]:
     run([str(BIN / "lerobot-train"), "--policy.type=geodiff", f"--dataset.repo_id=local/bench_{mode}",
          f"--dataset.root={root}", "--policy.device=cpu", "--policy.push_to_hub=false", f"--steps={args.steps}",
          f"--batch_size={args.batch}", f"--num_workers={args.workers}", "--dataloader_multiprocessing_context=fork",
-         "--log_freq=1", f"--save_freq={args.steps}", "--seed=0", "--wandb.enable=false",
+         "--log_freq=1", f"--save_freq={args.steps}", "--seed=0", "--trackio.enable=false",
          "--policy.scheduler_warmup_steps=30", f"--output_dir={out}"], log)
     steps = [(float(m[2]), float(m[3])) for m in STEP_LINE.finditer(log.read_text())]
     if len(steps) != args.steps:

@@ -203,7 +203,7 @@ def lerobot_train(dataset_root: Path, batch_size: int, num_workers: int, steps: 
                f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset_root}", "--policy.device=cpu",
                "--policy.push_to_hub=false", f"--steps={steps}", f"--batch_size={batch_size}",
                f"--num_workers={num_workers}", f"--log_freq={log_freq}", "--save_checkpoint=false",
-               "--wandb.enable=false", f"--output_dir={Path(tmp) / 'train'}"]
+               "--trackio.enable=false", f"--output_dir={Path(tmp) / 'train'}"]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         process = psutil.Process(proc.pid)
         logs, tail = [], []

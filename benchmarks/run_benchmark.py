@@ -36,7 +36,6 @@ sys.path.insert(0, str(REPO_ROOT))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported anywhere
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("WANDB_MODE", "offline")
 
 from benchmarks.harness.methods import METHODS  # noqa: E402
 from benchmarks.harness.profiles import PROFILES, get_profile  # noqa: E402

@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> dict:
         run([str(BIN / "lerobot-train"), "--policy.type=geodiff", f"--dataset.repo_id={repo_id}",
              f"--dataset.root={dataset_root}", "--policy.device=cpu", "--policy.push_to_hub=false",
              f"--steps={args.steps}", f"--batch_size={args.batch_size}", f"--num_workers={args.num_workers}",
-             f"--save_freq={args.steps}", "--log_freq=100", "--wandb.enable=false", f"--output_dir={train_dir}"])
+             f"--save_freq={args.steps}", "--log_freq=100", "--trackio.enable=false", f"--output_dir={train_dir}"])
     timings["train_s"] = time.perf_counter() - start
 
     start = time.perf_counter()

@@ -6,7 +6,7 @@ Rollout
 -------
 :func:`evaluate_checkpoint` runs ``lerobot-eval``'s rollout loop (``lerobot.scripts.lerobot_eval
 .rollout``) with batch size 1, using LeRobot's own pieces in the same order: ``set_seed(seeds[0])``,
-``make_env``, ``make_policy`` (config from the checkpoint, optional inference-time overrides such
+the env (:func:`evaluation_env`: the same env class and arguments ``make_env`` builds), ``make_policy`` (config from the checkpoint, optional inference-time overrides such
 as ``use_physics_selection=False``), ``make_pre_post_processors(cfg, pretrained_path=...)``,
 ``make_env_pre_post_processors``, then per episode ``policy.reset()``, ``env.reset(seed=[seed])``
 and per step ``preprocess_observation`` -> task text -> env preprocessor -> policy preprocessor ->
@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from collections import Counter
 import math
 import os
@@ -67,6 +68,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -309,13 +311,15 @@ def rollout_episode(
     positions, scores, collision flags and the chosen index (``GeodiffPolicy.last_selection``),
     and the executed path.
     """
-    from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
+    from lerobot.envs.utils import preprocess_observation
     from lerobot.utils.constants import ACTION, OBS_STATE
 
     if env.num_envs != 1:
         raise ValueError(f"rollout_episode needs a 1-env vector env, got {env.num_envs}")
     policy.reset()
-    observation, _ = env.reset(seed=[int(seed)], options={NEW_ROLLOUT_OPTION: True})
+    preprocessor.reset()
+    postprocessor.reset()
+    observation, _ = env.reset(seed=[int(seed)])
     max_steps = int(env.call("_max_episode_steps")[0])
     stats_before = dict(getattr(policy, "selection_stats", {}) or {})
     opening_index = criterion.geometry_params.gripper_state_index
@@ -474,6 +478,19 @@ def load_policy(
     return policy, preprocessor, postprocessor, policy_cfg
 
 
+def evaluation_env(env_cfg) -> gym.vector.SyncVectorEnv:
+    """A 1-env vector env of ``env_cfg``'s first task, built in this process, whose ``info`` keeps
+    every entry of the env's own (the contact bodies included, which LeRobot 0.7's
+    ``LocalVectorEnv`` drops) and that draws no video frame (``video=False``)."""
+    from lerobot_geodiff.envs.base import PointCloudEnvConfig
+
+    if not isinstance(env_cfg, PointCloudEnvConfig):
+        raise TypeError(f"evaluate_checkpoint needs a point-cloud env config (metaworld_pc, adroit_pc), got {type(env_cfg).__name__}")
+    task = next(iter(env_cfg.resolve_task_groups(env_cfg.task).values()))[0]
+    make = functools.partial(env_cfg.env_class, task=task, **{**env_cfg.gym_kwargs, "video": False})
+    return gym.vector.SyncVectorEnv([make])
+
+
 def evaluate_checkpoint(
     pretrained_path: str | Path,
     env_cfg,
@@ -502,8 +519,7 @@ def evaluate_checkpoint(
         dict(episodes=[per-episode dicts], summary=:func:`summarize`, policy_config (the config
         the policy ran with), env (env config), wall_s, cpu_s, load_avg (start, end)).
     """
-    from lerobot.envs.factory import make_env, make_env_pre_post_processors
-    from lerobot.envs.utils import close_envs
+    from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.utils.random_utils import set_seed
 
     seeds = [int(s) for s in seeds]
@@ -515,9 +531,8 @@ def evaluate_checkpoint(
     wall_start, cpu_start = time.perf_counter(), time.process_time()
 
     set_seed(seeds[0])
-    envs = make_env(env_cfg, n_envs=1, use_async_envs=False)
+    env = evaluation_env(env_cfg)
     try:
-        env = next(iter(next(iter(envs.values())).values()))
         policy, preprocessor, postprocessor, policy_cfg = load_policy(
             pretrained_path, env_cfg, device=device, policy_overrides=policy_overrides
         )
@@ -534,7 +549,7 @@ def evaluate_checkpoint(
                           f"steps={episode['steps']}", flush=True)
                 episodes.append(episode)
     finally:
-        close_envs(envs)
+        env.close()
     return {
         "episodes": episodes,
         "summary": summarize(episodes),

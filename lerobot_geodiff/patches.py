@@ -1,64 +1,57 @@
 """Every patch this package makes to LeRobot or Meta-World, each gated on the versions it was
 written for and applied only where it is needed.
 
-========================================== ====================== =============================================
-patch                                      applied by             upstream fix that would make it unnecessary
-========================================== ====================== =============================================
-:func:`patch_dataset_reader_column_queries` ``GeodiffPolicy``     LeRobot's ``DatasetReader._query_hf_dataset``
-  (10x faster dataset reads)                 creation (training,   querying one column (``select_columns``)
-                                             eval) and unpickled   instead of formatting every column of the
-                                             datasets              queried rows
-:func:`patch_dataset_reader_frame_cache`   as the column queries  LeRobot caching the decoded, windowed items of
-  (items decoded and windowed once)                                a deterministic reader (or a batched
-                                                                   ``__getitems__``)
-:func:`patch_pretrained_config_checks`      package import        ``PreTrainedConfig.from_pretrained`` naming a
+=========================================== ====================== ============================================
+patch                                       applied by             upstream fix that would make it unnecessary
+=========================================== ====================== ============================================
+:func:`patch_dataset_reader_frame_cache`    ``GeodiffPolicy``      LeRobot caching the decoded, windowed items of
+  (items decoded and windowed once)           creation (training,    a deterministic reader
+                                              eval) and unpickled
+                                              datasets
+:func:`patch_pretrained_config_checks`      package import         ``PreTrainedConfig.from_pretrained`` naming a
   (named checkpoint-path errors)                                   missing local path / unreadable config.json
+:func:`patch_checkpoint_validation`         package import         ``validate_checkpoint`` admitting the features
+  (lerobot-eval admits GeoDiff's derived                           a policy's own preprocessor derives
+  ``observation.geometry``)
 :func:`apply_metaworld_patches`             ``metaworld_pc``'s     metaworld > 3.0.0 writing only the weld
-  (mocap weld reset on MuJoCo >= 3.3.1)      simulator build       ``eq_data`` entries it knows
-========================================== ====================== =============================================
+  (mocap weld reset on MuJoCo >= 3.3.1)       simulator build      ``eq_data`` entries it knows
+=========================================== ====================== ============================================
 
 A patch whose target version does not match, or whose target is missing, is not applied and a
 warning says so (the unpatched upstream code then runs). ``GEODIFF_NO_LEROBOT_PATCHES=1``
 disables the three LeRobot patches, ``GEODIFF_NO_FRAME_CACHE=1`` the frame cache alone. A plain
 LeRobot ``diffusion`` training in the same environment imports this plugin (LeRobot imports every
 ``lerobot_policy_*`` package) but creates no ``GeodiffPolicy``, so its dataset reads are LeRobot's
-own unless ``GEODIFF_PATCH_DATASET_READS=1`` asks for both dataset-read patches at the package's
-import (the benchmark harness sets it for every training: the items are the same).
+own unless ``GEODIFF_PATCH_DATASET_READS=1`` asks for the frame cache at the package's import (the
+benchmark harness sets it for every training: the items are the same).
 
-Dataset-read patch
-------------------
-``DatasetReader._query_hf_dataset`` (every ``LeRobotDataset.__getitem__`` with delta timestamps,
-i.e. every training batch) indexes ``hf_dataset[key][indices]``. With ``datasets`` 4.x that
-formats *all* columns of the queried rows through ``hf_transform_to_torch`` and then keeps one:
-for a (512, 3) point cloud the 16-step action query alone converts 16 clouds (46 ms -> 3.6 ms
-per item on the 10-demo pick-place dataset, 2 cores; identical tensors). The patch queries a
-cached single-column view (``hf_dataset.select_columns([key])``, same format transform) instead;
-an error in it falls back to LeRobot's code with a warning (once), and :data:`COLUMN_QUERY_STATS`
-counts both paths. lerobot-train's DataLoader workers are *spawned* (fresh interpreters), so
-pickled datasets carry a marker whose unpickling applies the patch in the worker too.
+LeRobot 0.6's single-column dataset query patch is gone: LeRobot 0.7's ``DatasetReader`` reads
+each column through its own cached ``select_columns`` view and gathers a batch's rows in one
+Arrow read (``get_items``), which is what the patch did.
 
 Frame cache
 -----------
-``DatasetReader.get_item`` (the body of ``LeRobotDataset.__getitem__``) keeps, per process and
+``DatasetReader.get_items`` (the body of ``LeRobotDataset.__getitems__``, what the DataLoader
+calls with a batch's indices, and of ``__getitem__`` through ``get_item``) keeps, per process and
 per reader, a copy of every item it returned, by index, and serves later reads of that index as a
 fresh copy (``clone`` of each tensor, so a caller writing into its item changes nothing else). The
-first read of each index is LeRobot's own (with the column queries above), so a served item is
-LeRobot's item: same keys in the same order, dtypes, windows and ``*_is_pad`` masks. Rules:
+indices of a call not yet cached are read in one call of LeRobot's own ``get_items``, so a served
+item is LeRobot's item: same keys in the same order, dtypes, windows and ``*_is_pad`` masks. Rules:
 
 - the cache is renewed when the reader's ``hf_dataset`` object or ``delta_indices`` change;
-- a reader with image transforms (random augmentations) is never cached; neither is a
-  non-integer index (LeRobot's read runs: :data:`FRAME_CACHE_STATS` ``bypass``);
+- a reader with image transforms (random augmentations) is never cached; neither is a call with
+  a non-integer index (LeRobot's read runs: :data:`FRAME_CACHE_STATS` ``bypass``);
 - at most ``GEODIFF_FRAME_CACHE_MB`` (default :data:`FRAME_CACHE_MB` = 1024) MB of tensors per
   process; items past it are read by LeRobot's code every time (``full``, one warning). 0 disables;
   a value that is not a number >= 0 is an error when the patch is applied;
 - the cache is never pickled: each spawned DataLoader worker fills its own (with
   ``persistent_workers``, LeRobot's default, it lives for the whole run; without, one epoch);
+  lerobot-train's workers are *spawned* (fresh interpreters), so pickled datasets carry a marker
+  whose unpickling applies the patch in the worker too;
 - an error inside the cache warns once and reads through LeRobot's code.
 
-Per item on the 10-demo pick-place dataset (518 frames, 2 observation steps of 4 keys, 16 actions):
-~5 ms through LeRobot's read with the column queries, ~0.1 ms from the cache (8.4 MB for the
-whole dataset); a batch of 64 through lerobot-train's DataLoader with 0 workers, preprocessor
-included: 0.35 -> 0.008 s (``benchmarks/bench_training_step.py``).
+What it saves is measured by ``benchmarks/bench_training_step.py`` (``no-cache`` against
+``cache``, same run; docs/figures).
 
 Config-path patch
 -----------------
@@ -66,6 +59,19 @@ Config-path patch
 ``checkpoint.check_pretrained_config`` first, so a missing local path or an unreadable
 ``config.json`` raises an error naming the path and the file instead of a Hub repo-id error or a
 bare JSONDecodeError. Valid checkpoints (of any policy type) load exactly as before.
+
+Checkpoint-validation patch
+---------------------------
+LeRobot 0.7's ``lerobot-eval`` (and ``lerobot-rollout``) admits a checkpoint only if every one of
+its input features comes out of the simulator (after the env preprocessor). A GeoDiff checkpoint
+lists ``observation.geometry`` (Sec. III-A's F, stored per frame in its datasets), which GeoDiff's
+own preprocessor computes from the cloud at run time (and, for a depth-trained checkpoint, the
+cloud from the depth frames). For a ``GeodiffConfig`` the patched ``validate_checkpoint`` admits
+the checkpoint on the simulator's features passed through those preprocessor steps'
+``transform_features`` as well; every other policy type is checked by LeRobot's code unchanged.
+The name is rebound in ``lerobot.envs``, ``lerobot.envs.utils`` and, when already imported,
+``lerobot.scripts.lerobot_eval`` and ``lerobot.rollout.context`` (they import it by name before
+the plugin loads).
 
 Meta-World weld patch
 ---------------------
@@ -89,12 +95,10 @@ import torch
 
 logger = logging.getLogger(__name__)
 
-_PATCHED_ATTR = "_geodiff_column_query_patch"
+_PATCHED_ATTR = "_geodiff_patch"
 # The versions each patch was written and tested for (prefix match on the installed version).
-LEROBOT_VERSIONS = ("0.6.",)
+LEROBOT_VERSIONS = ("0.7.",)
 METAWORLD_VERSIONS = ("3.0.0",)
-# How often the dataset-read patch took its fast path and how often it fell back to LeRobot's code.
-COLUMN_QUERY_STATS: Counter = Counter()
 # Frame-cache outcomes: "hit" (served from memory), "miss" (read by LeRobot, then kept), "full"
 # (read by LeRobot, not kept: over the budget), "bypass" (not cacheable: image transforms, a
 # non-integer index, an error in the cache).
@@ -102,7 +106,7 @@ FRAME_CACHE_STATS: Counter = Counter()
 # Per-process budget of the frame cache in MB (env GEODIFF_FRAME_CACHE_MB overrides; 0 disables).
 FRAME_CACHE_MB = 1024
 # Reader attributes that hold per-process caches; never pickled (a spawned worker builds its own).
-_PER_PROCESS_ATTRS = ("_geodiff_column_views", "_geodiff_frame_cache")
+_PER_PROCESS_ATTRS = ("_geodiff_frame_cache",)
 _warned: set[str] = set()
 
 
@@ -126,17 +130,6 @@ def _lerobot_version_supported(patch: str) -> bool:
                    "(LeRobot's own code runs).", patch, "/".join(LEROBOT_VERSIONS), version)
         return False
     return True
-
-
-def _column_view(reader, key: str):
-    """A single-column view of ``reader.hf_dataset``, cached per (dataset object, key)."""
-    cache = reader.__dict__.setdefault("_geodiff_column_views", {})
-    dataset = reader.hf_dataset
-    entry = cache.get(key)
-    if entry is None or entry[0] is not dataset:
-        entry = (dataset, dataset.select_columns([key]))
-        cache[key] = entry
-    return entry[1]
 
 
 class _PatchMarker:
@@ -182,46 +175,6 @@ def _marked_dataset_reader(warn_key: str, what: str):
     for cls in (LeRobotDataset, DatasetReader):
         _add_marker_to_pickles(cls)
     return DatasetReader
-
-
-def patch_dataset_reader_column_queries() -> bool:
-    """Install the single-column query on ``lerobot.datasets.dataset_reader.DatasetReader``.
-
-    Returns True when the patch is active (idempotent), False when disabled or not applicable.
-    """
-    if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES") or not _lerobot_version_supported("the dataset-read patch"):
-        return False
-    DatasetReader = _marked_dataset_reader("reader", "the dataset-read patch")
-    if DatasetReader is None:
-        return False
-    original = DatasetReader._query_hf_dataset
-    if getattr(original, _PATCHED_ATTR, False):
-        return True
-
-    def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
-        try:
-            result: dict = {}
-            for key, q_idx in query_indices.items():
-                if key in self._meta.video_keys:
-                    continue
-                relative_indices = (
-                    q_idx
-                    if self._absolute_to_relative_idx is None
-                    else [self._absolute_to_relative_idx[idx] for idx in q_idx]
-                )
-                result[key] = torch.stack(_column_view(self, key)[relative_indices][key])
-        except Exception as err:  # keep LeRobot's behaviour (and its errors) on anything unexpected
-            COLUMN_QUERY_STATS["fallback"] += 1
-            _warn_once("fallback", "lerobot_geodiff: the dataset-read patch fell back to LeRobot's query "
-                       "(%s: %s); reads are correct but slower.", type(err).__name__, err)
-            return original(self, query_indices)
-        COLUMN_QUERY_STATS["fast"] += 1
-        return result
-
-    setattr(_query_hf_dataset, _PATCHED_ATTR, True)
-    _query_hf_dataset.__wrapped__ = original
-    DatasetReader._query_hf_dataset = _query_hf_dataset
-    return True
 
 
 def _frame_cache_budget_bytes() -> int:
@@ -296,55 +249,59 @@ def patch_dataset_reader_frame_cache() -> bool:
     DatasetReader = _marked_dataset_reader("reader-cache", "the frame cache")
     if DatasetReader is None:
         return False
-    original = DatasetReader.get_item
+    original = DatasetReader.get_items
     if getattr(original, _PATCHED_ATTR, False):
         return True
 
-    def get_item(self, idx) -> dict:
-        cache = None
+    def get_items(self, indices) -> list[dict]:
+        indices = list(indices)
         try:
-            index = operator.index(idx)
-        except TypeError:  # not an integer index: LeRobot's read, uncached
-            index = None
-        if index is not None:
+            keys = [operator.index(i) for i in indices]
+        except TypeError:  # not integer indices: LeRobot's read, uncached
+            keys = None
+        cache = None
+        if keys is not None:
             try:
                 cache = _frame_cache(self)
             except Exception as err:  # an unexpected reader: LeRobot's read
                 _cache_error(err)
         if cache is None:
-            FRAME_CACHE_STATS["bypass"] += 1
-            return original(self, idx)
-        kept = cache.items.get(index)
-        if kept is not None:
-            FRAME_CACHE_STATS["hit"] += 1
-            return _copy_item(kept)
-        item = original(self, idx)  # LeRobot's read (and its errors for a bad index)
+            FRAME_CACHE_STATS["bypass"] += len(indices)
+            return original(self, indices)
+        missing = [k for k in dict.fromkeys(keys) if k not in cache.items]
+        fresh = dict(zip(missing, original(self, missing), strict=True)) if missing else {}  # LeRobot's read and errors
         try:
-            stored = cache.store(index, item)
+            for index, item in fresh.items():
+                if cache.store(index, item):
+                    FRAME_CACHE_STATS["miss"] += 1
+                else:
+                    FRAME_CACHE_STATS["full"] += 1
+                    _warn_once("cache-full", "lerobot_geodiff: the frame cache is full (%d items, %.0f MB); further "
+                               "items are read by LeRobot's code each time (set GEODIFF_FRAME_CACHE_MB to raise it).",
+                               len(cache.items), cache.nbytes / 2**20)
+            items = []
+            for index in keys:
+                item = fresh.pop(index, None)  # a fresh item goes out once, as LeRobot returned it
+                if item is None:
+                    FRAME_CACHE_STATS["hit"] += 1
+                    item = _copy_item(cache.items[index])
+                items.append(item)
+            return items
         except Exception as err:
-            FRAME_CACHE_STATS["bypass"] += 1
+            FRAME_CACHE_STATS["bypass"] += len(indices)
             _cache_error(err)
-            return item
-        if stored:
-            FRAME_CACHE_STATS["miss"] += 1
-        else:
-            FRAME_CACHE_STATS["full"] += 1
-            _warn_once("cache-full", "lerobot_geodiff: the frame cache is full (%d items, %.0f MB); further "
-                       "items are read by LeRobot's code each time (set GEODIFF_FRAME_CACHE_MB to raise it).",
-                       len(cache.items), cache.nbytes / 2**20)
-        return item
+            return original(self, indices)
 
-    setattr(get_item, _PATCHED_ATTR, True)
-    get_item.__wrapped__ = original
-    get_item.__doc__ = original.__doc__
-    DatasetReader.get_item = get_item
+    setattr(get_items, _PATCHED_ATTR, True)
+    get_items.__wrapped__ = original
+    get_items.__doc__ = original.__doc__
+    DatasetReader.get_items = get_items
     return True
 
 
 def patch_dataset_reads() -> dict[str, bool]:
-    """Both dataset-read patches (what a ``GeodiffPolicy`` and a spawned DataLoader worker apply)."""
-    return {"column_queries": patch_dataset_reader_column_queries(),
-            "frame_cache": patch_dataset_reader_frame_cache()}
+    """The dataset-read patches (what a ``GeodiffPolicy`` and a spawned DataLoader worker apply)."""
+    return {"frame_cache": patch_dataset_reader_frame_cache()}
 
 
 def patch_pretrained_config_checks() -> bool:
@@ -373,6 +330,61 @@ def patch_pretrained_config_checks() -> bool:
     from_pretrained.__wrapped__ = func
     from_pretrained.__doc__ = func.__doc__
     PreTrainedConfig.from_pretrained = classmethod(from_pretrained)
+    return True
+
+
+# Modules that bind ``validate_checkpoint`` by name (``from lerobot.envs import validate_checkpoint``).
+_VALIDATE_CHECKPOINT_MODULES = ("lerobot.envs.utils", "lerobot.envs", "lerobot.scripts.lerobot_eval",
+                                "lerobot.rollout.context")
+
+
+def patch_checkpoint_validation() -> bool:
+    """Wrap LeRobot 0.7's ``validate_checkpoint`` so a GeoDiff checkpoint is admitted on the
+    features its own preprocessor derives (module docstring). Idempotent; False when disabled or
+    not applicable."""
+    import sys
+
+    if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES") or not _lerobot_version_supported("the checkpoint-validation patch"):
+        return False
+    try:
+        import lerobot.envs.utils as envs_utils
+    except ImportError:
+        _warn_once("validate", "lerobot_geodiff: no lerobot.envs.utils; the checkpoint-validation patch is not applied.")
+        return False
+    original = getattr(envs_utils, "validate_checkpoint", None)
+    if original is None:
+        _warn_once("validate", "lerobot_geodiff: no lerobot.envs.utils.validate_checkpoint; the checkpoint-validation "
+                   "patch is not applied.")
+        return False
+    if not getattr(original, _PATCHED_ATTR, False):
+
+        def validate_checkpoint(descriptor, config, rename_map, *, env_preprocessor=None, env_postprocessor=None):
+            from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+
+            if isinstance(config, GeodiffConfig):
+                from lerobot.processor import PolicyProcessorPipeline
+
+                from lerobot_geodiff.processor_geodiff import depth_step, geometry_step
+
+                steps = list(env_preprocessor.steps) if env_preprocessor is not None else []
+                if config.use_pointcloud and config.depth_keys:
+                    steps.append(depth_step(config))
+                if config.needs_geometry:
+                    steps.append(geometry_step(config))
+                env_preprocessor = PolicyProcessorPipeline(steps=steps)
+            return original(descriptor, config, rename_map, env_preprocessor=env_preprocessor,
+                            env_postprocessor=env_postprocessor)
+
+        setattr(validate_checkpoint, _PATCHED_ATTR, True)
+        validate_checkpoint.__wrapped__ = original
+        validate_checkpoint.__doc__ = original.__doc__
+        patched = validate_checkpoint
+    else:
+        patched, original = original, original.__wrapped__
+    for name in _VALIDATE_CHECKPOINT_MODULES:
+        module = sys.modules.get(name)
+        if module is not None and getattr(module, "validate_checkpoint", None) is original:
+            module.validate_checkpoint = patched
     return True
 
 

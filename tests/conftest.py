@@ -6,7 +6,6 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("WANDB_MODE", "offline")
 
 import numpy as np
 import pytest

@@ -18,7 +18,7 @@ import torch
 
 import lerobot_geodiff  # noqa: F401  (registers the env type)
 from lerobot.envs.factory import make_env, make_env_config
-from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+from lerobot.envs.utils import env_to_policy_features, prepare_canonical_observation
 from lerobot_geodiff.envs.adroit_pc import (
     TASKS,
     AdroitPointCloudEnv,
@@ -45,7 +45,7 @@ def test_config_registered_make_env_and_one_step():
     vec_env = make_env(cfg, n_envs=1)["door"][0]
     try:
         observation, _ = vec_env.reset(seed=[0])
-        batch = preprocess_observation(observation)
+        batch = prepare_canonical_observation(observation)  # what lerobot-eval's rollout() does
         cloud = batch["observation.pointcloud"]
         assert cloud.shape == (1, 512, 3) and cloud.dtype == torch.float32 and torch.isfinite(cloud).all()
         assert batch["observation.state"].shape == (1, 31) and torch.isfinite(batch["observation.state"]).all()
@@ -56,7 +56,7 @@ def test_config_registered_make_env_and_one_step():
         observation, reward, terminated, truncated, info = vec_env.step(np.zeros((1, 28), dtype=np.float32))
         assert "is_success" in info and not info["is_success"][0]
         assert np.isfinite(reward).all()
-        assert np.isfinite(preprocess_observation(observation)["observation.pointcloud"].numpy()).all()
+        assert np.isfinite(prepare_canonical_observation(observation)["observation.pointcloud"].numpy()).all()
     finally:
         vec_env.close()
 

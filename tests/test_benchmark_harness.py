@@ -172,7 +172,7 @@ def test_suites_name_tasks_and_dictate_policy_fields():
 
 def _cli(output: Path, *extra: str, profile: str = "tiny") -> dict:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "OMP_WAIT_POLICY": "PASSIVE", "WANDB_MODE": "offline"}
+           "OMP_WAIT_POLICY": "PASSIVE"}
     out = subprocess.run([sys.executable, str(CLI), "--profile", profile, "--output", str(output), *extra],
                          capture_output=True, text=True, env=env, timeout=900)
     assert out.returncode == 0, f"run_benchmark failed:\n{out.stdout[-4000:]}\n{out.stderr[-6000:]}"

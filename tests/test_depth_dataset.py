@@ -198,7 +198,7 @@ def test_env_emits_depth_frames_instead_of_or_beside_the_cloud():
 def test_env_config_features_for_lerobot_eval():
     from lerobot.envs.utils import env_to_policy_features
 
-    features = env_to_policy_features(MetaworldPointCloudEnvConfig(geometry_obs="depth"))
+    features = env_to_policy_features(MetaworldPointCloudEnvConfig(geometry_obs="depth", video=False))
     assert set(features) == {"action", "observation.state", KEY}
     assert tuple(features[KEY].shape) == (1, 128, 128)  # the dataset's channel-first depth feature
     both = env_to_policy_features(MetaworldPointCloudEnvConfig(geometry_obs="both"))

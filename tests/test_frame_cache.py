@@ -1,5 +1,5 @@
 """The frame cache of lerobot_geodiff.patches: every item it serves equals LeRobot's own
-``DatasetReader.get_item`` (keys in order, dtypes, values, the ``*_is_pad`` masks at episode
+``DatasetReader.get_items`` (keys in order, dtypes, values, the ``*_is_pad`` masks at episode
 boundaries), callers get copies, the cache follows the reader's windows, respects its budget and
 image transforms, and reaches spawned DataLoader workers."""
 
@@ -31,16 +31,14 @@ EPISODE_FRAMES = 12
 
 @pytest.fixture
 def dataset(tmp_path):
-    assert patch_dataset_reads() == {"column_queries": True, "frame_cache": True}
+    assert patch_dataset_reads() == {"frame_cache": True}
     make_synthetic_dataset(tmp_path / "ds", episodes=2, frames=EPISODE_FRAMES)
     return LeRobotDataset("local/geodiff_tiny", root=tmp_path / "ds", delta_timestamps=DELTAS)
 
 
 def lerobot_item(dataset, idx, monkeypatch) -> dict:
-    """LeRobot's own read: neither patch."""
-    with monkeypatch.context() as m:
-        m.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._query_hf_dataset.__wrapped__)
-        return DatasetReader.get_item.__wrapped__(dataset.reader, idx)
+    """LeRobot's own read, without the cache."""
+    return DatasetReader.get_items.__wrapped__(dataset.reader, [idx])[0]
 
 
 def assert_same_item(a: dict, b: dict) -> None:
@@ -56,7 +54,7 @@ def assert_same_item(a: dict, b: dict) -> None:
 def test_cached_items_equal_lerobot_reads(dataset, monkeypatch):
     n = len(dataset)
     before = dict(FRAME_CACHE_STATS)
-    first = [dataset[i] for i in range(n)]  # read by LeRobot's code (with the column patch), kept
+    first = [dataset[i] for i in range(n)]  # read by LeRobot's code, kept
     second = [dataset[i] for i in range(n)]  # served from memory
     assert FRAME_CACHE_STATS["miss"] - before.get("miss", 0) == n
     assert FRAME_CACHE_STATS["hit"] - before.get("hit", 0) == n
@@ -70,6 +68,28 @@ def test_cached_items_equal_lerobot_reads(dataset, monkeypatch):
     assert start["action_is_pad"].tolist() == [True] + [False] * 7
     assert end["action_is_pad"].tolist() == [False, False] + [True] * 6
     assert torch.equal(end["action"][2:], end["action"][1].expand(6, 4))  # clamped to the last frame
+
+
+def test_batched_reads_mix_cached_and_fresh_items(dataset, monkeypatch):
+    """The DataLoader's ``__getitems__``: a batch with cached, new and repeated indices reads only
+    the new ones, once, through LeRobot's batched read, and returns every item in order."""
+    dataset[2]
+    calls = []
+    query = DatasetReader._query_hf_dataset
+
+    def spy(reader, query_indices_per_item):
+        calls.append(len(query_indices_per_item))
+        return query(reader, query_indices_per_item)
+
+    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", spy)
+    before = dict(FRAME_CACHE_STATS)
+    batch = dataset.__getitems__([7, 2, 7, 13])
+    assert calls == [2]  # one batched LeRobot read of the two new indices
+    assert FRAME_CACHE_STATS["miss"] - before.get("miss", 0) == 2
+    assert FRAME_CACHE_STATS["hit"] - before.get("hit", 0) == 2  # 2 from memory, the second 7 a copy
+    for item, index in zip(batch, [7, 2, 7, 13], strict=True):
+        assert_same_item(item, lerobot_item(dataset, index, monkeypatch))
+    assert batch[0]["action"].data_ptr() != batch[2]["action"].data_ptr()
 
 
 def test_served_items_are_copies(dataset, monkeypatch):
@@ -154,7 +174,7 @@ def test_can_be_disabled(monkeypatch):
     assert patches.patch_dataset_reader_frame_cache() is False
     monkeypatch.delenv("GEODIFF_NO_FRAME_CACHE")
     monkeypatch.setenv("GEODIFF_NO_LEROBOT_PATCHES", "1")
-    assert patch_dataset_reads() == {"column_queries": False, "frame_cache": False}
+    assert patch_dataset_reads() == {"frame_cache": False}
 
 
 def test_pickles_carry_no_cache_and_spawned_workers_build_one(dataset, tmp_path):
@@ -170,9 +190,9 @@ def test_pickles_carry_no_cache_and_spawned_workers_build_one(dataset, tmp_path)
         "import pickle\n"
         "from lerobot.datasets.dataset_reader import DatasetReader\n"
         "from lerobot_geodiff.patches import FRAME_CACHE_STATS\n"
-        "assert not getattr(DatasetReader.get_item, '_geodiff_column_query_patch', False)\n"
+        "assert not getattr(DatasetReader.get_items, '_geodiff_patch', False)\n"
         f"ds = pickle.loads(open({str(tmp_path / 'ds.pkl')!r}, 'rb').read())\n"
-        "assert DatasetReader.get_item._geodiff_column_query_patch\n"
+        "assert DatasetReader.get_items._geodiff_patch\n"
         "assert '_geodiff_frame_cache' not in ds.reader.__dict__\n"
         "a = ds[3]; b = ds[3]\n"
         "assert all(a[k].equal(b[k]) for k in a if k != 'task')\n"
@@ -192,7 +212,6 @@ def test_import_applies_read_patches_only_when_asked(flag, patched):
         env["GEODIFF_PATCH_DATASET_READS"] = flag
     code = ("import lerobot_geodiff\n"
             "from lerobot.datasets.dataset_reader import DatasetReader as R\n"
-            f"print(getattr(R.get_item, {patches._PATCHED_ATTR!r}, False),"
-            f" getattr(R._query_hf_dataset, {patches._PATCHED_ATTR!r}, False))")
+            f"print(getattr(R.get_items, {patches._PATCHED_ATTR!r}, False))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split() == [str(patched)] * 2
+    assert out.stdout.split() == [str(patched)]

@@ -80,3 +80,26 @@ def test_training_and_autograd_use_the_eager_unet():
     model.config.frozen_inference_unet = False
     with torch.no_grad():
         assert model._sampling_unet(noise, timestep, cond) is model.unet
+
+
+def test_ema_swaps_are_followed_by_the_frozen_unet():
+    """LeRobot 0.7's EMA (``lerobot.optim.ema.EMA.average_parameters``, what lerobot-train's
+    in-training evaluation and its ``pretrained_model_ema`` save use) copies the averages into the
+    live parameters and back: the frozen path must sample the averaged weights inside and the live
+    ones after (a stale trace would roll out the live weights while claiming the average)."""
+    from lerobot.optim.ema import EMA, WarmupEMAConfig
+
+    policy, model = _model()
+    noise, cond = _inputs(model)
+    live = _sample(model, True, noise, cond)
+    ema = EMA(policy, WarmupEMAConfig())
+    with torch.no_grad():
+        for name, average in ema.averages.items():
+            if name.startswith("diffusion.unet.final_conv"):
+                average.add_(0.5)  # an average far from the live weights
+    with ema.average_parameters(policy):
+        averaged_frozen = _sample(model, True, noise, cond)
+        averaged_eager = _sample(model, False, noise, cond)
+    assert (averaged_eager - live).abs().max() > 0.1  # the averages matter...
+    assert (averaged_frozen - averaged_eager).abs().max() <= TOLERANCE  # ...and the frozen path samples them
+    assert (_sample(model, True, noise, cond) - live).abs().max() <= TOLERANCE  # live weights again after

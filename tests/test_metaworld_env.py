@@ -19,7 +19,7 @@ import torch
 
 import lerobot_geodiff  # noqa: F401  (registers the env type)
 from lerobot.envs.factory import make_env, make_env_config
-from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+from lerobot.envs.utils import env_to_policy_features, prepare_canonical_observation, preprocess_observation
 from lerobot_geodiff.envs.metaworld_pc import (
     TASK_POLICY_MAPPING,
     MetaworldPointCloudEnv,
@@ -56,23 +56,32 @@ def test_config_registered_and_make_env_preprocess():
     policy_features = env_to_policy_features(cfg)
     assert policy_features["observation.pointcloud"].shape == (512, 3)
     assert policy_features["observation.state"].shape == (4,)
-    assert "observation.image" not in policy_features
+    # LeRobot 0.7's lerobot-eval draws its videos from the observation's RGB frame (env.video).
+    assert policy_features["observation.image"].shape == (3, 256, 256)
+    assert "observation.image" not in env_to_policy_features(make_env_config("metaworld_pc", video=False))
 
     envs = make_env(cfg, n_envs=1)
     vec_env = envs["pick-place-v3"][0]
     try:
+        assert vec_env.metadata["canonical_observations"]  # LeRobot 0.7's LocalVectorEnv
         observation, info = vec_env.reset(seed=[0])
-        batch = preprocess_observation(observation)
+        batch = prepare_canonical_observation(observation)  # what lerobot-eval's rollout() does
         assert batch["observation.pointcloud"].shape == (1, 512, 3)
         assert batch["observation.pointcloud"].dtype == torch.float32
         assert torch.isfinite(batch["observation.pointcloud"]).all()
         assert batch["observation.state"].shape == (1, 4)
+        assert batch["observation.image"].shape == (1, 3, 256, 256) and batch["observation.image"].max() <= 1
+        mask = batch["observation.pointcloud_robot_mask"]
+        assert mask.shape == (1, 512) and set(mask.unique().tolist()) <= {0.0, 1.0}
         # What lerobot-eval's rollout() asks of the sub-envs.
         assert vec_env.call("task_description")[0] == "Pick and place a puck to a goal"
         assert vec_env.call("_max_episode_steps")[0] == 500
+        assert len(vec_env.render()) == 1  # the video frame
         observation, reward, terminated, truncated, info = vec_env.step(np.zeros((1, 4), dtype=np.float32))
         assert "is_success" in info and not info["is_success"][0]
-        assert preprocess_observation(observation)["observation.pointcloud"].shape == (1, 512, 3)
+        # The contact metric reaches lerobot-eval's per-episode records.
+        assert set(info["metrics"]) == {"contact_steps", "contact_collided"}
+        assert prepare_canonical_observation(observation)["observation.pointcloud"].shape == (1, 512, 3)
     finally:
         vec_env.close()
 

@@ -1,5 +1,6 @@
-"""The patches of lerobot_geodiff.patches: the dataset-read fast path returns exactly what LeRobot's own
-code returns (and really ran), it is applied only for GeoDiff, and each patch is version-gated."""
+"""The patches of lerobot_geodiff.patches: the frame cache reaches spawned workers and is applied
+only for GeoDiff, lerobot-eval's checkpoint validation admits GeoDiff's derived features (and only
+GeoDiff's), and each patch is version-gated."""
 
 from __future__ import annotations
 
@@ -9,41 +10,15 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.dataset_reader import DatasetReader
 
 from lerobot_geodiff import patches
-from lerobot_geodiff.patches import COLUMN_QUERY_STATS, patch_dataset_reader_column_queries
 
 from .synthetic_data import make_synthetic_dataset
 
 
-def test_patched_query_matches_lerobot(tmp_path, monkeypatch):
-    assert patch_dataset_reader_column_queries()  # idempotent
-    patched = DatasetReader._query_hf_dataset
-    original = patched.__wrapped__
-    # Every read below must run the query (the frame cache, if applied, would serve the second read).
-    monkeypatch.setattr(DatasetReader, "get_item", getattr(DatasetReader.get_item, "__wrapped__", DatasetReader.get_item))
-    make_synthetic_dataset(tmp_path / "ds", episodes=2, frames=12)
-    deltas = {"observation.pointcloud": [-1 / 80, 0], "observation.state": [-1 / 80, 0],
-              "action": [i / 80 for i in range(-1, 7)]}
-    dataset = LeRobotDataset("local/geodiff_tiny", root=tmp_path / "ds", delta_timestamps=deltas)
-    indices = [0, 5, 11, 12, 23]  # episode starts/ends exercise the padding
-    before = dict(COLUMN_QUERY_STATS)
-    fast = [dataset[i] for i in indices]
-    # The fast path ran for every item and never fell back (a fallback would make the equality below trivial).
-    assert COLUMN_QUERY_STATS["fast"] - before.get("fast", 0) == len(indices)
-    assert COLUMN_QUERY_STATS["fallback"] == before.get("fallback", 0)
-    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", original)
-    slow = [dataset[i] for i in indices]
-    for a, b in zip(fast, slow, strict=True):
-        assert a.keys() == b.keys()
-        for key, value in a.items():
-            if isinstance(value, torch.Tensor):
-                assert torch.equal(value, b[key]), key
-            else:
-                assert value == b[key], key
-
-
-def test_patch_can_be_disabled(monkeypatch):
+def test_patches_can_be_disabled(monkeypatch):
     monkeypatch.setenv("GEODIFF_NO_LEROBOT_PATCHES", "1")
-    assert patch_dataset_reader_column_queries() is False
+    assert patches.patch_dataset_reader_frame_cache() is False
+    assert patches.patch_checkpoint_validation() is False
+    assert patches.patch_pretrained_config_checks() is False
 
 
 def test_spawned_worker_gets_the_patch(tmp_path):
@@ -52,17 +27,17 @@ def test_spawned_worker_gets_the_patch(tmp_path):
     import subprocess
     import sys
 
-    assert patch_dataset_reader_column_queries()  # what creating a GeodiffPolicy does
+    assert patches.patch_dataset_reads()["frame_cache"]  # what creating a GeodiffPolicy does
     make_synthetic_dataset(tmp_path / "ds", episodes=1, frames=8)
     dataset = LeRobotDataset("local/geodiff_tiny", root=tmp_path / "ds", delta_timestamps={"action": [0, 1 / 80]})
-    dataset[0]  # create the reader and its column views in this process
+    dataset[0]  # create the reader and its cache in this process
     (tmp_path / "ds.pkl").write_bytes(pickle.dumps(dataset))
     code = (
         "import pickle, sys\n"
         "from lerobot.datasets.dataset_reader import DatasetReader\n"
-        "assert not getattr(DatasetReader._query_hf_dataset, '_geodiff_column_query_patch', False)\n"
+        "assert not getattr(DatasetReader.get_items, '_geodiff_patch', False)\n"
         f"ds = pickle.loads(open({str(tmp_path / 'ds.pkl')!r}, 'rb').read())\n"
-        "assert DatasetReader._query_hf_dataset._geodiff_column_query_patch\n"
+        "assert DatasetReader.get_items._geodiff_patch\n"
         "print(tuple(ds[0]['action'].shape))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -72,7 +47,7 @@ def test_spawned_worker_gets_the_patch(tmp_path):
 
 def test_a_plain_diffusion_policy_is_not_patched_and_geodiff_is():
     """Importing the plugin (as lerobot-train does for every lerobot_policy_* package) leaves
-    LeRobot's dataset reads alone; creating a GeodiffPolicy installs the fast path and the frame cache."""
+    LeRobot's dataset reads alone; creating a GeodiffPolicy installs the frame cache."""
     import subprocess
     import sys
 
@@ -87,13 +62,12 @@ def test_a_plain_diffusion_policy_is_not_patched_and_geodiff_is():
         "                    'observation.environment_state': PolicyFeature(FeatureType.ENV, (4,))},\n"
         "    output_features={'action': PolicyFeature(FeatureType.ACTION, (4,))})\n"
         "DiffusionPolicy(cfg)\n"
-        "flag = lambda: [getattr(f, '_geodiff_column_query_patch', False)\n"
-        "                for f in (DatasetReader._query_hf_dataset, DatasetReader.get_item)]\n"
-        "assert flag() == [False, False], 'diffusion got patched'\n"
+        "flag = lambda: getattr(DatasetReader.get_items, '_geodiff_patch', False)\n"
+        "assert not flag(), 'diffusion got patched'\n"
         "from tests.conftest import make_config, make_stats\n"
         "from lerobot_geodiff.modeling_geodiff import GeodiffPolicy\n"
         "GeodiffPolicy(make_config(), dataset_stats=make_stats())\n"
-        "assert flag() == [True, True], 'geodiff did not patch'\n"
+        "assert flag(), 'geodiff did not patch'\n"
         "print('ok')\n"
     )
     from pathlib import Path
@@ -114,41 +88,63 @@ def test_patches_are_gated_on_their_versions_and_warn(monkeypatch, caplog):
     monkeypatch.setattr(patches, "_warned", set())
     monkeypatch.setattr(patches, "_version", lambda name: "9.9.9" if name in ("lerobot", "metaworld") else real_version(name))
     # Undo any earlier application so the gate is what decides.
-    monkeypatch.setattr(DatasetReader, "_query_hf_dataset",
-                        getattr(DatasetReader._query_hf_dataset, "__wrapped__", DatasetReader._query_hf_dataset))
-    monkeypatch.setattr(DatasetReader, "get_item", getattr(DatasetReader.get_item, "__wrapped__", DatasetReader.get_item))
+    monkeypatch.setattr(DatasetReader, "get_items", getattr(DatasetReader.get_items, "__wrapped__", DatasetReader.get_items))
+    import lerobot.envs.utils as envs_utils
+
+    validate = envs_utils.validate_checkpoint
+    monkeypatch.setattr(envs_utils, "validate_checkpoint", getattr(validate, "__wrapped__", validate))
     welds = SawyerMocapBase.reset_mocap_welds
     monkeypatch.setattr(SawyerMocapBase, "reset_mocap_welds", getattr(welds, "__wrapped__", welds))
     from_pretrained = PreTrainedConfig.__dict__["from_pretrained"].__func__
     monkeypatch.setattr(PreTrainedConfig, "from_pretrained",
                         classmethod(getattr(from_pretrained, "__wrapped__", from_pretrained)))
     with caplog.at_level(logging.WARNING, logger="lerobot_geodiff.patches"):
-        assert patch_dataset_reader_column_queries() is False
         assert patches.patch_dataset_reader_frame_cache() is False
         assert patches.patch_pretrained_config_checks() is False
+        assert patches.patch_checkpoint_validation() is False
         assert patches.apply_metaworld_patches() is False
-    assert not getattr(DatasetReader._query_hf_dataset, "_geodiff_column_query_patch", False)
-    assert not getattr(DatasetReader.get_item, "_geodiff_column_query_patch", False)
+    assert not getattr(DatasetReader.get_items, "_geodiff_patch", False)
+    assert not getattr(envs_utils.validate_checkpoint, "_geodiff_patch", False)
     assert not getattr(SawyerMocapBase.reset_mocap_welds, "_geodiff_patched", False)
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert sum("9.9.9" in w and "not applied" in w for w in warnings) == 4, warnings
 
 
-def test_a_failing_fast_path_warns_and_falls_back(tmp_path, monkeypatch, caplog):
-    import logging
+def _descriptor(features: dict[str, tuple[int, ...]]):
+    """A LeRobot 0.7 EnvDescriptor of float observations ``features`` and a 4-D delta action."""
+    from lerobot.sim.types import EnvDescriptor
+    from lerobot.utils.feature_spec import FeatureSpec
 
-    assert patch_dataset_reader_column_queries()
-    make_synthetic_dataset(tmp_path / "ds", episodes=1, frames=8)
-    dataset = LeRobotDataset("local/geodiff_tiny", root=tmp_path / "ds", delta_timestamps={"action": [0, 1 / 80]})
+    return EnvDescriptor(
+        sim_type="geodiff_pc", semantics="test", control_mode="delta", fps=80, tasks={"t": [0]}, max_episode_steps=10,
+        features=tuple(FeatureSpec(name, shape, "float32", "tensor", semantics="test") for name, shape in features.items()),
+        action_feature=FeatureSpec("action", (4,), "float32", names=("x", "y", "z", "g"), semantics="test"),
+    )
 
-    def broken(reader, key):
-        raise KeyError(key)
 
-    monkeypatch.setattr(patches, "_column_view", broken)
-    monkeypatch.setattr(patches, "_warned", set())
-    before = COLUMN_QUERY_STATS["fallback"]
-    with caplog.at_level(logging.WARNING, logger="lerobot_geodiff.patches"):
-        item = dataset[0]
-    assert tuple(item["action"].shape) == (2, 4)
-    assert COLUMN_QUERY_STATS["fallback"] == before + 1
-    assert any("fell back" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
+def test_checkpoint_validation_admits_geodiffs_derived_geometry_only():
+    """lerobot-eval 0.7 checks every checkpoint input feature against the simulator's: GeoDiff's
+    observation.geometry comes from its own preprocessor (admitted), a missing cloud does not
+    (refused), and another policy type is checked by LeRobot's code unchanged."""
+    import pytest
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.envs import validate_checkpoint
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from .conftest import make_config
+
+    assert patches.patch_checkpoint_validation()
+    config = make_config()
+    cloud = tuple(config.input_features["observation.pointcloud"].shape)
+    assert "observation.geometry" in config.input_features
+    sim = _descriptor({"observation.state": (4,), "observation.pointcloud": cloud})
+    validate_checkpoint(sim, config, {})  # admitted: the geometry step declares observation.geometry
+    with pytest.raises(ValueError, match="missing from the simulator.*observation.geometry"):
+        validate_checkpoint.__wrapped__(sim, config, {})  # LeRobot's own check refuses it
+    with pytest.raises(ValueError, match="missing from the simulator.*observation.pointcloud"):
+        validate_checkpoint(_descriptor({"observation.state": (4,)}), config, {})
+    other = DiffusionConfig(input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,)),
+                                            "observation.geometry": PolicyFeature(FeatureType.STATE, (29,))},
+                            output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    with pytest.raises(ValueError, match="missing from the simulator.*observation.geometry"):
+        validate_checkpoint(sim, other, {})

@@ -69,6 +69,10 @@ class Method:
         group: "main" (Tables II-III, Fig. 4) or "ablation" (Fig. 5, Table IV).
         geometry_obs: which recording of the task's demos it trains on: "cloud" (the shared
             dataset) or "depth" (the same demos as depth frames + calibration).
+        ema: LeRobot 0.7's ``lerobot-train --ema.type`` (``warmup``: Diffusion Policy's schedule,
+            power 0.75, max decay 0.9999) of its training, None for none. With EMA every
+            evaluation rolls out the averaged weights (``checkpoints/<step>/pretrained_model_ema``),
+            as Diffusion Policy and DP3 do; a method ``trained_as`` another uses that one's.
     """
 
     key: str
@@ -80,6 +84,7 @@ class Method:
     paper_key: str | None = None
     group: str = "ablation"
     geometry_obs: str = "cloud"
+    ema: str | None = None
 
     @property
     def config_path(self) -> Path:

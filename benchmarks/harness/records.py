@@ -46,7 +46,8 @@ def record_files(output: Path) -> list[Path]:
         record = read_json(train_json) or {}
         if not record.get("checkpoints"):
             continue
-        final = checkpoint_dir(train_json.parent / "train", record["checkpoints"][-1], record["steps"])
+        final = checkpoint_dir(train_json.parent / "train", record["checkpoints"][-1], record["steps"],
+                               ema=record.get("ema") is not None)
         for name in ("config.json", "train_config.json"):
             if (final / name).is_file():
                 found.add((final / name).relative_to(output))

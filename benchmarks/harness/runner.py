@@ -55,6 +55,9 @@ BIN = Path(sys.executable).parent
 # obstacle model, contact-based collisions, grasp-point goal, normalized physics loss).
 EVAL_FORMAT_VERSION = 3
 TRAIN_FORMAT_VERSION = 2
+# lerobot-train's tracker (LeRobot 0.7: trackio) is off for benchmark runs; LeRobot 0.6's flag, in the keys.
+TRACKER_FLAG = "--trackio.enable=false"
+LEGACY_TRACKER_FLAG = "--wandb.enable=false"
 # Bumped when geometry.obstacle_mask changes; in the keys of the runs that train with it (the
 # physics loss, eq. 17), so the others are kept (2: a grasp-point target's points, the held
 # object, are not obstacles). EVAL_FORMAT_VERSION 3 is the same change for every evaluation.
@@ -74,7 +77,7 @@ def subprocess_env(threads: int | None = None) -> dict[str, str]:
     """Offline, headless, passive OpenMP waits (spin-waiting under load makes torch far slower)."""
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")
-    env.update(HF_HUB_OFFLINE="1", OMP_WAIT_POLICY="PASSIVE", WANDB_MODE="offline", WANDB_SILENT="true",
+    env.update(HF_HUB_OFFLINE="1", OMP_WAIT_POLICY="PASSIVE",
                PYTHONUNBUFFERED="1")
     env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     if threads is not None:
@@ -285,9 +288,11 @@ def _without_costs(value: Any) -> Any:
 # training
 
 
-def checkpoint_dir(train_dir: Path, step: int, steps: int) -> Path:
-    """lerobot-train's ``checkpoints/<step, zero-padded>/pretrained_model`` of a ``steps``-step run."""
-    return train_dir / "checkpoints" / f"{step:0{max(6, len(str(steps)))}d}" / "pretrained_model"
+def checkpoint_dir(train_dir: Path, step: int, steps: int, ema: bool = False) -> Path:
+    """lerobot-train's ``checkpoints/<step, zero-padded>/pretrained_model`` of a ``steps``-step run
+    (``pretrained_model_ema``, the averaged weights, with ``ema``)."""
+    name = "pretrained_model_ema" if ema else "pretrained_model"
+    return train_dir / "checkpoints" / f"{step:0{max(6, len(str(steps)))}d}" / name
 
 
 @dataclass
@@ -299,6 +304,7 @@ class TrainRun:
     key: str
     run_dir: Path
     command: list[str]
+    ema: str | None = None  # lerobot-train --ema.type; evaluations then roll out the averaged weights
 
     @property
     def train_dir(self) -> Path:
@@ -309,7 +315,8 @@ class TrainRun:
         return self.run_dir / "train.json"
 
     def checkpoint(self, step: int) -> Path:
-        return checkpoint_dir(self.train_dir, step, self.steps)
+        """The weights evaluations roll out: ``pretrained_model``, or ``pretrained_model_ema`` with EMA."""
+        return checkpoint_dir(self.train_dir, step, self.steps, ema=self.ema is not None)
 
     def record(self, require_weights: bool = True) -> dict | None:
         """The finished run's train.json record; None when absent, keyed otherwise, or (with
@@ -346,8 +353,10 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
         f"--save_freq={profile.save_freq(steps)}",
         f"--log_freq={profile.log_freq}",
         f"--seed={seed}",
-        "--wandb.enable=false",
+        TRACKER_FLAG,
     ]
+    if method.ema is not None:
+        args.append(f"--ema.type={method.ema}")
     if profile.device == "cpu":
         # PNG-image datasets (no video decoder), so forked workers are safe and start ~20 s faster.
         args.append("--dataloader_multiprocessing_context=fork")
@@ -356,8 +365,11 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
     trains_with_obstacles = policy["type"] == "geodiff" and policy.get("use_physics_loss", True)
 
     def train_key(config_path: str | None) -> str:
-        # The config's content is in the key; its path is the checkout's (None: left out).
-        kept = [a for a in args if not a.startswith(("--dataset.root=", "--config_path="))]
+        # The config's content is in the key; its path is the checkout's (None: left out). The
+        # tracker flag is no training setting: it keeps LeRobot 0.6's spelling, so the keys of
+        # runs recorded then stay valid.
+        kept = [LEGACY_TRACKER_FLAG if a == TRACKER_FLAG else a for a in args
+                if not a.startswith(("--dataset.root=", "--config_path="))]
         if config_path is not None:
             kept.insert(0, f"--config_path={config_path}")
         payload = {"version": TRAIN_FORMAT_VERSION, "args": kept, "config": method.config(),
@@ -379,7 +391,7 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
                 key, run_dir = record["key"], record_path.parent
                 break
     command = [str(BIN / "lerobot-train"), *args, f"--output_dir={run_dir / 'train'}"]
-    return TrainRun(method, dataset.task, seed, steps, key, run_dir, command)
+    return TrainRun(method, dataset.task, seed, steps, key, run_dir, command, ema=method.ema)
 
 
 def existing_checkpoints(run: TrainRun) -> list[int]:
@@ -441,6 +453,7 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
         "checkpoints": checkpoints,
         "command": run.command,
         "resumed": resumed,
+        "ema": run.ema,  # lerobot-train --ema.type (None: none); evaluations roll out pretrained_model_ema
         "wall_s": result["wall_s"],
         "cpu_s": result["cpu_s"],
         "train_jobs": jobs,  # runs trained side by side, each with `threads` (None: torch's default)

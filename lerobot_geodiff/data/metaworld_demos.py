@@ -25,7 +25,7 @@ stored as dtype "image" (PNG in the parquet files; no video decoder needed); ``a
 and ``label.goal_position`` float32 (3,) the true object and goal positions from the simulator
 (diagnostics only: LeRobot's ``dataset_to_policy_features`` ignores keys outside ``observation.*``
 / ``action``); ``next.reward`` float32 (1,), ``next.success`` bool (1,), ``next.done`` bool (1,);
-and the task text, LeRobot's Meta-World description (``lerobot/envs/metaworld_config.json``).
+and the task text, LeRobot's Meta-World description (``lerobot/sim/integrations/metaworld_config.json``).
 fps = 80 (Meta-World's control rate, LeRobot's MetaworldEnv.fps).
 
 Layout seeds

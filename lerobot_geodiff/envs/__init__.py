@@ -30,3 +30,8 @@ for _env_type, (_module_name, _names) in _SUITES.items():
     for _name in _names:
         globals()[_name] = getattr(_module, _name)
         __all__.append(_name)
+
+# LeRobot 0.7 builds envs through a simulator integration module found by its path.
+from lerobot_geodiff.envs import integration as _integration  # noqa: E402
+
+_integration.register()

@@ -16,7 +16,7 @@ Tasks
 -----
 ``task`` is ``door``, ``hammer`` or ``pen`` (an ``adroit-`` prefix, any case, and the
 gymnasium-robotics ids ``AdroitHandDoor-v1`` ... are accepted), the group ``all``, or a
-comma-separated list. ``create_envs`` returns ``{group: {task_id: vector_env}}`` like ``metaworld_pc``.
+comma-separated list. ``make_env`` returns ``{group: {task_id: vector_env}}`` like ``metaworld_pc``.
 The task text given to the policy is :data:`TASK_DESCRIPTIONS` (``lerobot-eval`` reads it with
 ``env.call("task_description")`` and puts it in ``observation["task"]``).
 
@@ -64,7 +64,7 @@ surface, :func:`distance_to_geoms`) is checked by ``tests/test_adroit_env.py`` f
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -73,7 +73,7 @@ import mujoco
 import numpy as np
 from lerobot.envs.configs import EnvConfig
 
-from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, create_pointcloud_envs, split_task_groups
+from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, split_task_groups
 
 logger = logging.getLogger(__name__)
 
@@ -338,20 +338,6 @@ class AdroitPointCloudEnv(MujocoPointCloudEnv):
         return self.observation(), float(reward), terminated, truncated, info
 
 
-def create_adroit_pc_envs(
-    task: str,
-    n_envs: int,
-    gym_kwargs: dict[str, Any] | None = None,
-    env_cls: Callable[[Sequence[Callable[[], Any]]], Any] | None = None,
-) -> dict[str, dict[int, Any]]:
-    """``{group: {task_id: vector_env}}`` of ``n_envs`` copies per task (``metaworld_pc``'s layout).
-
-    Spaces differ per task (A = 28 / 26 / 24): no space sharing across tasks."""
-    return create_pointcloud_envs(
-        AdroitPointCloudEnv, resolve_task_groups(task), n_envs, gym_kwargs, env_cls, share_spaces=False
-    )
-
-
 # ---------------------------------------------------------------------------------------------------
 # the LeRobot env config
 
@@ -379,8 +365,9 @@ class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
     workspace_high: tuple[float, float, float] = (0.5, 0.6, 0.9)
 
     env_class = AdroitPointCloudEnv
-    share_spaces = False
     resolve_task_groups = staticmethod(resolve_task_groups)
+    control_mode = "position"  # joint position targets
+    robot_type = "adroit_hand"
 
     def __post_init__(self):
         groups = resolve_task_groups(self.task)  # fail at config time on an unknown task name

@@ -10,14 +10,14 @@ simulator is built, stepped and reset, its proprioception, its camera tweaks, an
 
 :class:`PointCloudEnvConfig` is the shared :class:`~lerobot.envs.configs.EnvConfig` half: the
 observation fields, the features LeRobot maps to ``observation.*``, ``gym_kwargs`` (every field the
-env accepts, named once) and ``create_envs`` (:func:`create_pointcloud_envs`, LeRobot's
-``{group: {task_id: vector_env}}`` layout).
+env accepts, named once) and ``sim_settings`` (LeRobot 0.7's ``make_env`` builds the envs from it
+through the simulator integration :mod:`lerobot_geodiff.envs.integration`).
 """
 
 from __future__ import annotations
 
+import functools
 import inspect
-from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
@@ -27,8 +27,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
-from lerobot.envs.utils import _LazyAsyncVectorEnv
+from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
 
 from lerobot_geodiff.calibration import Calibration, mujoco_depth_calibration
@@ -114,6 +113,7 @@ class MujocoPointCloudEnv(gym.Env):
         render_width: int = 256,
         episode_length: int,
         terminate_on_success: bool = True,
+        video: bool = False,
         render_mode: str = "rgb_array",
     ):
         """Args (all keyword): action_dim, state_dim (the suite's sizes); num_points (P);
@@ -125,7 +125,9 @@ class MujocoPointCloudEnv(gym.Env):
         ``depth_unit`` instead, "both"); depth_unit ("mm", what LeRobotDataset returns by default
         and GeoDiff's ``depth_unit`` default, or "m"); use_pixels + image_height / image_width (an RGB ``pixels``
         observation); render_height / render_width (``render()`` frames); episode_length
-        (truncation); terminate_on_success; render_mode ("rgb_array")."""
+        (truncation); terminate_on_success; video (a ``pixels`` RGB frame of the render size in
+        every observation, for LeRobot 0.7's eval videos; with ``use_pixels`` that image serves);
+        render_mode ("rgb_array")."""
         super().__init__()
         self.geometry_obs = check_geometry_obs(geometry_obs)
         if depth_unit not in depth_cloud.DEPTH_UNITS:
@@ -167,10 +169,10 @@ class MujocoPointCloudEnv(gym.Env):
                 observation_spaces[depth_obs_key(name)] = spaces.Box(
                     low=0.0, high=np.inf, shape=(depth_height, depth_width, 1), dtype=np.float32
                 )
-        if use_pixels:
-            observation_spaces["pixels"] = spaces.Box(
-                low=0, high=255, shape=(image_height, image_width, 3), dtype=np.uint8
-            )
+        # The RGB ``pixels`` frame: the policy's image (use_pixels) or a video frame (video).
+        self.pixels_size = self.image_size if use_pixels else self.render_size if video else None
+        if self.pixels_size is not None:
+            observation_spaces["pixels"] = spaces.Box(low=0, high=255, shape=(*self.pixels_size, 3), dtype=np.uint8)
         self.observation_space = spaces.Dict(observation_spaces)
         self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(action_dim,), dtype=np.float32)
 
@@ -294,8 +296,8 @@ class MujocoPointCloudEnv(gym.Env):
             observation.update({"pointcloud": cloud, ROBOT_MASK_OBS: self.robot_point_mask(cloud)})
         if self.geometry_obs != "cloud":
             observation.update(self.depth_frames(rendered=self.geometry_obs == "both"))
-        if self.use_pixels:
-            observation["pixels"] = self._rgb(self.image_size, self.cloud_spec.camera_names[0])
+        if self.pixels_size is not None:
+            observation["pixels"] = self._rgb(self.pixels_size, self.cloud_spec.camera_names[0])
         return observation
 
     # -- gym API helpers -------------------------------------------------------------------------
@@ -311,6 +313,7 @@ class MujocoPointCloudEnv(gym.Env):
         """Called by a suite's reset once the simulator is reset: fixes the contact metric's
         allowed geoms and returns the reset ``info``."""
         self._contacts.reset(self._env.data)
+        self._contact_steps = 0
         return {"is_success": False, "task": self.task}
 
     def _step_info(self, sim_info: dict[str, Any], elapsed_steps: int) -> tuple[bool, bool, dict[str, Any]]:
@@ -321,8 +324,12 @@ class MujocoPointCloudEnv(gym.Env):
         info = dict(sim_info)
         hits = self._contacts.hits(self._env.data)
         # Evaluation metric (simulator contacts), never a policy input: see ContactMonitor.
+        self._contact_steps += bool(hits)
         info.update({"task": self.task, "is_success": is_success, "robot_collision": bool(hits),
-                     "robot_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in hits}))})
+                     "robot_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in hits})),
+                     # LeRobot 0.7 keeps each episode's last value of these (integration module docstring).
+                     "metrics": {"contact_steps": float(self._contact_steps),
+                                 "contact_collided": float(self._contact_steps > 0)}})
         if terminated or truncated:
             # lerobot-eval reads success from info["final_info"] when an episode ends.
             info["final_info"] = {"task": self.task, "is_success": is_success}
@@ -345,39 +352,22 @@ class MujocoPointCloudEnv(gym.Env):
             self._env = None
 
 
-def create_pointcloud_envs(
+def pointcloud_env_fns(
     env_class: Callable[..., gym.Env],
     task_groups: dict[str, list[str]],
     n_envs: int,
     gym_kwargs: dict[str, Any] | None = None,
-    env_cls: Callable[[Sequence[Callable[[], Any]]], Any] | None = None,
-    share_spaces: bool = True,
-) -> dict[str, dict[int, Any]]:
-    """``{group: {task_id: vector_env}}`` of ``n_envs`` copies per task (LeRobot's metaworld layout).
-
-    With ``AsyncVectorEnv`` the workers are deferred like LeRobot's metaworld env (only the task
-    being evaluated holds workers); ``share_spaces`` reuses the first task's spaces for the others
-    (False where spaces differ per task).
-    """
-    if env_cls is None or not callable(env_cls):
-        raise ValueError("env_cls must be a callable that wraps a list of environment factory callables.")
+) -> dict[str, dict[int, list[Callable[[], gym.Env]]]]:
+    """``{group: {task_id: [factory] * n_envs}}``: what a LeRobot 0.7 simulator integration's
+    ``env_fns`` returns (LeRobot's metaworld layout; ``LocalVectorEnv`` builds a task's envs on
+    first use, so only the task being evaluated holds simulators)."""
     if not isinstance(n_envs, int) or n_envs <= 0:
         raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
-    gym_kwargs = dict(gym_kwargs or {})
-    is_async = env_cls is gym.vector.AsyncVectorEnv
-    out: dict[str, dict[int, Any]] = defaultdict(dict)
-    cached_spaces = None
-    for group, tasks in task_groups.items():
-        for task_id, task_name in enumerate(tasks):
-            factories = [(lambda name=task_name: env_class(task=name, **gym_kwargs)) for _ in range(n_envs)]
-            if not is_async:
-                out[group][task_id] = env_cls(factories)
-                continue
-            lazy = _LazyAsyncVectorEnv(factories, *(cached_spaces or (None, None, None)))
-            if share_spaces and cached_spaces is None:
-                cached_spaces = (lazy.observation_space, lazy.action_space, lazy.metadata)
-            out[group][task_id] = lazy
-    return {group: dict(task_map) for group, task_map in out.items()}
+    kwargs = dict(gym_kwargs or {})
+    return {
+        group: {task_id: [functools.partial(env_class, task=name, **kwargs)] * n_envs for task_id, name in enumerate(tasks)}
+        for group, tasks in task_groups.items()
+    }
 
 
 @dataclass
@@ -401,6 +391,10 @@ class PointCloudEnvConfig(EnvConfig):
         image_height, image_width: size of that image.
         render_height, render_width: size of ``render()`` frames (lerobot-eval videos).
         terminate_on_success: end the episode at the first success.
+        video: add an RGB frame of ``render_height`` x ``render_width`` to every observation
+            (``pixels`` -> ``observation.image``; with ``use_pixels`` the policy's image
+            (``image_height`` x ``image_width``) is the video frame). LeRobot 0.7's ``lerobot-eval`` draws its episode videos (10 a run) from
+            the observation's RGB frame, so the config's default is on; the env class's is off.
     """
 
     episode_length: int = 200
@@ -420,12 +414,16 @@ class PointCloudEnvConfig(EnvConfig):
     render_height: int = 256
     render_width: int = 256
     terminate_on_success: bool = True
+    video: bool = True
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
     # The suite's gym env class and how its task string resolves into groups (set per suite).
     env_class: ClassVar[type[MujocoPointCloudEnv]]
-    share_spaces: ClassVar[bool] = True
+    # What an action commands (LeRobot's SimConfig.control_mode: "delta", "position", "eef_pose")
+    # and the body a sim robot records in a dataset.
+    control_mode: ClassVar[str]
+    robot_type: ClassVar[str]
 
     @staticmethod
     def resolve_task_groups(task: str) -> dict[str, list[str]]:
@@ -452,10 +450,9 @@ class PointCloudEnvConfig(EnvConfig):
                     type=FeatureType.VISUAL, shape=(self.depth_height, self.depth_width, 1)
                 )
                 self.features_map[depth_obs_key(name)] = depth_feature_key(name)
-        if self.use_pixels:
-            self.features["pixels"] = PolicyFeature(
-                type=FeatureType.VISUAL, shape=(self.image_height, self.image_width, 3)
-            )
+        if self.use_pixels or self.video:
+            size = (self.image_height, self.image_width) if self.use_pixels else (self.render_height, self.render_width)
+            self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*size, 3))
             self.features_map["pixels"] = OBS_IMAGE
 
     @property
@@ -469,12 +466,17 @@ class PointCloudEnvConfig(EnvConfig):
                 kwargs[name] = tuple(kwargs[name])
         return kwargs
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False):
-        return create_pointcloud_envs(
-            self.env_class,
-            self.resolve_task_groups(self.task),
-            n_envs=n_envs,
-            gym_kwargs=self.gym_kwargs,
-            env_cls=_make_vec_env_cls(use_async_envs, n_envs),
-            share_spaces=self.share_spaces,
-        )
+    def sim_settings(self) -> dict[str, Any]:
+        """LeRobot 0.7's simulator settings of this config (``lerobot.envs.make_env`` builds every
+        env from them): the integration :data:`~lerobot_geodiff.envs.integration.SIM_TYPE`, the
+        task string, the suite's control rate and mode, and the env's keyword arguments."""
+        from lerobot_geodiff.envs import integration
+
+        return {
+            "type": integration.SIM_TYPE,
+            "task": self.task,
+            "fps": self.fps,
+            "control_mode": self.control_mode,
+            "robot_type": self.robot_type,
+            "kwargs": {"suite": self.type, "gym_kwargs": self.gym_kwargs},
+        }

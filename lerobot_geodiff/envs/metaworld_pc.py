@@ -16,9 +16,10 @@ Tasks
 ``task`` follows LeRobot's own ``metaworld`` env: a Meta-World v3 name such as ``pick-place-v3``
 (an optional ``metaworld-`` prefix is stripped), a difficulty group of lerobot's
 ``metaworld_config.json`` (``easy``, ``medium``, ``hard``, ``very_hard``), or a comma-separated list
-of either. ``create_envs`` returns ``{group: {task_id: vector_env}}`` exactly like LeRobot's
-``create_metaworld_envs``. The task text given to the policy is lerobot's description for the task
-(``TASK_DESCRIPTIONS`` in ``lerobot/envs/metaworld_config.json``): ``lerobot-eval`` reads it with
+of either; ``make_env`` returns ``{group: {task_id: vector_env}}`` exactly like LeRobot's
+metaworld env (the envs come from :mod:`lerobot_geodiff.envs.integration`). The task text given to
+the policy is lerobot's description for the task (``TASK_DESCRIPTIONS`` in
+``lerobot/sim/integrations/metaworld_config.json``): ``lerobot-eval`` reads it with
 ``env.call("task_description")`` and puts it in ``observation["task"]``.
 
 Observations (a gymnasium ``Dict``)
@@ -79,7 +80,7 @@ Building the simulator applies :func:`lerobot_geodiff.patches.apply_metaworld_pa
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -88,9 +89,9 @@ import metaworld
 import mujoco
 import numpy as np
 from lerobot.envs.configs import EnvConfig
-from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, TASK_POLICY_MAPPING
+from lerobot.sim.integrations.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, TASK_POLICY_MAPPING
 
-from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, create_pointcloud_envs, split_task_groups
+from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, split_task_groups
 from lerobot_geodiff.patches import apply_metaworld_patches
 from lerobot_geodiff.physics import METAWORLD_ACTION_SCALE  # noqa: F401 - SawyerXYZEnv.action_scale
 
@@ -268,16 +269,6 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
         return self.observation(), reward, terminated, truncated, info
 
 
-def create_metaworld_pc_envs(
-    task: str,
-    n_envs: int,
-    gym_kwargs: dict[str, Any] | None = None,
-    env_cls: Callable[[Sequence[Callable[[], Any]]], Any] | None = None,
-) -> dict[str, dict[int, Any]]:
-    """``{group: {task_id: vector_env}}`` of ``n_envs`` copies per task (LeRobot's metaworld layout)."""
-    return create_pointcloud_envs(MetaworldPointCloudEnv, resolve_task_groups(task), n_envs, gym_kwargs, env_cls)
-
-
 # ---------------------------------------------------------------------------------------------------
 # the LeRobot env config
 
@@ -310,6 +301,8 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
 
     env_class = MetaworldPointCloudEnv
     resolve_task_groups = staticmethod(resolve_task_groups)
+    control_mode = "delta"  # end-effector xyz deltas and the gripper command
+    robot_type = "sawyer"
 
     def __post_init__(self):
         resolve_task_groups(self.task)  # fail at config time on an unknown task name
