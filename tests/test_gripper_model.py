@@ -148,3 +148,14 @@ def test_phase_goal_never_pulls_toward_the_object_in_the_hand():
     torch.testing.assert_close(goal[:2], torch.stack([target[0], place[1]]))
     with pytest.raises(ValueError, match="given_goal"):
         phase_goal(target, valid, grasp, place[:2])
+
+
+def test_the_self_filter_shell_is_thinner_than_the_collision_shell():
+    """The env's self-filter hides points within SELF_FILTER_MARGIN of a robot geom; the gripper
+    body flags points within sdf_point_radius + collision_margin of its boxes. An obstacle between
+    the two shells is seen and flagged; the blind shell is the thinner one."""
+    from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+    from lerobot_geodiff.envs.robot_body import SELF_FILTER_MARGIN
+
+    cfg = GeodiffConfig()
+    assert SELF_FILTER_MARGIN < cfg.sdf_point_radius + cfg.collision_margin

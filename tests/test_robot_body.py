@@ -125,3 +125,98 @@ def test_adroit_env_masks_the_hand_and_reports_contacts():
         assert isinstance(info["robot_collision"], bool) and isinstance(info["robot_collision_bodies"], str)
     finally:
         env.close()
+
+
+# Two table slabs (the main top and a side slab), a robot finger on a slide joint, an object that
+# rests on the main slab, a wall.
+SLABS_MJCF = """
+<mujoco>
+  <option gravity="0 0 0"/>
+  <worldbody>
+    <body name="table">
+      <geom name="top" type="box" size="0.5 0.5 0.02" pos="0 0 -0.02"/>
+      <geom name="side_slab" type="box" size="0.05 0.5 0.05" pos="0.55 0 0.0"/>
+    </body>
+    <body name="robot_base" pos="0 0 0.3">
+      <joint name="slide_x" type="slide" axis="1 0 0"/>
+      <joint name="slide_z" type="slide" axis="0 0 1"/>
+      <geom name="finger" type="box" size="0.01 0.01 0.04"/>
+    </body>
+    <body name="object" pos="0.2 0 0.03">
+      <freejoint/>
+      <geom name="object" type="box" size="0.03 0.03 0.03"/>
+    </body>
+    <body name="wall" pos="-0.2 0 0.1"><geom name="wall" type="box" size="0.01 0.3 0.1"/></body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _slab_scene():
+    model = mujoco.MjModel.from_xml_string(SLABS_MJCF)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    monitor = ContactMonitor(model, RobotBody(model, ["robot_base"]), table_body="table")
+    monitor.reset(data)
+    return model, data, monitor
+
+
+def _place_finger(model, data, x: float, z: float) -> None:
+    data.qpos[0], data.qpos[1] = x, z - 0.3
+    data.qvel[:] = 0.0
+    mujoco.mj_forward(model, data)
+
+
+def test_every_table_slab_is_support_not_only_the_largest():
+    model, data, monitor = _slab_scene()
+    assert {model.geom(g).name for g in np.flatnonzero(monitor.allowed)} == {"object", "top", "side_slab"}
+    # The finger (half size 1 cm x 1 cm x 4 cm) grazing the side slab's top (z = 0.05): allowed.
+    _place_finger(model, data, x=0.55, z=0.089)
+    assert monitor.hits(data) == []
+
+
+def test_a_contact_inside_the_step_is_counted_after_it_ends():
+    model, data, monitor = _slab_scene()
+    _place_finger(model, data, x=-0.185, z=0.15)  # 5 mm into the wall
+    mujoco.mj_step(model, data)
+    monitor.record(data)  # a substep sees the contact ...
+    _place_finger(model, data, x=0.0, z=0.15)  # ... and the hand is clear when the step ends
+    assert "robot_base" not in {model.body(model.geom_bodyid[g]).name for g in data.contact.geom[: data.ncon].ravel()}
+    assert monitor.hits(data) == [("robot_base", "wall")]
+    assert monitor.hits(data) == []  # read once: the record is cleared
+
+
+def test_watch_substeps_records_each_of_an_env_steps_substeps():
+    model, data, monitor = _slab_scene()
+
+    class Env:  # a gymnasium MujocoEnv's stepping, as Meta-World and Adroit call it
+        def __init__(self):
+            self.model, self.data, self.calls = model, data, []
+
+        def _step_mujoco_simulation(self, ctrl, n_frames):
+            self.calls.append(n_frames)
+            for _ in range(n_frames):
+                # The finger sweeps through the wall in the 2nd of 5 substeps only.
+                self.data.qpos[0] = -0.185 if len(self.calls) == 2 else 0.0
+                self.data.qpos[1] = -0.15
+                mujoco.mj_step(self.model, self.data)
+
+    env = Env()
+    monitor.watch_substeps(env)
+    env._step_mujoco_simulation(None, 5)
+    assert env.calls == [1, 1, 1, 1, 1]
+    _place_finger(model, data, x=0.0, z=0.15)
+    assert monitor.hits(data) == [("robot_base", "wall")]
+
+
+def test_a_carried_object_hitting_a_fixture_has_its_own_column():
+    model, data, monitor = _slab_scene()
+    # Carry the object 2 mm into the wall (x face -0.19), the finger 1 mm into the object.
+    data.qpos[2:5] = (-0.162, 0.0, 0.15)
+    _place_finger(model, data, x=-0.123, z=0.15)
+    assert monitor.object_hits(data) == [("object", "wall")]
+    assert monitor.hits(data) == []  # the robot itself touches only the object
+    # Resting on the table and touched by the finger: the table is its support, not a fixture.
+    data.qpos[2:5] = (0.2, 0.0, 0.029)
+    _place_finger(model, data, x=0.2, z=0.098)
+    assert monitor.object_hits(data) == []

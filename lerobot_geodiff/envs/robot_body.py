@@ -13,7 +13,9 @@ Two jobs, both about what belongs to the robot:
   points.
 - :class:`ContactMonitor` is an *evaluation metric* (it may read the simulator): the robot
   collides when one of its geoms touches any geom other than the task's manipulated object(s) and
-  the surface they rest on (see :class:`ContactMonitor` for the exact rule).
+  the surfaces they rest on; a carried object collides when it touches a fixture while the robot
+  touches it (see :class:`ContactMonitor` for the exact rule). Contacts are read at every
+  simulator substep (MuJoCo's control callback), not only after the env step's last one.
 
 Shapes: points (P, 3) world-frame metres; masks (P,) bool.
 """
@@ -95,15 +97,28 @@ class RobotBody:
 
 
 class ContactMonitor:
-    """Robot-world collisions from MuJoCo's contacts (a metric; it reads the simulator).
+    """Robot-world and carried-object collisions from MuJoCo's contacts (a metric; it reads the simulator).
 
     At :meth:`reset` the *allowed* geoms are fixed: every geom of a manipulated body (a body that
     is not the robot and has a joint itself or below a jointed ancestor: the object, the handle,
-    the ball, the stick and what it pulls), the geoms those bodies touch at reset (the surface
-    each object rests on: the table top, the bin floor, the raised table of hand-insert), and the
-    largest geom of ``table_body`` (the table top, in case an object starts off it). Every step,
-    :meth:`hits` lists the contacts between a robot geom and any other geom, as
-    ``(robot body, other body)`` names. Contacts of the robot with itself are ignored.
+    the ball, the stick and what it pulls), the *supports*: the geoms those bodies touch at reset
+    (the surface each object rests on: the table top, the bin floor, the raised table of
+    hand-insert) and every collision geom of ``table_body`` (all table slabs, not only the largest:
+    a finger grazing a slab next to the main one is not a collision, pressing on the main one is
+    not either). Contacts of the robot with itself are ignored.
+
+    Substeps: :meth:`record` after each simulator substep collects its contacts;
+    :meth:`watch_substeps` makes a gymnasium ``MujocoEnv`` (Meta-World, Adroit) step its
+    ``frame_skip`` substeps one at a time and record after each (the same physics: ``mj_step`` with
+    ``nstep=n`` is n single steps). Without it only the contacts after the env step count.
+    (MuJoCo's ``mjcb_control`` would see every substep without touching the env, but a Python
+    callback makes every later model compilation fail: "engine error: Python exception raised".)
+
+    - :meth:`hits`: contacts between a robot geom and a non-allowed geom, as ``(robot body, other
+      body)`` names, at any recorded substep since the last call, and now;
+    - :meth:`object_hits`: contacts of a *carried* manipulated body (one a robot geom touches at
+      that substep) with a geom that is neither the robot, nor manipulated, nor a support, as
+      ``(object body, other body)``: a carried puck hitting the shelf or the bin wall.
     """
 
     def __init__(self, model: mujoco.MjModel, robot: RobotBody, table_body: str | None = None):
@@ -116,37 +131,87 @@ class ContactMonitor:
             jointed[body] = model.body_jntnum[body] > 0 or jointed[model.body_parentid[body]]
         mocap = np.asarray(model.body_mocapid) >= 0
         self.manipulated_body = jointed & ~robot.body_mask & ~mocap
-        self.table_geom = None
+        self.manipulated_geom = self.manipulated_body[model.geom_bodyid]
+        self.table_geoms = np.zeros(0, dtype=np.int64)
         if table_body is not None:
             table = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, table_body)
-            geoms = np.flatnonzero((model.geom_bodyid == table) & ((model.geom_contype | model.geom_conaffinity) > 0))
-            if geoms.size:
-                volume = np.prod(model.geom_size[geoms], axis=1)
-                self.table_geom = int(geoms[np.argmax(volume)])
+            self.table_geoms = np.flatnonzero(
+                (model.geom_bodyid == table) & ((model.geom_contype | model.geom_conaffinity) > 0)
+            )
         self.allowed = np.zeros(model.ngeom, dtype=bool)
+        self.support = np.zeros(model.ngeom, dtype=bool)
+        self._robot_hits: set[tuple[int, int]] = set()
+        self._object_hits: set[tuple[int, int]] = set()
 
     def reset(self, data: mujoco.MjData) -> None:
         model = self.model
-        allowed = self.manipulated_body[model.geom_bodyid].copy()
-        for i in range(data.ncon):
-            g1, g2 = int(data.contact[i].geom1), int(data.contact[i].geom2)
-            for a, b in ((g1, g2), (g2, g1)):
-                if self.manipulated_body[model.geom_bodyid[a]] and not self.robot_geom[b]:
-                    allowed[b] = True
-        if self.table_geom is not None:
-            allowed[self.table_geom] = True
-        self.allowed = allowed
+        support = np.zeros(model.ngeom, dtype=bool)
+        pairs = self._pairs(data)
+        for a, b in np.concatenate([pairs, pairs[:, ::-1]]):
+            if self.manipulated_geom[a] and not self.robot_geom[b] and not self.manipulated_geom[b]:
+                support[b] = True
+        support[self.table_geoms] = True
+        self.support = support
+        self.allowed = self.manipulated_geom | support
+        self._robot_hits.clear()
+        self._object_hits.clear()
+
+    def watch_substeps(self, env) -> None:
+        """Record every substep of ``env`` (a gymnasium ``MujocoEnv``: its
+        ``_step_mujoco_simulation(ctrl, n_frames)`` is wrapped on the instance to run n single
+        ``mj_step`` calls, recording after each)."""
+        step_once = env._step_mujoco_simulation
+
+        def stepped(ctrl, n_frames):
+            for _ in range(int(n_frames)):
+                step_once(ctrl, 1)
+                self.record(env.data)
+
+        env._step_mujoco_simulation = stepped
+
+    @staticmethod
+    def _pairs(data: mujoco.MjData) -> np.ndarray:
+        """(ncon, 2) geom ids of the current contacts."""
+        return np.asarray(data.contact.geom[: data.ncon], dtype=np.int64).reshape(-1, 2)
+
+    def _current(self, data: mujoco.MjData) -> tuple[set[tuple[int, int]], set[tuple[int, int]]]:
+        """(robot geom, other geom) and (carried object geom, fixture geom) pairs now."""
+        pairs = self._pairs(data)
+        if pairs.size == 0:
+            return set(), set()
+        both = np.concatenate([pairs, pairs[:, ::-1]])  # every contact in both orders
+        first_robot = self.robot_geom[both[:, 0]]
+        robot = {(int(a), int(b)) for a, b in both[first_robot & ~self.robot_geom[both[:, 1]] & ~self.allowed[both[:, 1]]]}
+        held_bodies = {int(self.model.geom_bodyid[b]) for a, b in both[first_robot] if self.manipulated_geom[b]}
+        objects = set()
+        if held_bodies:
+            carried = np.isin(self.model.geom_bodyid[both[:, 0]], list(held_bodies))
+            fixture = ~self.robot_geom[both[:, 1]] & ~self.manipulated_geom[both[:, 1]] & ~self.support[both[:, 1]]
+            objects = {(int(a), int(b)) for a, b in both[carried & fixture]}
+        return robot, objects
+
+    def record(self, data: mujoco.MjData) -> None:
+        """Collect the contacts of ``data`` now (call after each simulator substep)."""
+        robot, objects = self._current(data)
+        self._robot_hits |= robot
+        self._object_hits |= objects
+
+    def _names(self, pairs: set[tuple[int, int]]) -> list[tuple[str, str]]:
+        model = self.model
+        return sorted({(body_label(model, model.geom_bodyid[a]), body_label(model, model.geom_bodyid[b])) for a, b in pairs})
 
     def hits(self, data: mujoco.MjData) -> list[tuple[str, str]]:
-        """The robot's disallowed contacts now: [(robot body, other body), ...] (empty = none)."""
-        model = self.model
-        out = []
-        for i in range(data.ncon):
-            g1, g2 = int(data.contact[i].geom1), int(data.contact[i].geom2)
-            r1, r2 = self.robot_geom[g1], self.robot_geom[g2]
-            if r1 == r2:
-                continue
-            robot_geom, other = (g1, g2) if r1 else (g2, g1)
-            if not self.allowed[other]:
-                out.append((body_label(model, model.geom_bodyid[robot_geom]), body_label(model, model.geom_bodyid[other])))
+        """The robot's disallowed contacts since the last call (every substep) and now:
+        [(robot body, other body), ...] (empty = none); clears the record."""
+        robot, _ = self._current(data)
+        out = self._names(self._robot_hits | robot)
+        self._robot_hits.clear()
+        return out
+
+    def object_hits(self, data: mujoco.MjData) -> list[tuple[str, str]]:
+        """Carried objects' contacts with fixtures since the last call (every substep) and now:
+        [(object body, fixture body), ...]; clears the record."""
+        _, objects = self._current(data)
+        out = self._names(self._object_hits | objects)
+        self._object_hits.clear()
         return out
