@@ -50,7 +50,8 @@ import torch
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATASET = REPO_ROOT / "outputs" / "bench_training_step" / "dataset"
 REPO_ID = "local/bench_training_step"
-LOG_LINE = re.compile(r"step:(\S+) .*updt_s:([0-9.]+) data_s:([0-9.]+)")
+# lerobot-train's log line (0.7: "step:N ... data_s:X prep_s:Y updt_s:Z ..."; fields in any order).
+LOG_LINE = re.compile(r"step:(\S+) (?=.*updt_s:([0-9.]+))(?=.*data_s:([0-9.]+))")
 NO_CACHE_ENV = "GEODIFF_NO_FRAME_CACHE"
 
 
@@ -74,9 +75,9 @@ def set_variant(variant: str) -> None:
 
     from lerobot_geodiff import patches
 
-    get_item = DatasetReader.get_item
-    if getattr(get_item, "_geodiff_column_query_patch", False):
-        DatasetReader.get_item = get_item.__wrapped__
+    get_items = DatasetReader.get_items
+    if getattr(get_items, patches._PATCHED_ATTR, False):
+        DatasetReader.get_items = get_items.__wrapped__
     if variant == "no-cache":
         os.environ[NO_CACHE_ENV] = "1"
     else:
@@ -105,9 +106,9 @@ class Trainer:
     """What lerobot-train builds before its loop, from LeRobot's own factories."""
 
     def __init__(self, dataset_root: Path, batch_size: int):
-        from accelerate import Accelerator
-
         from lerobot.datasets.factory import make_train_eval_datasets
+        from lerobot.distributed import ParallelDims
+        from lerobot.distributed import make_accelerator
         from lerobot.optim.factory import make_optimizer_and_scheduler
         from lerobot.policies import make_policy, make_pre_post_processors
 
@@ -117,24 +118,14 @@ class Trainer:
         self.policy = make_policy(cfg=self.cfg.policy, ds_meta=self.dataset.meta)
         self.preprocessor, _ = make_pre_post_processors(policy_cfg=self.cfg.policy, dataset_stats=self.dataset.meta.stats)
         self.optimizer, self.scheduler = make_optimizer_and_scheduler(self.cfg, self.policy)
-        self.accelerator = Accelerator(step_scheduler_with_optimizer=False, cpu=True)
+        self.accelerator = make_accelerator(self.cfg)
+        self.parallel_dims = ParallelDims.from_config(self.cfg.parallelism, 1, "cpu")
 
     def dataloader(self, num_workers: int):
-        from lerobot.datasets import EpisodeAwareSampler
-        from lerobot.scripts.lerobot_train import _dataloader_worker_kwargs
+        from lerobot.scripts.lerobot_train import make_dataloaders
 
         self.cfg.num_workers = num_workers
-        # lerobot_train.train() builds its DataLoader inline (no function to call): same arguments.
-        sampler = EpisodeAwareSampler(
-            self.dataset.meta.episodes["dataset_from_index"], self.dataset.meta.episodes["dataset_to_index"],
-            episode_indices_to_use=self.dataset.episodes,
-            drop_n_last_frames=getattr(self.cfg.policy, "drop_n_last_frames", 0), shuffle=True, seed=0,
-            absolute_to_relative_idx=self.dataset.absolute_to_relative_idx,
-        )
-        return torch.utils.data.DataLoader(
-            self.dataset, num_workers=num_workers, batch_size=self.cfg.batch_size, shuffle=False, sampler=sampler,
-            pin_memory=False, drop_last=False, **_dataloader_worker_kwargs(self.cfg),
-        )
+        return make_dataloaders(self.cfg, self.dataset, None, 0, self.parallel_dims)[0]  # lerobot-train's own
 
     def update_s(self, batches: list[dict], repeats: int, warmup: int = 3) -> tuple[float, float]:
         """Median wall seconds and mean CPU seconds of ``lerobot_train.update_policy`` over ``repeats`` calls."""

@@ -16,7 +16,7 @@ from typing import Any
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
-from lerobot_geodiff.features import OBS_GEOMETRY, OBS_POINTCLOUD
+from lerobot_geodiff.features import OBS_GEOMETRY, OBS_GOAL, OBS_POINTCLOUD
 from lerobot_geodiff.geometry import GeometryParams
 from lerobot_geodiff.physics import ACTION_SPACES, METAWORLD_ACTION_SCALE
 
@@ -66,6 +66,11 @@ class GeodiffConfig(DiffusionConfig):
             when an observation lacks it (live env), the preprocessor computes it from the cloud.
         pointcloud_num_points: P, the number of points per cloud the encoder expects.
         state_position_slice: ``(start, stop)`` of the end-effector xyz inside ``observation.state``.
+        goal_key: observation key of the task's goal position (3,), metres, world frame (opt-in:
+            datasets generated and envs built with ``goal_observable=true``). When it is an input
+            feature it is part of the label l of eq. 2 (normalized like the cloud) and, while the
+            object is in the hand, the goal of G and L_goal (eqs. 9, 16; ``geometry.phase_goal``);
+            otherwise the policy is goal-blind (DP3's Meta-World protocol).
         train_tasks: the task texts of the training dataset (filled from the dataset at policy
             creation, saved with the checkpoint); ``select_action`` warns once per task text
             outside them. ``None``: unknown (no warning).
@@ -210,6 +215,7 @@ class GeodiffConfig(DiffusionConfig):
     # Inputs.
     pointcloud_key: str = OBS_POINTCLOUD
     geometry_key: str = OBS_GEOMETRY
+    goal_key: str = OBS_GOAL
     pointcloud_num_points: int = 512
     state_position_slice: tuple[int, int] = (0, 3)
     train_tasks: list[str] | None = None
@@ -433,6 +439,11 @@ class GeodiffConfig(DiffusionConfig):
         return self.input_features.get(self.pointcloud_key) if self.input_features else None
 
     @property
+    def goal_feature(self):
+        """The goal input feature (``goal_key``), or None: a goal-blind policy."""
+        return self.input_features.get(self.goal_key) if self.input_features else None
+
+    @property
     def geometry_feature(self):
         return self.input_features.get(self.geometry_key) if self.input_features else None
 
@@ -471,6 +482,9 @@ class GeodiffConfig(DiffusionConfig):
                     f"`{self.pointcloud_key}` has {pc.shape[0]} points but `pointcloud_num_points` is "
                     f"{self.pointcloud_num_points}."
                 )
+        goal = self.goal_feature
+        if goal is not None and tuple(goal.shape) != (3,):
+            raise ValueError(f"`{self.goal_key}` must have shape (3,) (a position in metres), got {tuple(goal.shape)}.")
         geo = self.geometry_feature
         if geo is not None:
             from lerobot_geodiff.geometry import geometric_feature_dim

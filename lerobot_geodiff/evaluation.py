@@ -86,8 +86,6 @@ DEFAULT_COLLISION_MARGIN = _geodiff_default("collision_margin")
 DEFAULT_SDF_POINT_RADIUS = _geodiff_default("sdf_point_radius")
 DEFAULT_GRIPPER_EXCLUSION_RADIUS = _geodiff_default("gripper_exclusion_radius")
 DEFAULT_TARGET_EXCLUSION_MARGIN = _geodiff_default("target_exclusion_margin")
-POINTCLOUD_KEY = OBS_POINTCLOUD
-ROBOT_MASK_KEY = OBS_POINTCLOUD_ROBOT_MASK
 
 
 # ---------------------------------------------------------------------------------------------
@@ -169,8 +167,13 @@ class CollisionCriterion:
         target_exclusion_margin: points within target radius + this of the perceived target
             centroid are the target (m).
         gripper_exclusion_radius: fallback robot model when the env gives no robot mask (m).
-        grasp_offset: end-effector -> grasp point (m); the path is checked at both points.
+        grasp_offset: end-effector -> grasp point (m); the target counts as held within
+            ``hold_distance`` of the grasp point (then its whole object is no obstacle).
         geometry_params: clustering that finds the target (the dataset's).
+        collision_body: what is checked along the executed path, as ``GeodiffConfig.collision_body``:
+            ``"sawyer_gripper"`` (the gripper's boxes, ``gripper_model``, fingers opened by the
+            observed opening of each step) or ``"grasp_points"`` (the hand and grasp points: Adroit's
+            palm path, other robots).
     """
 
     margin: float = DEFAULT_COLLISION_MARGIN
@@ -179,6 +182,7 @@ class CollisionCriterion:
     gripper_exclusion_radius: float = DEFAULT_GRIPPER_EXCLUSION_RADIUS
     grasp_offset: tuple[float, float, float] = geometry.GeometryParams().grasp_offset
     geometry_params: geometry.GeometryParams = field(default_factory=geometry.GeometryParams)
+    collision_body: str = "sawyer_gripper"
 
     def obstacle_field(
         self,
@@ -206,6 +210,8 @@ class CollisionCriterion:
             robot_mask=robot,
             ee_position=ee,
             ee_radius=self.gripper_exclusion_radius,
+            grasp_offset=torch.tensor(self.grasp_offset, dtype=points.dtype),
+            held_radius=self.geometry_params.max_target_radius,
         )
         sdf = geometry.PointCloudSDF(points, radius=self.sdf_point_radius, mask=mask)
         return {
@@ -222,16 +228,24 @@ class CollisionCriterion:
         path: np.ndarray,
         robot_mask: np.ndarray | None = None,
         gripper_opening: float | None = None,
+        path_openings: np.ndarray | None = None,
     ) -> tuple[bool, float]:
-        """(collides, min signed distance) of executed hand positions ``path`` (T, 3) and their
-        grasp points against the cloud (obstacles as in :meth:`obstacle_field`)."""
+        """(collides, min signed distance) of the collision body along the executed hand positions
+        ``path`` (T, 3) against the cloud (obstacles as in :meth:`obstacle_field`);
+        ``path_openings`` (T,): the observed gripper opening at each of them (None: open)."""
+        from lerobot_geodiff import gripper_model
+
         path = np.asarray(path, dtype=np.float32)
         if path.size == 0:
             return False, float("inf")
         sdf = self.obstacle_field(cloud, ee_position, robot_mask, gripper_opening)["sdf"]
         hand = torch.from_numpy(path)[None]
-        grasp = hand + torch.tensor(self.grasp_offset, dtype=hand.dtype)
-        distances = torch.minimum(sdf(hand), sdf(grasp))[0]
+        if self.collision_body == "sawyer_gripper":
+            openings = None if path_openings is None else torch.as_tensor(np.asarray(path_openings, np.float32))[None]
+            distances = sdf.box_distance(*gripper_model.gripper_boxes(hand, openings))[0]
+        else:
+            grasp = hand + torch.tensor(self.grasp_offset, dtype=hand.dtype)
+            distances = torch.minimum(sdf(hand), sdf(grasp))[0]
         return bool((distances < self.margin).any()), float(distances.min())
 
     def to_dict(self) -> dict[str, Any]:
@@ -251,6 +265,7 @@ class _Chunk:
     gripper_opening: float | None
     path: list[np.ndarray]
     decision_s: float
+    openings: list[float] = field(default_factory=list)  # observed gripper opening at each path point
 
 
 def _will_decide(policy) -> bool:
@@ -337,8 +352,8 @@ def rollout_episode(
         observation = preprocess_observation(observation)
         observation["task"] = _task_text(env)
         ee = observation[OBS_STATE][0, :3].double().numpy()
-        cloud = observation[POINTCLOUD_KEY][0, :, :3].numpy().copy() if POINTCLOUD_KEY in observation else None
-        robot_mask = observation[ROBOT_MASK_KEY][0].numpy().copy() if ROBOT_MASK_KEY in observation else None
+        cloud = observation[OBS_POINTCLOUD][0, :, :3].numpy().copy() if OBS_POINTCLOUD in observation else None
+        robot_mask = observation[OBS_POINTCLOUD_ROBOT_MASK][0].numpy().copy() if OBS_POINTCLOUD_ROBOT_MASK in observation else None
         if opening_index is not None and opening_index >= observation[OBS_STATE].shape[-1]:
             raise ValueError(
                 f"the criterion's geometry_params.gripper_state_index={opening_index} is outside the "
@@ -381,7 +396,10 @@ def rollout_episode(
             bodies = info.get("robot_collision_bodies")
             if bodies is not None:
                 contact_bodies.update(b for b in str(np.asarray(bodies).reshape(-1)[0]).split(";") if b)
-        chunks[-1].path.append(np.asarray(observation["agent_pos"], dtype=np.float64)[0, :3].copy())
+        agent_pos = np.asarray(observation["agent_pos"], dtype=np.float64)[0]
+        chunks[-1].path.append(agent_pos[:3].copy())
+        if opening_index is not None:
+            chunks[-1].openings.append(float(agent_pos[opening_index]))
         done = bool(np.asarray(terminated)[0] or np.asarray(truncated)[0])
         step += 1
 
@@ -394,7 +412,8 @@ def rollout_episode(
             kappas.append(value[1])
         if chunk.cloud is not None and len(path) > 1:
             collides, clearance = criterion.check(
-                chunk.cloud, chunk.ee, path[1:], chunk.robot_mask, chunk.gripper_opening
+                chunk.cloud, chunk.ee, path[1:], chunk.robot_mask, chunk.gripper_opening,
+                path_openings=chunk.openings or None,
             )
             colliding += int(collides)
             clearances.append(clearance)

@@ -12,6 +12,9 @@ OBS_POINTCLOUD = "observation.pointcloud"
 OBS_POINTCLOUD_ROBOT_MASK = "observation.pointcloud_robot_mask"
 # The geometric feature vector of eq. 2 (geometry.geometric_feature_vector).
 OBS_GEOMETRY = "observation.geometry"
+# The task's goal position (3,), world frame, metres: an opt-in input where the camera cannot see
+# the goal (``--env.goal_observable=true``; Meta-World's fully observable ``obs[36:39]``).
+OBS_GOAL = "observation.goal"
 # The task object's true position from the simulator (labels and d_max only; never a policy input).
 LABEL_TARGET_POSITION = "label.target_position"
 

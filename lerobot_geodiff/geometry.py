@@ -837,6 +837,31 @@ class PointCloudSDF:
             signed = torch.minimum(signed, flat[..., 2] - self.floor_z)
         return signed.reshape(out_shape)
 
+    def _nearest_to_boxes(self, centres, halves, points, valid, far):
+        """The obstacle points that can hold the minimum box distance of each box set: (B, Q, K, 3)
+        boxes, (B, M, 3) points -> (B, Q, M', 3) points and (B, Q, M') validity.
+
+        With the exact min (``smoothing`` 0) and more than :data:`BOX_DISTANCE_POINTS` points, only
+        the M' = BOX_DISTANCE_POINTS points nearest each box set's centre c are kept, where that
+        provably keeps the minimum: every box lies within R of c (R: the farthest box corner), so
+        a point at d from c is between d - R and d + R from the body, and a dropped point (d >= the
+        M'-th nearest, d_k) cannot beat the nearest one (d_0) when d_k >= d_0 + 2R. Otherwise (or
+        with a soft min) all points are kept, as (B, 1, M, 3)."""
+        num_points = points.shape[1]
+        if self.smoothing > 0 or num_points <= BOX_DISTANCE_POINTS:
+            return points[:, None], valid[:, None]
+        with torch.no_grad():
+            centre = centres.mean(dim=-2)  # (B, Q, 3)
+            reach = ((centres - centre[..., None, :]).norm(dim=-1) + halves.norm(dim=-1)).amax(dim=-1)  # (B, Q)
+            to_centre = torch.cdist(centre, points, compute_mode="donot_use_mm_for_euclid_dist")  # (B, Q, M)
+            to_centre = torch.where(valid[:, None, :], to_centre, torch.full_like(to_centre, far))
+            near, index = to_centre.topk(BOX_DISTANCE_POINTS, dim=-1, largest=False, sorted=True)  # (B, Q, M')
+            kept_all = (near[..., -1] >= near[..., 0] + 2 * reach) | (near[..., -1] >= far)
+        if not bool(kept_all.all()):
+            return points[:, None], valid[:, None]
+        batch = torch.arange(points.shape[0], device=points.device)[:, None, None]
+        return points[batch, index], valid[batch, index]
+
     def box_distance(self, centres: torch.Tensor, halves: torch.Tensor) -> torch.Tensor:
         """Signed clearance of a body made of axis-aligned boxes (eq. 10 / 17 over the whole body):
         (B, ..., K, 3) box centres and half sizes (broadcastable) -> (B, ...) (batched field) or
@@ -845,7 +870,8 @@ class PointCloudSDF:
         D = min over boxes k and obstacle points m of dist(p_m, box_k) - r, with dist the exact
         point-box distance (||max(|p - c| - h, 0)|| outside, max(|p - c| - h) <= 0 inside); the
         soft min of ``smoothing`` applies over boxes and points together. ``floor_z``: the lowest
-        box face against the half-space. Memory O(B * Q * K * M * 3) for Q box sets per field.
+        box face against the half-space. Memory O(B * Q * K * M' * 3) for Q box sets per field, M'
+        the points that can hold the minimum (``_nearest_to_boxes``: 64 of 512 where provably exact).
         """
         if centres.shape[-1] != 3 or centres.ndim < 2:
             raise ValueError(f"box centres must have shape (..., K, 3), got {tuple(centres.shape)}")
@@ -863,13 +889,14 @@ class PointCloudSDF:
         flat_h = halves.reshape(*lead, num_boxes, 3)
         points = self.points.to(device=centres.device, dtype=centres.dtype)  # (B, M, 3)
         valid = self.valid.to(centres.device)
-        excess = (points[:, None, None] - flat_c[:, :, :, None]).abs() - flat_h[:, :, :, None]  # (B, Q, K, M, 3)
+        far = 1e6
+        points, valid = self._nearest_to_boxes(flat_c, flat_h, points, valid, far)  # (B, Q or 1, M', 3)
+        excess = (points[:, :, None] - flat_c[:, :, :, None]).abs() - flat_h[:, :, :, None]  # (B, Q, K, M', 3)
         outside = torch.linalg.vector_norm(excess.clamp_min(0.0), dim=-1)
         inside = excess.amax(dim=-1).clamp_max(0.0)
-        distances = outside + inside  # (B, Q, K, M)
-        far = 1e6
-        distances = torch.where(valid[:, None, None, :], distances, torch.full_like(distances, far))
-        distances = distances.flatten(-2)  # (B, Q, K*M)
+        distances = outside + inside  # (B, Q, K, M')
+        distances = torch.where(valid[:, :, None, :], distances, torch.full_like(distances, far))
+        distances = distances.flatten(-2)  # (B, Q, K*M')
         if self.smoothing > 0:
             nearest = -self.smoothing * torch.logsumexp(-distances / self.smoothing, dim=-1)
         else:
@@ -882,6 +909,10 @@ class PointCloudSDF:
             signed = torch.minimum(signed, bottom - self.floor_z)
         return signed.reshape(out_shape)
 
+
+# Obstacle points a box-distance query keeps, nearest first, where that keeps the exact minimum
+# (PointCloudSDF._nearest_to_boxes): 5 gripper boxes x 64 points instead of x 512.
+BOX_DISTANCE_POINTS = 64
 
 # The held or touched object (:func:`obstacle_mask`): the target is in the hand when c_target lies
 # within IN_HAND_DISTANCE (m) of the grasp point. The object's visible residue is then the non-robot

@@ -110,6 +110,16 @@ def check_policy_observation(batch: dict[str, Any], config, *, stacked: bool) ->
             f"`{OBS_STATE}` is not finite (NaN/inf) in batch rows {_rows(~torch.isfinite(state))}: the policy "
             "does not guess the robot's state; no action is produced. Fix the state source."
         )
+    if config.goal_feature is not None:
+        goal = batch.get(config.goal_key)
+        want = (bsize, s, 3) if stacked else (bsize, 3)
+        if goal is None:
+            raise GeodiffInputError(
+                f"`{config.goal_key}` is missing from the observation: this policy was trained with the goal "
+                "position as an input (use --env.goal_observable=true)."
+            )
+        if _shape(goal) != want or not torch.isfinite(goal).all():
+            raise GeodiffInputError(f"`{config.goal_key}` has shape {_shape(goal)}; expected {want}, finite (metres).")
     if not config.use_pointcloud:
         return bsize
     key = config.pointcloud_key
@@ -193,6 +203,11 @@ def check_env_features(config, env_features: dict[str, Any]) -> None:
                     f"The env's `{key}` has shape {theirs}, the checkpoint was trained on {ours} (--env.depth_height / "
                     "--env.depth_width: the calibration holds only that size)."
                 )
+    if config.goal_feature is not None and config.goal_key not in env_features:
+        raise GeodiffInputError(
+            f"The checkpoint reads the goal position `{config.goal_key}`, which the env does not emit "
+            "(set --env.goal_observable=true)."
+        )
     state = config.robot_state_feature
     if state is not None and OBS_STATE in env_features:
         env_shape = tuple(env_features[OBS_STATE].shape)

@@ -49,7 +49,7 @@ from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
 from lerobot_geodiff.patches import patch_dataset_reads
 from lerobot_geodiff.input_checks import GeodiffInputError, check_finite_actions, check_policy_observation
-from lerobot_geodiff.processor_geodiff import ROBOT_MASK_KEY
+from lerobot_geodiff.features import OBS_POINTCLOUD_ROBOT_MASK
 
 logger = logging.getLogger(__name__)
 
@@ -166,6 +166,10 @@ class GeodiffModel(DiffusionModel):
         if config.use_task_label:
             self.task_embedding = HashedTextEmbedding(config.task_embedding_buckets, config.task_embedding_dim)
             global_cond_dim += config.task_embedding_dim
+        # The goal position, when given (config.goal_key): part of l, the current step's only.
+        self.uses_goal = config.goal_feature is not None
+        if self.uses_goal:
+            global_cond_dim += 3
 
         self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=global_cond_dim)
         if config.compile_model:
@@ -296,6 +300,8 @@ class GeodiffModel(DiffusionModel):
             cond = torch.cat([cond, encoded.flatten(start_dim=1)], dim=-1)
         if cfg.use_task_label:
             cond = torch.cat([cond, self.task_embedding(_task_texts(batch, cond.shape[0]))], dim=-1)
+        if self.uses_goal:
+            cond = torch.cat([cond, self.normalize_positions(self._current(batch, cfg.goal_key))], dim=-1)
         return cond, valid
 
     # ---- physics in metres -------------------------------------------------------------------
@@ -311,17 +317,17 @@ class GeodiffModel(DiffusionModel):
         documented fallback is a ball of ``gripper_exclusion_radius`` about the end-effector), the
         target's and, while the target is in the hand, the whole held object's. The goal of G and
         L_goal (eqs. 9, 16) is ``geometry.phase_goal`` with :meth:`place_goal`: c_target while
-        reaching, off while holding or touching (no place goal is given yet).
+        reaching; while holding or touching, the given goal position, or off for a goal-blind policy.
         """
         cfg = self.config
         parts = geometry.split_geometric_features(self._current(batch, cfg.geometry_key), cfg.max_clusters)
         points = self._current(batch, cfg.pointcloud_key)[..., :3]
-        robot_mask = self._current(batch, ROBOT_MASK_KEY) if ROBOT_MASK_KEY in batch else None
+        robot_mask = self._current(batch, OBS_POINTCLOUD_ROBOT_MASK) if OBS_POINTCLOUD_ROBOT_MASK in batch else None
         if robot_mask is None and not getattr(self, "_warned_no_robot_mask", False):
             logger.warning(
                 "GeoDiff: no `%s` in the batch; the robot is approximated by a %.2f m ball about the "
                 "end-effector in the obstacle field (the arm counts as an obstacle).",
-                ROBOT_MASK_KEY, cfg.gripper_exclusion_radius,
+                OBS_POINTCLOUD_ROBOT_MASK, cfg.gripper_exclusion_radius,
             )
             self._warned_no_robot_mask = True
         target_valid = parts["target_valid"] > 0.5
@@ -346,11 +352,10 @@ class GeodiffModel(DiffusionModel):
         )
 
     def place_goal(self, batch: dict[str, Any]) -> Tensor | None:
-        """(B, 3) goal point while the object is in the hand (rows of NaN: none), or None.
-
-        The hook for a place-goal observation feature (a later issue); no policy input carries one
-        yet, so the goal terms are off while holding (``geometry.phase_goal``)."""
-        return None
+        """(B, 3) goal point while the object is in the hand: the given goal (``config.goal_key``,
+        metres), or None for a goal-blind policy, whose goal terms are then off while holding
+        (``geometry.phase_goal``)."""
+        return self._current(batch, self.config.goal_key) if self.uses_goal else None
 
     @property
     def collision_body(self) -> str:
@@ -894,8 +899,10 @@ class GeodiffPolicy(DiffusionPolicy):
     def reset(self):
         super().reset()
         if self.config.use_pointcloud:
-            for key in (self.config.pointcloud_key, self.config.geometry_key, ROBOT_MASK_KEY):
+            for key in (self.config.pointcloud_key, self.config.geometry_key, OBS_POINTCLOUD_ROBOT_MASK):
                 self._queues[key] = deque(maxlen=self.config.n_obs_steps)
+        if self.config.goal_feature is not None:
+            self._queues[self.config.goal_key] = deque(maxlen=self.config.n_obs_steps)
         self._task = None
 
     @torch.no_grad()
@@ -957,7 +964,7 @@ class GeodiffPolicy(DiffusionPolicy):
                 )
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """Training loss (eq. 12) and its terms for lerobot-train's logger (and wandb)."""
+        """Training loss (eq. 12) and its terms for lerobot-train's logger (and its tracker)."""
         return self.diffusion.compute_loss(batch)
 
 

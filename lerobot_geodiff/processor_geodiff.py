@@ -43,8 +43,6 @@ from lerobot_geodiff.configuration_geodiff import GEOMETRY_CONFIG_FIELDS, Geodif
 from lerobot_geodiff.features import OBS_GEOMETRY, OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
 from lerobot_geodiff.input_checks import GeodiffInputError, check_pointcloud_shape
 
-# The name modeling_geodiff.py imports until it reads features.OBS_POINTCLOUD_ROBOT_MASK itself.
-ROBOT_MASK_KEY = OBS_POINTCLOUD_ROBOT_MASK
 
 
 DEPTH_STEP_NAME = "geodiff_depth_to_pointcloud"
@@ -413,7 +411,8 @@ def make_geodiff_pre_post_processors(
 ]:
     """Builds GeoDiff's pipelines (see the module docstring for the step order)."""
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    metric_keys = {config.pointcloud_key, config.geometry_key, OBS_POINTCLOUD_ROBOT_MASK, *config.depth_keys}
+    # Positions in metres the model normalizes itself (or uses as they are, in the physics).
+    metric_keys = {config.pointcloud_key, config.geometry_key, config.goal_key, OBS_POINTCLOUD_ROBOT_MASK, *config.depth_keys}
     steps.normalize = NormalizerProcessorStep(
         features={k: v for k, v in {**config.input_features, **config.output_features}.items() if k not in metric_keys},
         norm_map=config.normalization_mapping,

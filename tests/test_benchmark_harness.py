@@ -52,7 +52,8 @@ def test_chunk_smoothness_eq_7_8():
     zigzag = straight.copy()
     zigzag[1::2, 1] = 0.001  # second differences of norm 0.002 at every interior point
     s, k = chunk_smoothness(zigzag, sigma_s=0.004)
-    assert k == pytest.approx(0.002) and s == pytest.approx(0.5)
+    # S = max(0, 1 - kappa / (2 sigma_s)) (physics.SMOOTHNESS_SCALE: a median expert chunk scores 0.5)
+    assert k == pytest.approx(0.002) and s == pytest.approx(0.75)
     assert chunk_smoothness(straight[:2], 1e-3) is None
 
 
@@ -70,7 +71,7 @@ def test_collision_criterion_uses_obstacles_not_the_gripper():
     hit, clearance_hit = criterion.check(wall, ee, towards)
     miss, clearance_miss = criterion.check(wall, ee, away)
     assert hit and clearance_hit < criterion.margin
-    assert not miss and clearance_miss > 0.3
+    assert not miss and clearance_miss > 0.25  # the gripper's boxes reach ~0.1 m beyond the hand body
     # Points around the end-effector are the gripper, never obstacles.
     gripper = ee + rng.normal(scale=0.01, size=(30, 3))
     assert not criterion.check(gripper, ee, np.linspace(ee, ee + [0.02, 0, 0], 4))[0]
@@ -325,7 +326,8 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
     from benchmarks.harness.methods import get_methods
     from benchmarks.harness.profiles import get_profile
     from benchmarks.harness.runner import (
-        OBSTACLE_MODEL_VERSION, dataset_dir, dataset_name, load_dataset_info, plan_train_run, stable_hash,
+        LEGACY_TRACKER_FLAG, OBSTACLE_MODEL_VERSION, TRACKER_FLAG, dataset_dir, dataset_name, load_dataset_info,
+        plan_train_run, stable_hash,
     )
 
     output = tmp_path / "tiny"
@@ -341,6 +343,7 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
     other = "/elsewhere/configs/policy/geodiff.json"
     args = [a for a in record["command"][1:] if not a.startswith(("--dataset.root=", "--output_dir="))]
     args = [f"--config_path={other}" if a.startswith("--config_path=") else a for a in args]
+    args = [LEGACY_TRACKER_FLAG if a == TRACKER_FLAG else a for a in args]  # keys spell LeRobot 0.6's flag
     settings = {"version": 2, "config": method.config(), "dataset": dataset.meta.get("generation_signature")}
     # Trained with the previous obstacle model (eq. 17's held object was an obstacle): not reused.
     stale = stable_hash({**settings, "args": args})
@@ -560,3 +563,44 @@ def test_depth_profile_trains_geodiff_on_the_depth_recording(tmp_path):
     items = plan_evals(depth, METHODS["geodiff_depth"], run, record, dataset)
     assert len(items) == 3 and {item.env_kwargs["geometry_obs"] for item in items} == {"both"}
     assert all("geometry_obs" not in item.env_kwargs for item in plan_evals(depth, METHODS["geodiff"], run, record, dataset))
+
+
+def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_path):
+    """``recipe``: each lever is the geodiff command plus its own change (a --policy field, --ema.type
+    or the goal recording); an EMA run's evaluations roll out pretrained_model_ema and its record
+    says so; a goal method trains on the -goal recording and is evaluated with goal_observable."""
+    from benchmarks.harness.methods import METHODS
+    from benchmarks.harness.profiles import PROFILES
+    from benchmarks.harness.runner import DatasetInfo, dataset_name, plan_evals, plan_train_run, split_recording
+    from benchmarks.harness.suites import METAWORLD
+
+    recipe = PROFILES["recipe"]
+    meta = {"num_points": 512, "sigma_s": 0.002, "tasks": {"pick-place-v3": {"kept_seeds": [0, 3]}},
+            "seeds": {"candidate_seed_range": [0, 50]}, "env": {"camera_names": "corner2"}}
+    info = {"total_frames": 518, "total_episodes": 10}
+    dataset = DatasetInfo("pick-place-v3", "x", tmp_path, "local/x", meta, info)
+    base = plan_train_run(recipe, METHODS["geodiff"], dataset, 0, tmp_path).command
+    for key, extra in (("geodiff_sample", ["--policy.prediction_type=sample"]), ("geodiff_ema", ["--ema.type=warmup"]),
+                       ("geodiff_warmup500", ["--policy.scheduler_warmup_steps=500"])):
+        command = plan_train_run(recipe, METHODS[key], dataset, 0, tmp_path).command
+        changed = sorted(set(command) - set(base) - {a for a in command if a.startswith("--output_dir=")})
+        assert changed == extra, key
+    assert "--policy.scheduler_warmup_steps=30" not in plan_train_run(
+        recipe, METHODS["geodiff_warmup500"], dataset, 0, tmp_path).command  # the method's value wins
+    ema_run = plan_train_run(recipe, METHODS["geodiff_ema"], dataset, 0, tmp_path)
+    items = plan_evals(recipe, METHODS["geodiff_ema"], ema_run, {"checkpoints": [1000, 2000]}, dataset)
+    assert {item.checkpoint.name for item in items} == {"pretrained_model_ema"}
+    assert plan_train_run(recipe, METHODS["geodiff"], dataset, 0, tmp_path).checkpoint(2000).name == "pretrained_model"
+
+    goal = METHODS["geodiff_goal"]
+    assert goal.recording == "cloud-goal" and split_recording("cloud-goal") == ("cloud", True)
+    assert dataset_name(recipe, "pick-place-v3", goal.recording) == dataset_name(recipe, "pick-place-v3") + "-cloud-goal"
+    kwargs = dict(demos=10, candidate_factor=5, max_steps=500, num_points=512, extra={})
+    assert "--goal_observable=true" in METAWORLD.dataset_command("pick-place-v3", Path("/d"), "local/x",
+                                                                 goal_observable=True, **kwargs)
+    goal_meta = {**meta, "env": {**meta["env"], "goal_observable": True}}
+    goal_dataset = DatasetInfo("pick-place-v3", "x-cloud-goal", tmp_path, "local/x", goal_meta, info)
+    run = plan_train_run(recipe, goal, goal_dataset, 0, tmp_path)
+    assert all(item.env_kwargs["goal_observable"] for item in plan_evals(recipe, goal, run, {"checkpoints": [2000]},
+                                                                            goal_dataset))
+    assert "goal_observable" not in plan_evals(recipe, METHODS["geodiff"], run, {"checkpoints": [2000]}, dataset)[0].env_kwargs

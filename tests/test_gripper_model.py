@@ -159,3 +159,38 @@ def test_the_self_filter_shell_is_thinner_than_the_collision_shell():
 
     cfg = GeodiffConfig()
     assert SELF_FILTER_MARGIN < cfg.sdf_point_radius + cfg.collision_margin
+
+
+def test_box_distance_keeps_only_points_that_can_hold_the_minimum_and_stays_exact(monkeypatch):
+    """The pruned box distance (64 nearest points to each box set's centre, where provably exact)
+    equals the distance over all points, values and gradients, on clouds of 512 points; a body
+    whose minimum could lie beyond the 64 (points spread evenly around it) falls back to all."""
+    from lerobot_geodiff import geometry
+
+    kept = []
+    original = geometry.PointCloudSDF._nearest_to_boxes
+
+    def spy(self, *args):
+        out = original(self, *args)
+        kept.append(out[0].shape[-2])
+        return out
+
+    monkeypatch.setattr(geometry.PointCloudSDF, "_nearest_to_boxes", spy)
+    generator = torch.Generator().manual_seed(0)
+    points = torch.rand(3, 512, 3, generator=generator) * 2 - 1  # a 2 m cube, the hands inside it
+    mask = torch.rand(3, 512, generator=generator) > 0.3
+    sdf = geometry.PointCloudSDF(points, radius=0.01, mask=mask)
+    hand = (torch.rand(3, 7, 3, generator=generator) - 0.5).requires_grad_(True)
+    pruned = sdf.box_distance(*gripper_model.gripper_boxes(hand))
+    (grad_pruned,) = torch.autograd.grad(pruned.sum(), hand)
+    assert kept == [64]  # pruned, and proven exact for every box set
+    monkeypatch.setattr(geometry, "BOX_DISTANCE_POINTS", 10**6)
+    full = sdf.box_distance(*gripper_model.gripper_boxes(hand))
+    (grad_full,) = torch.autograd.grad(full.sum(), hand)
+    assert kept == [64, 512]
+    assert torch.equal(pruned, full) and torch.equal(grad_pruned, grad_full)
+    monkeypatch.setattr(geometry, "BOX_DISTANCE_POINTS", 64)
+    # 600 points on a sphere 1 m around a 1 m box: no 64 nearest can be proven enough.
+    ring = torch.nn.functional.normalize(torch.randn(600, 3, generator=generator), dim=-1)
+    big = geometry.PointCloudSDF(ring[None], radius=0.0).box_distance(torch.zeros(1, 1, 1, 3), torch.ones(1, 1, 1, 3))
+    assert kept[-1] == 600 and torch.isfinite(big).all()

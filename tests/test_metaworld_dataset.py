@@ -18,6 +18,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np
 import pytest
+import torch
 
 import lerobot_geodiff  # noqa: F401
 from lerobot.datasets import LeRobotDataset
@@ -298,3 +299,18 @@ def test_coverage_selection_keeps_the_spread_that_shortest_n_loses():
     assert np.ptp(layouts[shortest, 0]) < 0.5 * np.ptp(layouts[:, 0])
     # The first pick is the best by quality.
     assert kept[0] == int(np.argmin(lengths))
+
+
+def test_goal_observable_records_the_goal_the_env_reports(tmp_path, tiny_dataset):
+    """--goal_observable=true adds observation.goal: per frame the env's goal observation, which is
+    the layout's goal (label.goal_position), and the same demos otherwise; off by default."""
+    root = tmp_path / "goal"
+    generate_metaworld_dataset(tiny_config(root, episodes_per_task=1, goal_observable=True))
+    dataset = LeRobotDataset(REPO_ID, root=root)
+    assert dataset.meta.features["observation.goal"]["shape"] == (3,)
+    for index in (0, dataset.num_frames - 1):
+        item = dataset[index]
+        torch.testing.assert_close(item["observation.goal"], item["label.goal_position"], atol=1e-6, rtol=0)
+    assert load_geodiff_meta(root)["env"]["goal_observable"] is True
+    assert "observation.goal" not in LeRobotDataset(REPO_ID, root=tiny_dataset).meta.features
+    assert "goal_observable" not in load_geodiff_meta(tiny_dataset)["env"]

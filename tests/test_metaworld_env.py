@@ -80,7 +80,7 @@ def test_config_registered_and_make_env_preprocess():
         observation, reward, terminated, truncated, info = vec_env.step(np.zeros((1, 4), dtype=np.float32))
         assert "is_success" in info and not info["is_success"][0]
         # The contact metric reaches lerobot-eval's per-episode records.
-        assert set(info["metrics"]) == {"contact_steps", "contact_collided"}
+        assert set(info["metrics"]) == {"contact_steps", "contact_collided", "object_contact_steps", "object_contact_collided"}
         assert prepare_canonical_observation(observation)["observation.pointcloud"].shape == (1, 512, 3)
     finally:
         vec_env.close()
@@ -254,3 +254,27 @@ def test_farthest_point_sample_pads_by_repetition():
     np.testing.assert_array_equal(sampled[4:8], points)
     many = np.random.default_rng(0).uniform(size=(1000, 3))
     np.testing.assert_array_equal(farthest_point_sample(many, 50), farthest_point_sample(many, 50))
+
+
+def test_goal_observable_reports_meta_worlds_goal_and_only_when_asked():
+    """--env.goal_observable=true: ``goal`` is Meta-World's fully observable obs[36:39], the task's
+    goal (the simulator's _target_pos, read here for the check only), at reset and after steps;
+    off by default, and refused by a suite without an unseen goal."""
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
+
+    env = MetaworldPointCloudEnv("pick-place-v3", num_points=64, goal_observable=True)
+    try:
+        for seed in (3, 4):
+            observation, _ = env.reset(seed=seed)
+            assert observation["goal"].dtype == np.float32 and observation["goal"].shape == (3,)
+            np.testing.assert_allclose(observation["goal"], env.goal_position(), atol=1e-6)
+            observation, *_ = env.step(np.zeros(4, dtype=np.float32))
+            np.testing.assert_allclose(observation["goal"], env.goal_position(), atol=1e-6)
+        assert env.observation_space["goal"].shape == (3,)
+    finally:
+        env.close()
+    cfg = make_env_config("metaworld_pc", task="pick-place-v3", goal_observable=True)
+    assert env_to_policy_features(cfg)["observation.goal"].shape == (3,)
+    assert "observation.goal" not in env_to_policy_features(make_env_config("metaworld_pc", task="pick-place-v3"))
+    with pytest.raises(ValueError, match="reports no goal position"):
+        AdroitPointCloudEnv("door", goal_observable=True)

@@ -538,3 +538,57 @@ def test_the_policy_imports_when_a_simulator_is_broken():
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().splitlines()[-1] == "ok"
     assert "env type 'metaworld_pc' is unavailable" in out.stderr
+
+
+# ---- the goal as an input (goal_observable) ----------------------------------------------------
+
+
+def _goal_config(**overrides):
+    cfg = make_config(**overrides)
+    cfg.input_features["observation.goal"] = PolicyFeature(FeatureType.STATE, (3,))
+    cfg.validate_features()
+    return cfg
+
+
+def test_a_given_goal_conditions_the_policy_and_is_the_goal_while_holding(rng):
+    """observation.goal is part of l (different goals, same noise: different chunks) and, once the
+    target is in the hand, the goal of G / L_goal; a goal-blind policy's goal terms are off then."""
+    cfg = _goal_config(num_candidates=1)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    batch = _batch(cfg, rng, batch_size=1, with_action=False)
+    noise = torch.randn(1, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
+    actions = []
+    for goal in ([0.1, 0.8, 0.2], [-0.2, 0.6, 0.3]):
+        goal_batch = {**batch, "observation.goal": torch.tensor(goal).expand(1, cfg.n_obs_steps, 3)}
+        actions.append(policy.diffusion.generate_actions(goal_batch, noise=noise.clone())[0])
+    assert (actions[0] - actions[1]).abs().max() > 1e-4
+    # Held: c_target at the grasp point (the target valid, 1 cm from it).
+    held = batch["observation.geometry"].clone()
+    grasp = batch["observation.state"][..., :3] + torch.tensor(cfg.grasp_offset)
+    held[..., 0:3] = grasp + torch.tensor([0.01, 0.0, 0.0])
+    held[..., 8] = 1.0
+    goal = torch.tensor([0.1, 0.8, 0.2])
+    scene = policy.diffusion.scene_physics(
+        {**batch, "observation.geometry": held, "observation.goal": goal.expand(1, cfg.n_obs_steps, 3)})
+    assert torch.allclose(scene.goal[0], goal) and bool(scene.goal_active[0])
+    blind = GeodiffPolicy(make_config(num_candidates=1), dataset_stats=make_stats())
+    scene = blind.diffusion.scene_physics({**batch, "observation.geometry": held})
+    assert not bool(scene.goal_active[0])
+
+
+def test_a_goal_trained_policy_names_the_missing_goal(rng):
+    from lerobot_geodiff.input_checks import GeodiffInputError, check_env_features
+
+    cfg = _goal_config()
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    pre, _ = make_geodiff_pre_post_processors(cfg, make_stats())
+    observation = pre(_observation(_batch(cfg, rng, batch_size=1, with_action=False)))
+    with pytest.raises(GeodiffInputError, match="goal_observable=true"):
+        policy.select_action(observation)
+    with pytest.raises(GeodiffInputError, match="goal_observable=true"):
+        check_env_features(cfg, {k: v for k, v in cfg.input_features.items() if k != "observation.goal"})
+    observation["observation.goal"] = torch.tensor([[0.1, 0.8, 0.2]])
+    assert torch.isfinite(policy.select_action(observation)).all()
+    assert "observation.goal" not in pre.steps[-1].features  # metres: not normalized by the preprocessor

@@ -15,6 +15,10 @@ from pathlib import Path
 import torch
 
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+# Float rounding of 10 DDIM steps across torch / LeRobot versions, the frozen U-Net's bound
+# (tests/test_frozen_unet.py): the actions pinned under LeRobot 0.6.1 / torch 2.11 come back within
+# 1.3e-5 on LeRobot 0.7.1 / torch 2.15; a changed behaviour moves them by > 1e-2.
+ATOL = 5e-5
 
 
 def _script():
@@ -35,7 +39,7 @@ def test_saved_checkpoint_reproduces_its_pinned_actions():
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(script.ARTIFACT_DIR))
     actions = script.select_actions(policy, pre, post, expected["steps"])
     assert actions.shape == expected["actions"].shape == (6, 2, 4)
-    torch.testing.assert_close(actions, expected["actions"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(actions, expected["actions"], rtol=0, atol=ATOL)
 
 
 def test_a_fresh_policy_from_the_script_matches_the_saved_one():
@@ -44,4 +48,4 @@ def test_a_fresh_policy_from_the_script_matches_the_saved_one():
     expected = torch.load(script.ARTIFACT_DIR / "expected.pt", weights_only=False)
     policy, pre, post = script.make_policy_and_processors()
     torch.testing.assert_close(script.select_actions(policy, pre, post, expected["steps"]), expected["actions"],
-                               rtol=0, atol=1e-5)
+                               rtol=0, atol=ATOL)

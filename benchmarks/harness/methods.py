@@ -69,6 +69,10 @@ class Method:
         group: "main" (Tables II-III, Fig. 4) or "ablation" (Fig. 5, Table IV).
         geometry_obs: which recording of the task's demos it trains on: "cloud" (the shared
             dataset) or "depth" (the same demos as depth frames + calibration).
+        train_overrides: ``--policy.*`` fields of its training (after the profile's: the method's
+            win), e.g. one lever of the recipe study.
+        goal_observable: trains on the demos recorded with the goal position (``observation.goal``)
+            and is evaluated with ``--env.goal_observable=true`` (the goal-given protocol).
         ema: LeRobot 0.7's ``lerobot-train --ema.type`` (``warmup``: Diffusion Policy's schedule,
             power 0.75, max decay 0.9999) of its training, None for none. With EMA every
             evaluation rolls out the averaged weights (``checkpoints/<step>/pretrained_model_ema``),
@@ -84,7 +88,15 @@ class Method:
     paper_key: str | None = None
     group: str = "ablation"
     geometry_obs: str = "cloud"
+    train_overrides: dict[str, Any] = field(default_factory=dict)
     ema: str | None = None
+    goal_observable: bool = False
+
+    @property
+    def recording(self) -> str:
+        """Which recording of the demos it trains on: ``geometry_obs``, plus ``-goal`` when it reads
+        the goal position (``runner.split_recording``)."""
+        return self.geometry_obs + ("-goal" if self.goal_observable else "")
 
     @property
     def config_path(self) -> Path:
@@ -102,6 +114,23 @@ class Method:
         """The method whose training run this method evaluates."""
         return self.trained_as or self.key
 
+
+# One lever each against the geodiff baseline (the reference recipes: DP3's dp3.yaml, Diffusion
+# Policy's): what it changes and why, as its label says.
+RECIPE_LEVERS = (
+    Method("geodiff_sample", "GeoDiff, predict the clean sample", "geodiff.json",
+           train_overrides={"prediction_type": "sample"}),
+    Method("geodiff_ema", "GeoDiff, EMA of the weights", "geodiff.json", ema="warmup"),
+    Method("geodiff_warmup500", "GeoDiff, 500 warm-up steps", "geodiff.json",
+           train_overrides={"scheduler_warmup_steps": 500}),
+    # DP3's horizon 4 / 3 executed needs a 2-level U-Net (LeRobot's horizon % 2^levels rule); 8 / 4
+    # replans twice as often as 16 / 8 with the same U-Net.
+    Method("geodiff_chunk8", "GeoDiff, horizon 8, 4 executed", "geodiff.json",
+           train_overrides={"horizon": 8, "n_action_steps": 4, "drop_n_last_frames": 3}),
+    Method("geodiff_dp3cond", "GeoDiff, DP3's encoder on both clouds", "geodiff.json",
+           train_overrides={"pointcloud_encoder_dims": [64, 128, 256], "pointcloud_obs_steps": 2}),
+    Method("geodiff_goal", "GeoDiff, goal position given", "geodiff.json", goal_observable=True),
+)
 
 METHODS: dict[str, Method] = {
     m.key: m
@@ -127,6 +156,8 @@ METHODS: dict[str, Method] = {
             eval_overrides={"guidance_scale": GUIDANCE_SCALE},
         ),
         Method("geodiff_depth", "GeoDiff (depth data)", "geodiff.json", geometry_obs="depth"),
+        # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
+        *RECIPE_LEVERS,
     )
 }
 MAIN_METHODS = ("dp", "dp3", "geodiff")

@@ -499,7 +499,50 @@ TABLE3 = Profile(
     sizing=TABLE3_SIZING,
 )
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE3, DEPTH, PAPER)}
+RECIPE_SIZING = """Sizing of ``recipe`` (issue 25's screening on pick-place).
+
+Each lever is one method of ``methods.RECIPE_LEVERS`` trained like table3's GeoDiff (10 demos,
+2000 steps at batch 64, 30 warm-up steps, seed 0) with one setting changed; the baseline is
+``geodiff`` itself on the current code. Two trainings run side by side (table3: 26-35 min a pair
+with their evaluations on the 2-core machine); each run gets 20 held-out and 10 demo-layout
+episodes at the final checkpoint and 10 held-out at step 1000 (the last two checkpoints). Parts:
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile recipe --output results/recipe \
+        --import-records benchmarks/results/recipe/records --export-records benchmarks/results/recipe/records \
+        --methods geodiff,geodiff_sample          # then geodiff_ema,geodiff_warmup500;
+                                                  # geodiff_chunk8,geodiff_dp3cond; geodiff_goal
+"""
+
+RECIPE = Profile(
+    name="recipe",
+    label=(
+        "recipe (issue 25's screening: GeoDiff on pick-place with one recipe lever changed per method; 10 demos, "
+        "2000 steps at batch 64, seed 0; 20 held-out + 10 demo-layout episodes at the final checkpoint, 10 held-out "
+        "at step 1000) -- CPU scale"
+    ),
+    tasks=("pick-place-v3",),
+    methods=("geodiff", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8", "geodiff_dp3cond",
+             "geodiff_goal"),
+    train_seeds=(0,),
+    demos=10,
+    batch_size=64,
+    steps=2000,
+    checkpoints=2,
+    eval_episodes=20,
+    demo_episodes=10,
+    convergence_episodes=10,
+    episode_length=500,
+    num_workers=0,
+    eval_jobs=2,
+    train_jobs=2,
+    warmup_steps=30,
+    log_freq=100,
+    sizing=RECIPE_SIZING,
+)
+
+PROFILES: dict[str, Profile] = {
+    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE3, DEPTH, PAPER, RECIPE)
+}
 
 
 def get_profile(name: str) -> Profile:

@@ -52,16 +52,20 @@ from lerobot_geodiff.dataset_meta import write_json_atomic
 
 BIN = Path(sys.executable).parent
 # Bumped when what a cached evaluation / training run measures changes (2: the robot self-filter
-# obstacle model, contact-based collisions, grasp-point goal, normalized physics loss).
-EVAL_FORMAT_VERSION = 3
+# obstacle model, contact-based collisions, grasp-point goal, normalized physics loss; 4: LeRobot
+# 0.7, the whole-gripper collision body, the held object freed, S scaled, contacts of every
+# substep and the carried-object column, issue 26). Records of an earlier version render with the
+# harness of their own commit (their results.md is committed beside them).
+EVAL_FORMAT_VERSION = 4
 TRAIN_FORMAT_VERSION = 2
 # lerobot-train's tracker (LeRobot 0.7: trackio) is off for benchmark runs; LeRobot 0.6's flag, in the keys.
 TRACKER_FLAG = "--trackio.enable=false"
 LEGACY_TRACKER_FLAG = "--wandb.enable=false"
 # Bumped when geometry.obstacle_mask changes; in the keys of the runs that train with it (the
 # physics loss, eq. 17), so the others are kept (2: a grasp-point target's points, the held
-# object, are not obstacles). EVAL_FORMAT_VERSION 3 is the same change for every evaluation.
-OBSTACLE_MODEL_VERSION = 2
+# object, are not obstacles; 3: the gripper's boxes, the whole held object, the phase goal of
+# issue 26). EVAL_FORMAT_VERSION 3 / 4 are the same changes for every evaluation.
+OBSTACLE_MODEL_VERSION = 3
 STAGES = ("data", "train", "eval", "report")
 
 
@@ -191,6 +195,8 @@ class DatasetInfo:
         for key in ("camera_names", "depth_height", "depth_width", "image_height", "image_width"):
             if key in env:
                 kwargs[key] = env[key]
+        if env.get("goal_observable"):  # a goal recording: the policy reads observation.goal
+            kwargs["goal_observable"] = True
         return kwargs
 
     def summary(self) -> dict[str, Any]:
@@ -207,13 +213,21 @@ class DatasetInfo:
         }
 
 
-def dataset_name(profile: Profile, task: str, geometry_obs: str = "cloud") -> str:
+def dataset_name(profile: Profile, task: str, recording: str = "cloud") -> str:
     suite = suite_for_task(task)
     steps = min(profile.demo_max_steps, suite.max_episode_length)
     name = f"{task}-n{profile.demos}-c{profile.candidate_factor}-p{profile.num_points}-m{steps}"
     extra = profile.dataset_args.get(suite.name)
     name += f"-x{stable_hash(extra, 6)}" if extra else ""
-    return name + ("" if geometry_obs == "cloud" else f"-{geometry_obs}")
+    return name + ("" if recording == "cloud" else f"-{recording}")
+
+
+def split_recording(recording: str) -> tuple[str, bool]:
+    """``methods.Method.recording`` -> (geometry_obs, goal_observable): "cloud-goal" -> ("cloud", True)."""
+    geometry_obs, _, goal = recording.partition("-")
+    if goal not in ("", "goal"):
+        raise ValueError(f"unknown recording {recording!r} (expected <geometry_obs>[-goal])")
+    return geometry_obs, goal == "goal"
 
 
 def dataset_dir(output: Path, task: str, name: str) -> Path:
@@ -229,11 +243,13 @@ def load_dataset_info(task: str, name: str, root: Path) -> DatasetInfo | None:
 
 
 def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None],
-                   geometry_obs: str = "cloud") -> tuple[DatasetInfo, dict]:
-    """The task's demos (the suite's generator with ``--image``; cached, resumable); with
-    ``geometry_obs="depth"`` the same demos (same seeds and expert) as depth frames."""
+                   recording: str = "cloud") -> tuple[DatasetInfo, dict]:
+    """The task's demos (the suite's generator with ``--image``; cached, resumable); another
+    ``recording`` (``methods.Method.recording``: "depth", "cloud-goal", ...) records the same demos
+    (same seeds and expert) as depth frames and / or with the goal position."""
     suite = suite_for_task(task)
-    name = dataset_name(profile, task, geometry_obs)
+    geometry_obs, goal_observable = split_recording(recording)
+    name = dataset_name(profile, task, recording)
     directory = output / "datasets" / name
     root = dataset_dir(output, task, name)
     cached = load_dataset_info(task, name, root)
@@ -252,7 +268,7 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
     cmd = suite.dataset_command(task, directory, f"local/geodiff_bench_{name.replace('-', '_')}", demos=profile.demos,
                                 candidate_factor=profile.candidate_factor, max_steps=profile.demo_max_steps,
                                 num_points=profile.num_points, extra=profile.dataset_args.get(suite.name, {}),
-                                geometry_obs=geometry_obs)
+                                geometry_obs=geometry_obs, goal_observable=goal_observable)
     if root.exists() or work.exists():
         cmd.append("--resume=true")
     log(f"[data] {task}: generating {profile.demos} demos -> {root}")
@@ -360,7 +376,8 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
     if profile.device == "cpu":
         # PNG-image datasets (no video decoder), so forked workers are safe and start ~20 s faster.
         args.append("--dataloader_multiprocessing_context=fork")
-    args += [f"--policy.{k}={cli_value(v)}" for k, v in policy_overrides(profile, method, dataset).items()]
+    overrides = {**policy_overrides(profile, method, dataset), **method.train_overrides}
+    args += [f"--policy.{k}={cli_value(v)}" for k, v in overrides.items()]
     policy = method.config()["policy"]
     trains_with_obstacles = policy["type"] == "geodiff" and policy.get("use_physics_loss", True)
 
@@ -535,7 +552,9 @@ def criterion_dict(dataset: DatasetInfo) -> dict[str, Any]:
     from lerobot_geodiff.geometry import GeometryParams
 
     params = GeometryParams(**dataset.meta["geometry_params"]) if dataset.meta.get("geometry_params") else GeometryParams()
-    return CollisionCriterion(geometry_params=params).to_dict()
+    # Meta-World's Sawyer gripper as boxes; Adroit's path is the palm's (its hand and grasp points).
+    body = "sawyer_gripper" if dataset.suite.name == "metaworld" else "grasp_points"
+    return CollisionCriterion(geometry_params=params, collision_body=body).to_dict()
 
 
 def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, dataset: DatasetInfo) -> list[EvalItem]:
@@ -665,23 +684,23 @@ def run_benchmark(
         # 1. datasets (needed by every later stage to know seeds, sigma_s and the frame counts)
         t0, c0 = time.perf_counter(), children_cpu_s()
         datasets: dict[str, DatasetInfo] = {}
-        # Other recordings of the same demos ((task, geometry_obs) -> dataset), for depth methods.
+        # Other recordings of the same demos ((task, recording) -> dataset), for depth / goal methods.
         variants: dict[tuple[str, str], DatasetInfo] = {}
         for task in profile.tasks:
-            for geometry_obs in ["cloud"] + sorted({m.geometry_obs for m in to_train} - {"cloud"}):
+            for recording in ["cloud"] + sorted({m.recording for m in to_train} - {"cloud"}):
                 if "data" in stages:
-                    dataset, info = ensure_dataset(profile, task, output, log, geometry_obs)
+                    dataset, info = ensure_dataset(profile, task, output, log, recording)
                     inv.datasets_cached += int(info["cached"])
                     inv.datasets_generated += int(not info["cached"])
                 else:
-                    name = dataset_name(profile, task, geometry_obs)
+                    name = dataset_name(profile, task, recording)
                     dataset = load_dataset_info(task, name, dataset_dir(output, task, name))
                     if dataset is None and report_only:
-                        log(f"[report] {task}: no {geometry_obs} dataset yet; reported as not run")
+                        log(f"[report] {task}: no {recording} dataset yet; reported as not run")
                         continue
                     if dataset is None:
-                        raise BenchmarkError(f"no {geometry_obs} dataset for {task} in {output}; run the 'data' stage")
-                variants[(task, geometry_obs)] = dataset
+                        raise BenchmarkError(f"no {recording} dataset for {task} in {output}; run the 'data' stage")
+                variants[(task, recording)] = dataset
             if (task, "cloud") in variants:
                 datasets[task] = variants[(task, "cloud")]
         inv.cost["data"] = {"wall_s": time.perf_counter() - t0, "cpu_s": children_cpu_s() - c0}
@@ -694,10 +713,10 @@ def run_benchmark(
             for method in to_train:
                 if not any(profile.runs_on(m.key, task) for m in methods if m.train_key == method.key):
                     continue
-                if (task, method.geometry_obs) not in variants:
+                if (task, method.recording) not in variants:
                     continue  # report-only, no dataset yet
                 for seed in profile.seeds_for(task, method.key):
-                    run = plan_train_run(profile, method, variants[(task, method.geometry_obs)], seed, output)
+                    run = plan_train_run(profile, method, variants[(task, method.recording)], seed, output)
                     if "train" in stages:
                         record = run.record(require_weights=False)
                         users = [m for m in methods if m.train_key == method.key and profile.runs_on(m.key, task)
@@ -705,7 +724,7 @@ def run_benchmark(
                         # A run known by its records alone, every evaluation of it done, is not trained again.
                         records_only = (record is not None and run.record() is None and all(
                             item.cached() for m in users
-                            for item in plan_evals(profile, m, run, record, variants[(task, m.geometry_obs)])))
+                            for item in plan_evals(profile, m, run, record, variants[(task, m.recording)])))
                         if records_only:
                             inv.train_cached += 1
                         else:  # train_runs trains it, or finds its weights and returns its record
@@ -733,7 +752,7 @@ def run_benchmark(
                     if (method.train_key, task, seed) not in records:
                         continue
                     run, record = records[(method.train_key, task, seed)]
-                    items += plan_evals(profile, method, run, record, variants[(task, method.geometry_obs)])
+                    items += plan_evals(profile, method, run, record, variants[(task, method.recording)])
         pending = [i for i in items if i.cached() is None]
         inv.eval_cached = len(items) - len(pending)
         if "eval" in stages and pending:

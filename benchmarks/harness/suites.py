@@ -62,12 +62,14 @@ class Suite:
         return directory / self.env_task(task) if self.output_is_parent else directory
 
     def dataset_command(self, task: str, directory: Path, repo_id: str, *, demos: int, candidate_factor: int,
-                        max_steps: int, num_points: int, extra: dict[str, Any], geometry_obs: str = "cloud") -> list[str]:
+                        max_steps: int, num_points: int, extra: dict[str, Any], geometry_obs: str = "cloud",
+                        goal_observable: bool = False) -> list[str]:
         """The generator's command line: ``--field=value`` of the generator's config dataclass
         (:mod:`lerobot_geodiff.data.cli`). ``extra`` adds fields by name (dotted for nested ones,
         e.g. ``{"mppi.num_samples": 8, "require_success": False}``); the fields set from the
         arguments here cannot be repeated in it (ValueError). ``geometry_obs="depth"``: the same
-        demos as depth frames + calibration, no RGB image."""
+        demos as depth frames + calibration, no RGB image; ``goal_observable``: with the goal position
+        ``observation.goal`` (``--goal_observable=true``)."""
         from lerobot_geodiff.data.cli import config_args
 
         values = {"tasks": self.env_task(task), "episodes_per_task": demos, "candidate_factor": candidate_factor,
@@ -77,6 +79,8 @@ class Suite:
             values["with_image"] = True
         else:
             values["geometry_obs"] = geometry_obs
+        if goal_observable:
+            values["goal_observable"] = True
         clash = sorted(set(values) & set(extra))
         if clash:
             raise ValueError(f"dataset_args of {self.name} set {clash}, which the profile's own fields "

@@ -78,11 +78,11 @@ from lerobot_geodiff.dataset_meta import (
     write_geodiff_meta,
     write_json_atomic,
 )
-from lerobot_geodiff.features import LABEL_TARGET_POSITION, OBS_GEOMETRY, OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
 from lerobot_geodiff.geometry import GeometryParams
 from lerobot_geodiff.features import (
     LABEL_TARGET_POSITION,
     OBS_GEOMETRY,
+    OBS_GOAL,
     OBS_POINTCLOUD,
     OBS_POINTCLOUD_ROBOT_MASK,
     camera_list,
@@ -143,6 +143,8 @@ class DemoConfig:
             depth frames as LeRobot depth features + ``meta/geodiff_calibration.json``, no cloud)
             or ``"both"``.
         with_image: also store an RGB ``observation.image`` of ``image_size`` x ``image_size``.
+        goal_observable: also store the task's goal position ``observation.goal`` (3,) as the env
+            reports it with ``--env.goal_observable=true`` (suites with an unseen goal only).
         geometry_params: GeometryParams for ``observation.geometry`` (None: the suite's default).
         tie_tolerance: relative distance slack of a near-tie in the coverage selection.
         sigma_s_horizon: window length (>= 1) of the windowed kappa median stored (diagnostics
@@ -169,6 +171,7 @@ class DemoConfig:
     geometry_obs: str = "cloud"
     with_image: bool = False
     image_size: int = 84
+    goal_observable: bool = False
     geometry_params: GeometryParams | None = None
     tie_tolerance: float = 0.1
     sigma_s_horizon: int | None = 15
@@ -182,7 +185,7 @@ class DemoConfig:
     # Settings that change what a recorded episode contains: a resumed run must use the same ones.
     RESUME_SENSITIVE: ClassVar[tuple[str, ...]] = (
         "episodes_per_task", "candidate_factor", "base_seed", "max_steps", "num_points", "camera_names",
-        "depth_size", "geometry_obs", "with_image", "image_size", "tie_tolerance",
+        "depth_size", "geometry_obs", "with_image", "image_size", "tie_tolerance", "goal_observable",
     )
 
     def _check_common(self) -> None:
@@ -229,12 +232,16 @@ class DemoConfig:
             "image_width": self.image_size,
             "episode_length": self.max_steps,
             "terminate_on_success": True,
+            # Only when on: the meta of datasets recorded before the option stays the same.
+            **({"goal_observable": True} if self.goal_observable else {}),
         }
 
     def resume_signature(self) -> dict[str, Any]:
         values = {name: getattr(self, name) for name in self.RESUME_SENSITIVE}
         if values.get("geometry_obs") == "cloud":
             del values["geometry_obs"]  # the signature of cloud datasets written before the option
+        if not values.get("goal_observable"):
+            del values["goal_observable"]  # likewise
         values["geometry_params"] = dataclasses.asdict(self.geometry_params)
         return json.loads(json.dumps(values))
 
@@ -274,6 +281,8 @@ def observation_features(config: DemoConfig, state_dim: int, state_names: list[s
         "shape": (geometric_feature_dim(config.geometry_params.max_clusters),),
         "names": None,
     }
+    if config.goal_observable:
+        features[OBS_GOAL] = {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]}
     if config.with_image:
         features["observation.image"] = {
             "dtype": "image",
@@ -354,6 +363,8 @@ def append_observation(columns: dict[str, list], observation: dict[str, np.ndarr
             cloud[:, :3], state[:3], geometry_params, robot_mask=robot_mask, gripper_opening=opening,
         ).vector
     )
+    if OBS_GOAL in columns:
+        columns[OBS_GOAL].append(observation["goal"])
     if "observation.image" in columns:
         columns["observation.image"].append(observation["pixels"])
 

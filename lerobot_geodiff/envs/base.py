@@ -16,7 +16,6 @@ through the simulator integration :mod:`lerobot_geodiff.envs.integration`).
 
 from __future__ import annotations
 
-import functools
 import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
@@ -33,12 +32,14 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
 from lerobot_geodiff.calibration import Calibration, mujoco_depth_calibration
 from lerobot_geodiff import depth_cloud  # a module object: depth_cloud imports envs.pointcloud
 from lerobot_geodiff.features import (
+    OBS_GOAL,
     OBS_POINTCLOUD,
     OBS_POINTCLOUD_ROBOT_MASK,
     camera_list,
     check_geometry_obs,
     depth_feature_key,
 )
+from lerobot_geodiff.envs import integration
 from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
 from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
 
@@ -114,6 +115,7 @@ class MujocoPointCloudEnv(gym.Env):
         episode_length: int,
         terminate_on_success: bool = True,
         video: bool = False,
+        goal_observable: bool = False,
         render_mode: str = "rgb_array",
     ):
         """Args (all keyword): action_dim, state_dim (the suite's sizes); num_points (P);
@@ -127,6 +129,7 @@ class MujocoPointCloudEnv(gym.Env):
         observation); render_height / render_width (``render()`` frames); episode_length
         (truncation); terminate_on_success; video (a ``pixels`` RGB frame of the render size in
         every observation, for LeRobot 0.7's eval videos; with ``use_pixels`` that image serves);
+        goal_observable (a ``goal`` (3,) observation, the suite's :meth:`observed_goal`);
         render_mode ("rgb_array")."""
         super().__init__()
         self.geometry_obs = check_geometry_obs(geometry_obs)
@@ -169,6 +172,12 @@ class MujocoPointCloudEnv(gym.Env):
                 observation_spaces[depth_obs_key(name)] = spaces.Box(
                     low=0.0, high=np.inf, shape=(depth_height, depth_width, 1), dtype=np.float32
                 )
+        self.goal_observable = goal_observable
+        if goal_observable and type(self).observed_goal is MujocoPointCloudEnv.observed_goal:
+            raise ValueError(f"goal_observable=true: {type(self).__name__} reports no goal position (its tasks' "
+                             "goals are visible or have none).")
+        if goal_observable:
+            observation_spaces["goal"] = spaces.Box(low=-np.inf, high=np.inf, shape=(3,), dtype=np.float32)
         # The RGB ``pixels`` frame: the policy's image (use_pixels) or a video frame (video).
         self.pixels_size = self.image_size if use_pixels else self.render_size if video else None
         if self.pixels_size is not None:
@@ -197,6 +206,7 @@ class MujocoPointCloudEnv(gym.Env):
         self._cloud_renderer = DepthPointCloudRenderer(env.model, self.cloud_spec)
         self._robot = RobotBody(env.model, [self.ROBOT_ROOT_BODY])
         self._contacts = ContactMonitor(env.model, self._robot, table_body=self.TABLE_BODY)
+        self._contacts.watch_substeps(env)  # contacts of every simulator substep, not the last only
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -296,9 +306,15 @@ class MujocoPointCloudEnv(gym.Env):
             observation.update({"pointcloud": cloud, ROBOT_MASK_OBS: self.robot_point_mask(cloud)})
         if self.geometry_obs != "cloud":
             observation.update(self.depth_frames(rendered=self.geometry_obs == "both"))
+        if self.goal_observable:
+            observation["goal"] = self.observed_goal()
         if self.pixels_size is not None:
             observation["pixels"] = self._rgb(self.pixels_size, self.cloud_spec.camera_names[0])
         return observation
+
+    def observed_goal(self) -> np.ndarray:
+        """(3,) float32 goal position the suite's observation reports (``goal_observable``)."""
+        raise ValueError(f"{type(self).__name__} has no observable goal position (goal_observable=False).")
 
     # -- gym API helpers -------------------------------------------------------------------------
 
@@ -314,6 +330,7 @@ class MujocoPointCloudEnv(gym.Env):
         allowed geoms and returns the reset ``info``."""
         self._contacts.reset(self._env.data)
         self._contact_steps = 0
+        self._object_contact_steps = 0
         return {"is_success": False, "task": self.task}
 
     def _step_info(self, sim_info: dict[str, Any], elapsed_steps: int) -> tuple[bool, bool, dict[str, Any]]:
@@ -324,12 +341,18 @@ class MujocoPointCloudEnv(gym.Env):
         info = dict(sim_info)
         hits = self._contacts.hits(self._env.data)
         # Evaluation metric (simulator contacts), never a policy input: see ContactMonitor.
+        carried = self._contacts.object_hits(self._env.data)  # a carried object against a fixture
         self._contact_steps += bool(hits)
+        self._object_contact_steps += bool(carried)
         info.update({"task": self.task, "is_success": is_success, "robot_collision": bool(hits),
                      "robot_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in hits})),
+                     "object_collision": bool(carried),
+                     "object_collision_bodies": ";".join(sorted({f"{a}>{b}" for a, b in carried})),
                      # LeRobot 0.7 keeps each episode's last value of these (integration module docstring).
                      "metrics": {"contact_steps": float(self._contact_steps),
-                                 "contact_collided": float(self._contact_steps > 0)}})
+                                 "contact_collided": float(self._contact_steps > 0),
+                                 "object_contact_steps": float(self._object_contact_steps),
+                                 "object_contact_collided": float(self._object_contact_steps > 0)}})
         if terminated or truncated:
             # lerobot-eval reads success from info["final_info"] when an episode ends.
             info["final_info"] = {"task": self.task, "is_success": is_success}
@@ -350,24 +373,6 @@ class MujocoPointCloudEnv(gym.Env):
         if self._env is not None:
             self._env.close()
             self._env = None
-
-
-def pointcloud_env_fns(
-    env_class: Callable[..., gym.Env],
-    task_groups: dict[str, list[str]],
-    n_envs: int,
-    gym_kwargs: dict[str, Any] | None = None,
-) -> dict[str, dict[int, list[Callable[[], gym.Env]]]]:
-    """``{group: {task_id: [factory] * n_envs}}``: what a LeRobot 0.7 simulator integration's
-    ``env_fns`` returns (LeRobot's metaworld layout; ``LocalVectorEnv`` builds a task's envs on
-    first use, so only the task being evaluated holds simulators)."""
-    if not isinstance(n_envs, int) or n_envs <= 0:
-        raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
-    kwargs = dict(gym_kwargs or {})
-    return {
-        group: {task_id: [functools.partial(env_class, task=name, **kwargs)] * n_envs for task_id, name in enumerate(tasks)}
-        for group, tasks in task_groups.items()
-    }
 
 
 @dataclass
@@ -395,6 +400,8 @@ class PointCloudEnvConfig(EnvConfig):
             (``pixels`` -> ``observation.image``; with ``use_pixels`` the policy's image
             (``image_height`` x ``image_width``) is the video frame). LeRobot 0.7's ``lerobot-eval`` draws its episode videos (10 a run) from
             the observation's RGB frame, so the config's default is on; the env class's is off.
+        goal_observable: add the task's goal position, ``goal`` (3,) -> ``observation.goal``
+            (:meth:`MujocoPointCloudEnv.observed_goal` says where each suite reads it).
     """
 
     episode_length: int = 200
@@ -415,6 +422,7 @@ class PointCloudEnvConfig(EnvConfig):
     render_width: int = 256
     terminate_on_success: bool = True
     video: bool = True
+    goal_observable: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -450,6 +458,9 @@ class PointCloudEnvConfig(EnvConfig):
                     type=FeatureType.VISUAL, shape=(self.depth_height, self.depth_width, 1)
                 )
                 self.features_map[depth_obs_key(name)] = depth_feature_key(name)
+        if self.goal_observable:
+            self.features["goal"] = PolicyFeature(type=FeatureType.STATE, shape=(3,))
+            self.features_map["goal"] = OBS_GOAL
         if self.use_pixels or self.video:
             size = (self.image_height, self.image_width) if self.use_pixels else (self.render_height, self.render_width)
             self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*size, 3))
@@ -470,8 +481,6 @@ class PointCloudEnvConfig(EnvConfig):
         """LeRobot 0.7's simulator settings of this config (``lerobot.envs.make_env`` builds every
         env from them): the integration :data:`~lerobot_geodiff.envs.integration.SIM_TYPE`, the
         task string, the suite's control rate and mode, and the env's keyword arguments."""
-        from lerobot_geodiff.envs import integration
-
         return {
             "type": integration.SIM_TYPE,
             "task": self.task,

@@ -17,12 +17,14 @@ frame, so a depth-trained checkpoint's feature shape matches the simulator's.
 
 Metrics: a step's ``info["metrics"]`` carries the simulator contact metric of
 :class:`~lerobot_geodiff.envs.robot_body.ContactMonitor` (``contact_steps``: steps so far with a
-robot contact; ``contact_collided``: 1.0 once one happened); ``lerobot-eval`` keeps each episode's
-last value in ``eval_info.json``'s ``per_episode`` entries.
+robot contact; ``contact_collided``: 1.0 once one happened; ``object_contact_steps`` /
+``object_contact_collided``: the same for a carried object against a fixture); ``lerobot-eval``
+keeps each episode's last value in ``eval_info.json``'s ``per_episode`` entries.
 """
 
 from __future__ import annotations
 
+import functools
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -51,11 +53,18 @@ def _suite_config(suite: str):
 def env_fns(
     task: str, n_envs: int, suite: str, gym_kwargs: dict[str, Any] | None = None
 ) -> dict[str, dict[int, list[Callable[[], Any]]]]:
-    """``{group: {task_id: [factory] * n_envs}}`` for ``suite``'s env class (LeRobot's layout)."""
-    from lerobot_geodiff.envs.base import pointcloud_env_fns
-
+    """``{group: {task_id: [factory] * n_envs}}`` of ``suite``'s env class (LeRobot's metaworld
+    layout; ``LocalVectorEnv`` builds a task's envs on first use, so only the task being evaluated
+    holds simulators)."""
+    if not isinstance(n_envs, int) or n_envs <= 0:
+        raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
     config_cls = _suite_config(suite)
-    return pointcloud_env_fns(config_cls.env_class, config_cls.resolve_task_groups(task), n_envs, gym_kwargs)
+    kwargs = dict(gym_kwargs or {})
+    return {
+        group: {task_id: [functools.partial(config_cls.env_class, task=name, **kwargs)] * n_envs
+                for task_id, name in enumerate(tasks)}
+        for group, tasks in config_cls.resolve_task_groups(task).items()
+    }
 
 
 def canonical_observation(obs: dict[str, Any]) -> dict[str, np.ndarray]:

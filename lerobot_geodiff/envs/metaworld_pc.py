@@ -99,6 +99,8 @@ logger = logging.getLogger(__name__)
 
 ACTION_DIM = 4
 AGENT_POS_DIM = 4
+# Meta-World's goal position in its fully observable observation (39,).
+GOAL_SLICE = slice(36, 39)
 # Meta-World's own control rate (MujocoEnv metadata "render_fps"), also LeRobot's MetaworldEnv.fps.
 METAWORLD_FPS = 80
 # SawyerXYZEnv.max_path_length: every v3 task's horizon.
@@ -193,6 +195,10 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
         env.seeded_rand_vec = True
         # Meta-World raises if stepped past max_path_length; only ever extend it.
         env.max_path_length = max(env.max_path_length, self._max_episode_steps)
+        # MT1's tasks are fully observable: obs[36:39] is the goal (the scripted experts read it; the
+        # policies see obs[:4] only, plus obs[36:39] with goal_observable).
+        if self.goal_observable and env._partially_observable:
+            raise ValueError(f"{self.task}: Meta-World reports no goal (partially observable env).")
         if self.lerobot_corner2_pose:
             env.model.cam_pos[env.model.camera("corner2").id] = LEROBOT_CORNER2_POSITION
         if self.hide_table_walls:
@@ -230,6 +236,13 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
     def agent_pos(self) -> np.ndarray:
         """(4,) float32 Meta-World ``obs[:4]``: end-effector xyz and gripper opening."""
         return np.asarray(self.raw_observation[:AGENT_POS_DIM], dtype=np.float32)
+
+    def observed_goal(self) -> np.ndarray:
+        """(3,) float32 goal position of Meta-World's fully observable observation, ``obs[36:39]``
+        (``goal_observable``; the depth camera never shows the goal: sites are not rendered)."""
+        if not self.goal_observable:
+            return super().observed_goal()
+        return np.asarray(self.raw_observation[GOAL_SLICE], dtype=np.float32)
 
     # -- gym API -----------------------------------------------------------------------------------
 
