@@ -825,17 +825,22 @@ class PointCloudSDF:
         # Masked points sit far away (finite, so soft-min gradients stay finite).
         far = 1e6
         distances = torch.where(valid.unsqueeze(1), distances, torch.full_like(distances, far))
+        signed = self._clearance(distances)
+        if self.floor_z is not None:
+            signed = torch.minimum(signed, flat[..., 2] - self.floor_z)
+        return signed.reshape(out_shape)
+
+    def _clearance(self, distances: torch.Tensor) -> torch.Tensor:
+        """(B, Q, M) distances to the obstacle points (masked ones far) -> (B, Q) signed clearance:
+        the (soft) min minus the point radius; EMPTY_SDF_DISTANCE for a field with no obstacle."""
         if self.smoothing > 0:
             # Soft min; the weight of a masked point underflows to exactly 0.
             nearest = -self.smoothing * torch.logsumexp(-distances / self.smoothing, dim=-1)
         else:
             nearest = distances.min(dim=-1).values
         signed = nearest - self.radius
-        has_obstacle = self.has_obstacle.to(flat.device).unsqueeze(1)
-        signed = torch.where(has_obstacle, signed, torch.full_like(signed, EMPTY_SDF_DISTANCE))
-        if self.floor_z is not None:
-            signed = torch.minimum(signed, flat[..., 2] - self.floor_z)
-        return signed.reshape(out_shape)
+        has_obstacle = self.has_obstacle.to(distances.device).unsqueeze(1)
+        return torch.where(has_obstacle, signed, torch.full_like(signed, EMPTY_SDF_DISTANCE))
 
     def _nearest_to_boxes(self, centres, halves, points, valid, far):
         """The obstacle points that can hold the minimum box distance of each box set: (B, Q, K, 3)
@@ -896,14 +901,7 @@ class PointCloudSDF:
         inside = excess.amax(dim=-1).clamp_max(0.0)
         distances = outside + inside  # (B, Q, K, M')
         distances = torch.where(valid[:, :, None, :], distances, torch.full_like(distances, far))
-        distances = distances.flatten(-2)  # (B, Q, K*M')
-        if self.smoothing > 0:
-            nearest = -self.smoothing * torch.logsumexp(-distances / self.smoothing, dim=-1)
-        else:
-            nearest = distances.min(dim=-1).values
-        signed = nearest - self.radius
-        has_obstacle = self.has_obstacle.to(centres.device).unsqueeze(1)
-        signed = torch.where(has_obstacle, signed, torch.full_like(signed, EMPTY_SDF_DISTANCE))
+        signed = self._clearance(distances.flatten(-2))  # min over boxes and points, (B, Q)
         if self.floor_z is not None:
             bottom = (flat_c[..., 2] - flat_h[..., 2]).amin(dim=-1)
             signed = torch.minimum(signed, bottom - self.floor_z)

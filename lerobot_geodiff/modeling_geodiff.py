@@ -435,11 +435,9 @@ class GeodiffModel(DiffusionModel):
         sample and the timesteps."""
         cfg = self.config
         trajectory = batch[ACTION]  # (B, H, A)
-        bsize = trajectory.shape[0]
         global_cond = self._prepare_global_conditioning(batch)
 
-        eps = torch.randn_like(trajectory)
-        timesteps = torch.randint(0, cfg.num_train_timesteps, (bsize,), device=trajectory.device).long()
+        eps, timesteps = self.training_noise(trajectory)
         noisy = self.noise_scheduler.add_noise(trajectory, eps, timesteps)  # eq. 4
         pred = self.unet(noisy, timesteps, global_cond=global_cond)
 
@@ -452,6 +450,8 @@ class GeodiffModel(DiffusionModel):
                 )
             valid = (~batch["action_is_pad"]).unsqueeze(-1).to(recon.dtype)
             loss_recon = (recon * valid).sum() / (valid.sum() * recon.shape[-1]).clamp_min(1)
+            (factor,) = _data_parallel_factors(valid.sum().reshape(1))
+            loss_recon = loss_recon * factor
         else:
             loss_recon = recon.mean()
         terms = {"pred": pred, "loss_recon": loss_recon}
@@ -473,7 +473,27 @@ class GeodiffModel(DiffusionModel):
         positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
         clearance = self.body_clearance(clean, positions, scene)
         terms["loss_cont"], terms["loss_goal"], terms["loss_col"] = self.physics_terms(positions, scene, weight, clearance)
+        # sum(w * l) / sum(w) over this rank's rows -> its share of the global batch's ratio.
+        goal_weight = weight * scene.goal_active.to(weight.dtype)
+        cont_col, goal = _data_parallel_factors(torch.stack([weight.sum(), goal_weight.sum()]))
+        terms["loss_cont"], terms["loss_col"] = terms["loss_cont"] * cont_col, terms["loss_col"] * cont_col
+        terms["loss_goal"] = terms["loss_goal"] * goal
         return terms
+
+    def training_noise(self, trajectory: Tensor) -> tuple[Tensor, Tensor]:
+        """The noise eps (B, H, A) and diffusion steps k (B,) of a training batch, from torch's
+        global RNG. Under data-parallel training (``torchrun ... lerobot-train``: a process group
+        of W ranks, each seeded alike by lerobot-train and holding rows [r*B, (r+1)*B) of the
+        global batch) every rank draws them for the whole global batch (W*B rows) and keeps its
+        own rows: the ranks' noise differs (each drawing its own B rows from the same seed would
+        repeat rank 0's noise on every rank), the ranks' RNGs stay in step, and a W-process run
+        draws the noise of a 1-process run at the same global batch (tests/test_multiprocess_training)."""
+        bsize = trajectory.shape[0]
+        world, rank = _data_parallel()
+        rows = slice(rank * bsize, (rank + 1) * bsize)
+        eps = torch.randn((world * bsize, *trajectory.shape[1:]), dtype=trajectory.dtype, device=trajectory.device)
+        timesteps = torch.randint(0, self.config.num_train_timesteps, (world * bsize,), device=trajectory.device)
+        return eps[rows], timesteps[rows].long()
 
     def loss_scales(self) -> tuple[float, float, float]:
         """Units of L_cont, L_goal, L_col (m): (sigma_s, d_max, sdf_point_radius) with
@@ -705,6 +725,30 @@ class GeodiffModel(DiffusionModel):
     def _executed_part(self, actions: Tensor) -> Tensor:
         start = self.config.n_obs_steps - 1
         return actions[:, start : start + self.config.n_action_steps]
+
+
+def _data_parallel() -> tuple[int, int]:
+    """(world size, rank) of the torch.distributed process group; (1, 0) without one."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_world_size(), torch.distributed.get_rank()
+    return 1, 0
+
+
+def _data_parallel_factors(local_sums: Tensor) -> Tensor:
+    """Factors that turn each rank's weighted batch mean sum_r(w l) / sum_r(w) into its share of
+    the global one: with f_r = W * sum_r(w) / sum_all(w), the mean over the W ranks of f_r * L_r
+    (what data-parallel training optimises: DDP averages the ranks' gradients, LeRobot the logged
+    losses) is sum_all(w l) / sum_all(w), the 1-process loss at the same global batch. Ones
+    outside a process group (no collective). ``local_sums`` (n,): this rank's weight sums (one
+    per weighted term); every rank must call this (it is an all-reduce), as every rank computes
+    the loss."""
+    world, _ = _data_parallel()
+    if world == 1:
+        return torch.ones_like(local_sums)
+    local = local_sums.detach().clone()
+    total = local.clone()
+    torch.distributed.all_reduce(total)
+    return world * local / total.clamp_min(1e-12)
 
 
 class _FrozenUnetCache:

@@ -454,6 +454,17 @@ def test_tiny_adroit_profile_end_to_end(tmp_path):
     assert "| Dexterous Hand | adroit-door |" in md and "73.33" in md and "paper: Adroit" in md
     selection = np.load(next(output.rglob("heldout-step2-selection.npz")))
     assert selection["positions"].shape[1] == 5  # N candidates mapped to palm positions by FK
+    # The same checkpoint through LeRobot 0.7's lerobot-eval on adroit_pc (checkpoint validation,
+    # the env integration, a video drawn from the env's frame).
+    checkpoint = Path(runs["geodiff"]["run_dir"]) / "train" / "checkpoints" / "last" / "pretrained_model"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={checkpoint}",
+                          "--policy.device=cpu", "--env.type=adroit_pc", "--env.task=door", "--env.num_points=64",
+                          "--env.episode_length=5", "--eval.n_episodes=1", "--eval.batch_size=1", "--seed=100000",
+                          f"--output_dir={tmp_path / 'lerobot_eval'}"], capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-4000:]
+    info = json.loads((tmp_path / "lerobot_eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1 and list((tmp_path / "lerobot_eval" / "videos").rglob("*.mp4"))
 
 
 def test_run_logged_measures_its_own_child_and_kill_children_stops_it(tmp_path):

@@ -513,7 +513,9 @@ episodes at the final checkpoint and 10 held-out at step 1000 (the last two chec
                                                   # geodiff_chunk8,geodiff_dp3cond; geodiff_goal
 """
 
-RECIPE = Profile(
+# Trained and evaluated like table3's GeoDiff (10 demos, 2000 steps at batch 64, 30 warm-up steps,
+# 20 held-out episodes of 500 steps); 10 demo-layout episodes and the step-1000 checkpoint added.
+RECIPE = TABLE3.replace(
     name="recipe",
     label=(
         "recipe (issue 25's screening: GeoDiff on pick-place with one recipe lever changed per method; 10 demos, "
@@ -523,20 +525,13 @@ RECIPE = Profile(
     tasks=("pick-place-v3",),
     methods=("geodiff", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8", "geodiff_dp3cond",
              "geodiff_goal"),
-    train_seeds=(0,),
-    demos=10,
-    batch_size=64,
-    steps=2000,
+    task_seeds={},
+    method_tasks={},
+    method_seeds={},
     checkpoints=2,
-    eval_episodes=20,
     demo_episodes=10,
-    convergence_episodes=10,
-    episode_length=500,
-    num_workers=0,
-    eval_jobs=2,
-    train_jobs=2,
-    warmup_steps=30,
-    log_freq=100,
+    convergence_tasks=None,
+    convergence_methods=None,
     sizing=RECIPE_SIZING,
 )
 
