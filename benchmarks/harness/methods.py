@@ -130,6 +130,9 @@ RECIPE_LEVERS = (
     Method("geodiff_dp3cond", "GeoDiff, DP3's encoder on both clouds", "geodiff.json",
            train_overrides={"pointcloud_encoder_dims": [64, 128, 256], "pointcloud_obs_steps": 2}),
     Method("geodiff_goal", "GeoDiff, goal position given", "geodiff.json", goal_observable=True),
+    # Inference cost (issue 25, item 4): the same weights sampled with fewer DDIM steps.
+    *(Method(f"geodiff_ddim{k}", f"GeoDiff, DDIM {k} steps", "geodiff.json", trained_as="geodiff",
+             eval_overrides={"num_inference_steps": k}) for k in (4, 2)),
 )
 
 METHODS: dict[str, Method] = {

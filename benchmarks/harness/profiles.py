@@ -524,7 +524,7 @@ RECIPE = TABLE3.replace(
     ),
     tasks=("pick-place-v3",),
     methods=("geodiff", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8", "geodiff_dp3cond",
-             "geodiff_goal"),
+             "geodiff_goal", "geodiff_ddim4", "geodiff_ddim2"),
     task_seeds={},
     method_tasks={},
     method_seeds={},
