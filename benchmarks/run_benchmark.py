@@ -8,6 +8,8 @@ paper's ablations on the same demos, seeds and episodes; write tables and plots.
     python benchmarks/run_benchmark.py --profile quick --seeds 0,1      # adds seed 1 to the cache
     python benchmarks/run_benchmark.py --profile quick --stages report  # re-render from the cache
     python benchmarks/run_benchmark.py --list                            # profiles and methods
+    python benchmarks/run_benchmark.py --profile paper --executor submitit --plan   # jobs and resources
+    python benchmarks/run_benchmark.py --profile paper --executor submitit --slurm partition=gpu  # on Slurm
 
 Tasks: Meta-World v3 names (pick-place-v3) and adroit-door / adroit-hammer / adroit-pen.
 Stages: data (make_metaworld_dataset.py: 5N scripted rollouts, or make_adroit_dataset.py: 5N
@@ -19,7 +21,9 @@ plus intermediate ones for convergence) -> report (results.json, results.md, plo
 Each training run and each evaluation is cached under --output; rerunning resumes. A profile run
 in parts on machines that do not keep --output pools its parts through --export-records /
 --import-records (benchmarks/harness/records.py).
-On a shared machine run it under ``nice -n 10``.
+On a shared machine run it under ``nice -n 10``. ``--executor submitit`` hands every training
+and evaluation job to submitit (Slurm, or its local executor; benchmarks/harness/executors.py)
+instead of local processes: same commands, cache, records and report.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from benchmarks.harness.executors import EXECUTORS, job_plan, make_executor  # noqa: E402
 from benchmarks.harness.methods import METHODS  # noqa: E402
 from benchmarks.harness.profiles import PROFILES, get_profile  # noqa: E402
 from benchmarks.harness.records import copy_records  # noqa: E402
@@ -70,6 +75,16 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="first copy the records (benchmarks.harness.records) in DIR into --output where it lacks them")
     parser.add_argument("--export-records", type=Path, metavar="DIR",
                         help="last copy --output's records into DIR where it lacks them (e.g. benchmarks/results/<profile>/records)")
+    parser.add_argument("--executor", default="local", choices=EXECUTORS,
+                        help="where training and evaluation jobs run: local processes (train/eval-jobs at a time) or "
+                        "submitit jobs (Slurm / submitit's local executor; pip install -e '.[cluster]')")
+    parser.add_argument("--cluster", choices=("auto", "slurm", "local"), default="auto",
+                        help="submitit's cluster (auto: Slurm where sbatch is found, else local processes)")
+    parser.add_argument("--max-jobs", type=int, default=256, help="submitit jobs in flight at once")
+    parser.add_argument("--slurm", action="append", default=[], metavar="KEY=VALUE",
+                        help="a Slurm parameter for every job, e.g. partition=gpu, account=lab, qos=normal (repeatable)")
+    parser.add_argument("--plan", action="store_true",
+                        help="print how many training / evaluation jobs the profile submits and their resources, then exit")
     parser.add_argument("--list", action="store_true", help="print profiles and methods, then exit")
     return parser.parse_args(argv)
 
@@ -120,13 +135,29 @@ def main(argv=None) -> int:
         return 0
     profile = build_profile(args)
     output = args.output or REPO_ROOT / "results" / profile.name
+    if args.plan:
+        print(json.dumps({"profile": profile.name, "executor": args.executor, **job_plan(profile)}, indent=1))
+        return 0
+    slurm = {}
+    for entry in args.slurm:
+        key, sep, value = entry.partition("=")
+        if not sep or not key:
+            print(f"error: --slurm takes KEY=VALUE, got {entry!r}", file=sys.stderr)
+            return 2
+        slurm[key.removeprefix("slurm_")] = value
+    try:
+        executor = make_executor(args.executor, output, cluster=None if args.cluster == "auto" else args.cluster,
+                                 max_jobs=args.max_jobs, slurm=slurm)
+    except ImportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     start = time.perf_counter()
     try:
         if args.import_records:
             copied = copy_records(args.import_records, output)
             print(f"imported {len(copied)} record file(s) from {args.import_records}", flush=True)
         try:
-            inv = run_benchmark(profile, output, stages=tuple(args.stages),
+            inv = run_benchmark(profile, output, stages=tuple(args.stages), executor=executor,
                                 log=lambda msg: print(f"[{time.perf_counter() - start:7.0f}s] {msg}", flush=True))
         except BaseException:
             # What the run finished is exported also when a later stage fails (records are whole

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from benchmarks.harness.executors import LocalExecutor, job_resources
 from benchmarks.harness.jsonio import read_json
 from benchmarks.harness.methods import METHODS, REPO_ROOT, Method, get_methods, trained_methods
 from benchmarks.harness.profiles import Profile
@@ -429,13 +430,17 @@ def threads_per_job(jobs: int) -> int:
     return max(1, cores // max(1, jobs))
 
 
-def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], jobs: int = 1) -> tuple[dict, bool]:
+def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], jobs: int = 1,
+                   executor: Any = None) -> tuple[dict, bool]:
     """Train (or resume) one run; returns (train.json record, trained_now). ``jobs``: runs training
-    side by side with it (each gets the usable cores / jobs threads; 1: torch's default)."""
+    side by side with it (locally each gets the usable cores / jobs threads; 1: torch's default);
+    ``executor``: where lerobot-train runs (``benchmarks.harness.executors``; None: here)."""
     record = run.record()
     if record is not None:
         return record, False
-    threads = None if jobs <= 1 else threads_per_job(jobs)
+    executor = executor or LocalExecutor()
+    resources = job_resources(profile, "train")
+    threads = executor.threads(jobs, resources)
     env = subprocess_env(threads)
     # The same items, read once (lerobot_geodiff.patches); for a GeoDiff policy already the default.
     env["GEODIFF_PATCH_DATASET_READS"] = "1"
@@ -448,13 +453,13 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
     if resume_config.is_file():
         log(f"[train] {run.method.key} {run.task} seed {run.seed}: resuming from {resume_config.parent.parent.name}")
         cmd = [str(BIN / "lerobot-train"), f"--config_path={resume_config}", "--resume=true"]
-        result = run_logged(cmd, log_path, env=env, append=True)
+        result = executor.run(f"train-{run.run_dir.name}", cmd, log_path, env, resources, append=True)
         resumed = result["rc"] == 0
     if not resumed:
         if run.train_dir.exists():
             shutil.rmtree(run.train_dir)
         log(f"[train] {run.method.key} {run.task} seed {run.seed}: {run.steps} steps")
-        result = run_logged(run.command, log_path, env=env)
+        result = executor.run(f"train-{run.run_dir.name}", run.command, log_path, env, resources)
     if result["rc"] != 0 or not (run.checkpoint(run.steps) / "model.safetensors").is_file():
         raise BenchmarkError(f"lerobot-train failed for {run.run_dir}:\n{log_tail(log_path)}")
     checkpoints = existing_checkpoints(run)
@@ -475,6 +480,7 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
         "cpu_s": result["cpu_s"],
         "train_jobs": jobs,  # runs trained side by side, each with `threads` (None: torch's default)
         "threads": threads,
+        **executor.describe(),  # where it ran (not in any key: every executor runs the same command)
         "dataset_read_patches": True,  # GEODIFF_PATCH_DATASET_READS=1 (absent: only GeoDiff policies' reads)
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "load_avg_end": os.getloadavg()[0],
@@ -484,16 +490,18 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
     return record, True
 
 
-def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable[[str], None]) -> dict[Any, tuple[dict, bool]]:
-    """:func:`ensure_trained` on every ``(key, run)``, up to ``profile.train_jobs`` at a time;
-    returns key -> (record, trained_now). When one fails, the others still finish (their records
-    are kept), then the first failure is raised; an interrupt (Ctrl-C) kills the running trainings
-    and starts no more."""
+def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable[[str], None],
+               executor: Any = None) -> dict[Any, tuple[dict, bool]]:
+    """:func:`ensure_trained` on every ``(key, run)``, up to ``profile.train_jobs`` at a time
+    (another executor: its own limit); returns key -> (record, trained_now). When one fails, the
+    others still finish (their records are kept), then the first failure is raised; an interrupt
+    (Ctrl-C) kills (cancels) the running trainings and starts no more."""
     from concurrent.futures import ThreadPoolExecutor, wait
 
-    jobs = min(profile.train_jobs, sum(run.record() is None for _, run in runs))
+    executor = executor or LocalExecutor()
+    jobs = executor.parallel(profile.train_jobs, sum(run.record() is None for _, run in runs))
     if jobs <= 1:
-        return {key: ensure_trained(run, profile, log) for key, run in runs}
+        return {key: ensure_trained(run, profile, log, executor=executor) for key, run in runs}
     lock = threading.Lock()
 
     def one_line_at_a_time(msg: str) -> None:
@@ -501,12 +509,12 @@ def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable
             log(msg)
 
     pool = ThreadPoolExecutor(max_workers=jobs)
-    futures = [(key, pool.submit(ensure_trained, run, profile, one_line_at_a_time, jobs)) for key, run in runs]
+    futures = [(key, pool.submit(ensure_trained, run, profile, one_line_at_a_time, jobs, executor)) for key, run in runs]
     try:
         wait([f for _, f in futures])
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
-        kill_children()
+        executor.cancel_all()
         raise
     finally:
         pool.shutdown(wait=True)
@@ -596,42 +604,56 @@ def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, da
     return items
 
 
-def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Callable[[str], None]) -> dict:
-    """Evaluate ``items`` in ``profile.eval_jobs`` parallel processes (one job per run+variant)."""
+def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Callable[[str], None],
+                  executor: Any = None) -> dict:
+    """Evaluate ``items``, one job per run+variant, ``profile.eval_jobs`` at a time (another
+    executor: its own limit). When one fails, the others still finish, then every failure is raised."""
+    from concurrent.futures import ThreadPoolExecutor, wait
+
+    executor = executor or LocalExecutor()
     groups: dict[tuple, list[EvalItem]] = {}
     for item in items:
         groups.setdefault((item.variant, item.task, item.seed, str(item.checkpoint.parents[3])), []).append(item)
     jobs_dir = output / "jobs"
     jobs_dir.mkdir(parents=True, exist_ok=True)
-    threads = threads_per_job(profile.eval_jobs)
-    pending = []
-    for (variant, task, seed, _), group in groups.items():
-        name = f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}"
-        pending.append((name, jobs_dir / f"{name}.json", group))
-    running: list[tuple[str, subprocess.Popen, Any, list[EvalItem], float]] = []
-    failures = []
-    wall0 = time.perf_counter()
-    while pending or running:
-        while pending and len(running) < max(1, profile.eval_jobs):
-            name, spec_path, group = pending.pop(0)
-            # Written at launch: "git" is the checkout the job starts from (HEAD may move meanwhile).
-            write_json_atomic(spec_path, {"device": profile.device, "git": git_info(), "items": [i.spec() for i in group]})
-            cmd = [sys.executable, "-m", "benchmarks.harness.evaluate_job", str(spec_path)]
+    resources = job_resources(profile, "eval")
+    parallel = max(1, executor.parallel(profile.eval_jobs, len(groups)))
+    # Locally the eval_jobs processes share the usable cores (also one job: all of them); a
+    # scheduler's job has its own.
+    local = isinstance(executor, LocalExecutor)
+    env = subprocess_env(threads_per_job(profile.eval_jobs) if local else executor.threads(parallel, resources))
+    lock = threading.Lock()
+
+    def one_job(name: str, group: list[EvalItem]) -> str | None:
+        spec_path = jobs_dir / f"{name}.json"
+        # Written at launch: "git" is the checkout the job starts from (HEAD may move meanwhile).
+        write_json_atomic(spec_path, {"device": profile.device, "git": git_info(), "items": [i.spec() for i in group]})
+        cmd = [sys.executable, "-m", "benchmarks.harness.evaluate_job", str(spec_path)]
+        with lock:
             log(f"[eval] {group[0].variant} {group[0].task} seed {group[0].seed}: "
                 f"{len(group)} evaluation(s), {sum(len(i.seeds) for i in group)} episodes")
-            handle = open(jobs_dir / f"{name}.log", "w")
-            proc = subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=subprocess_env(threads), cwd=REPO_ROOT)
-            running.append((name, proc, handle, group, time.perf_counter()))
-        time.sleep(0.5)
-        for entry in list(running):
-            name, proc, handle, group, _ = entry
-            if proc.poll() is None:
-                continue
-            handle.close()
-            running.remove(entry)
-            missing = [i for i in group if i.cached() is None]
-            if proc.returncode != 0 or missing:
-                failures.append(f"{name} (rc {proc.returncode}):\n{log_tail(jobs_dir / f'{name}.log')}")
+        result = executor.run(name, cmd, jobs_dir / f"{name}.log", env, resources)
+        missing = [i for i in group if i.cached() is None]
+        if result["rc"] != 0 or missing:
+            return f"{name} (rc {result['rc']}):\n{log_tail(jobs_dir / f'{name}.log')}"
+        return None
+
+    wall0 = time.perf_counter()
+    pool = ThreadPoolExecutor(max_workers=parallel)
+    futures = []
+    for (variant, task, seed, _), group in groups.items():
+        name = f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}"
+        futures.append(pool.submit(one_job, name, group))
+    try:
+        wait(futures)
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        executor.cancel_all()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+    failures = [f"{f.exception()!r}" if f.exception() is not None else f.result() for f in futures]
+    failures = [f for f in failures if f]
     if failures:
         raise BenchmarkError("evaluation job(s) failed:\n" + "\n".join(failures))
     return {"wall_s": time.perf_counter() - wall0}
@@ -659,8 +681,11 @@ def run_benchmark(
     *,
     stages: tuple[str, ...] = STAGES,
     log: Callable[[str], None] = print,
+    executor: Any = None,
 ) -> Invocation:
-    """Run (or resume) ``profile`` into ``output``; returns what this invocation did."""
+    """Run (or resume) ``profile`` into ``output``; returns what this invocation did. ``executor``
+    (``benchmarks.harness.executors``; None: local processes) runs the training and evaluation
+    jobs; datasets are generated here (CPU work, once per task, before any job needs them)."""
     unknown = set(stages) - set(STAGES)
     if unknown:
         raise ValueError(f"unknown stage(s) {sorted(unknown)}; stages: {', '.join(STAGES)}")
@@ -735,7 +760,7 @@ def run_benchmark(
                         if record is None:
                             continue
                     records[(method.key, task, seed)] = (run, record)
-        for key, (record, trained) in train_runs(to_ensure, profile, log).items():
+        for key, (record, trained) in train_runs(to_ensure, profile, log, executor).items():
             records[key] = (records[key][0], record)
             inv.trained += int(trained)
             inv.train_cached += int(not trained)
@@ -756,7 +781,7 @@ def run_benchmark(
         pending = [i for i in items if i.cached() is None]
         inv.eval_cached = len(items) - len(pending)
         if "eval" in stages and pending:
-            run_eval_jobs(pending, profile, output, log)
+            run_eval_jobs(pending, profile, output, log, executor)
             inv.evaluated = len(pending)
         inv.cost["eval"] = {"wall_s": time.perf_counter() - t0, "cpu_s": children_cpu_s() - c0}
 
