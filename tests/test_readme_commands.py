@@ -15,6 +15,8 @@ prefixes skipped):
 - ``python -m M``: module ``M`` is importable; ``python SCRIPT ARGS``: SCRIPT exists and its own
   parser (``SCRIPT_PARSERS``) accepts ARGS.
 - ``pip install -e ".[X]"``: extra ``X`` is declared in pyproject.toml.
+- ``torchrun OPTS "$(which lerobot-train)" ARGS``: torchrun's own parser accepts OPTS, and ARGS
+  are checked as a ``lerobot-train`` command.
 - ``python3.12 -m venv DIR``, ``. DIR/bin/activate`` and ``export``: the shell's set-up.
 
 A command of any other program fails the test: a new kind of command needs a rule here.
@@ -151,6 +153,13 @@ def check_command(words: list[str]) -> None:
         assert args and set(args) <= makefile_targets(), f"make target(s) {args} not in the Makefile"
     elif program in ("lerobot-train", "lerobot-eval"):
         check_lerobot_command(program, args)
+    elif program == "torchrun":
+        from torch.distributed.run import get_args_parser
+
+        parsed = get_args_parser().parse_args(args)
+        script = re.fullmatch(r"\$\(which (lerobot-train|lerobot-eval)\)", parsed.training_script)
+        assert script, f"torchrun runs {parsed.training_script!r}, not \"$(which lerobot-train)\""
+        check_lerobot_command(script.group(1), parsed.training_script_args)
     elif program == "python3.12" and args[:2] == ["-m", "venv"]:
         assert len(args) == 3
     elif program in (".", "source"):
@@ -202,6 +211,8 @@ def test_readme_command_is_a_known_entry_point(words):
     (["python", "datasets_scripts/make_metaworld_dataset.py", "--episodes=3"], ""),
     (["pip", "install", "-e", ".[docs]"], "extra [docs]"),
     (["curl", "x"], "no rule"),
+    (["torchrun", "--nproc_per_node=2", "train.py"], "not \"$(which lerobot-train)\""),
+    (["torchrun", "--nproc_per_node=2", "$(which lerobot-train)", "--policy.type=geodiff", "--batch_sze=2"], "batch_sze"),
 ])
 def test_a_wrong_command_fails(words, message):
     with pytest.raises((AssertionError, SystemExit, ValueError, KeyError, LookupError)) as err:
