@@ -483,13 +483,16 @@ class GeodiffModel(DiffusionModel):
     def training_noise(self, trajectory: Tensor) -> tuple[Tensor, Tensor]:
         """The noise eps (B, H, A) and diffusion steps k (B,) of a training batch, from torch's
         global RNG. Under data-parallel training (``torchrun ... lerobot-train``: a process group
-        of W ranks, each seeded alike by lerobot-train and holding rows [r*B, (r+1)*B) of the
-        global batch) every rank draws them for the whole global batch (W*B rows) and keeps its
-        own rows: the ranks' noise differs (each drawing its own B rows from the same seed would
-        repeat rank 0's noise on every rank), the ranks' RNGs stay in step, and a W-process run
-        draws the noise of a 1-process run at the same global batch (tests/test_multiprocess_training)."""
+        of W ranks, rank r holding rows [r*B, (r+1)*B) of the global batch) every rank takes rank
+        0's RNG state (one broadcast: an in-training evaluation on rank 0 alone, or ranks seeded
+        apart, would otherwise leave the streams apart), draws them for the whole global batch (W*B
+        rows) and keeps its own rows: the ranks' noise differs (each drawing its own B rows from the
+        same seed would repeat rank 0's noise on every rank), and a W-process run draws the noise
+        of a 1-process run at the same global batch (tests/test_multiprocess_training)."""
         bsize = trajectory.shape[0]
         world, rank = _data_parallel()
+        if world > 1:
+            _take_rank0_rng(trajectory.device)
         rows = slice(rank * bsize, (rank + 1) * bsize)
         eps = torch.randn((world * bsize, *trajectory.shape[1:]), dtype=trajectory.dtype, device=trajectory.device)
         timesteps = torch.randint(0, self.config.num_train_timesteps, (world * bsize,), device=trajectory.device)
@@ -732,6 +735,22 @@ def _data_parallel() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return torch.distributed.get_world_size(), torch.distributed.get_rank()
     return 1, 0
+
+
+def _take_rank0_rng(device: torch.device) -> None:
+    """Set this rank's RNG of ``device`` (CPU or CUDA; others are left as seeded) to rank 0's."""
+    if device.type == "cuda":
+        state = torch.cuda.get_rng_state(device)
+    elif device.type == "cpu":
+        state = torch.get_rng_state()
+    else:
+        return
+    carrier = state.to(device)  # NCCL moves device tensors only (gloo: CPU)
+    torch.distributed.broadcast(carrier, src=0)
+    if device.type == "cuda":
+        torch.cuda.set_rng_state(carrier.cpu(), device)
+    else:
+        torch.set_rng_state(carrier.cpu())
 
 
 def _data_parallel_factors(local_sums: Tensor) -> Tensor:

@@ -46,7 +46,7 @@ def _rank_loss(rank: int, work: str, port: int) -> None:
         policy.load_state_dict(saved["state"])
         rows = slice(rank * GLOBAL_BATCH // WORLD, (rank + 1) * GLOBAL_BATCH // WORLD)
         batch = {k: v[rows] for k, v in saved["batch"].items()}
-        torch.manual_seed(1)
+        torch.manual_seed(1 if rank == 0 else 99)  # rank 1's own stream: the policy takes rank 0's
         loss, logs = policy.forward(batch)
         loss.backward()
         # What DDP and LeRobot's loggers do: average the gradients and the logged terms over ranks.
@@ -71,8 +71,9 @@ def _free_port() -> int:
 
 
 def test_two_ranks_give_the_global_batch_loss_and_gradient(tmp_path):
-    """Two gloo ranks, each with half of a batch of 4 -> the averaged loss, logged terms and
-    gradients of one process on the whole batch (physics terms included), to float rounding."""
+    """Two gloo ranks, each with half of a batch of 4 (rank 1 seeded apart) -> the averaged loss,
+    logged terms and gradients of one process on the whole batch (physics terms included), to
+    float rounding."""
     cfg = make_config()
     assert cfg.physics_loss_active
     torch.manual_seed(0)
@@ -117,14 +118,14 @@ def _logged_steps(log: str) -> dict[int, tuple[float, float]]:
     return {int(m[1]): (float(m[2]), float(m[3])) for m in _STEP.finditer(log)}
 
 
-@pytest.mark.slow  # ~60-90 s on 2 shared cores: two trainings (one of two processes) and an evaluation
+@pytest.mark.slow  # ~70-110 s on 2 shared cores: two trainings (one of two processes), five evaluations
 def test_torchrun_two_processes_train_like_one_and_evaluate(tmp_path):
     """``torchrun --nproc_per_node=2 lerobot-train --batch_size=2`` against ``lerobot-train
     --batch_size=4`` (same seed, EMA on): both finish; the logged loss and gradient norm of every
     step agree to the log's rounding (3 decimals: 1.5e-3 covers two roundings and float error); the
     live and the averaged (EMA) weights after 6 steps agree to 1e-5 (float rounding of the
-    all-reduce, ~1e-7 a step, grown by Adam's normalised steps); the 2-process checkpoint loads in
-    lerobot-eval and rolls out."""
+    all-reduce, ~1e-7 a step, grown by Adam's normalised steps), with an in-training evaluation
+    at step 3 in both; the 2-process checkpoint loads in lerobot-eval and rolls out."""
     from safetensors.torch import load_file
 
     from .synthetic_data import make_synthetic_dataset
@@ -135,10 +136,15 @@ def test_torchrun_two_processes_train_like_one_and_evaluate(tmp_path):
               "--policy.pointcloud_num_points=64", "--policy.device=cpu", "--policy.push_to_hub=false",
               "--steps=6", "--num_workers=0", "--log_freq=1", "--save_freq=6", "--trackio.enable=false",
               "--seed=1", "--ema.type=warmup"]
+    # Both evaluate in training at step 3 (under DDP rank 0 rolls out the EMA weights while rank 1
+    # waits; its RNG moves on alone, and the policy's noise takes rank 0's state on every rank).
+    common += ["--env.type=metaworld_pc", "--env.task=pick-place-v3", "--env.num_points=64", "--env.episode_length=4",
+               "--env_eval_freq=3", "--eval.n_episodes=1", "--eval.batch_size=1"]
     one = _run([str(BIN / "lerobot-train"), *common, "--batch_size=4", f"--output_dir={tmp_path / 'one'}"], tmp_path)
     two = _run([str(BIN / "torchrun"), f"--nproc_per_node={WORLD}", "--standalone", str(BIN / "lerobot-train"),
                 *common, "--batch_size=2", f"--output_dir={tmp_path / 'two'}"], tmp_path)
     assert "Effective batch size: 2 x 2 dp workers" in two
+    assert two.count("Suite overall aggregated") == 2, "the in-training evaluations did not run"
     steps_one, steps_two = _logged_steps(one), _logged_steps(two)
     assert sorted(steps_one) == sorted(steps_two) == list(range(1, 7))
     for step in steps_one:
