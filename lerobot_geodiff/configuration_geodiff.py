@@ -515,10 +515,17 @@ class GeodiffConfig(DiffusionConfig):
         return sizes
 
     def _validate_depth_features(self) -> None:
-        """Depth inputs replace the cloud feature: the preprocessor's depth step declares it."""
+        """Depth inputs replace the cloud feature: the preprocessor's depth step declares it.
+
+        The depth frames are typed STATE, (1, H, W): they are metric inputs of the depth step, not
+        images a vision backbone sees, and LeRobot 0.7's simulators report float frames as tensors,
+        so ``lerobot-eval``'s checks (same shape; visual features a subset of the env's) admit a
+        depth-trained checkpoint. Checkpoints saved with VISUAL depth features load the same way."""
         from lerobot.configs.types import FeatureType, PolicyFeature
 
-        self.depth_image_sizes()
+        sizes = self.depth_image_sizes()
+        for key, (height, width) in sizes.items():
+            self.input_features[key] = PolicyFeature(FeatureType.STATE, (1, height, width))
         self.input_features[self.pointcloud_key] = PolicyFeature(FeatureType.STATE, (self.pointcloud_num_points, 3))
 
     @property
