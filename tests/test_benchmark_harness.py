@@ -473,7 +473,7 @@ def test_run_logged_measures_its_own_child_and_kill_children_stops_it(tmp_path):
     import threading
     import time
 
-    from benchmarks.harness.runner import kill_children, run_logged
+    from benchmarks.harness.processes import kill_children, run_logged
 
     busy = [sys.executable, "-c", "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.6: pass"]
     results = {}

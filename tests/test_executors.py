@@ -15,7 +15,8 @@ import pytest
 from benchmarks.harness.executors import JobResources, LocalExecutor, SubmititExecutor, job_plan, job_resources
 from benchmarks.harness.methods import METHODS, REPO_ROOT
 from benchmarks.harness.profiles import get_profile
-from benchmarks.harness.runner import TrainRun, ensure_trained, subprocess_env, train_runs
+from benchmarks.harness.processes import subprocess_env
+from benchmarks.harness.runner import TrainRun, ensure_trained, train_runs
 
 submitit = pytest.importorskip("submitit")  # in the test extra; CI has it
 

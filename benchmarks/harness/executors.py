@@ -70,15 +70,15 @@ def env_overrides(env: dict[str, str]) -> dict[str, str]:
 
 
 def run_command(cmd: list[str], log_path: str, overrides: dict[str, str], append: bool = False) -> dict:
-    """Run ``cmd`` where the job landed (:func:`benchmarks.harness.runner.run_logged`: output into
+    """Run ``cmd`` where the job landed (:func:`benchmarks.harness.processes.run_logged`: output into
     ``log_path``, rc / wall_s / cpu_s of the command), with ``overrides`` on this node's environment."""
-    from benchmarks.harness.runner import run_logged
+    from benchmarks.harness.processes import run_logged
 
     return run_logged(cmd, Path(log_path), env={**os.environ, **overrides}, append=append)
 
 
 class LocalExecutor:
-    """Child processes of the harness (``runner.run_logged``)."""
+    """Child processes of the harness (``processes.run_logged``)."""
 
     name = "local"
 
@@ -87,18 +87,18 @@ class LocalExecutor:
 
     def threads(self, jobs: int, resources: JobResources) -> int | None:
         """Torch threads of a job among ``jobs`` side by side (None: torch's default, one job)."""
-        from benchmarks.harness.runner import threads_per_job
+        from benchmarks.harness.processes import threads_per_job
 
         return None if jobs <= 1 else threads_per_job(jobs)
 
     def run(self, name: str, cmd: list[str], log_path: Path, env: dict[str, str], resources: JobResources,
             append: bool = False) -> dict:
-        from benchmarks.harness.runner import run_logged
+        from benchmarks.harness.processes import run_logged
 
         return run_logged(cmd, log_path, env=env, append=append)
 
     def cancel_all(self) -> None:
-        from benchmarks.harness.runner import kill_children
+        from benchmarks.harness.processes import kill_children
 
         kill_children()
 
