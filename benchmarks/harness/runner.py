@@ -424,13 +424,30 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
     return record, True
 
 
+def run_pooled(calls: list[tuple[Callable, tuple]], workers: int, executor) -> list:
+    """Run ``fn(*args)`` of each call on ``workers`` threads and wait for all; the futures, in
+    order. An interrupt (Ctrl-C) cancels the calls not started and the executor's running jobs."""
+    from concurrent.futures import ThreadPoolExecutor, wait
+
+    pool = ThreadPoolExecutor(max_workers=workers)
+    futures = [pool.submit(fn, *args) for fn, args in calls]
+    try:
+        wait(futures)
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        executor.cancel_all()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+    return futures
+
+
 def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable[[str], None],
                executor: Any = None) -> dict[Any, tuple[dict, bool]]:
     """:func:`ensure_trained` on every ``(key, run)``, up to ``profile.train_jobs`` at a time
     (another executor: its own limit); returns key -> (record, trained_now). When one fails, the
     others still finish (their records are kept), then the first failure is raised; an interrupt
     (Ctrl-C) kills (cancels) the running trainings and starts no more."""
-    from concurrent.futures import ThreadPoolExecutor, wait
 
     executor = executor or LocalExecutor()
     jobs = executor.parallel(profile.train_jobs, sum(run.record() is None for _, run in runs))
@@ -442,16 +459,8 @@ def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable
         with lock:
             log(msg)
 
-    pool = ThreadPoolExecutor(max_workers=jobs)
-    futures = [(key, pool.submit(ensure_trained, run, profile, one_line_at_a_time, jobs, executor)) for key, run in runs]
-    try:
-        wait([f for _, f in futures])
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        executor.cancel_all()
-        raise
-    finally:
-        pool.shutdown(wait=True)
+    calls = [(ensure_trained, (run, profile, one_line_at_a_time, jobs, executor)) for _, run in runs]
+    futures = list(zip([key for key, _ in runs], run_pooled(calls, jobs, executor), strict=True))
     errors = [f.exception() for _, f in futures if f.exception() is not None]
     if errors:
         raise errors[0]
@@ -542,7 +551,6 @@ def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Ca
                   executor: Any = None) -> dict:
     """Evaluate ``items``, one job per run+variant, ``profile.eval_jobs`` at a time (another
     executor: its own limit). When one fails, the others still finish, then every failure is raised."""
-    from concurrent.futures import ThreadPoolExecutor, wait
 
     executor = executor or LocalExecutor()
     groups: dict[tuple, list[EvalItem]] = {}
@@ -573,19 +581,9 @@ def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Ca
         return None
 
     wall0 = time.perf_counter()
-    pool = ThreadPoolExecutor(max_workers=parallel)
-    futures = []
-    for (variant, task, seed, _), group in groups.items():
-        name = f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}"
-        futures.append(pool.submit(one_job, name, group))
-    try:
-        wait(futures)
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        executor.cancel_all()
-        raise
-    finally:
-        pool.shutdown(wait=True)
+    calls = [(one_job, (f"eval-{task}-{variant}-seed{seed}-{stable_hash([i.key for i in group], 8)}", group))
+             for (variant, task, seed, _), group in groups.items()]
+    futures = run_pooled(calls, parallel, executor)
     failures = [f"{f.exception()!r}" if f.exception() is not None else f.result() for f in futures]
     failures = [f for f in failures if f]
     if failures:
