@@ -92,6 +92,9 @@ class GeodiffConfig(DiffusionConfig):
         support_plane_removal, support_plane_margin, support_plane_tolerance: fit and remove the
             table plane (``depth_cloud.fit_support_plane``): points at most ``margin`` above it
             are removed; ``tolerance`` is the widest inlier band of the fit (metres).
+        support_plane_rim_width: except the plane points within this xy distance of a point
+            below the plane, the rim of a hole (the env's ``rim_width``,
+            ``envs.pointcloud.surface_cut_mask``), metres; 0 removes the whole plane.
         depth_cache_size: clouds of this many distinct frames are kept by the preprocessor (about
             12 * P bytes each), so training converts each frame once; 0 disables.
 
@@ -229,6 +232,8 @@ class GeodiffConfig(DiffusionConfig):
     support_plane_removal: bool = True
     support_plane_margin: float = 0.005
     support_plane_tolerance: float = 0.01
+    # envs.pointcloud.RIM_WIDTH, written out: importing it would load MuJoCo with the config.
+    support_plane_rim_width: float = 0.02
     depth_cache_size: int = 20000
 
     # End-effector source.
@@ -383,7 +388,7 @@ class GeodiffConfig(DiffusionConfig):
                 f"`workspace_low` < `workspace_high` per axis (x, y, z) required, got {self.workspace_low}, "
                 f"{self.workspace_high}."
             )
-        for name in ("support_plane_margin", "support_plane_tolerance"):
+        for name in ("support_plane_margin", "support_plane_tolerance", "support_plane_rim_width"):
             value = getattr(self, name)
             if not value >= 0 or value != value:
                 raise ValueError(f"`{name}` must be >= 0, got {value!r}.")
@@ -397,7 +402,8 @@ class GeodiffConfig(DiffusionConfig):
         """The ``depth_cloud.SupportPlaneParams`` these fields describe."""
         from lerobot_geodiff.depth_cloud import SupportPlaneParams
 
-        return SupportPlaneParams(margin=self.support_plane_margin, tolerance=self.support_plane_tolerance)
+        return SupportPlaneParams(margin=self.support_plane_margin, tolerance=self.support_plane_tolerance,
+                                  rim_width=self.support_plane_rim_width)
 
     @property
     def needs_geometry(self) -> bool:

@@ -11,8 +11,8 @@ of the simulator. Per frame, in this order:
    and concatenate the cameras in the order given (fusion).
 2. Keep the points strictly inside the workspace box ``low < p < high`` (base frame, metres).
 3. Support-plane removal (:func:`fit_support_plane`): fit the plane of the table and drop the
-   points within ``margin`` of it (what lies below it inside the box, the inside of a hole,
-   stays: the env's cut, ``envs.pointcloud.off_table_mask``).
+   points within ``margin`` of it, except the rims of holes in it (what lies below it inside the
+   box, the inside of a hole, stays: the env's cut, ``envs.pointcloud.surface_cut_mask``).
 4. Farthest-point sample P points (fewer points: repeated; none: zeros, see ``envs.pointcloud``).
 
 With a MuJoCo camera's calibration (``calibration.mujoco_camera_calibration``) and metric depth,
@@ -43,10 +43,12 @@ import numpy as np
 
 from lerobot_geodiff.calibration import Calibration, CameraCalibration
 from lerobot_geodiff.envs.pointcloud import (
+    RIM_WIDTH,
     camera_to_world,
     estimate_table_height,
     farthest_point_sample,
     pinhole_unproject,
+    surface_cut_mask,
     workspace_mask,
 )
 
@@ -60,7 +62,10 @@ class SupportPlaneParams:
     """Numbers of the support-plane rule (module docstring), metres / degrees.
 
     Attributes:
-        margin: points within this distance of the plane are removed (the env's ``table_margin``).
+        margin: points within this distance of the plane are removed (the env's ``table_margin``),
+            except the rims of holes in it (``rim_width``).
+        rim_width: plane points within this xy distance of a point below the plane stay (the
+            env's ``rim_width``, ``envs.pointcloud.surface_cut_mask``); 0: none.
         tolerance: widest inlier band about the plane.
         min_threshold: narrowest inlier band (noise-free depth: simulated tables are flat to ~1e-7 m).
         search_range: (z_min, z_max) where the seed looks for the table, base frame.
@@ -70,6 +75,7 @@ class SupportPlaneParams:
     """
 
     margin: float = 0.005
+    rim_width: float = RIM_WIDTH
     tolerance: float = 0.01
     min_threshold: float = 1e-4
     search_range: tuple[float, float] = (-0.02, 0.15)
@@ -158,7 +164,11 @@ def cropped_base_points(
     plane = None if plane_params is None else fit_support_plane(points, low, high, plane_params)
     keep = workspace_mask(points, low, high)
     if plane is not None:
-        keep &= off_plane_mask(points, plane, plane_params.margin)
+        inside = np.flatnonzero(keep)
+        a, b, c = plane
+        kept = points[inside]
+        height = kept[:, 2] - (a * kept[:, 0] + b * kept[:, 1] + c)
+        keep[inside] = surface_cut_mask(height, kept[:, :2], plane_params.margin, plane_params.rim_width)
     return points[keep]
 
 

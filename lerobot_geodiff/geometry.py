@@ -1021,6 +1021,7 @@ def obstacle_mask(
       with it, out to 8 cm.
 
     The table is not in the cloud (the env cuts it) and is not an obstacle here: grasps touch it.
+    The rims of holes in it are in the cloud (``envs.pointcloud.surface_cut_mask``) and are.
     Pass ``floor_z`` to :class:`PointCloudSDF` to treat it as a half-space instead.
     """
     if points.ndim != 3 or points.shape[-1] != 3:

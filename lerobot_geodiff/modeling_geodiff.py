@@ -1057,6 +1057,8 @@ def check_stored_geometry_source(config: GeodiffConfig, meta: dict[str, Any] | N
     from lerobot_geodiff.processor_geodiff import depth_step
 
     ours = depth_step_signature(depth_step(config).get_config())
+    if "support_plane" in recorded:  # recorded before hole rims were kept: the whole plane was cut
+        recorded = {**recorded, "support_plane": {"rim_width": 0.0, **recorded["support_plane"]}}
     flag_of = {"num_points": "pointcloud_num_points", "workspace_low": "workspace_low", "workspace_high": "workspace_high",
               "support_plane_removal": "support_plane_removal", "depth_keys": "depth_keys",
               "calibration": "calibration_path"}

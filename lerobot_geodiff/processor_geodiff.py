@@ -129,6 +129,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
         for key in self.depth_keys:
             self._calibration.camera(key, "the depth step's calibration")
         params = {k: tuple(v) if isinstance(v, list) else v for k, v in self.support_plane.items()}
+        params.setdefault("rim_width", 0.0)  # a step saved before hole rims were kept cut the whole plane
         self._plane = depth_cloud.SupportPlaneParams(**params)
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
 

@@ -27,6 +27,8 @@ from lerobot_geodiff.envs.metaworld_pc import (
     resolve_task_groups,
 )
 from lerobot_geodiff.envs.pointcloud import camera_to_world, depth_to_camera_points, farthest_point_sample
+from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.geometry import GeometryParams, geometric_feature_vector, obstacle_mask
 
 # The pick-place / push / reach object is a puck of radius 2 cm and half-height 2 cm centred at
 # obs[4:7]: no surface point can be closer than 2 cm to the centre. "Within 2 cm" therefore means
@@ -185,8 +187,13 @@ def test_raised_table_is_estimated_and_cut():
         # sweep-into's table top (with the hole the puck goes into) is at z = 5 cm.
         assert abs(env.table_height - 0.05) < 2e-3
         dense = env._cloud_renderer.cropped_points(env.unwrapped_metaworld.data)
-        # The table plane itself is gone (what is below it, inside the hole, stays).
-        assert (np.abs(dense[:, 2] - env.table_height) > 0.005).all() and len(dense) < 3000
+        # The table plane itself is gone (what is below it, inside the hole, stays), but for the
+        # hole's rim: surface points within 2 cm (xy) of a point below the top, which fingers can hit.
+        on_top = np.abs(dense[:, 2] - env.table_height) <= 0.005
+        below = dense[:, 2] < env.table_height - 0.005
+        assert len(dense) < 3000 and below.any() and 0 < on_top.sum() < 200
+        gap = np.linalg.norm(dense[on_top, None, :2] - dense[None, below, :2], axis=-1).min(axis=1)
+        assert (gap <= env._cloud_renderer.spec.rim_width).all()
         assert nearest_cloud_distance(observation["pointcloud"], env.object_position()) < VISIBILITY_TOLERANCE
     finally:
         env.close()
@@ -199,6 +206,22 @@ def test_pick_out_of_hole_shows_the_peg_in_its_hole():
         observation, _ = env.reset(seed=0)
         assert env.object_position()[2] < env.table_height - 0.02
         assert nearest_cloud_distance(observation["pointcloud"], env.object_position()) < VISIBILITY_TOLERANCE
+        # The hole's rim is in the cloud, and the obstacle model (geometry.obstacle_mask, as GeoDiff
+        # builds it from this observation) counts it: a finger landing on the raised top is a collision.
+        cloud, state = observation["pointcloud"], observation["agent_pos"]
+        rim = np.abs(cloud[:, 2] - env.table_height) <= 0.005
+        features = geometric_feature_vector(cloud, state[:3], GeometryParams(),
+                                            robot_mask=observation["pointcloud_robot_mask"], gripper_opening=state[3]).vector
+        obstacles = obstacle_mask(
+            torch.as_tensor(cloud)[None], torch.as_tensor(features[:3])[None], torch.as_tensor(features[7:8]),
+            target_margin=GeodiffConfig().target_exclusion_margin,
+            robot_mask=torch.as_tensor(observation["pointcloud_robot_mask"])[None],
+            ee_position=torch.as_tensor(state[:3], dtype=torch.float32)[None],
+        )[0].numpy()
+        # Only the rim points within the target's reach (its radius + the exclusion margin) are free.
+        reach = features[7] + GeodiffConfig().target_exclusion_margin
+        beyond = rim & (np.linalg.norm(cloud - features[:3], axis=1) > reach)
+        assert beyond.sum() >= 5 and obstacles[beyond].all()
     finally:
         env.close()
 

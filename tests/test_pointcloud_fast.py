@@ -19,7 +19,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import pytest
 
-from lerobot_geodiff.envs.pointcloud import off_table_mask, ray_box_depth_interval
+from lerobot_geodiff.envs.pointcloud import off_table_mask, ray_box_depth_interval, surface_cut_mask
 
 POINT_TOLERANCE = 1e-9  # m, per cropped point
 CLOUD_TOLERANCE = 1e-6  # m, per sampled (float32) point
@@ -102,3 +102,22 @@ def test_ray_box_depth_interval_and_table_cut():
     z = np.array([0.03, 0.0455, 0.05, 0.0545, 0.06])
     points = np.column_stack([np.zeros_like(z), np.zeros_like(z), z])
     assert off_table_mask(points, 0.05, 0.005).tolist() == [True, False, False, False, True]
+
+
+def test_surface_cut_keeps_the_rim_of_a_hole_only():
+    """A 20 x 20 cm table top at z = 5 cm (1 cm grid) with a 6 x 6 cm hole whose floor is at 2 cm:
+    the surface points within 2 cm (xy) of a floor point stay, every other surface point is cut."""
+    grid = np.arange(-0.10, 0.1001, 0.01)
+    xy = np.array([(x, y) for x in grid for y in grid])
+    in_hole = (np.abs(xy) < 0.0301).all(axis=1)
+    z = np.where(in_hole, 0.02, 0.05)
+    height = z - 0.05
+    kept = surface_cut_mask(height, xy, margin=0.005, rim_width=0.02)
+    assert kept[in_hole].all()  # below the surface: kept, as by off_table_mask
+    gap = np.linalg.norm(xy[~in_hole][:, None] - xy[in_hole][None], axis=-1).min(axis=1)
+    assert (kept[~in_hole] == (gap <= 0.02)).all()
+    assert 0 < kept[~in_hole].sum() < (~in_hole).sum() // 2  # a ring, not the table
+    # No rim width, or no hole at all: exactly the plain surface cut.
+    points = np.column_stack([xy, z])
+    assert (surface_cut_mask(height, xy, 0.005, 0.0) == off_table_mask(points, 0.05, 0.005)).all()
+    assert not surface_cut_mask(np.zeros(len(xy)), xy, 0.005, 0.02).any()

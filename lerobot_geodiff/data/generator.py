@@ -314,7 +314,7 @@ def depth_cloud_step(env):
     return DepthToPointCloudProcessorStep(
         depth_keys=tuple(calibration.cameras), calibration=calibration.to_dict(), depth_unit="mm",
         num_points=spec.num_points, workspace_low=spec.workspace_low, workspace_high=spec.workspace_high,
-        support_plane=dataclasses.asdict(SupportPlaneParams(margin=spec.table_margin)),
+        support_plane=dataclasses.asdict(SupportPlaneParams(margin=spec.table_margin, rim_width=spec.rim_width)),
     )
 
 

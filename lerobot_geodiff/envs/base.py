@@ -40,7 +40,7 @@ from lerobot_geodiff.features import (
     depth_feature_key,
 )
 from lerobot_geodiff.envs import integration
-from lerobot_geodiff.envs.pointcloud import DepthPointCloudRenderer, PointCloudCameraSpec
+from lerobot_geodiff.envs.pointcloud import RIM_WIDTH, DepthPointCloudRenderer, PointCloudCameraSpec
 from lerobot_geodiff.envs.robot_body import ContactMonitor, RobotBody
 
 # The env's name of the self-filter mask (LeRobot maps it to features.OBS_POINTCLOUD_ROBOT_MASK).
@@ -104,6 +104,7 @@ class MujocoPointCloudEnv(gym.Env):
         workspace_high: Sequence[float],
         table_z: float | None = None,
         table_margin: float = 0.005,
+        rim_width: float = RIM_WIDTH,
         pointcloud_rgb: bool = False,
         geometry_obs: str = "cloud",
         depth_unit: str = "mm",
@@ -122,6 +123,7 @@ class MujocoPointCloudEnv(gym.Env):
         camera_names (MuJoCo cameras whose clouds are merged, a sequence or comma-separated);
         depth_height / depth_width (pixels); workspace_low / workspace_high (crop box, m); table_z
         (table top, m; None = estimated on the first frame); table_margin (surface cut above it, m);
+        rim_width (hole rims kept in that cut, m; 0: none);
         pointcloud_rgb (P, 6 clouds); geometry_obs ("cloud": ``pointcloud`` + the robot mask,
         "depth": the raw depth frames ``images.<camera>_depth`` (H, W, 1) float32 in
         ``depth_unit`` instead, "both"); depth_unit ("mm", what LeRobotDataset returns by default
@@ -146,6 +148,7 @@ class MujocoPointCloudEnv(gym.Env):
             workspace_high=tuple(float(v) for v in workspace_high),
             table_z=table_z,
             table_margin=table_margin,
+            rim_width=rim_width,
             num_points=num_points,
             use_rgb=pointcloud_rgb,
         )
@@ -386,6 +389,8 @@ class PointCloudEnvConfig(EnvConfig):
         depth_height, depth_width: depth image size per camera, pixels.
         workspace_low, workspace_high: world-frame crop box, metres.
         table_margin: points less than this far above the table top are dropped, metres.
+        rim_width: except the surface points within this xy distance of a hole in it (its rim,
+            ``envs.pointcloud.surface_cut_mask``), metres; 0 drops the whole surface.
         pointcloud_rgb: append rgb in [0, 1] to every point, (P, 6).
         geometry_obs: "cloud" (``observation.pointcloud`` + robot mask), "depth" (the raw depth
             frames ``observation.images.<camera>_depth``, (H, W, 1) float32 in ``depth_unit``, for
@@ -412,6 +417,7 @@ class PointCloudEnvConfig(EnvConfig):
     workspace_low: tuple[float, float, float] = (-0.5, -0.5, -0.1)
     workspace_high: tuple[float, float, float] = (0.5, 0.5, 0.9)
     table_margin: float = 0.005
+    rim_width: float = RIM_WIDTH
     pointcloud_rgb: bool = False
     geometry_obs: str = "cloud"
     depth_unit: str = "mm"

@@ -59,7 +59,9 @@ moved to a hidden geom group; it would otherwise be about half of the cropped po
 furniture, like the table top). The crop box is x in (-0.7, 0.7), y in (0.21, 1.2) (the table's
 front face, at y = 0.2, is left out: it took 55-140 of the 512 points), z in (-0.1, 0.8) m, and the
 table surface, |z - table top| <= 5 mm, is cut (what lies below the top, the inside of
-pick-out-of-hole's hole, stays), before farthest-point sampling. The
+pick-out-of-hole's hole, stays, and so does the top's rim around it: the surface points within
+``rim_width`` = 2 cm of a point below the top, 28 / 19 / 19 of the 512 on pick-out-of-hole /
+hand-insert / sweep-into at reset, none on a plain table), before farthest-point sampling. The
 table top is found from the first depth frame (the dominant horizontal plane, see
 :func:`~lerobot_geodiff.envs.pointcloud.estimate_table_height`): z = 0 for most tasks, 5 cm for
 hand-insert and sweep-into, 5.4 cm for pick-out-of-hole (tables with a hole); ``table_z`` fixes it. The robot arm is part of the cloud, as in the paper's

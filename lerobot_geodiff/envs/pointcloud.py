@@ -50,8 +50,13 @@ from dataclasses import dataclass
 import fpsample
 import mujoco
 import numpy as np
+from scipy.spatial import cKDTree
 
 logger = logging.getLogger(__name__)
+
+# Width of the hole rims kept in the surface cut (:func:`surface_cut_mask`), metres: the scale of a
+# finger pad (Sawyer's are 3 x 0.6 cm in xy, ``gripper_model``), so a pad landing on a rim meets points.
+RIM_WIDTH = 0.02
 
 # Height of fpsample's KD-tree: its docs suggest 5-7 for clouds of a few thousand points, which is the
 # size of a 128 x 128 crop of the Meta-World table.
@@ -174,6 +179,30 @@ def off_table_mask(points_world: np.ndarray, table_z: float, margin: float) -> n
     return np.abs(points_world[:, 2] - table_z) > margin
 
 
+def surface_cut_mask(height: np.ndarray, xy: np.ndarray, margin: float, rim_width: float) -> np.ndarray:
+    """(N,) bool, True = kept: the support-surface cut with the rims of its holes kept.
+
+    Kept: points more than ``margin`` above or below the surface (``height``: (N,) z minus the
+    surface's z at the point), and the rim: surface points within ``rim_width`` (xy distance) of a
+    point more than ``margin`` below the surface, i.e. the raised top around a hole or a sunken bin
+    (pick-out-of-hole, hand-insert), which fingers can hit. ``rim_width <= 0``, or nothing below
+    the surface (a plain table): exactly the cut of :func:`off_table_mask`. Pass the points inside
+    the crop box only (what lies below the box's table elsewhere is no hole).
+
+    Args:
+        height: (N,) height above the support surface, metres.
+        xy: (N, 2) horizontal position, metres.
+    """
+    keep = np.abs(height) > margin
+    below = height < -margin
+    surface = np.flatnonzero(~keep)
+    if rim_width <= 0 or not below.any() or surface.size == 0:
+        return keep
+    distance, _ = cKDTree(xy[below]).query(xy[surface], k=1, distance_upper_bound=rim_width)
+    keep[surface[np.isfinite(distance)]] = True
+    return keep
+
+
 def ray_box_depth_interval(
     directions: np.ndarray, origin: np.ndarray, low: np.ndarray, high: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -244,6 +273,8 @@ class PointCloudCameraSpec:
             because Meta-World's table top is at z = 0 for most tasks but raised to 5 cm
             (hand-insert, sweep-into) or 5.4 cm (pick-out-of-hole) where the table has a hole.
         table_margin: half-width of the table-surface cut, metres.
+        rim_width: surface points within this xy distance of a point below the surface (a hole's
+            rim) stay in the cloud (:func:`surface_cut_mask`), metres; 0 cuts the whole surface.
         num_points: P, points per cloud after farthest-point sampling.
         use_rgb: also render colour and append rgb in [0, 1] to each point, giving (P, 6).
     """
@@ -255,6 +286,7 @@ class PointCloudCameraSpec:
     workspace_high: tuple[float, float, float] = (0.7, 1.2, 0.8)
     table_z: float | None = None
     table_margin: float = 0.005
+    rim_width: float = RIM_WIDTH
     num_points: int = 512
     use_rgb: bool = False
 
@@ -431,11 +463,14 @@ class DepthPointCloudRenderer:
         return np.array(self.spec.workspace_low, dtype=np.float64)
 
     def crop_mask(self, points_world: np.ndarray, low: np.ndarray) -> np.ndarray:
-        """(N,) bool: inside the box ``low``..``workspace_high`` and off the table surface
-        (:func:`off_table_mask`); needs ``table_z``."""
-        return workspace_mask(points_world, low, self.spec.workspace_high) & off_table_mask(
-            points_world, self.table_z, self.spec.table_margin
-        )
+        """(N,) bool: inside the box ``low``..``workspace_high`` and off the table surface, the
+        rims of its holes kept (:func:`surface_cut_mask`); needs ``table_z``."""
+        inside = np.flatnonzero(workspace_mask(points_world, low, self.spec.workspace_high))
+        kept = points_world[inside]
+        mask = np.zeros(len(points_world), dtype=bool)
+        mask[inside] = surface_cut_mask(kept[:, 2] - self.table_z, kept[:, :2], self.spec.table_margin,
+                                        self.spec.rim_width)
+        return mask
 
     def _estimate_table(self, data: mujoco.MjData) -> None:
         # The table is static: estimate its height once, from every pixel, and reuse it.
