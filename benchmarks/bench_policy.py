@@ -10,7 +10,15 @@
   interleaved decision by decision so that machine load hits them alike. Target: N=5 under 1.5x
   of N=1.
 
+- With ``--checkpoint``: a trained GeoDiff checkpoint rolled out on Meta-World layouts no demo used
+  (``--task``, ``--seeds``) once per ``--inference-steps`` value (DDIM 10 / 4 / 2 on the same
+  weights, issue 25 item 4): ms per decision (a fresh chunk: preprocessor with clustering,
+  N candidates, selection; median and mean over all decisions), decisions per episode and success.
+  Target: <= 60 ms per decision on one thread with success within noise of DDIM 10.
+
     python benchmarks/bench_policy.py [--threads 2] [--batch 64] [--points 512] [--repeats 10] [--skip-train]
+    python benchmarks/bench_policy.py --threads 1 --checkpoint DIR/pretrained_model --task pick-place-v3 \
+        [--seeds 100000:100005] [--inference-steps 10,4,2]
 """
 
 from __future__ import annotations
@@ -107,8 +115,17 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--skip-train", action="store_true", help="only the decision latencies")
+    parser.add_argument("--checkpoint", help="a GeoDiff pretrained_model directory: time its rollouts instead")
+    parser.add_argument("--task", default="pick-place-v3", help="Meta-World task of --checkpoint's rollouts")
+    parser.add_argument("--seeds", default="100000:100005", help="layouts START:STOP of --checkpoint's rollouts")
+    parser.add_argument("--inference-steps", default="10,4,2", help="DDIM step counts of --checkpoint's rollouts")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.checkpoint:
+        start, stop = (int(v) for v in args.seeds.split(":"))
+        checkpoint_decisions(args.checkpoint, args.task, range(start, stop),
+                             [int(k) for k in args.inference_steps.split(",")], args.threads)
+        return
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     batch = training_batch(rng, args.batch, args.points)
@@ -189,6 +206,30 @@ def main() -> None:
     print(f"N=5 frozen / N=1 eager:                {latencies[5, True] / latencies[1, False]:.2f}")
     print(f"frozen / eager U-Net decision, N=1: {latencies[1, True] / latencies[1, False]:.2f}, "
           f"N=5: {latencies[5, True] / latencies[5, False]:.2f}")
+
+
+def checkpoint_decisions(checkpoint: str, task: str, seeds, inference_steps: list[int], threads: int) -> None:
+    """Roll ``checkpoint`` out on ``seeds`` once per DDIM step count and print its decision cost."""
+    import json
+    from pathlib import Path
+
+    from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnvConfig
+    from lerobot_geodiff.evaluation import evaluate_checkpoint
+
+    config = json.loads((Path(checkpoint) / "config.json").read_text())
+    goal = "observation.goal" in config["input_features"]
+    env_cfg = MetaworldPointCloudEnvConfig(task=task, goal_observable=goal, video=False)
+    print(f"# bench_policy --checkpoint {checkpoint}: {platform.processor() or platform.machine()}, torch threads "
+          f"{threads}, {task} layouts {seeds.start}..{seeds.stop - 1}, N = {config['num_candidates']}, horizon "
+          f"{config['horizon']} / {config['n_action_steps']} executed, prediction {config['prediction_type']}")
+    print(f"{'DDIM steps':>10s} {'ms/decision median':>19s} {'mean':>7s} {'decisions/episode':>18s} {'success':>8s}")
+    for steps in inference_steps:
+        result = evaluate_checkpoint(checkpoint, env_cfg, seeds, sigma_s=config["sigma_s"],
+                                     policy_overrides={"num_inference_steps": steps})
+        episodes = result["episodes"]
+        ms = np.concatenate([e["decision_ms"] for e in episodes])
+        print(f"{steps:10d} {np.median(ms):19.1f} {ms.mean():7.1f} {np.mean([e['decisions'] for e in episodes]):18.1f} "
+              f"{sum(e['success'] for e in episodes):4d}/{len(episodes)}", flush=True)
 
 
 if __name__ == "__main__":
