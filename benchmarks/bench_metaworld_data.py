@@ -13,7 +13,12 @@ Prints:
    checks every task's recorded replay reproduces its candidate rollout): frames/s of recording
    with point clouds, candidate steps/s, bytes per frame on disk;
 4. the time to build the Table III set (10 tasks x 10 demos from 50 candidates each),
-   extrapolated from (2) and (3), or measured with ``--full``.
+   extrapolated from (2) and (3), or measured with ``--full``;
+5. with ``--goals`` only (nothing else runs): where each Table III task's goal (``obs[36:39]``,
+   ``--env.goal_observable``) lies against the cloud at reset over ``--tries`` held-out layouts: its
+   spread across layouts and its distance to the nearest non-robot cloud point. The rule of
+   ``envs.metaworld_pc.HIDDEN_GOAL_TASKS`` (a goal drawn per layout that no cloud point marks)
+   comes from this table.
 
 Run (2 cores, software EGL here):  ``MUJOCO_GL=egl python benchmarks/bench_metaworld_data.py``
 
@@ -185,6 +190,29 @@ def measured_generation(tasks: list[str], episodes: int, workdir: Path):
     return report
 
 
+def goal_visibility(tries: int) -> None:
+    """Table (5) of the module docstring, on layouts 100000 .. 100000 + tries - 1."""
+    from lerobot_geodiff.envs.metaworld_pc import HIDDEN_GOAL_TASKS
+
+    print(f"\n== goal vs cloud at reset, {tries} held-out layouts per task ==")
+    print(f"{'task':22s} {'goal spread (std, cm)':>22s} {'nearest non-robot point (cm): median':>38s} {'max':>6s}  hidden")
+    for task in TABLE_III_TASKS:
+        env = MetaworldPointCloudEnv(task, goal_observable=True)
+        try:
+            goals, gaps = [], []
+            for seed in range(100_000, 100_000 + tries):
+                observation, _ = env.reset(seed=seed)
+                cloud, robot = observation["pointcloud"], observation["pointcloud_robot_mask"] > 0.5
+                goals.append(observation["goal"])
+                gaps.append(float(np.linalg.norm(cloud[~robot] - observation["goal"], axis=1).min()))
+        finally:
+            env.close()
+        spread = 100 * np.std(goals, axis=0)
+        spread_text = " ".join(f"{v:.1f}" for v in spread)
+        print(f"{task:22s} {spread_text:>22s} {100 * np.median(gaps):38.1f} "
+              f"{100 * np.max(gaps):6.1f}  {task in HIDDEN_GOAL_TASKS}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=50)
@@ -192,7 +220,11 @@ def main() -> None:
     parser.add_argument("--measure-tasks", default=",".join(TABLE_III_TASKS), help="tasks of the measured run")
     parser.add_argument("--measure-episodes", type=int, default=1, help="N kept of 5N in the measured run")
     parser.add_argument("--full", action="store_true", help="build the whole 10 x 10 Table III set (minutes)")
+    parser.add_argument("--goals", action="store_true", help="only the goal-visibility table (5)")
     args = parser.parse_args()
+    if args.goals:
+        goal_visibility(args.tries)
+        return
 
     print(f"cores: {os.cpu_count()}  MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
     step_breakdown("pick-place-v3", args.repeats)

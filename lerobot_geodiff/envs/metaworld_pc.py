@@ -126,6 +126,14 @@ TABLE_BODY = "tablelink"
 # task names
 
 
+# Table III tasks whose goal (``obs[36:39]``) is drawn per layout and marked by nothing in the cloud
+# (sites are not rendered): at reset it lies 10-35 cm from every non-robot cloud point, so a policy
+# can place there only with ``goal_observable``. The others' goals are fixed (sweep-into,
+# bin-picking) or sit at a fixture the cloud shows (shelf, hole, handle box, soccer net; 2-10 cm).
+# Measured by ``benchmarks/bench_metaworld_data.py --goals``.
+HIDDEN_GOAL_TASKS = frozenset({"pick-place-v3", "pick-out-of-hole-v3", "push-wall-v3", "stick-pull-v3"})
+
+
 def normalize_task_name(task: str) -> str:
     """``"metaworld-pick-place-v3"`` / ``" pick-place-v3 "`` -> ``"pick-place-v3"``; ValueError if unknown."""
     name = task.strip().removeprefix("metaworld-")
