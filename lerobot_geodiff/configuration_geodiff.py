@@ -57,7 +57,10 @@ class GeodiffConfig(DiffusionConfig):
     Inherited from ``DiffusionConfig`` (only the defaults change):
         n_obs_steps=2, horizon=16, n_action_steps=8, down_dims=(64, 128, 256) (4.9 M params,
         CPU-sized; the paper uses LeRobot's 512-1024-2048), DDPM with ``num_train_timesteps=100``
-        for training, ``pretrained_backbone_weights=None`` (nothing is downloaded).
+        for training, ``pretrained_backbone_weights=None`` (nothing is downloaded),
+        ``prediction_type="sample"`` (the U-Net predicts the clean action chunk, as DP3 trains its
+        DDIM sampler; the recipe study, ``docs/benchmarks.md``: demo-layout fit 7/10 against 3/10
+        with epsilon on pick-place), ``scheduler_warmup_steps=500`` (LeRobot's and DP3's; kept).
 
     Inputs (feature keys are read from the dataset / env features):
         pointcloud_key: observation key of the (P, 3) world-frame point cloud in metres.
@@ -202,6 +205,8 @@ class GeodiffConfig(DiffusionConfig):
     pretrained_backbone_weights: str | None = None
     noise_scheduler_type: str = "DDPM"
     num_train_timesteps: int = 100
+    prediction_type: str = "sample"
+    scheduler_warmup_steps: int = 500
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.MEAN_STD,

@@ -333,7 +333,7 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
     output = tmp_path / "tiny"
     shutil.copytree(tiny_run[0], output)
     profile, method = get_profile("tiny"), get_methods(("geodiff",))[0]
-    name = dataset_name(profile, "pick-place-v3", "cloud")
+    name = dataset_name(profile, "pick-place-v3", method.recording_for("pick-place-v3"))
     dataset = load_dataset_info("pick-place-v3", name, dataset_dir(output, "pick-place-v3", name))
     run = plan_train_run(profile, method, dataset, 0, output)
     assert run.record() is not None and "config_path" not in run.key  # the tiny run itself
@@ -413,7 +413,7 @@ def test_records_alone_render_the_same_report_and_never_overwrite(tiny_run, tmp_
     # The data stage generates the frames of a records-only dataset again (the same demos, checked)
     # and keeps the imported meta files.
     metas = sorted(p.relative_to(output) for n in ("info", "geodiff") for p in output.glob(f"datasets/*/meta/{n}.json"))
-    assert len(metas) == 2
+    assert len(metas) == 4  # the cloud recording (DP) and the goal recording (GeoDiff: pick-place's goal is hidden)
     _cli(fresh, "--stages", "data")
     assert list(fresh.glob("datasets/*/data/*/*.parquet"))
     for rel in metas:
@@ -577,10 +577,10 @@ def test_depth_profile_trains_geodiff_on_the_depth_recording(tmp_path):
 
 
 def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_path):
-    """``recipe``: each lever is the geodiff command plus its own change (a --policy field, --ema.type
-    or the goal recording); an EMA run's evaluations roll out pretrained_model_ema and its record
-    says so; a goal method trains on the -goal recording and is evaluated with goal_observable."""
-    from benchmarks.harness.methods import METHODS
+    """``recipe``: each lever is the geodiff_prerecipe command plus its own change (a --policy field,
+    --ema.type or the goal recording); an EMA run's evaluations roll out pretrained_model_ema and its
+    record says so; a goal method trains on the -goal recording and is evaluated with goal_observable."""
+    from benchmarks.harness.methods import METHODS, Method
     from benchmarks.harness.profiles import PROFILES
     from benchmarks.harness.runner import DatasetInfo, dataset_name, plan_evals, plan_train_run, split_recording
     from benchmarks.harness.suites import METAWORLD
@@ -590,7 +590,7 @@ def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_p
             "seeds": {"candidate_seed_range": [0, 50]}, "env": {"camera_names": "corner2"}}
     info = {"total_frames": 518, "total_episodes": 10}
     dataset = DatasetInfo("pick-place-v3", "x", tmp_path, "local/x", meta, info)
-    base = plan_train_run(recipe, METHODS["geodiff"], dataset, 0, tmp_path).command
+    base = plan_train_run(recipe, METHODS["geodiff_prerecipe"], dataset, 0, tmp_path).command
     for key, extra in (("geodiff_sample", ["--policy.prediction_type=sample"]), ("geodiff_ema", ["--ema.type=warmup"]),
                        ("geodiff_warmup500", ["--policy.scheduler_warmup_steps=500"])):
         command = plan_train_run(recipe, METHODS[key], dataset, 0, tmp_path).command
@@ -603,9 +603,20 @@ def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_p
     assert {item.checkpoint.name for item in items} == {"pretrained_model_ema"}
     assert plan_train_run(recipe, METHODS["geodiff"], dataset, 0, tmp_path).checkpoint(2000).name == "pretrained_model"
 
+    # The final recipe names its own warm-up (the profile's 30 serves configs that set none) and reads
+    # the goal where the cloud does not show it; the goal-blind variant never does.
+    final = plan_train_run(recipe, METHODS["geodiff"], dataset, 0, tmp_path).command
+    assert not any(a.startswith("--policy.scheduler_warmup_steps=") for a in final)
+    assert "--policy.scheduler_warmup_steps=30" in base
+    assert [METHODS["geodiff"].recording_for(t) for t in ("pick-place-v3", "shelf-place-v3")] == ["cloud-goal", "cloud"]
+    assert METHODS["geodiff_goal_blind"].recording_for("pick-place-v3") == "cloud"
+    with pytest.raises(ValueError, match="goal_observable"):
+        Method("x", "x", "geodiff.json", goal_observable="always")
+
     goal = METHODS["geodiff_goal"]
-    assert goal.recording == "cloud-goal" and split_recording("cloud-goal") == ("cloud", True)
-    assert dataset_name(recipe, "pick-place-v3", goal.recording) == dataset_name(recipe, "pick-place-v3") + "-cloud-goal"
+    assert goal.recording_for("shelf-place-v3") == "cloud-goal" and split_recording("cloud-goal") == ("cloud", True)
+    assert dataset_name(recipe, "pick-place-v3", goal.recording_for("pick-place-v3")) == (
+        dataset_name(recipe, "pick-place-v3") + "-cloud-goal")
     kwargs = dict(demos=10, candidate_factor=5, max_steps=500, num_points=512, extra={})
     assert "--goal_observable=true" in METAWORLD.dataset_command("pick-place-v3", Path("/d"), "local/x",
                                                                  goal_observable=True, **kwargs)

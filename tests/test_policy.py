@@ -450,10 +450,12 @@ def test_joint_actions_are_scored_through_forward_kinematics(rng):
     assert torch.isfinite(loss) and logs["loss_cont"] > 0
 
 
-def test_guidance_step_follows_the_cost_capped_and_none_at_the_last_step(rng, monkeypatch):
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample"])
+def test_guidance_step_follows_the_cost_capped_and_none_at_the_last_step(rng, monkeypatch, prediction_type):
     """x0 moves by -s * grad / max(1, peak|grad|) (s = guidance_scale): proportional to a small
-    gradient, capped at s an entry for a large one, zero for zero cost, and not at the last DDIM step."""
-    cfg = make_config(num_candidates=4, guidance_scale=0.1)
+    gradient, capped at s an entry for a large one, zero for zero cost, and not at the last DDIM step;
+    for an epsilon model (x0 recovered from epsilon and x_t) and a clean-sample model alike."""
+    cfg = make_config(num_candidates=4, guidance_scale=0.1, prediction_type=prediction_type)
     policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
     policy.eval()
     model = policy.diffusion
@@ -467,6 +469,8 @@ def test_guidance_step_follows_the_cost_capped_and_none_at_the_last_step(rng, mo
     alpha_bar = model.alphas_cumprod[t]
 
     def x0(model_output):
+        if prediction_type == "sample":
+            return model_output
         return (sample - (1 - alpha_bar).sqrt() * model_output) / alpha_bar.sqrt()
 
     for peak, expected_step in ((0.0, 0.0), (0.3, 0.1 * 0.3), (1.0, 0.1), (40.0, 0.1)):

@@ -4,8 +4,9 @@
 Every method shares the temporal structure (n_obs_steps 2, horizon 16, n_action_steps 8), the
 1-D U-Net widths (CPU size 64-128-256; the ``paper`` profile overrides them), 100 DDPM training
 steps and a 10-step DDIM sampler at inference, the dataset, the optimiser preset of LeRobot's
-``DiffusionConfig`` and the evaluation seeds. They differ only in what they condition on and in
-the GeoDiff switches:
+``DiffusionConfig`` and the evaluation seeds; GeoDiff and DP3-style share the recipe of issue 25
+(the U-Net predicts the clean sample, 500 warm-up steps, the goal position given on the tasks of
+``HIDDEN_GOAL_TASKS``). They differ only in what they condition on and in the GeoDiff switches:
 
 =====================  ==========================================================================
 key                    definition
@@ -31,6 +32,11 @@ wo_physics_loss        "w/o physics loss": use_physics_loss=false (L = L_recon),
 geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated with
                        guidance_scale=GUIDANCE_SCALE (collision + goal gradient on the predicted
                        clean trajectory at every DDIM step, then the same best-of-N selection).
+geodiff_goal_blind     GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
+dp3_goal_blind         the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
+geodiff_prerecipe      GeoDiff's recipe before issue 25 (``geodiff_prerecipe.json``: epsilon
+                       prediction; the profiles' warm-up): the recipe study's baseline, which its
+                       levers (``RECIPE_LEVERS``) change one at a time.
 geodiff_depth          GeoDiff trained on the same demos recorded as raw depth frames + calibration
                        (``--geometry_obs=depth``: no cloud in the data; the preprocessor builds it,
                        issue 13) and evaluated on the env's depth frames (``geometry_obs=both``:
@@ -45,6 +51,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from lerobot_geodiff.envs.metaworld_pc import HIDDEN_GOAL_TASKS
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = REPO_ROOT / "configs" / "policy"
@@ -72,7 +80,9 @@ class Method:
         train_overrides: ``--policy.*`` fields of its training (after the profile's: the method's
             win), e.g. one lever of the recipe study.
         goal_observable: trains on the demos recorded with the goal position (``observation.goal``)
-            and is evaluated with ``--env.goal_observable=true`` (the goal-given protocol).
+            and is evaluated with ``--env.goal_observable=true`` (the goal-given protocol): True on
+            every task, ``"hidden"`` on the tasks whose goal the cloud does not show
+            (``envs.metaworld_pc.HIDDEN_GOAL_TASKS``), False never.
         ema: LeRobot 0.7's ``lerobot-train --ema.type`` (``warmup``: Diffusion Policy's schedule,
             power 0.75, max decay 0.9999) of its training, None for none. With EMA every
             evaluation rolls out the averaged weights (``checkpoints/<step>/pretrained_model_ema``),
@@ -90,13 +100,26 @@ class Method:
     geometry_obs: str = "cloud"
     train_overrides: dict[str, Any] = field(default_factory=dict)
     ema: str | None = None
-    goal_observable: bool = False
+    goal_observable: bool | str = False
 
     @property
-    def recording(self) -> str:
-        """Which recording of the demos it trains on: ``geometry_obs``, plus ``-goal`` when it reads
-        the goal position (``runner.split_recording``)."""
-        return self.geometry_obs + ("-goal" if self.goal_observable else "")
+    def records_selection(self) -> bool:
+        """Its final held-out evaluation records every decision's candidates (the candidates plot):
+        GeoDiff itself, and its recipe before issue 25 (the ``geodiff`` of the earlier tables)."""
+        return self.key in ("geodiff", "geodiff_prerecipe")
+
+    def __post_init__(self) -> None:
+        if self.goal_observable not in (True, False, "hidden"):
+            raise ValueError(f"Method {self.key}: goal_observable must be True, False or 'hidden', got {self.goal_observable!r}")
+
+    def goal_given(self, task: str) -> bool:
+        """Whether it reads the goal position on ``task`` (``goal_observable``)."""
+        return self.goal_observable is True or (self.goal_observable == "hidden" and task in HIDDEN_GOAL_TASKS)
+
+    def recording_for(self, task: str) -> str:
+        """Which recording of ``task``'s demos it trains on: ``geometry_obs``, plus ``-goal`` when it
+        reads the goal position there (``runner.split_recording``)."""
+        return self.geometry_obs + ("-goal" if self.goal_given(task) else "")
 
     @property
     def config_path(self) -> Path:
@@ -115,48 +138,56 @@ class Method:
         return self.trained_as or self.key
 
 
-# One lever each against the geodiff baseline (the reference recipes: DP3's dp3.yaml, Diffusion
-# Policy's): what it changes and why, as its label says.
+# One lever each against the recipe before issue 25 (geodiff_prerecipe; the reference recipes: DP3's
+# dp3.yaml, Diffusion Policy's): what it changes and why, as its label says.
+PRERECIPE_CONFIG = "geodiff_prerecipe.json"
 RECIPE_LEVERS = (
-    Method("geodiff_sample", "GeoDiff, predict the clean sample", "geodiff.json",
+    Method("geodiff_sample", "GeoDiff, predict the clean sample", PRERECIPE_CONFIG,
            train_overrides={"prediction_type": "sample"}),
-    Method("geodiff_ema", "GeoDiff, EMA of the weights", "geodiff.json", ema="warmup"),
-    Method("geodiff_warmup500", "GeoDiff, 500 warm-up steps", "geodiff.json",
+    Method("geodiff_ema", "GeoDiff, EMA of the weights", PRERECIPE_CONFIG, ema="warmup"),
+    Method("geodiff_warmup500", "GeoDiff, 500 warm-up steps", PRERECIPE_CONFIG,
            train_overrides={"scheduler_warmup_steps": 500}),
     # DP3's horizon 4 / 3 executed needs a 2-level U-Net (LeRobot's horizon % 2^levels rule); 8 / 4
     # replans twice as often as 16 / 8 with the same U-Net.
-    Method("geodiff_chunk8", "GeoDiff, horizon 8, 4 executed", "geodiff.json",
+    Method("geodiff_chunk8", "GeoDiff, horizon 8, 4 executed", PRERECIPE_CONFIG,
            train_overrides={"horizon": 8, "n_action_steps": 4, "drop_n_last_frames": 3}),
-    Method("geodiff_dp3cond", "GeoDiff, DP3's encoder on both clouds", "geodiff.json",
+    Method("geodiff_dp3cond", "GeoDiff, DP3's encoder on both clouds", PRERECIPE_CONFIG,
            train_overrides={"pointcloud_encoder_dims": [64, 128, 256], "pointcloud_obs_steps": 2}),
-    Method("geodiff_goal", "GeoDiff, goal position given", "geodiff.json", goal_observable=True),
+    Method("geodiff_goal", "GeoDiff, goal position given", PRERECIPE_CONFIG, goal_observable=True),
     # Inference cost (issue 25, item 4): the same weights sampled with fewer DDIM steps.
-    *(Method(f"geodiff_ddim{k}", f"GeoDiff, DDIM {k} steps", "geodiff.json", trained_as="geodiff",
+    *(Method(f"geodiff_ddim{k}", f"GeoDiff, DDIM {k} steps", PRERECIPE_CONFIG, trained_as="geodiff_prerecipe",
              eval_overrides={"num_inference_steps": k}) for k in (4, 2)),
+    *(Method(f"geodiff_recipe_ddim{k}", f"GeoDiff (recipe), DDIM {k} steps", "geodiff.json", trained_as="geodiff",
+             goal_observable="hidden", eval_overrides={"num_inference_steps": k}) for k in (4, 2)),
 )
 
 METHODS: dict[str, Method] = {
     m.key: m
     for m in (
-        Method("geodiff", "GeoDiff", "geodiff.json", paper_key="geodiff", group="main"),
+        Method("geodiff", "GeoDiff", "geodiff.json", paper_key="geodiff", group="main", goal_observable="hidden"),
         Method("dp", "DP (image)", "dp_image.json", needs_pixels=True, paper_key="dp", group="main"),
-        Method("dp3", "DP3-style", "dp3_style.json", paper_key="dp3", group="main"),
-        Method("proprio_only", "Proprio-only", "geodiff_proprio_only.json"),
-        Method("wo_cluster", "w/o cluster", "geodiff_wo_cluster.json"),
+        Method("dp3", "DP3-style", "dp3_style.json", paper_key="dp3", group="main", goal_observable="hidden"),
+        Method("geodiff_goal_blind", "GeoDiff, goal-blind", "geodiff.json"),
+        Method("dp3_goal_blind", "DP3-style, goal-blind", "dp3_style.json"),
+        Method("geodiff_prerecipe", "GeoDiff, recipe before issue 25", PRERECIPE_CONFIG),
+        Method("proprio_only", "Proprio-only", "geodiff_proprio_only.json", goal_observable="hidden"),
+        Method("wo_cluster", "w/o cluster", "geodiff_wo_cluster.json", goal_observable="hidden"),
         Method(
             "wo_physics_selection",
             "w/o physics selection",
             "geodiff_wo_physics_selection.json",
             trained_as="geodiff",
             eval_overrides={"use_physics_selection": False},
+            goal_observable="hidden",
         ),
-        Method("wo_physics_loss", "w/o physics loss", "geodiff_wo_physics_loss.json"),
+        Method("wo_physics_loss", "w/o physics loss", "geodiff_wo_physics_loss.json", goal_observable="hidden"),
         Method(
             "geodiff_guided",
             "GeoDiff + guidance",
             "geodiff.json",
             trained_as="geodiff",
             eval_overrides={"guidance_scale": GUIDANCE_SCALE},
+            goal_observable="hidden",
         ),
         Method("geodiff_depth", "GeoDiff (depth data)", "geodiff.json", geometry_obs="depth"),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.

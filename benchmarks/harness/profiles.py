@@ -499,35 +499,44 @@ TABLE3 = Profile(
     sizing=TABLE3_SIZING,
 )
 
-RECIPE_SIZING = """Sizing of ``recipe`` (issue 25's screening on pick-place).
+RECIPE_SIZING = """Sizing of ``recipe`` (issue 25).
 
-Each lever is one method of ``methods.RECIPE_LEVERS`` trained like table3's GeoDiff (10 demos,
-2000 steps at batch 64, 30 warm-up steps, seed 0) with one setting changed; the baseline is
-``geodiff`` itself on the current code. Two trainings run side by side (table3: 26-35 min a pair
-with their evaluations on the 2-core machine); each run gets 20 held-out and 10 demo-layout
-episodes at the final checkpoint and 10 held-out at step 1000 (the last two checkpoints). Parts:
+Screening on pick-place: each lever is one method of ``methods.RECIPE_LEVERS`` trained like
+table3's GeoDiff at the recipe before issue 25 (``geodiff_prerecipe``: 10 demos, 2000 steps at
+batch 64, 30 warm-up steps, seed 0) with one setting changed. The final recipe (``geodiff.json`` /
+``dp3_style.json``: clean-sample prediction, 500 warm-up steps; the goal given on pick-place, whose
+goal the cloud does not show) as ``geodiff`` and ``dp3`` on pick-place (GeoDiff on two seeds),
+shelf-place and hand-insert, the goal-blind pair on pick-place, and the final weights sampled with
+DDIM 4 / 2. Two trainings run side by side (11-13 min a pair on the 2-core machine, then 10-15 min
+of evaluations); each run gets 20 held-out and 10 demo-layout episodes at the final checkpoint and
+10 held-out at step 1000 (the last two checkpoints). Parts, in the order they ran:
 
     nice -n 10 python benchmarks/run_benchmark.py --profile recipe --output results/recipe \
         --import-records benchmarks/results/recipe/records --export-records benchmarks/results/recipe/records \
-        --methods geodiff,geodiff_sample          # then geodiff_ema,geodiff_warmup500;
-                                                  # geodiff_chunk8,geodiff_dp3cond; geodiff_goal
+        --methods geodiff_prerecipe,geodiff_sample      # then geodiff_ema,geodiff_warmup500;
+                # geodiff_goal; geodiff_chunk8,geodiff_warmup500,geodiff_ddim4,geodiff_ddim2;
+                # geodiff,geodiff_dp3cond --tasks pick-place-v3; then dp3,geodiff_goal_blind, ...
 """
 
-# Trained and evaluated like table3's GeoDiff (10 demos, 2000 steps at batch 64, 30 warm-up steps,
-# 20 held-out episodes of 500 steps); 10 demo-layout episodes and the step-1000 checkpoint added.
+_RECIPE_SCREENING = ("geodiff_prerecipe", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8",
+                     "geodiff_dp3cond", "geodiff_goal", "geodiff_ddim4", "geodiff_ddim2")
+_RECIPE_PICK_PLACE = ("geodiff_goal_blind", "dp3_goal_blind", "geodiff_recipe_ddim4", "geodiff_recipe_ddim2")
+
+# Trained and evaluated like table3's GeoDiff (10 demos, 2000 steps at batch 64, 20 held-out episodes
+# of 500 steps); 10 demo-layout episodes and the step-1000 checkpoint added.
 RECIPE = TABLE3.replace(
     name="recipe",
     label=(
-        "recipe (issue 25's screening: GeoDiff on pick-place with one recipe lever changed per method; 10 demos, "
-        "2000 steps at batch 64, seed 0; 20 held-out + 10 demo-layout episodes at the final checkpoint, 10 held-out "
-        "at step 1000) -- CPU scale"
+        "recipe (issue 25: GeoDiff's recipe levers screened one at a time on pick-place, then the final recipe on "
+        "pick-place, shelf-place and hand-insert, GeoDiff and DP3-style; 10 demos, 2000 steps at batch 64, seed 0 "
+        "(GeoDiff on pick-place: 0, 1); 20 held-out + 10 demo-layout episodes at the final checkpoint, 10 held-out at "
+        "step 1000) -- CPU scale"
     ),
-    tasks=("pick-place-v3",),
-    methods=("geodiff", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8", "geodiff_dp3cond",
-             "geodiff_goal", "geodiff_ddim4", "geodiff_ddim2"),
-    task_seeds={},
-    method_tasks={},
-    method_seeds={},
+    tasks=("pick-place-v3", "shelf-place-v3", "hand-insert-v3"),
+    methods=(*_RECIPE_SCREENING, "geodiff", "dp3", *_RECIPE_PICK_PLACE),
+    task_seeds={"pick-place-v3": (0, 1)},
+    method_tasks={key: ("pick-place-v3",) for key in (*_RECIPE_SCREENING, *_RECIPE_PICK_PLACE)},
+    method_seeds={key: (0,) for key in (*_RECIPE_SCREENING, *_RECIPE_PICK_PLACE, "dp3")},
     checkpoints=2,
     demo_episodes=10,
     convergence_tasks=None,

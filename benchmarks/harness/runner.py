@@ -168,7 +168,7 @@ def dataset_name(profile: Profile, task: str, recording: str = "cloud") -> str:
 
 
 def split_recording(recording: str) -> tuple[str, bool]:
-    """``methods.Method.recording`` -> (geometry_obs, goal_observable): "cloud-goal" -> ("cloud", True)."""
+    """``methods.Method.recording_for`` -> (geometry_obs, goal_observable): "cloud-goal" -> ("cloud", True)."""
     geometry_obs, _, goal = recording.partition("-")
     if goal not in ("", "goal"):
         raise ValueError(f"unknown recording {recording!r} (expected <geometry_obs>[-goal])")
@@ -190,7 +190,7 @@ def load_dataset_info(task: str, name: str, root: Path) -> DatasetInfo | None:
 def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None],
                    recording: str = "cloud") -> tuple[DatasetInfo, dict]:
     """The task's demos (the suite's generator with ``--image``; cached, resumable); another
-    ``recording`` (``methods.Method.recording``: "depth", "cloud-goal", ...) records the same demos
+    ``recording`` (``methods.Method.recording_for``: "depth", "cloud-goal", ...) records the same demos
     (same seeds and expert) as depth frames and / or with the goal position."""
     suite = suite_for_task(task)
     geometry_obs, goal_observable = split_recording(recording)
@@ -292,8 +292,9 @@ class TrainRun:
 
 def policy_overrides(profile: Profile, method: Method, dataset: DatasetInfo) -> dict[str, Any]:
     policy_type = method.policy_type
-    overrides = {"scheduler_warmup_steps": profile.warmup_steps, **profile.policy_overrides,
-                 **profile.type_overrides.get(policy_type, {})}
+    # The profile's warm-up serves the configs that set none; a recipe that names its own keeps it.
+    warmup = {} if "scheduler_warmup_steps" in method.config()["policy"] else {"scheduler_warmup_steps": profile.warmup_steps}
+    overrides = {**warmup, **profile.policy_overrides, **profile.type_overrides.get(policy_type, {})}
     if policy_type == "geodiff":
         overrides["pointcloud_num_points"] = dataset.num_points
         overrides.update(dataset.suite.geodiff_overrides(dataset.meta))
@@ -532,7 +533,7 @@ def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, da
         item = EvalItem(
             variant=method.key, task=run.task, seed=run.seed, step=step, final=is_final, split=split, seeds=seeds,
             checkpoint=run.checkpoint(step), out=out,
-            record_selection=is_final and split == "heldout" and method.key == "geodiff",
+            record_selection=is_final and split == "heldout" and method.records_selection,
             env_kwargs=env_kwargs, env_type=dataset.env_type, sigma_s=dataset.sigma_s, criterion=criterion, overrides=dict(method.eval_overrides),
         )
         key_payload = {
@@ -644,7 +645,7 @@ def run_benchmark(
         # Other recordings of the same demos ((task, recording) -> dataset), for depth / goal methods.
         variants: dict[tuple[str, str], DatasetInfo] = {}
         for task in profile.tasks:
-            for recording in ["cloud"] + sorted({m.recording for m in to_train} - {"cloud"}):
+            for recording in ["cloud"] + sorted({m.recording_for(task) for m in to_train} - {"cloud"}):
                 if "data" in stages:
                     dataset, info = ensure_dataset(profile, task, output, log, recording)
                     inv.datasets_cached += int(info["cached"])
@@ -670,10 +671,10 @@ def run_benchmark(
             for method in to_train:
                 if not any(profile.runs_on(m.key, task) for m in methods if m.train_key == method.key):
                     continue
-                if (task, method.recording) not in variants:
+                if (task, method.recording_for(task)) not in variants:
                     continue  # report-only, no dataset yet
                 for seed in profile.seeds_for(task, method.key):
-                    run = plan_train_run(profile, method, variants[(task, method.recording)], seed, output)
+                    run = plan_train_run(profile, method, variants[(task, method.recording_for(task))], seed, output)
                     if "train" in stages:
                         record = run.record(require_weights=False)
                         users = [m for m in methods if m.train_key == method.key and profile.runs_on(m.key, task)
@@ -681,7 +682,7 @@ def run_benchmark(
                         # A run known by its records alone, every evaluation of it done, is not trained again.
                         records_only = (record is not None and run.record() is None and all(
                             item.cached() for m in users
-                            for item in plan_evals(profile, m, run, record, variants[(task, m.recording)])))
+                            for item in plan_evals(profile, m, run, record, variants[(task, m.recording_for(task))])))
                         if records_only:
                             inv.train_cached += 1
                         else:  # train_runs trains it, or finds its weights and returns its record
@@ -709,7 +710,7 @@ def run_benchmark(
                     if (method.train_key, task, seed) not in records:
                         continue
                     run, record = records[(method.train_key, task, seed)]
-                    items += plan_evals(profile, method, run, record, variants[(task, method.recording)])
+                    items += plan_evals(profile, method, run, record, variants[(task, method.recording_for(task))])
         pending = [i for i in items if i.cached() is None]
         inv.eval_cached = len(items) - len(pending)
         if "eval" in stages and pending:

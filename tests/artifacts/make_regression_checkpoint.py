@@ -36,6 +36,8 @@ def make_policy_and_processors():
         pointcloud_encoder_dims=(8, 16), pointcloud_feature_dim=8, diffusion_step_embed_dim=8,
         task_embedding_buckets=64, task_embedding_dim=4, num_inference_steps=4, sigma_s=0.005, d_max=0.6,
         device="cpu",
+        # The defaults the artifact was made with (the recipe of issue 25 changed them since).
+        prediction_type="epsilon", scheduler_warmup_steps=500,
     )
     cfg.input_features = {
         "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
