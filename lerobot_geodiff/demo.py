@@ -6,6 +6,11 @@
 3. ``lerobot-eval`` of the final checkpoint on ``metaworld_pc`` layouts that no demo used
    (seeds from ``EVAL_SEED`` on; the demos use small seeds, see ``meta/geodiff.json``).
 
+On a task whose goal the cloud does not show (``envs.metaworld_pc.HIDDEN_GOAL_TASKS``, pick-place
+among them) the demos record the goal position and the evaluation gives it
+(``--goal_observable=true`` / ``--env.goal_observable=true``), as the recipe does; ``--goal off``
+trains and evaluates goal-blind.
+
 Each stage is skipped when its output exists, so an interrupted demo resumes.
 
     python -m lerobot_geodiff.demo --task pick-place-v3 --episodes 10 --steps 2000 --eval-episodes 10
@@ -45,7 +50,13 @@ def main(argv: list[str] | None = None) -> dict:
     # 0: GeoDiff's frame cache (lerobot_geodiff.patches) serves batches in 0.01-0.03 s in-process; DataLoader
     # workers only add processes, IPC and CPU beside the update (benchmarks/bench_training_step.py).
     parser.add_argument("--num-workers", type=int, default=0, help="lerobot-train --num_workers")
+    parser.add_argument("--goal", choices=("auto", "on", "off"), default="auto",
+                        help="give the goal position: auto = on the tasks whose goal the cloud does not show")
     args = parser.parse_args(argv)
+    from lerobot_geodiff.envs.metaworld_pc import HIDDEN_GOAL_TASKS
+
+    goal = args.goal == "on" or (args.goal == "auto" and args.task in HIDDEN_GOAL_TASKS)
+    goal_flag = "true" if goal else "false"
 
     output = args.output.resolve()
     dataset_root = output / "dataset"
@@ -58,7 +69,7 @@ def main(argv: list[str] | None = None) -> dict:
     if not (dataset_root / "meta" / "info.json").is_file() or not (dataset_root / "meta" / "geodiff.json").is_file():
         run([sys.executable, str(REPO_ROOT / "datasets_scripts" / "make_metaworld_dataset.py"),
              f"--tasks={args.task}", f"--episodes_per_task={args.episodes}", f"--output={dataset_root}",
-             f"--repo_id={repo_id}"] + (["--resume=true"] if dataset_root.exists() else []))
+             f"--repo_id={repo_id}", f"--goal_observable={goal_flag}"] + (["--resume=true"] if dataset_root.exists() else []))
     timings["dataset_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -72,7 +83,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     start = time.perf_counter()
     run([str(BIN / "lerobot-eval"), f"--policy.path={model_dir}", "--policy.device=cpu",
-         "--env.type=metaworld_pc", f"--env.task={args.task}", f"--eval.n_episodes={args.eval_episodes}",
+         "--env.type=metaworld_pc", f"--env.task={args.task}", f"--env.goal_observable={goal_flag}",
+         f"--eval.n_episodes={args.eval_episodes}",
          "--eval.batch_size=1", f"--seed={EVAL_SEED}", f"--output_dir={eval_dir}"],
         # One batch-1 decision is many tiny ops: with sleeping (passive) OpenMP waits a second
         # thread costs more than it gives (bench_policy: N=5 decision 107 ms on 1 thread, 261 ms on 2).
@@ -81,7 +93,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info.get("overall", info)
-    summary = {"task": args.task, "demos": args.episodes, "train_steps": args.steps,
+    summary = {"task": args.task, "goal_given": goal, "demos": args.episodes, "train_steps": args.steps,
                "eval_episodes": overall["n_episodes"], "success_rate_pct": overall["pc_success"], **timings}
     (output / "demo_summary.json").write_text(json.dumps(summary, indent=2))
     print("\nGeoDiff demo summary (held-out layouts, seeds from %d):" % EVAL_SEED)
