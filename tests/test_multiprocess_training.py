@@ -96,8 +96,9 @@ def test_two_ranks_give_the_global_batch_loss_and_gradient(tmp_path):
     grads = {name: p.grad for name, p in policy.named_parameters() if p.grad is not None}
     assert ranks["grads"].keys() == grads.keys()
     for name, grad in grads.items():
-        # float32 sums in another order: ~1e-7 relative of the largest entry.
-        torch.testing.assert_close(ranks["grads"][name], grad, rtol=1e-4, atol=1e-6 * grad.abs().max().item() + 1e-9,
+        # float32 sums in another order: ~1e-7 to 1.3e-6 of the largest entry measured (a rank that
+        # did not average would be off by ~50 %).
+        torch.testing.assert_close(ranks["grads"][name], grad, rtol=1e-4, atol=5e-6 * grad.abs().max().item() + 1e-9,
                                    msg=lambda m, name=name: f"{name}: {m}")
 
 
