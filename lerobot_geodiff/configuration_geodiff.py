@@ -110,13 +110,13 @@ class GeodiffConfig(DiffusionConfig):
         ee_joint_slice: ``(start, stop)`` of the joint positions inside ``observation.state``.
 
     Point-cloud encoder (DP3-style: per-point MLP with LayerNorm, max-pool, projection):
-        pointcloud_encoder_dims: widths of the per-point MLP layers. CPU default (32, 64, 128);
-            DP3 and the paper-scale configs use (64, 128, 256), 2.7x the cost (measured, batch 64).
+        pointcloud_encoder_dims: widths of the per-point MLP layers: (64, 128, 256), DP3's (the
+            recipe study: 9/10 demo layouts fitted on pick-place against 3/10 with (32, 64, 128)
+            on the latest cloud, ``docs/benchmarks.md``); (32, 64, 128) costs 1/2.7 of it.
         pointcloud_feature_dim: size of the projected cloud embedding per encoded step.
         pointcloud_obs_steps: how many of the most recent observation steps' clouds are encoded
-            (1..n_obs_steps). The CPU default encodes the current cloud only: consecutive clouds
-            differ by a few millimetres and the state history carries the motion, while each
-            encoded cloud costs as much as the whole U-Net step. Paper-scale configs use n_obs_steps.
+            (1..n_obs_steps): 2, both observed steps, as DP3. Each encoded cloud costs about as
+            much as the U-Net step; 1 (the latest only) halves that for a weaker fit.
 
     Task / sub-goal label l (eq. 2):
         use_task_label: condition on an embedding of the task text.
@@ -249,9 +249,9 @@ class GeodiffConfig(DiffusionConfig):
     ee_joint_slice: tuple[int, int] | None = None
 
     # Point-cloud encoder.
-    pointcloud_encoder_dims: tuple[int, ...] = (32, 64, 128)
+    pointcloud_encoder_dims: tuple[int, ...] = (64, 128, 256)
     pointcloud_feature_dim: int = 64
-    pointcloud_obs_steps: int = 1
+    pointcloud_obs_steps: int = 2
 
     # Task label.
     use_task_label: bool = True

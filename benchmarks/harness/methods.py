@@ -5,8 +5,8 @@ Every method shares the temporal structure (n_obs_steps 2, horizon 16, n_action_
 1-D U-Net widths (CPU size 64-128-256; the ``paper`` profile overrides them), 100 DDPM training
 steps and a 10-step DDIM sampler at inference, the dataset, the optimiser preset of LeRobot's
 ``DiffusionConfig`` and the evaluation seeds; GeoDiff and DP3-style share the recipe of issue 25
-(the U-Net predicts the clean sample, 500 warm-up steps, the goal position given on the tasks of
-``HIDDEN_GOAL_TASKS``). They differ only in what they condition on and in the GeoDiff switches:
+(the U-Net predicts the clean sample, 500 warm-up steps, DP3's 64-128-256 encoder on both observed
+clouds, the goal position given on the tasks of ``HIDDEN_GOAL_TASKS``). They differ only in what they condition on and in the GeoDiff switches:
 
 =====================  ==========================================================================
 key                    definition
@@ -34,9 +34,10 @@ geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated wit
                        clean trajectory at every DDIM step, then the same best-of-N selection).
 geodiff_goal_blind     GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind         the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
-geodiff_prerecipe      GeoDiff's recipe before issue 25 (``geodiff_prerecipe.json``: epsilon
-                       prediction; the profiles' warm-up): the recipe study's baseline, which its
-                       levers (``RECIPE_LEVERS``) change one at a time.
+geodiff_prerecipe      GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
+                       epsilon prediction, a 32-64-128 encoder on the latest cloud; the profiles'
+                       warm-up): the recipe study's baseline, which its levers
+                       (``RECIPE_LEVERS``) change one at a time.
 geodiff_depth          GeoDiff trained on the same demos recorded as raw depth frames + calibration
                        (``--geometry_obs=depth``: no cloud in the data; the preprocessor builds it,
                        issue 13) and evaluated on the env's depth frames (``geometry_obs=both``:
@@ -105,8 +106,8 @@ class Method:
     @property
     def records_selection(self) -> bool:
         """Its final held-out evaluation records every decision's candidates (the candidates plot):
-        GeoDiff itself, and its recipe before issue 25 (the ``geodiff`` of the earlier tables)."""
-        return self.key in ("geodiff", "geodiff_prerecipe")
+        GeoDiff itself and the earlier recipes its runs were trained with under that name."""
+        return self.key in ("geodiff", "geodiff_prerecipe", "geodiff_goal_sample")
 
     def __post_init__(self) -> None:
         if self.goal_observable not in (True, False, "hidden"):
@@ -140,7 +141,7 @@ class Method:
 
 # One lever each against the recipe before issue 25 (geodiff_prerecipe; the reference recipes: DP3's
 # dp3.yaml, Diffusion Policy's): what it changes and why, as its label says.
-PRERECIPE_CONFIG = "geodiff_prerecipe.json"
+PRERECIPE_CONFIG = "recipe_study/geodiff_prerecipe.json"
 RECIPE_LEVERS = (
     Method("geodiff_sample", "GeoDiff, predict the clean sample", PRERECIPE_CONFIG,
            train_overrides={"prediction_type": "sample"}),
@@ -154,6 +155,10 @@ RECIPE_LEVERS = (
     Method("geodiff_dp3cond", "GeoDiff, DP3's encoder on both clouds", PRERECIPE_CONFIG,
            train_overrides={"pointcloud_encoder_dims": [64, 128, 256], "pointcloud_obs_steps": 2}),
     Method("geodiff_goal", "GeoDiff, goal position given", PRERECIPE_CONFIG, goal_observable=True),
+    # The first combination (goal given, clean sample, 500 warm-up steps; trained as geodiff before
+    # DP3's encoder joined the recipe).
+    Method("geodiff_goal_sample", "GeoDiff, goal + clean sample + 500 warm-up", "recipe_study/geodiff_goal_sample.json",
+           goal_observable="hidden"),
     # Inference cost (issue 25, item 4): the same weights sampled with fewer DDIM steps.
     *(Method(f"geodiff_ddim{k}", f"GeoDiff, DDIM {k} steps", PRERECIPE_CONFIG, trained_as="geodiff_prerecipe",
              eval_overrides={"num_inference_steps": k}) for k in (4, 2)),

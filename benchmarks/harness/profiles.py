@@ -519,7 +519,7 @@ of evaluations); each run gets 20 held-out and 10 demo-layout episodes at the fi
 """
 
 _RECIPE_SCREENING = ("geodiff_prerecipe", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8",
-                     "geodiff_dp3cond", "geodiff_goal", "geodiff_ddim4", "geodiff_ddim2")
+                     "geodiff_dp3cond", "geodiff_goal", "geodiff_ddim4", "geodiff_ddim2", "geodiff_goal_sample")
 _RECIPE_PICK_PLACE = ("geodiff_goal_blind", "dp3_goal_blind", "geodiff_recipe_ddim4", "geodiff_recipe_ddim2")
 
 # Trained and evaluated like table3's GeoDiff (10 demos, 2000 steps at batch 64, 20 held-out episodes

@@ -37,7 +37,7 @@ def make_policy_and_processors():
         task_embedding_buckets=64, task_embedding_dim=4, num_inference_steps=4, sigma_s=0.005, d_max=0.6,
         device="cpu",
         # The defaults the artifact was made with (the recipe of issue 25 changed them since).
-        prediction_type="epsilon", scheduler_warmup_steps=500,
+        prediction_type="epsilon", scheduler_warmup_steps=500, pointcloud_obs_steps=1,
     )
     cfg.input_features = {
         "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
