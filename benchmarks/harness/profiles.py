@@ -513,9 +513,10 @@ of evaluations); each run gets 20 held-out and 10 demo-layout episodes at the fi
 
     nice -n 10 python benchmarks/run_benchmark.py --profile recipe --output results/recipe \
         --import-records benchmarks/results/recipe/records --export-records benchmarks/results/recipe/records \
-        --methods geodiff_prerecipe,geodiff_sample      # then geodiff_ema,geodiff_warmup500;
-                # geodiff_goal; geodiff_chunk8,geodiff_warmup500,geodiff_ddim4,geodiff_ddim2;
-                # geodiff,geodiff_dp3cond --tasks pick-place-v3; then dp3,geodiff_goal_blind, ...
+        --methods geodiff_prerecipe,geodiff_sample      # then geodiff_ema; geodiff_goal;
+                # geodiff_chunk8,geodiff_warmup500,geodiff_ddim4,geodiff_ddim2;
+                # geodiff_goal_sample,geodiff_dp3cond (as geodiff before a44d63a: --tasks pick-place-v3 --seeds 0);
+                # geodiff,dp3 (the same flags); geodiff --tasks shelf-place-v3,hand-insert-v3 --seeds 0; ...
 """
 
 _RECIPE_SCREENING = ("geodiff_prerecipe", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8",
