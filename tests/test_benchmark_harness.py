@@ -626,3 +626,22 @@ def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_p
     assert all(item.env_kwargs["goal_observable"] for item in plan_evals(recipe, goal, run, {"checkpoints": [2000]},
                                                                             goal_dataset))
     assert "goal_observable" not in plan_evals(recipe, METHODS["geodiff"], run, {"checkpoints": [2000]}, dataset)[0].env_kwargs
+
+
+def test_committed_recipe_records_are_found_by_todays_methods(tmp_path):
+    """Every committed ``recipe`` run is planned again under its method name with its recorded key
+    (configs, overrides and recordings unchanged), so its records keep rendering and are never retrained."""
+    from benchmarks.harness.methods import METHODS
+    from benchmarks.harness.profiles import PROFILES
+    from benchmarks.harness.runner import dataset_name, load_dataset_info, plan_train_run
+
+    recipe, root = PROFILES["recipe"], Path(__file__).resolve().parents[1] / "benchmarks/results/recipe/records"
+    records = sorted(root.glob("runs/*/*/seed*-*/train.json"))
+    assert len(records) >= 10
+    for path in records:
+        record = json.loads(path.read_text())
+        method, task = METHODS[record["method"]], record["task"]
+        name = dataset_name(recipe, task, method.recording_for(task))
+        dataset = load_dataset_info(task, name, root / "datasets" / name)
+        assert dataset is not None, name
+        assert plan_train_run(recipe, method, dataset, record["seed"], tmp_path).key == record["key"], path
