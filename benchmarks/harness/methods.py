@@ -6,7 +6,8 @@ Every method shares the temporal structure (n_obs_steps 2, horizon 16, n_action_
 steps and a 10-step DDIM sampler at inference, the dataset, the optimiser preset of LeRobot's
 ``DiffusionConfig`` and the evaluation seeds; GeoDiff and DP3-style share the recipe of issue 25
 (the U-Net predicts the clean sample, 500 warm-up steps, DP3's 64-128-256 encoder on both observed
-clouds, the goal position given on the tasks of ``HIDDEN_GOAL_TASKS``). They differ only in what they condition on and in the GeoDiff switches:
+clouds, the goal position given on the tasks of ``HIDDEN_GOAL_TASKS``). They differ only in what
+they condition on and in the GeoDiff switches:
 
 =====================  ==========================================================================
 key                    definition
