@@ -645,3 +645,23 @@ def test_committed_recipe_records_are_found_by_todays_methods(tmp_path):
         dataset = load_dataset_info(task, name, root / "datasets" / name)
         assert dataset is not None, name
         assert plan_train_run(recipe, method, dataset, record["seed"], tmp_path).key == record["key"], path
+
+
+def test_table4_and_adroit_train_like_the_recipe(tmp_path):
+    """``table4``'s GeoDiff runs are ``recipe``'s on the same demos (same command, same key), so a
+    machine that holds recipe's shelf-place / hand-insert runs need not train them again; ``adroit``
+    trains with the recipe's command on its own tasks and evaluates Adroit's 200-step episodes."""
+    from benchmarks.harness.methods import METHODS
+    from benchmarks.harness.profiles import PROFILES
+    from benchmarks.harness.runner import DatasetInfo, plan_train_run
+
+    recipe, table4, adroit = PROFILES["recipe"], PROFILES["table4"], PROFILES["adroit"]
+    meta = {"num_points": 512, "sigma_s": 0.002, "tasks": {"shelf-place-v3": {"kept_seeds": [0, 3]}},
+            "seeds": {"candidate_seed_range": [0, 50]}, "env": {"camera_names": "corner2"}}
+    dataset = DatasetInfo("shelf-place-v3", "x", tmp_path, "local/x", meta, {"total_frames": 893, "total_episodes": 10})
+    runs = [plan_train_run(p, METHODS["geodiff"], dataset, 0, tmp_path / p.name) for p in (recipe, table4)]
+    assert runs[0].key == runs[1].key and runs[0].command[:-1] == runs[1].command[:-1]
+    assert table4.seeds_for("shelf-place-v3", "geodiff") == (0,) and table4.eval_episodes == 50
+    assert adroit.tasks == ("adroit-door", "adroit-hammer", "adroit-pen") and adroit.episode_length == 200
+    assert adroit.seeds_for("adroit-door", "dp3") == (0, 1) and adroit.seeds_for("adroit-pen", "geodiff") == (0,)
+    assert (adroit.steps, adroit.batch_size, adroit.checkpoints) == (recipe.steps, recipe.batch_size, recipe.checkpoints)

@@ -12,6 +12,9 @@
            ~11-19 epochs: a check of the whole protocol, whose success rates are all 0 here.
 ``depth``  GeoDiff from the ``quick`` pick-place demos stored as clouds vs the same demos stored as
            raw depth frames + calibration (issue 13), ``quick``'s training and evaluation sizes.
+``table3`` / ``table4``  the paper's Table III Meta-World tasks / Table IV's physics variants at CPU scale.
+``recipe`` issue 25's recipe study (levers screened on pick-place, the recipe on three tasks).
+``adroit`` GeoDiff vs DP3-style on Adroit door, hammer and pen with the recipe (issue 27).
 ``paper``  the paper's settings for a GPU machine: the ten Meta-World and three Adroit tasks of
            Table III, 10 demos (best 10 of 50), 1000 epochs at batch 128, the 512-1024-2048
            U-Net, 3 training seeds, 50 held-out episodes per task and seed, each benchmark's own
@@ -373,42 +376,6 @@ PAPER = Profile(
     sizing=PAPER_SIZING,
 )
 
-TABLE4_SIZING = """Sizing of ``table4`` (to fit about 2 hours on an idle 2-core CPU machine).
-
-- data: 10 of 50 scripted demos per task, clouds + robot masks: ~1 min per task.
-- training: 2 runs per task (GeoDiff, w/o physics loss) x 4 tasks, 1000 steps at batch 64
-  (0.38-0.41 s a step with 2 fork workers, measured for ``quick``; GeoDiff reached 40 % of 5
-  held-out pick-place layouts at step 1000 there): ~7 min each, ~55 min.
-- evaluation: 4 variants x 4 tasks x 20 held-out episodes of <= 200 steps (~35 ms a step
-  all-in, a failed episode ~7 s), 2 jobs in parallel: ~20 min.
-- the three inference-time variants (w/o physics selection, + guidance) reuse GeoDiff's weights.
-"""
-
-TABLE4 = Profile(
-    name="table4",
-    label=(
-        "table4 (CPU scale, the paper's Table IV tasks: GeoDiff with / without physics-aware selection, without the "
-        "physics loss, and with sampling-time guidance; 10 demos, 1000 steps at batch 64; 20 held-out episodes of at "
-        "most 200 steps; 1 training seed) -- NOT comparable with the paper's numbers"
-    ),
-    tasks=("pick-out-of-hole-v3", "hand-insert-v3", "shelf-place-v3", "handle-pull-v3"),
-    methods=("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided"),
-    train_seeds=(0,),
-    demos=10,
-    batch_size=64,
-    steps=1000,
-    checkpoints=1,
-    eval_episodes=20,
-    demo_episodes=0,
-    convergence_episodes=0,
-    episode_length=200,
-    num_workers=2,
-    eval_jobs=2,
-    warmup_steps=30,
-    log_freq=100,
-    sizing=TABLE4_SIZING,
-)
-
 TABLE3_SIZING = """Sizing of ``table3`` (~10 hours of a 2-core CPU machine in all, ~14 h on a slower one; run in parts; measured).
 
 Runs: GeoDiff and DP3-style on the ten Table III Meta-World tasks with training seed 0, both again
@@ -545,8 +512,81 @@ RECIPE = TABLE3.replace(
     sizing=RECIPE_SIZING,
 )
 
+TABLE4_SIZING = """Sizing of ``table4`` (issue 26: Table IV with the recipe of issue 25).
+
+Every run is trained like ``recipe``'s GeoDiff (10 demos of 500-step scripted rollouts, 2000 steps
+at batch 64, checkpoints at 1000 / 2000, 0 DataLoader workers, seed 0; the goal given on the tasks
+whose goal the cloud does not show), so the shelf-place and hand-insert GeoDiff runs have the
+``recipe`` runs' keys: a machine that keeps ``results/recipe`` links them into ``results/table4``
+instead of training them again (same key, same weights). The variants w/o physics-aware selection
+and + guidance roll out GeoDiff's weights; w/o physics loss trains its own.
+- training: ~37 min a pair side by side on the 2-core machine (recipe: 2006-2310 s a run).
+- evaluation: 50 held-out episodes of <= 500 steps per (variant, task), so that contact collision
+  rates 30 points apart have disjoint Wilson intervals; ~6-10 s an episode, 2 jobs in parallel:
+  ~5 min per (variant, task).
+Parts (R = ``--output results/table4 --import-records benchmarks/results/table4/records
+--export-records benchmarks/results/table4/records``)::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods geodiff,wo_physics_selection
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods wo_physics_loss,geodiff_guided
+"""
+
+TABLE4 = TABLE3.replace(
+    name="table4",
+    label=(
+        "table4 (CPU scale, the paper's Table IV tasks with issue 25's recipe: GeoDiff with / without physics-aware "
+        "selection, without the physics loss, and with sampling-time guidance; 10 demos, 2000 steps at batch 64, "
+        "seed 0; 50 held-out episodes of 500 steps) -- NOT comparable with the paper's numbers"
+    ),
+    tasks=("pick-out-of-hole-v3", "hand-insert-v3", "shelf-place-v3", "handle-pull-v3"),
+    methods=("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided"),
+    task_seeds={},
+    method_tasks={},
+    method_seeds={},
+    checkpoints=2,  # recipe's save_freq, so recipe's runs of these tasks are these runs
+    eval_episodes=50,
+    demo_episodes=0,
+    convergence_episodes=0,
+    convergence_tasks=None,
+    convergence_methods=None,
+    sizing=TABLE4_SIZING,
+)
+
+ADROIT_SIZING = """Sizing of ``adroit`` (issue 27).
+
+- data: 10 kept of 50 MPPI rollouts per task, clouds + RGB, 2 planner threads: door 12.1 min,
+  hammer 23.8 min, pen 13.7 min (docs/figures.md; 787 / 897 / 283 frames).
+- training: ``recipe``'s (2000 steps at batch 64, two runs side by side, ~37 min a pair on the 2-core
+  machine): 163 / 143 / 452 epochs of door / hammer / pen; GeoDiff acts in joint space through the
+  hand's forward kinematics (``data.adroit_dataset``), DP3-style on the same actions.
+- evaluation: 20 held-out + 10 demo-layout episodes of Adroit's 200 steps at the final checkpoint,
+  10 held-out at step 1000.
+Parts (R = ``--output results/adroit --import-records benchmarks/results/adroit/records
+--export-records benchmarks/results/adroit/records``)::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile adroit R --tasks adroit-door
+    nice -n 10 python benchmarks/run_benchmark.py --profile adroit R --tasks adroit-hammer,adroit-pen
+"""
+
+ADROIT = RECIPE.replace(
+    name="adroit",
+    label=(
+        "adroit (issue 27: GeoDiff vs DP3-style on Adroit door, hammer and pen with issue 25's recipe; 10 MPPI demos "
+        "(best 10 of 50), 2000 steps at batch 64, seed 0 (door: 0, 1); 20 held-out + 10 demo-layout episodes of 200 "
+        "steps at the final checkpoint, 10 held-out at step 1000) -- CPU scale"
+    ),
+    tasks=TABLE_III_ADROIT_TASKS,
+    methods=("geodiff", "dp3"),
+    task_seeds={"adroit-door": (0, 1)},
+    method_tasks={},
+    method_seeds={},
+    episode_length=200,
+    dataset_args={"adroit": {"mppi.nthread": 2}},
+    sizing=ADROIT_SIZING,
+)
+
 PROFILES: dict[str, Profile] = {
-    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE3, DEPTH, PAPER, RECIPE)
+    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE3, DEPTH, PAPER, RECIPE, ADROIT)
 }
 
 
