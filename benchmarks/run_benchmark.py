@@ -75,6 +75,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="first copy the records (benchmarks.harness.records) in DIR into --output where it lacks them")
     parser.add_argument("--export-records", type=Path, metavar="DIR",
                         help="last copy --output's records into DIR where it lacks them (e.g. benchmarks/results/<profile>/records)")
+    parser.add_argument("--reuse-runs", type=Path, metavar="DIR", action="append", default=[],
+                        help="another output directory whose finished runs of the same key (same command, demos and "
+                        "config) are linked instead of trained again (repeatable)")
     parser.add_argument("--executor", default="local", choices=EXECUTORS,
                         help="where training and evaluation jobs run: local processes (train/eval-jobs at a time) or "
                         "submitit jobs (Slurm / submitit's local executor; pip install -e '.[cluster]')")
@@ -158,6 +161,7 @@ def main(argv=None) -> int:
             print(f"imported {len(copied)} record file(s) from {args.import_records}", flush=True)
         try:
             inv = run_benchmark(profile, output, stages=tuple(args.stages), executor=executor,
+                                reuse_runs=tuple(args.reuse_runs),
                                 log=lambda msg: print(f"[{time.perf_counter() - start:7.0f}s] {msg}", flush=True))
         except BaseException:
             # What the run finished is exported also when a later stage fails (records are whole

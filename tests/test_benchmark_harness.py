@@ -259,6 +259,24 @@ def test_tiny_profile_rerun_uses_the_cache(tiny_run):
     assert {p: p.stat().st_mtime_ns for p in before} == before
 
 
+def test_reuse_runs_links_a_finished_run_of_the_same_key(tiny_run, tmp_path):
+    """--reuse-runs: another output's finished run of the same key is linked, not trained; this
+    output's evaluations of it are its own (the source's files are untouched)."""
+    source, _ = tiny_run
+    source_files = sorted(p for p in source.glob("runs/**/*") if p.is_file())
+    before = {p: p.stat().st_mtime_ns for p in source_files}
+    output = tmp_path / "other"
+    inv = _cli(output, "--methods", "geodiff", "--reuse-runs", str(source), "--stages", "data,train,eval")
+    assert inv["trained"] == 0 and inv["train_cached"] == 1 and inv["evaluated"] == 3
+    (run_dir,) = output.glob("runs/pick-place-v3/geodiff/seed0-*")
+    assert (run_dir / "train").is_symlink()
+    assert (run_dir / "train").resolve() == (source / run_dir.relative_to(output) / "train").resolve()
+    record = json.loads((run_dir / "train.json").read_text())
+    assert record["reused_from"] == str((source / run_dir.relative_to(output)).resolve())
+    assert len(list((run_dir / "eval" / "geodiff").glob("*.json"))) == 3
+    assert {p: p.stat().st_mtime_ns for p in source_files} == before
+
+
 def test_rollout_reproduces_lerobot_eval(tiny_run):
     """evaluate_checkpoint == lerobot-eval's own rollout (eval_policy) on the same seed."""
     from lerobot.envs.factory import make_env, make_env_pre_post_processors

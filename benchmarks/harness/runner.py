@@ -443,6 +443,29 @@ def run_pooled(calls: list[tuple[Callable, tuple]], workers: int, executor) -> l
     return futures
 
 
+def reuse_trained(run: TrainRun, output: Path, others: tuple[Path, ...], log: Callable[[str], None]) -> bool:
+    """Link a finished run of the same key from another output directory (``--reuse-runs``) instead of
+    training it: ``train/`` becomes a link to that run's (weights shared, never written here: this
+    output's evaluations go to its own ``eval/``) and ``train.json`` a copy naming ``reused_from``.
+    True when linked; ``run`` must not be trained here yet."""
+    relative = run.run_dir.relative_to(output)
+    for other in others:
+        source = other / relative
+        record = read_json(source / "train.json")
+        if not record or record.get("key") != run.key:
+            continue
+        if not (source / "train" / run.checkpoint(run.steps).relative_to(run.train_dir) / "model.safetensors").is_file():
+            continue
+        run.run_dir.mkdir(parents=True, exist_ok=True)
+        if run.train_dir.is_symlink() or run.train_dir.exists():
+            raise BenchmarkError(f"{run.train_dir} exists but has no finished record; remove it to reuse {source}")
+        run.train_dir.symlink_to((source / "train").resolve(), target_is_directory=True)
+        write_json_atomic(run.record_path, {**record, "reused_from": str(source.resolve())})
+        log(f"[train] {run.method.key} {run.task} seed {run.seed}: reused {source} (same key {run.key})")
+        return True
+    return False
+
+
 def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable[[str], None],
                executor: Any = None) -> dict[Any, tuple[dict, bool]]:
     """:func:`ensure_trained` on every ``(key, run)``, up to ``profile.train_jobs`` at a time
@@ -615,10 +638,13 @@ def run_benchmark(
     stages: tuple[str, ...] = STAGES,
     log: Callable[[str], None] = print,
     executor: Any = None,
+    reuse_runs: tuple[Path, ...] = (),
 ) -> Invocation:
     """Run (or resume) ``profile`` into ``output``; returns what this invocation did. ``executor``
     (``benchmarks.harness.executors``; None: local processes) runs the training and evaluation
-    jobs; datasets are generated here (CPU work, once per task, before any job needs them)."""
+    jobs; datasets are generated here (CPU work, once per task, before any job needs them).
+    ``reuse_runs``: other output directories whose finished runs of the same key are linked
+    instead of trained (:func:`reuse_trained`)."""
     unknown = set(stages) - set(STAGES)
     if unknown:
         raise ValueError(f"unknown stage(s) {sorted(unknown)}; stages: {', '.join(STAGES)}")
@@ -693,6 +719,9 @@ def run_benchmark(
                         if record is None:
                             continue
                     records[(method.key, task, seed)] = (run, record)
+        for _, run in to_ensure if reuse_runs else ():
+            if run.record() is None:
+                reuse_trained(run, output, tuple(reuse_runs), log)  # then found by train_runs as trained
         for key, (record, trained) in train_runs(to_ensure, profile, log, executor).items():
             records[key] = (records[key][0], record)
             inv.trained += int(trained)
