@@ -160,6 +160,11 @@ RECIPE_LEVERS = (
     # DP3's encoder joined the recipe).
     Method("geodiff_goal_sample", "GeoDiff, goal + clean sample + 500 warm-up", "recipe_study/geodiff_goal_sample.json",
            goal_observable="hidden"),
+    # Which physics term (eqs. 14-16) costs the shelf-place demo fit (recipe: 4/10, w/o physics loss 10/10).
+    Method("geodiff_no_goal_loss", "GeoDiff, lambda_g = 0 (no L_goal)", "geodiff.json", goal_observable="hidden",
+           train_overrides={"lambda_goal": 0.0}),
+    Method("geodiff_no_cont_loss", "GeoDiff, lambda_s = 0 (no L_cont)", "geodiff.json", goal_observable="hidden",
+           train_overrides={"lambda_smooth": 0.0}),
     # Inference cost (issue 25, item 4): the same weights sampled with fewer DDIM steps.
     *(Method(f"geodiff_ddim{k}", f"GeoDiff, DDIM {k} steps", PRERECIPE_CONFIG, trained_as="geodiff_prerecipe",
              eval_overrides={"num_inference_steps": k}) for k in (4, 2)),
