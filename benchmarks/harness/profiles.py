@@ -483,7 +483,14 @@ of evaluations); each run gets 20 held-out and 10 demo-layout episodes at the fi
         --methods geodiff_prerecipe,geodiff_sample      # then geodiff_ema; geodiff_goal;
                 # geodiff_chunk8,geodiff_warmup500,geodiff_ddim4,geodiff_ddim2;
                 # geodiff_goal_sample,geodiff_dp3cond (as geodiff before a44d63a: --tasks pick-place-v3 --seeds 0);
-                # geodiff,dp3 (the same flags); geodiff --tasks shelf-place-v3,hand-insert-v3 --seeds 0; ...
+                # geodiff,dp3 (the same flags); geodiff --tasks shelf-place-v3,hand-insert-v3 --seeds 0;
+                # geodiff,dp3 --tasks shelf-place-v3,hand-insert-v3 --seeds 0 (DP3-style's pair);
+                # geodiff,wo_physics_loss,geodiff_recipe_ddim4,geodiff_recipe_ddim2 --train-jobs 3
+                #   (GeoDiff seed 1 on pick-place, w/o physics loss on shelf-place / hand-insert);
+                # geodiff_no_goal_loss,geodiff_no_cont_loss --tasks shelf-place-v3 --seeds 0
+
+Three trainings side by side (``--train-jobs 3``) took 2205-2371 s each, the same wall time as a
+pair (the runs are ~1.5 CPU-s a step).
 """
 
 _RECIPE_SCREENING = ("geodiff_prerecipe", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8",
