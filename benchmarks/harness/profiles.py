@@ -490,7 +490,7 @@ of evaluations); each run gets 20 held-out and 10 demo-layout episodes at the fi
                 # geodiff_no_goal_loss,geodiff_no_cont_loss --tasks shelf-place-v3 --seeds 0
 
 Three trainings side by side (``--train-jobs 3``) took 2205-2371 s each, the same wall time as a
-pair (the runs are ~1.5 CPU-s a step).
+pair (a run uses ~0.75 CPU-s a step, so a pair leaves a quarter of the 2 cores idle).
 """
 
 _RECIPE_SCREENING = ("geodiff_prerecipe", "geodiff_sample", "geodiff_ema", "geodiff_warmup500", "geodiff_chunk8",
