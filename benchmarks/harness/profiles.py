@@ -509,15 +509,17 @@ RECIPE = TABLE3.replace(
         "step 1000) -- CPU scale"
     ),
     tasks=("pick-place-v3", "shelf-place-v3", "hand-insert-v3"),
-    methods=(*_RECIPE_SCREENING, "geodiff", "dp3", *_RECIPE_PICK_PLACE, "wo_physics_loss", *_RECIPE_PHYSICS_TERMS),
+    methods=(*_RECIPE_SCREENING, "geodiff", "dp3", *_RECIPE_PICK_PLACE, "wo_physics_loss", "wo_cluster",
+             *_RECIPE_PHYSICS_TERMS),
     task_seeds={"pick-place-v3": (0, 1)},
     # The recipe without eqs. 12-17's physics terms where GeoDiff fits its demos worse than DP3-style
     # trained alike (shelf-place, hand-insert); table4 reuses these runs (same key).
     method_tasks={**{key: ("pick-place-v3",) for key in (*_RECIPE_SCREENING, *_RECIPE_PICK_PLACE)},
                   "wo_physics_loss": ("shelf-place-v3", "hand-insert-v3"),
+                  "wo_cluster": ("hand-insert-v3",),  # the other difference from DP3-style (fit 4/10 vs 9/10)
                   **{key: ("shelf-place-v3",) for key in _RECIPE_PHYSICS_TERMS}},
     method_seeds={key: (0,) for key in (*_RECIPE_SCREENING, *_RECIPE_PICK_PLACE, "dp3", "wo_physics_loss",
-                                        *_RECIPE_PHYSICS_TERMS)},
+                                        "wo_cluster", *_RECIPE_PHYSICS_TERMS)},
     checkpoints=2,
     demo_episodes=10,
     convergence_tasks=None,
