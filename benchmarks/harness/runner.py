@@ -451,10 +451,8 @@ def reuse_trained(run: TrainRun, output: Path, others: tuple[Path, ...], log: Ca
     relative = run.run_dir.relative_to(output)
     for other in others:
         source = other / relative
-        record = read_json(source / "train.json")
-        if not record or record.get("key") != run.key:
-            continue
-        if not (source / "train" / run.checkpoint(run.steps).relative_to(run.train_dir) / "model.safetensors").is_file():
+        record = dataclasses.replace(run, run_dir=source).record()  # same key, final weights there
+        if record is None:
             continue
         run.run_dir.mkdir(parents=True, exist_ok=True)
         if run.train_dir.is_symlink() or run.train_dir.exists():
