@@ -185,6 +185,12 @@ class GeodiffConfig(DiffusionConfig):
         physics_loss_units: ``"normalized"``: L_cont, L_goal, L_col (eqs. 15-17) in units of
             sigma_s, d_max and sdf_point_radius, so each is O(1) against L_recon; ``"metres"``: as
             printed (then L_cont ~ 1e-6 and does nothing; ``benchmarks/bench_loss_scales.py``).
+        goal_loss_reference: ``"demo"``: L_goal (eq. 16) charges only the distance by which the
+            predicted chunk ends farther from the goal than the demo chunk it reconstructs,
+            max(0, ||p_T - g|| - ||p*_T - g||)^2, so the term never pulls against L_recon (deviation
+            from eq. 16; trained on shelf-place with the printed form, the chunks end half as far
+            from c_target as the demos and the fit drops from 9/10 to 4/10 demo layouts);
+            ``"none"``: eq. 16 as printed, ||p_T - g||^2.
 
     Ablations (Fig. 5, Table IV):
         use_pointcloud: ``False`` is the paper's "proprio-only" (no P, no clusters).
@@ -304,6 +310,7 @@ class GeodiffConfig(DiffusionConfig):
     lambda_goal: float = 0.1
     lambda_collision: float = 1.0
     physics_loss_units: str = "normalized"
+    goal_loss_reference: str = "demo"
 
     # Ablation switches.
     use_pointcloud: bool = True
@@ -342,6 +349,8 @@ class GeodiffConfig(DiffusionConfig):
             raise ValueError(f"`collision_body` must be one of {COLLISION_BODIES}, got {self.collision_body!r}.")
         if self.physics_loss_units not in ("normalized", "metres"):
             raise ValueError(f"`physics_loss_units` must be 'normalized' or 'metres', got {self.physics_loss_units!r}.")
+        if self.goal_loss_reference not in ("demo", "none"):
+            raise ValueError(f"`goal_loss_reference` must be 'demo' or 'none', got {self.goal_loss_reference!r}.")
         if not 1 <= self.pointcloud_obs_steps <= self.n_obs_steps:
             raise ValueError(
                 f"`pointcloud_obs_steps` must be in [1, n_obs_steps={self.n_obs_steps}], got {self.pointcloud_obs_steps}."

@@ -472,7 +472,13 @@ class GeodiffModel(DiffusionModel):
         scene = self.scene_physics(batch)
         positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
         clearance = self.body_clearance(clean, positions, scene)
-        terms["loss_cont"], terms["loss_goal"], terms["loss_col"] = self.physics_terms(positions, scene, weight, clearance)
+        reference = None
+        if cfg.goal_loss_reference == "demo":
+            with torch.no_grad():  # the demo chunk's own end point: what L_goal may keep for free
+                reference = self.future_positions(trajectory, scene.ee_position)
+        terms["loss_cont"], terms["loss_goal"], terms["loss_col"] = self.physics_terms(
+            positions, scene, weight, clearance, reference
+        )
         # sum(w * l) / sum(w) over this rank's rows -> its share of the global batch's ratio.
         goal_weight = weight * scene.goal_active.to(weight.dtype)
         cont_col, goal = _data_parallel_factors(torch.stack([weight.sum(), goal_weight.sum()]))
@@ -509,18 +515,23 @@ class GeodiffModel(DiffusionModel):
         return (cfg.sigma_s or 1.0), (cfg.d_max or 1.0), cfg.sdf_point_radius
 
     def physics_terms(
-        self, positions: Tensor, scene: Scene, weight: Tensor | None, clearance: Tensor | None = None
+        self, positions: Tensor, scene: Scene, weight: Tensor | None, clearance: Tensor | None = None,
+        reference: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """L_cont, L_goal, L_col (eqs. 15-17) of (B, T, 3) end-effector positions, in the units of
         :meth:`loss_scales`; L_goal at the grasp point toward the phase goal (``scene.goal``, rows
-        with ``goal_active``), L_col on ``clearance`` (B, T) (:meth:`body_clearance`; None: the
-        scene's body with open fingers)."""
+        with ``goal_active``), charged beyond the end distance of ``reference`` (B, T, 3), the demo
+        chunk's positions (``goal_loss_reference="demo"``; None: eq. 16 as printed); L_col on
+        ``clearance`` (B, T) (:meth:`body_clearance`; None: the scene's body with open fingers)."""
         smooth_unit, goal_unit, col_unit = self.loss_scales()
         grasp = positions + scene.grasp_offset
         loss_cont = physics.continuity_loss(positions / smooth_unit, weight=weight)  # eq. 15
         active = scene.goal_active.to(positions.dtype)
         goal_weight = active if weight is None else weight * active
-        loss_goal = physics.goal_loss(grasp / goal_unit, scene.goal / goal_unit, weight=goal_weight)  # eq. 16
+        keep = None
+        if reference is not None:
+            keep = torch.linalg.vector_norm((reference + scene.grasp_offset)[..., -1, :] - scene.goal, dim=-1) / goal_unit
+        loss_goal = physics.goal_loss(grasp / goal_unit, scene.goal / goal_unit, weight=goal_weight, reference=keep)  # eq. 16
         if clearance is None:
             clearance = scene.gripper_sdf(positions)
         loss_col = physics.collision_loss(clearance / col_unit, weight=weight)  # eq. 17

@@ -218,16 +218,28 @@ def continuity_loss(positions: torch.Tensor, weight: torch.Tensor | None = None)
     return _weighted_batch_mean(kappa(positions) ** 2, weight)
 
 
-def goal_loss(positions: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+def goal_loss(
+    positions: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None,
+    reference: torch.Tensor | None = None,
+) -> torch.Tensor:
     """L_goal = ||p_T - c_target||^2, eq. (16): (..., T, 3), (..., 3) -> scalar batch mean.
 
+    ``reference`` (...): a distance (same units) the end point may keep without cost; the term
+    becomes max(0, ||p_T - c_target|| - reference)^2 (``GeodiffConfig.goal_loss_reference``:
+    the demo chunk's own end distance, so a chunk that ends where its demo does costs 0).
     Weighting as in :func:`continuity_loss`.
     """
     _check_positions(positions)
     end_error = positions[..., -1, :] - target
     weight = _sample_weight(weight, end_error.shape[:-1], positions)
     end_error = _zero_excluded(end_error, weight, trailing_dims=1)
-    return _weighted_batch_mean((end_error**2).sum(dim=-1), weight)
+    if reference is None:
+        return _weighted_batch_mean((end_error**2).sum(dim=-1), weight)
+    if tuple(reference.shape) != tuple(end_error.shape[:-1]):
+        raise ValueError(f"reference must have shape {tuple(end_error.shape[:-1])}, got {tuple(reference.shape)}")
+    reference = _zero_excluded(reference.unsqueeze(-1), weight, trailing_dims=1).squeeze(-1)
+    shortfall = torch.relu(torch.linalg.vector_norm(end_error, dim=-1) - reference)
+    return _weighted_batch_mean(shortfall**2, weight)
 
 
 def collision_loss(sdf_values: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:

@@ -204,6 +204,23 @@ def test_goal_loss_pulls_end_point_toward_target():
     assert positions.grad[:-1].abs().max().item() == 0.0
 
 
+def test_goal_loss_with_a_reference_charges_only_the_shortfall():
+    """max(0, ||p_T - g|| - r)^2: 0 at or inside the reference distance, (excess)^2 beyond it,
+    and its gradient points the end point at the goal."""
+    positions = straight_line(5).clone()
+    target = positions[-1] + torch.tensor([0.3, 0.4, 0.0], dtype=DT)  # 0.5 from the end point
+    batch = torch.stack([positions, positions]).requires_grad_(True)
+    loss = goal_loss(batch, torch.stack([target, target]), reference=torch.tensor([0.5, 0.2], dtype=DT))
+    torch.testing.assert_close(loss, torch.tensor(0.3**2 / 2, dtype=DT))
+    loss.backward()
+    assert batch.grad[0].abs().max().item() == 0.0  # ends as close as its reference: free
+    step = -batch.grad[1, -1]
+    direction = target - positions[-1]
+    torch.testing.assert_close(step / step.norm(), direction / direction.norm())
+    with pytest.raises(ValueError, match="reference must have shape"):
+        goal_loss(batch, torch.stack([target, target]), reference=torch.zeros(3, dtype=DT))
+
+
 def test_continuity_loss_straightens_a_kink():
     positions = straight_line(5, start=(0, 0, 0), velocity=(0.01, 0, 0)).clone()
     positions[2, 1] = 0.01  # one kinked point

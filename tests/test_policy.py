@@ -139,6 +139,29 @@ def test_training_loss_logs_each_term(rng):
     assert grads and all(torch.isfinite(g).all() for g in grads)
 
 
+def test_goal_loss_is_free_for_a_chunk_that_ends_where_its_demo_does(rng, monkeypatch):
+    """goal_loss_reference="demo": a U-Net that returns the demo chunk itself pays no L_goal, while
+    eq. 16 as printed ("none") charges the demo's own end distance to c_target."""
+    logs = {}
+    for reference in ("demo", "none"):
+        cfg = make_config(goal_loss_reference=reference)
+        policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+        batch = _batch(cfg, rng)
+        batch["observation.geometry"][..., 8] = 1.0  # c_target valid, so L_goal is active
+        captured = {}
+        real_add_noise = policy.diffusion.noise_scheduler.add_noise
+
+        def add_noise(trajectory, eps, timesteps, captured=captured):
+            captured["clean"] = trajectory
+            return real_add_noise(trajectory, eps, timesteps)
+
+        monkeypatch.setattr(policy.diffusion.noise_scheduler, "add_noise", add_noise)
+        monkeypatch.setattr(policy.diffusion.unet, "forward", lambda noisy, t, global_cond: captured["clean"])
+        _, logs[reference] = policy.forward(batch)
+    assert logs["demo"]["loss_goal"] == pytest.approx(0.0, abs=1e-12)
+    assert logs["none"]["loss_goal"] > 0.0
+
+
 def test_pointcloud_normalization_is_per_channel():
     cfg = make_config()
     policy = GeodiffPolicy(cfg, dataset_stats=make_stats())

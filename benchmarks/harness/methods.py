@@ -39,6 +39,9 @@ geodiff_prerecipe      GeoDiff's recipe before issue 25 (``recipe_study/geodiff_
                        epsilon prediction, a 32-64-128 encoder on the latest cloud; the profiles'
                        warm-up): the recipe study's baseline, which its levers
                        (``RECIPE_LEVERS``) change one at a time.
+geodiff_eq16           The recipe with L_goal as eq. 16 prints it, ||p_T - g||^2
+                       (``recipe_study/geodiff_eq16.json``); geodiff charges it only beyond the demo
+                       chunk's own end distance (``goal_loss_reference="demo"``).
 geodiff_depth          GeoDiff trained on the same demos recorded as raw depth frames + calibration
                        (``--geometry_obs=depth``: no cloud in the data; the preprocessor builds it,
                        issue 13) and evaluated on the env's depth frames (``geometry_obs=both``:
@@ -108,7 +111,7 @@ class Method:
     def records_selection(self) -> bool:
         """Its final held-out evaluation records every decision's candidates (the candidates plot):
         GeoDiff itself and the earlier recipes its runs were trained with under that name."""
-        return self.key in ("geodiff", "geodiff_prerecipe", "geodiff_goal_sample")
+        return self.key in ("geodiff", "geodiff_prerecipe", "geodiff_goal_sample", "geodiff_eq16")
 
     def __post_init__(self) -> None:
         if self.goal_observable not in (True, False, "hidden"):
@@ -143,6 +146,7 @@ class Method:
 # One lever each against the recipe before issue 25 (geodiff_prerecipe; the reference recipes: DP3's
 # dp3.yaml, Diffusion Policy's): what it changes and why, as its label says.
 PRERECIPE_CONFIG = "recipe_study/geodiff_prerecipe.json"
+EQ16_CONFIG = "recipe_study/geodiff_eq16.json"
 RECIPE_LEVERS = (
     Method("geodiff_sample", "GeoDiff, predict the clean sample", PRERECIPE_CONFIG,
            train_overrides={"prediction_type": "sample"}),
@@ -160,15 +164,18 @@ RECIPE_LEVERS = (
     # DP3's encoder joined the recipe).
     Method("geodiff_goal_sample", "GeoDiff, goal + clean sample + 500 warm-up", "recipe_study/geodiff_goal_sample.json",
            goal_observable="hidden"),
-    # Which physics term (eqs. 14-16) costs the shelf-place demo fit (recipe: 4/10, w/o physics loss 10/10).
-    Method("geodiff_no_goal_loss", "GeoDiff, lambda_g = 0 (no L_goal)", "geodiff.json", goal_observable="hidden",
+    # The recipe with L_goal as eq. 16 prints it (trained as geodiff before L_goal was charged only
+    # beyond the demo chunk's own end distance, goal_loss_reference="demo").
+    Method("geodiff_eq16", "GeoDiff, L_goal as eq. 16", EQ16_CONFIG, goal_observable="hidden"),
+    # Which physics term (eqs. 14-16) costs the shelf-place demo fit (geodiff_eq16: 4/10, w/o physics loss 10/10).
+    Method("geodiff_no_goal_loss", "GeoDiff, lambda_g = 0 (no L_goal)", EQ16_CONFIG, goal_observable="hidden",
            train_overrides={"lambda_goal": 0.0}),
-    Method("geodiff_no_cont_loss", "GeoDiff, lambda_s = 0 (no L_cont)", "geodiff.json", goal_observable="hidden",
+    Method("geodiff_no_cont_loss", "GeoDiff, lambda_s = 0 (no L_cont)", EQ16_CONFIG, goal_observable="hidden",
            train_overrides={"lambda_smooth": 0.0}),
     # Inference cost (issue 25, item 4): the same weights sampled with fewer DDIM steps.
     *(Method(f"geodiff_ddim{k}", f"GeoDiff, DDIM {k} steps", PRERECIPE_CONFIG, trained_as="geodiff_prerecipe",
              eval_overrides={"num_inference_steps": k}) for k in (4, 2)),
-    *(Method(f"geodiff_recipe_ddim{k}", f"GeoDiff (recipe), DDIM {k} steps", "geodiff.json", trained_as="geodiff",
+    *(Method(f"geodiff_recipe_ddim{k}", f"GeoDiff (L_goal as eq. 16), DDIM {k} steps", EQ16_CONFIG, trained_as="geodiff_eq16",
              goal_observable="hidden", eval_overrides={"num_inference_steps": k}) for k in (4, 2)),
 )
 

@@ -497,8 +497,8 @@ _RECIPE_SCREENING = ("geodiff_prerecipe", "geodiff_sample", "geodiff_ema", "geod
                      "geodiff_dp3cond", "geodiff_goal", "geodiff_ddim4", "geodiff_ddim2", "geodiff_goal_sample")
 _RECIPE_PHYSICS_TERMS = ("geodiff_no_goal_loss", "geodiff_no_cont_loss")
 _RECIPE_PICK_PLACE = ("geodiff_goal_blind", "dp3_goal_blind", "geodiff_recipe_ddim4", "geodiff_recipe_ddim2")
-_RECIPE_METHODS = (*_RECIPE_SCREENING, "geodiff", "dp3", *_RECIPE_PICK_PLACE, "wo_physics_loss", "wo_cluster",
-                   *_RECIPE_PHYSICS_TERMS)
+_RECIPE_METHODS = (*_RECIPE_SCREENING, "geodiff_eq16", "geodiff", "dp3", *_RECIPE_PICK_PLACE, "wo_physics_loss",
+                   "wo_cluster", *_RECIPE_PHYSICS_TERMS)
 
 # Trained and evaluated like table3's GeoDiff (10 demos, 2000 steps at batch 64, 20 held-out episodes
 # of 500 steps); 10 demo-layout episodes and the step-1000 checkpoint added.
@@ -519,7 +519,8 @@ RECIPE = TABLE3.replace(
                   "wo_physics_loss": ("shelf-place-v3", "hand-insert-v3"),
                   "wo_cluster": ("hand-insert-v3",),  # the other difference from DP3-style (fit 4/10 vs 9/10)
                   **{key: ("shelf-place-v3",) for key in _RECIPE_PHYSICS_TERMS}},
-    method_seeds={key: (0,) for key in _RECIPE_METHODS if key != "geodiff"},  # seed 1: GeoDiff on pick-place
+    # seed 1: GeoDiff on pick-place (and geodiff_eq16, the recipe's GeoDiff before L_goal's reference)
+    method_seeds={key: (0,) for key in _RECIPE_METHODS if key not in ("geodiff", "geodiff_eq16")},
     checkpoints=2,
     demo_episodes=10,
     convergence_tasks=None,

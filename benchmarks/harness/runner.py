@@ -73,6 +73,9 @@ LEGACY_TRACKER_FLAG = "--wandb.enable=false"
 # object, are not obstacles; 3: the gripper's boxes, the whole held object, the phase goal of
 # issue 26). EVAL_FORMAT_VERSION 3 / 4 are the same changes for every evaluation.
 OBSTACLE_MODEL_VERSION = 3
+# Policy fields added after runs were keyed, with the behaviour those runs trained with: a config
+# that spells one out hashes like a config written before the field existed (same run, same key).
+LEGACY_POLICY_DEFAULTS = {"goal_loss_reference": "none"}
 STAGES = ("data", "train", "eval", "report")
 
 
@@ -301,6 +304,13 @@ def policy_overrides(profile: Profile, method: Method, dataset: DatasetInfo) -> 
     return overrides
 
 
+def keyed_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A method's config as its training key hashes it: without the policy fields that equal
+    :data:`LEGACY_POLICY_DEFAULTS` (what runs keyed before those fields existed trained with)."""
+    policy = {k: v for k, v in config["policy"].items() if LEGACY_POLICY_DEFAULTS.get(k, object()) != v}
+    return {**config, "policy": policy}
+
+
 def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed: int, output: Path) -> TrainRun:
     steps = profile.train_steps(dataset.num_frames)
     args = [
@@ -335,7 +345,7 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
                 if not a.startswith(("--dataset.root=", "--config_path="))]
         if config_path is not None:
             kept.insert(0, f"--config_path={config_path}")
-        payload = {"version": TRAIN_FORMAT_VERSION, "args": kept, "config": method.config(),
+        payload = {"version": TRAIN_FORMAT_VERSION, "args": kept, "config": keyed_config(method.config()),
                    "dataset": dataset.meta.get("generation_signature")}
         if trains_with_obstacles:
             payload["obstacle_model"] = OBSTACLE_MODEL_VERSION
