@@ -32,6 +32,9 @@ from .test_policy import _batch
 BIN = Path(sys.executable).parent
 WORLD = 2
 GLOBAL_BATCH = 4
+# L_goal as eq. 16 prints it: positive on these random rows (the demo-referenced default can be 0 on
+# all four), so its data-parallel share is checked; the reference does not enter the averaging.
+CONFIG = dict(goal_loss_reference="none")
 
 
 def _rank_loss(rank: int, work: str, port: int) -> None:
@@ -42,7 +45,7 @@ def _rank_loss(rank: int, work: str, port: int) -> None:
     try:
         torch.set_num_threads(1)
         saved = torch.load(Path(work) / "inputs.pt", weights_only=False)
-        policy = GeodiffPolicy(make_config(), dataset_stats=make_stats())
+        policy = GeodiffPolicy(make_config(**CONFIG), dataset_stats=make_stats())
         policy.load_state_dict(saved["state"])
         rows = slice(rank * GLOBAL_BATCH // WORLD, (rank + 1) * GLOBAL_BATCH // WORLD)
         batch = {k: v[rows] for k, v in saved["batch"].items()}
@@ -74,7 +77,7 @@ def test_two_ranks_give_the_global_batch_loss_and_gradient(tmp_path):
     """Two gloo ranks, each with half of a batch of 4 (rank 1 seeded apart) -> the averaged loss,
     logged terms and gradients of one process on the whole batch (physics terms included), to
     float rounding."""
-    cfg = make_config()
+    cfg = make_config(**CONFIG)
     assert cfg.physics_loss_active
     torch.manual_seed(0)
     policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
