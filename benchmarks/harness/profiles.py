@@ -487,7 +487,11 @@ of evaluations); each run gets 20 held-out and 10 demo-layout episodes at the fi
                 # geodiff,dp3 --tasks shelf-place-v3,hand-insert-v3 --seeds 0 (DP3-style's pair);
                 # geodiff,wo_physics_loss,geodiff_recipe_ddim4,geodiff_recipe_ddim2 --train-jobs 3
                 #   (GeoDiff seed 1 on pick-place, w/o physics loss on shelf-place / hand-insert);
-                # geodiff_no_goal_loss,geodiff_no_cont_loss --tasks shelf-place-v3 --seeds 0
+                # geodiff_no_goal_loss,geodiff_no_cont_loss --tasks shelf-place-v3 --seeds 0;
+                # (these GeoDiff runs are geodiff_eq16 since L_goal's demo reference, a2b1f9a:)
+                # geodiff --seeds 0 --train-jobs 3 (the three tasks); then side by side, each in
+                #   its own --output with results/recipe's datasets linked: geodiff --tasks
+                #   pick-place-v3 --seeds 1; geodiff_goal_blind,dp3_goal_blind --tasks pick-place-v3 --seeds 0
 
 Three trainings side by side (``--train-jobs 3``) took 2205-2371 s each, the same wall time as a
 pair (a run uses ~0.75 CPU-s a step, so a pair leaves a quarter of the 2 cores idle).
