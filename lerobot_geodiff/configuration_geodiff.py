@@ -187,10 +187,8 @@ class GeodiffConfig(DiffusionConfig):
             printed (then L_cont ~ 1e-6 and does nothing; ``benchmarks/bench_loss_scales.py``).
         goal_loss_reference: ``"demo"``: L_goal (eq. 16) charges only the distance by which the
             predicted chunk ends farther from the goal than the demo chunk it reconstructs,
-            max(0, ||p_T - g|| - ||p*_T - g||)^2, so the term never pulls against L_recon (deviation
-            from eq. 16; trained on shelf-place with the printed form, the chunks end half as far
-            from c_target as the demos and the fit drops from 9/10 to 4/10 demo layouts);
-            ``"none"``: eq. 16 as printed, ||p_T - g||^2.
+            max(0, ||p_T - g|| - ||p*_T - g||)^2, so the term never pulls against L_recon (a
+            deviation from eq. 16, docs/method.md); ``"none"``: eq. 16 as printed, ||p_T - g||^2.
 
     Ablations (Fig. 5, Table IV):
         use_pointcloud: ``False`` is the paper's "proprio-only" (no P, no clusters).
