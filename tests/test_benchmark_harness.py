@@ -626,6 +626,12 @@ def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_p
     final = plan_train_run(recipe, METHODS["geodiff"], dataset, 0, tmp_path).command
     assert not any(a.startswith("--policy.scheduler_warmup_steps=") for a in final)
     assert "--policy.scheduler_warmup_steps=30" in base
+    no_label = plan_train_run(recipe, METHODS["geodiff_no_task_label"], dataset, 0, tmp_path).command
+    assert sorted(set(no_label) - set(final) - {a for a in no_label if a.startswith("--output_dir=")}) == [
+        "--policy.use_task_label=false"]
+    assert recipe.seeds_for("hand-insert-v3", "geodiff") == (0, 1)
+    assert recipe.seeds_for("hand-insert-v3", "geodiff_no_task_label") == (0,)
+    assert not recipe.runs_on("geodiff_no_task_label", "pick-place-v3")
     assert [METHODS["geodiff"].recording_for(t) for t in ("pick-place-v3", "shelf-place-v3")] == ["cloud-goal", "cloud"]
     assert METHODS["geodiff_goal_blind"].recording_for("pick-place-v3") == "cloud"
     with pytest.raises(ValueError, match="goal_observable"):

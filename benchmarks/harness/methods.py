@@ -172,6 +172,9 @@ RECIPE_LEVERS = (
            train_overrides={"lambda_goal": 0.0}),
     Method("geodiff_no_cont_loss", "GeoDiff, lambda_s = 0 (no L_cont)", EQ16_CONFIG, goal_observable="hidden",
            train_overrides={"lambda_smooth": 0.0}),
+    # The one GeoDiff part no hand-insert run had removed (fit 3-5/10 with each other part off, DP3-style 9/10).
+    Method("geodiff_no_task_label", "GeoDiff, no task label l", "geodiff.json", goal_observable="hidden",
+           train_overrides={"use_task_label": False}),
     # Inference cost (issue 25, item 4): the same weights sampled with fewer DDIM steps.
     *(Method(f"geodiff_ddim{k}", f"GeoDiff, DDIM {k} steps", PRERECIPE_CONFIG, trained_as="geodiff_prerecipe",
              eval_overrides={"num_inference_steps": k}) for k in (4, 2)),

@@ -491,7 +491,9 @@ of evaluations); each run gets 20 held-out and 10 demo-layout episodes at the fi
                 # (these GeoDiff runs are geodiff_eq16 since L_goal's demo reference, a2b1f9a:)
                 # geodiff --seeds 0 --train-jobs 3 (the three tasks); then side by side, each in
                 #   its own --output with results/recipe's datasets linked: geodiff --tasks
-                #   pick-place-v3 --seeds 1; geodiff_goal_blind,dp3_goal_blind --tasks pick-place-v3 --seeds 0
+                #   pick-place-v3 --seeds 1; geodiff_goal_blind,dp3_goal_blind --tasks pick-place-v3 --seeds 0;
+                #   wo_cluster --tasks hand-insert-v3 --seeds 0; then side by side geodiff --tasks hand-insert-v3
+                #   --seeds 1 and geodiff_no_task_label (its own --output each)
 
 Three trainings side by side (``--train-jobs 3``) took 2205-2371 s each, the same wall time as a
 pair (a run uses ~0.75 CPU-s a step, so a pair leaves a quarter of the 2 cores idle).
@@ -502,7 +504,7 @@ _RECIPE_SCREENING = ("geodiff_prerecipe", "geodiff_sample", "geodiff_ema", "geod
 _RECIPE_PHYSICS_TERMS = ("geodiff_no_goal_loss", "geodiff_no_cont_loss")
 _RECIPE_PICK_PLACE = ("geodiff_goal_blind", "dp3_goal_blind", "geodiff_recipe_ddim4", "geodiff_recipe_ddim2")
 _RECIPE_METHODS = (*_RECIPE_SCREENING, "geodiff_eq16", "geodiff", "dp3", *_RECIPE_PICK_PLACE, "wo_physics_loss",
-                   "wo_cluster", *_RECIPE_PHYSICS_TERMS)
+                   "wo_cluster", "geodiff_no_task_label", *_RECIPE_PHYSICS_TERMS)
 
 # Trained and evaluated like table3's GeoDiff (10 demos, 2000 steps at batch 64, 20 held-out episodes
 # of 500 steps); 10 demo-layout episodes and the step-1000 checkpoint added.
@@ -511,19 +513,21 @@ RECIPE = TABLE3.replace(
     label=(
         "recipe (issue 25: GeoDiff's recipe levers screened one at a time on pick-place, then the final recipe on "
         "pick-place, shelf-place and hand-insert, GeoDiff and DP3-style; 10 demos, 2000 steps at batch 64, seed 0 "
-        "(GeoDiff on pick-place: 0, 1); 20 held-out + 10 demo-layout episodes at the final checkpoint, 10 held-out at "
-        "step 1000) -- CPU scale"
+        "(GeoDiff on pick-place and hand-insert: 0, 1); 20 held-out + 10 demo-layout episodes at the final "
+        "checkpoint, 10 held-out at step 1000) -- CPU scale"
     ),
     tasks=("pick-place-v3", "shelf-place-v3", "hand-insert-v3"),
     methods=_RECIPE_METHODS,
-    task_seeds={"pick-place-v3": (0, 1)},
+    task_seeds={"pick-place-v3": (0, 1), "hand-insert-v3": (0, 1)},
     # The recipe without eqs. 12-17's physics terms where GeoDiff fits its demos worse than DP3-style
     # trained alike (shelf-place, hand-insert); table4 reuses these runs (same key).
     method_tasks={**{key: ("pick-place-v3",) for key in (*_RECIPE_SCREENING, *_RECIPE_PICK_PLACE)},
                   "wo_physics_loss": ("shelf-place-v3", "hand-insert-v3"),
-                  "wo_cluster": ("hand-insert-v3",),  # the other difference from DP3-style (fit 4/10 vs 9/10)
+                  # the other differences from DP3-style (fit 5/10 vs 9/10)
+                  **{key: ("hand-insert-v3",) for key in ("wo_cluster", "geodiff_no_task_label")},
                   **{key: ("shelf-place-v3",) for key in _RECIPE_PHYSICS_TERMS}},
-    # seed 1: GeoDiff on pick-place (and geodiff_eq16, the recipe's GeoDiff before L_goal's reference)
+    # seed 1: GeoDiff on pick-place (and geodiff_eq16, the recipe's GeoDiff before L_goal's reference);
+    # and GeoDiff on hand-insert (fit 5/10 at seed 0, DP3-style 9/10)
     method_seeds={key: (0,) for key in _RECIPE_METHODS if key not in ("geodiff", "geodiff_eq16")},
     checkpoints=2,
     demo_episodes=10,
