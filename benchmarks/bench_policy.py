@@ -7,8 +7,9 @@
 - ``select_action`` latency of one decision (a fresh action chunk: clustering, N candidates in one
   DDIM-10 pass, scoring) for N = 1 and N = 5, each with the eager U-Net and with the frozen
   TorchScript U-Net (``GeodiffConfig.frozen_inference_unet``, the default), the four variants
-  interleaved decision by decision so that machine load hits them alike. Target: N=5 under 1.5x
-  of N=1.
+  interleaved decision by decision so that machine load hits them alike; one batched pass, no
+  resampling (each resample, eq. 11's fallback when every candidate collides, adds one more).
+  Target: N=5 under 1.5x of N=1.
 
 - With ``--checkpoint``: a trained GeoDiff checkpoint rolled out on Meta-World layouts no demo used
   (``--task``, ``--seeds``) once per ``--inference-steps`` value (DDIM 10 / 4 / 2 on the same
@@ -166,7 +167,10 @@ def main() -> None:
 
     deciders = {}
     for n in (1, 5):
-        cfg = geodiff_config(args.points, num_candidates=n)
+        # No resampling: this untrained policy's candidates all collide with the scene, so with
+        # max_resamples=2 every N = 5 decision would run three batched passes instead of one (the
+        # --checkpoint mode times trained decisions with the configured resample rule).
+        cfg = geodiff_config(args.points, num_candidates=n, max_resamples=0)
         policy = GeodiffPolicy(cfg, dataset_stats=stats(args.points))
         policy.eval()
         pre, _ = make_geodiff_pre_post_processors(cfg, stats(args.points))
