@@ -276,6 +276,17 @@ def _will_decide(policy) -> bool:
     return True
 
 
+def _count_contact(info: dict[str, Any], key: str, bodies: Counter) -> int:
+    """1 when the env's ``info[key]`` flags a contact this step (adding its ``<key>_bodies``
+    "a>b;c>d" pairs to ``bodies``), else 0."""
+    if key not in info or not bool(np.asarray(info[key]).reshape(-1)[0]):
+        return 0
+    names = info.get(f"{key}_bodies")
+    if names is not None:
+        bodies.update(b for b in str(np.asarray(names).reshape(-1)[0]).split(";") if b)
+    return 1
+
+
 def _successes(info: dict, num_envs: int) -> list[bool]:
     """lerobot-eval's reading of success from a vector env's info."""
     if "final_info" in info:
@@ -345,6 +356,7 @@ def rollout_episode(
     success = False
     record: list[dict[str, Any]] = []
     contact_steps, contact_bodies = 0, Counter()
+    object_steps, object_bodies = 0, Counter()  # a carried object against a fixture
     reports_contacts = None
     step = 0
     done = False
@@ -391,11 +403,8 @@ def rollout_episode(
         reports_contacts = "robot_collision" in info if reports_contacts is None else reports_contacts
         rewards.append(float(np.asarray(reward)[0]))
         success = success or bool(_successes(info, 1)[0])
-        if "robot_collision" in info and bool(np.asarray(info["robot_collision"]).reshape(-1)[0]):
-            contact_steps += 1
-            bodies = info.get("robot_collision_bodies")
-            if bodies is not None:
-                contact_bodies.update(b for b in str(np.asarray(bodies).reshape(-1)[0]).split(";") if b)
+        contact_steps += _count_contact(info, "robot_collision", contact_bodies)
+        object_steps += _count_contact(info, "object_collision", object_bodies)
         agent_pos = np.asarray(observation["agent_pos"], dtype=np.float64)[0]
         chunks[-1].path.append(agent_pos[:3].copy())
         if opening_index is not None:
@@ -436,6 +445,10 @@ def rollout_episode(
         "contact_collided": (contact_steps > 0) if reports_contacts else None,
         "contact_steps": contact_steps if reports_contacts else None,
         "contact_bodies": dict(contact_bodies),
+        # The carried object against a fixture (block into shelf): its own column, not a robot contact.
+        "object_contact_collided": (object_steps > 0) if reports_contacts else None,
+        "object_contact_steps": object_steps if reports_contacts else None,
+        "object_contact_bodies": dict(object_bodies),
         "chunks_checked": len(clearances),
         "min_clearance": float(np.min(clearances)) if clearances else None,
         "decision_ms": [1000 * c.decision_s for c in chunks],
@@ -593,6 +606,10 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     collided = sum(bool(e["collided"]) for e in episodes if e.get("chunks_checked"))
     contact_known = [e for e in episodes if e.get("contact_collided") is not None]
     contact_collided = sum(bool(e["contact_collided"]) for e in contact_known)
+    object_known = [e for e in episodes if e.get("object_contact_collided") is not None]
+    object_collided = sum(bool(e["object_contact_collided"]) for e in object_known)
+    both_known = [e for e in contact_known if e.get("chunks_checked")]
+    agree = sum(bool(e["collided"]) == bool(e["contact_collided"]) for e in both_known)
     checked = sum(1 for e in episodes if e.get("chunks_checked"))
     smooth = [e["smoothness"] for e in episodes if e.get("smoothness") is not None]
     decision_ms = [t for e in episodes for t in e.get("decision_ms", [])]
@@ -611,6 +628,12 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "contact_collision_rate": contact_collided / len(contact_known) if contact_known else None,
         "contact_collision_ci95": list(wilson_interval(contact_collided, len(contact_known))),
         "contact_bodies": dict(sum((Counter(e.get("contact_bodies") or {}) for e in episodes), Counter())),
+        # None where no episode recorded it (records written before the column existed).
+        "object_contact_collision_rate": object_collided / len(object_known) if object_known else None,
+        "object_contact_collision_ci95": list(wilson_interval(object_collided, len(object_known))),
+        "object_contact_bodies": dict(sum((Counter(e.get("object_contact_bodies") or {}) for e in episodes), Counter())),
+        # Share of episodes where the model-based verdict (eq. 10 on the cloud) equals the contact one.
+        "verdict_agreement": agree / len(both_known) if both_known else None,
         "colliding_chunk_share": colliding_chunks / chunks if chunks else None,
         "decision_ms_mean": float(np.mean(decision_ms)) if decision_ms else None,
         "decision_ms_median": float(np.median(decision_ms)) if decision_ms else None,

@@ -89,6 +89,31 @@ def test_summarize_aggregates_episodes():
     assert s["colliding_chunk_share"] == pytest.approx(0.2)
     assert s["smoothness"] == pytest.approx(0.6) and s["decision_ms_mean"] == pytest.approx(20.0)
     assert s["success_ci95"] == pytest.approx(list(wilson_interval(1, 2)))
+    # Records made before the contact columns existed leave them empty, never 0.
+    assert s["contact_collision_rate"] is None and s["object_contact_collision_rate"] is None
+    assert s["verdict_agreement"] is None
+    eps[0].update(contact_collided=False, object_contact_collided=True, object_contact_bodies={"puck>shelf": 3})
+    eps[1].update(contact_collided=False, object_contact_collided=False, object_contact_bodies={})
+    s = summarize(eps)
+    assert s["contact_collision_rate"] == 0.0 and s["object_contact_collision_rate"] == 0.5
+    assert s["verdict_agreement"] == 0.5  # episode 2: the model says collided, the simulator does not
+    assert s["object_contact_bodies"] == {"puck>shelf": 3}
+
+
+def test_rollout_counts_robot_and_carried_object_contacts_apart():
+    """The vector env's per-step info (arrays of one) -> a robot-contact count and a carried-object
+    count, each with its "a>b" pairs."""
+    from collections import Counter
+
+    from lerobot_geodiff.evaluation import _count_contact
+
+    robot, carried = Counter(), Counter()
+    info = {"robot_collision": np.array([True]), "robot_collision_bodies": np.array(["leftpad>shelf;rightpad>shelf"]),
+            "object_collision": np.array([False]), "object_collision_bodies": np.array([""])}
+    assert _count_contact(info, "robot_collision", robot) == 1 and _count_contact(info, "object_collision", carried) == 0
+    info = {"object_collision": np.array([True]), "object_collision_bodies": np.array(["objGeom>shelf"])}
+    assert _count_contact(info, "object_collision", carried) == 1 and _count_contact(info, "robot_collision", robot) == 0
+    assert robot == {"leftpad>shelf": 1, "rightpad>shelf": 1} and carried == {"objGeom>shelf": 1}
 
 
 def test_method_configs_match_their_definitions():

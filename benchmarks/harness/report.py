@@ -418,8 +418,9 @@ def render_markdown(res: dict[str, Any]) -> str:
     physics = [m for m in PHYSICS_METHODS if m in results]
     if len(physics) > 1:
         lines += ["## The physics half: selection, loss and guidance on and off (Table IV layout)", "",
-                  "| Task | Method | held-out SR | S | CR % contact | CR % model | ms/decision | paper S (w/o / ours) "
-                  "| paper CR % (w/o / ours) | expert-demo S |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| Task | Method | held-out SR | S | CR % contact | CR % model | verdicts agree % | CR % carried object "
+                  "| ms/decision | paper S (w/o / ours) | paper CR % (w/o / ours) | expert-demo S |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for t in tasks:
             p = paper.TABLE_IV.get(t)
             ps = f"{p['S'][0]} / {p['S'][1]}" if p else "-"
@@ -433,24 +434,29 @@ def render_markdown(res: dict[str, Any]) -> str:
                 lines.append(
                     f"| {_short_task(t) if first else ''} | {label[m]} | {_cell(results, m, t)} | {_num(h['smoothness'])} | "
                     f"{_pct(h.get('contact_collision_rate'), 0)}{_ci(h.get('contact_collision_ci95')) if h.get('contact_collision_rate') is not None else ''} | "
-                    f"{_pct(h['collision_rate'], 0)}{_ci(h['collision_ci95'])} | {_num(h['decision_ms_mean'], 0)} | "
+                    f"{_pct(h['collision_rate'], 0)}{_ci(h['collision_ci95'])} | {_pct(h.get('verdict_agreement'), 0)} | "
+                    f"{_pct(h.get('object_contact_collision_rate'), 0)} | {_num(h['decision_ms_mean'], 0)} | "
                     f"{ps if first else ''} | {pc if first else ''} | {_num(expert) if first else ''} |")
         lines += ["", "w/o physics selection = GeoDiff's checkpoint with use_physics_selection=false (N = 1); "
                   "w/o physics loss = trained with use_physics_loss=false, selection on; + guidance = GeoDiff's checkpoint "
-                  "with guidance_scale > 0. Paper 'w/o' is without physics-aware evaluation.", ""]
-        bodies = {}
-        for m in physics:
-            for t in tasks:
-                h = results.get(m, {}).get(t, {}).get("heldout") or {}
-                for name, count in (h.get("contact_bodies") or {}).items():
-                    bodies.setdefault(t, {}).setdefault(name, 0)
-                    bodies[t][name] += count
-        if bodies:
-            lines += ["What the robot hit (robot body > other body: colliding steps, all variants pooled):", ""]
-            for t, counts in bodies.items():
-                top = sorted(counts.items(), key=lambda kv: -kv[1])[:6]
-                lines.append(f"- {_short_task(t)}: " + ", ".join(f"{k} ({v})" for k, v in top))
-            lines.append("")
+                  "with guidance_scale > 0. Paper 'w/o' is without physics-aware evaluation. Verdicts agree = episodes whose "
+                  "model-based verdict (eq. 10 on the cloud) equals the contact one; CR % carried object = episodes where the "
+                  "object in the gripper touched a fixture (not a robot contact; '-' in records made before the column).", ""]
+        for key, title in (("contact_bodies", "What the robot hit (robot body > other body"),
+                           ("object_contact_bodies", "What the carried object hit (object > fixture")):
+            bodies = {}
+            for m in physics:
+                for t in tasks:
+                    h = results.get(m, {}).get(t, {}).get("heldout") or {}
+                    for name, count in (h.get(key) or {}).items():
+                        bodies.setdefault(t, {}).setdefault(name, 0)
+                        bodies[t][name] += count
+            if bodies:
+                lines += [f"{title}: colliding steps, all variants pooled):", ""]
+                for t, counts in bodies.items():
+                    top = sorted(counts.items(), key=lambda kv: -kv[1])[:6]
+                    lines.append(f"- {_short_task(t)}: " + ", ".join(f"{k} ({v})" for k, v in top))
+                lines.append("")
 
     # Fig. 5
     abl = [m for m in ABLATION_METHODS if m in results]
