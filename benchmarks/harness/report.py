@@ -44,11 +44,16 @@ PROTOCOL = {
     "MuJoCo contact with a geom other than the task's manipulated object(s) (bodies with a joint) and the surface they "
     "rest on at reset (lerobot_geodiff.envs.robot_body.ContactMonitor; a metric, it reads the simulator); share of "
     "colliding episodes with a Wilson 95% interval, for every method.",
-    "collision": "model CR (second column): an episode collides when any executed chunk path point (hand and grasp "
-    "point, after its decision) has D(p) < epsilon (eq. 10, epsilon = 5 mm) for the point-cloud SDF (1 cm spheres) of "
-    "the decision-time cloud with the robot's own points (the env's self-filter) and the perceived target region "
-    "(+2 cm) removed -- GeoDiff's own obstacle model (geometry.obstacle_mask), computed by the evaluator for every "
-    "method; it sees only what the camera sees. 'colliding chunks' = share of decisions whose executed chunk collides.",
+    "collision": "model CR (second column): an episode collides when, at any executed step of a chunk, GeoDiff's "
+    "collision body (Meta-World: the hand, claws, pads and fingers as boxes in the hand frame, opened by the gripper "
+    "channel; Adroit: the hand's FK sites) comes within epsilon (eq. 10, 5 mm) of the point-cloud SDF (1 cm spheres) "
+    "of the decision-time cloud with the robot's own points (the env's self-filter) and the perceived or held target "
+    "removed -- GeoDiff's own obstacle model (geometry.obstacle_mask), computed by the evaluator for every method; it "
+    "sees only what the camera sees. 'colliding chunks' = share of decisions whose executed chunk collides; 'verdicts "
+    "agree' = share of episodes where this verdict equals the contact one.",
+    "collision_carried_object": "CR % carried object: an episode counts when, at any simulator substep, the "
+    "manipulated object, while a robot geom touches it, touches a fixture other than a reset support (block into "
+    "shelf) -- its own column, not a robot contact (ContactMonitor.object_hits).",
     "time_per_decision": "wall ms from the raw observation to the env action (env/policy pre- and postprocessors, "
     "select_action) on steps that sample a new chunk; ms/step averages every step. Machine- and load-dependent.",
     "rollout": "lerobot_geodiff.evaluation.evaluate_checkpoint: lerobot-eval's rollout loop (make_env, make_policy, "
