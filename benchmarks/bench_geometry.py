@@ -74,7 +74,7 @@ def synthetic_cloud(rng: np.random.Generator, num_points: int = 512) -> tuple[np
 
 def collect_episodes(tasks: list[str], seeds: list[int], every: int, max_steps: int):
     """(cloud, agent_pos, robot mask, object) frames of scripted episodes, per task."""
-    from lerobot.envs.metaworld import TASK_POLICY_MAPPING
+    from lerobot.sim.integrations.metaworld import TASK_POLICY_MAPPING
 
     from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnv
 
