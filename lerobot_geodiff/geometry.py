@@ -923,6 +923,39 @@ BOX_DISTANCE_POINTS = 64
 IN_HAND_DISTANCE = 0.03
 HELD_RADIAL_GAP = 0.015
 
+# The target's support (:func:`target_support_mask`): the lowest non-robot level within
+# SUPPORT_REACH (m) of the target's horizontal extent, when it lies >= SUPPORT_MIN_DROP (m) below
+# c_target and no more than SUPPORT_GAP (m) below the target's extent (radius), and every point
+# within SUPPORT_TOLERANCE (m) above it. SUPPORT_REACH is the open claws' half span about the hand
+# (gripper_model: 0.05 m offset + 3 mm half thickness) rounded up: as far from the target as a
+# grasp's fingertips go; SUPPORT_GAP keeps a wall reaching far below a held object an obstacle.
+SUPPORT_REACH = 0.06
+SUPPORT_TOLERANCE = 0.005
+SUPPORT_MIN_DROP = 0.01
+SUPPORT_GAP = 0.02
+
+
+def target_support_mask(
+    points: torch.Tensor, candidates: torch.Tensor, target_centroid: torch.Tensor, target_radius: torch.Tensor,
+    target_margin: float, reach: float = SUPPORT_REACH, tolerance: float = SUPPORT_TOLERANCE,
+    min_drop: float = SUPPORT_MIN_DROP, gap: float = SUPPORT_GAP,
+) -> torch.Tensor:
+    """(B, P) bool: the surface the target rests on (or is set down on) under it: of the
+    ``candidates`` (B, P) bool (finite, not the robot's), those within ``target_radius + target_margin
+    + reach`` of c_target (B, 3) horizontally and within ``tolerance`` above the lowest of them,
+    where that level lies between ``min_drop`` below c_target and ``gap`` below its extent
+    (c_target z - ``target_radius`` (B,)); none elsewhere.
+
+    A grasp's fingertips reach that surface (pick-out-of-hole: the hole's floor at z = 0, 2.5-4.6 cm
+    from the puck on it); the contact metric allows the same contacts (``ContactMonitor``'s
+    supports). Walls above the level stay obstacles."""
+    horizontal = torch.linalg.vector_norm(points[..., :2] - target_centroid.unsqueeze(1)[..., :2], dim=-1)
+    near = candidates & (horizontal <= (target_radius + target_margin + reach).unsqueeze(1))
+    height = points[..., 2]
+    level = torch.where(near, height, torch.full_like(height, torch.inf)).amin(dim=1)  # (B,)
+    below = (level <= target_centroid[:, 2] - min_drop) & (level >= target_centroid[:, 2] - target_radius - gap)
+    return near & (height <= (level + tolerance).unsqueeze(1)) & below.unsqueeze(1)
+
 
 def in_hand(target_centroid: torch.Tensor, grasp_point: torch.Tensor, distance: float = IN_HAND_DISTANCE) -> torch.Tensor:
     """(B,) bool: the target is held or touched, ||c_target - grasp point|| <= ``distance`` (B, 3) each.
@@ -993,6 +1026,7 @@ def obstacle_mask(
     ee_radius: float = 0.0,
     grasp_offset: tuple[float, float, float] | torch.Tensor | None = None,
     held_radius: float | None = None,
+    support_reach: float = SUPPORT_REACH,
 ) -> torch.Tensor:
     """(B, P) bool, True = obstacle point: the one obstacle model of selection (eq. 10), the
     collision loss (eq. 17) and the evaluator's model-based collision rate.
@@ -1010,6 +1044,8 @@ def obstacle_mask(
       holds for the fallbacks too (``target_valid`` = 0, radius 0): a grasp-point target marks
       the object held or touched between the fingertips (it left the clusters with the gripper),
       which the candidates all start in; a nearest-point target is the point approached.
+    - the target's support (:func:`target_support_mask`, ``support_reach > 0``): the lowest
+      surface under it within the open gripper's reach, the floor a grasp's fingertips touch;
     - the held or touched object, whole: when c_target lies within :data:`IN_HAND_DISTANCE` (3 cm)
       of the grasp point ``ee_position + grasp_offset`` (default ``GeometryParams().grasp_offset``),
       the non-robot points within ``held_radius`` (default ``GeometryParams().max_target_radius``,
@@ -1033,19 +1069,22 @@ def obstacle_mask(
     ):
         if tuple(value.shape) != shape:
             raise ValueError(f"{name} must have shape {shape}, got {tuple(value.shape)}")
-    obstacle = torch.isfinite(points).all(dim=-1)
-    to_target = torch.linalg.vector_norm(points - target_centroid.unsqueeze(1), dim=-1)
-    in_target = to_target <= (target_radius + target_margin).unsqueeze(1)
-    obstacle = obstacle & ~in_target
+    scene = torch.isfinite(points).all(dim=-1)  # finite and, below, not the robot's
     if robot_mask is not None:
         if tuple(robot_mask.shape) != tuple(points.shape[:2]):
             raise ValueError(f"robot_mask must have shape {tuple(points.shape[:2])}, got {tuple(robot_mask.shape)}")
-        obstacle = obstacle & ~(robot_mask.to(points.device) > 0.5)
+        scene = scene & ~(robot_mask.to(points.device) > 0.5)
     elif ee_position is not None and ee_radius > 0:
         if tuple(ee_position.shape) != (batch, 3):
             raise ValueError(f"ee_position must have shape {(batch, 3)}, got {tuple(ee_position.shape)}")
         near_gripper = torch.linalg.vector_norm(points - ee_position.unsqueeze(1), dim=-1) <= ee_radius
-        obstacle = obstacle & ~near_gripper
+        scene = scene & ~near_gripper
+    to_target = torch.linalg.vector_norm(points - target_centroid.unsqueeze(1), dim=-1)
+    in_target = to_target <= (target_radius + target_margin).unsqueeze(1)
+    obstacle = scene & ~in_target
+    if support_reach > 0:
+        obstacle = obstacle & ~target_support_mask(points, scene, target_centroid.to(points.dtype),
+                                                   target_radius.to(points.dtype), target_margin, support_reach)
     if ee_position is not None:
         if tuple(ee_position.shape) != (batch, 3):
             raise ValueError(f"ee_position must have shape {(batch, 3)}, got {tuple(ee_position.shape)}")

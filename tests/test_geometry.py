@@ -373,6 +373,44 @@ def test_obstacle_mask_removes_robot_target_and_non_finite():
         obstacle_mask(points, target, radius, target_margin=0.02, robot_mask=robot[:, :3])
 
 
+def test_the_floor_a_target_rests_on_is_not_an_obstacle_a_wall_beside_it_is():
+    """A puck in a hole (pick-out-of-hole): the hole's floor 5 cm beside it, under the open claws,
+    is its support, free; a wall point above that level, a floor point beyond the gripper's reach
+    and the robot's own lower fingertip stay what they were. A target level with the lowest points
+    has no support below it."""
+    target, radius = torch.tensor([[0.0, 0.75, 0.03]]), torch.tensor([0.02])
+    points = torch.tensor([[
+        [0.0, 0.80, 0.0],  # the floor under the left claw (5 cm)
+        [0.03, 0.72, 0.003],  # the floor, 3 mm up (within the tolerance)
+        [0.0, 0.80, 0.03],  # a wall beside the fingers, 3 cm above the floor
+        [0.0, 0.87, 0.0],  # the floor 12 cm away: beyond target radius + margin + reach (0.10)
+        [0.0, 0.70, -0.01],  # a fingertip, lower still, on the robot
+    ]])
+    robot = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0]])
+    mask = obstacle_mask(points, target, radius, target_margin=0.02, robot_mask=robot)
+    assert mask.tolist() == [[False, False, True, True, False]]
+    off = obstacle_mask(points, target, radius, target_margin=0.02, robot_mask=robot, support_reach=0.0)
+    assert off.tolist() == [[True, True, True, True, False]]
+    level = obstacle_mask(points, torch.tensor([[0.0, 0.75, 0.005]]), torch.zeros(1), target_margin=0.0,
+                          robot_mask=robot)
+    assert level.tolist() == [[True, True, True, True, False]]  # 5 mm above the floor: no drop to it
+    held = obstacle_mask(points, torch.tensor([[0.0, 0.75, 0.08]]), torch.zeros(1), target_margin=0.02,
+                         robot_mask=robot)
+    assert held.tolist() == [[True, True, True, True, False]]  # 8 cm above the floor: not resting on it
+    # The evaluator's criterion on a grasp whose claw tips reach the floor: no collision.
+    from lerobot_geodiff.evaluation import CollisionCriterion
+
+    puck = np.array([[0.0, 0.75, 0.03], [0.01, 0.75, 0.025], [-0.01, 0.75, 0.025], [0.0, 0.76, 0.025]])
+    floor = np.array([[0.0, 0.75 + side * 0.056, 0.0] for side in (-1, 1)])  # under each claw, 3 mm off it
+    cloud, hand = np.concatenate([puck, floor]), np.array([[0.0, 0.75, 0.06], [0.0, 0.75, 0.046]])
+    field = CollisionCriterion().obstacle_field(cloud, hand[0], np.zeros(len(cloud)), 1.0)
+    assert field["target_valid"] and np.linalg.norm(field["target"] - puck.mean(0)) < 0.005
+    assert not field["obstacle_mask"].any()
+    assert not CollisionCriterion().check(cloud, hand[0], hand, np.zeros(len(cloud)), 1.0)[0]
+    wall = np.concatenate([cloud, [[0.0, 0.812, 0.06]]])  # a wall point 9 mm beside the claw, above the floor
+    assert CollisionCriterion().check(wall, hand[0], hand, np.zeros(len(wall)), 1.0)[0]
+
+
 def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
     """Two non-robot points between closed fingertips form no cluster, so the target is the grasp
     point (rule "held": target_valid = 0, radius 0). They are the held object, not an obstacle;
