@@ -89,7 +89,8 @@ class Profile:
         policy_overrides: ``--policy.*`` for every method; ``type_overrides``: per policy type.
         method_tasks: method -> the only tasks it runs on (methods not named run on every task).
         task_seeds: task -> its training seeds (tasks not named use ``train_seeds``).
-        method_seeds: method -> the only seeds it trains with (of its task's; methods not named: all).
+        method_seeds: method -> the only seeds it trains with (of its task's; methods not named: all),
+            or a task -> seeds mapping (tasks not named in it: all of the task's).
         sizing: how the profile was sized (measurements and arithmetic), copied into results.json.
     """
 
@@ -124,7 +125,7 @@ class Profile:
     type_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     method_tasks: dict[str, tuple[str, ...]] = field(default_factory=dict)
     task_seeds: dict[str, tuple[int, ...]] = field(default_factory=dict)
-    method_seeds: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    method_seeds: dict[str, tuple[int, ...] | dict[str, tuple[int, ...]]] = field(default_factory=dict)
     sizing: str = ""
 
     def __post_init__(self):
@@ -145,9 +146,10 @@ class Profile:
         """Training seeds of ``task``: ``task_seeds[task]`` when given, else ``train_seeds``; for
         ``method``, only those also in ``method_seeds[method]`` when it is named there."""
         seeds = tuple(self.task_seeds.get(task, self.train_seeds))
-        if method in self.method_seeds:
-            seeds = tuple(s for s in seeds if s in self.method_seeds[method])
-        return seeds
+        allowed = self.method_seeds.get(method, seeds)
+        if isinstance(allowed, dict):
+            allowed = allowed.get(task, seeds)
+        return tuple(s for s in seeds if s in allowed)
 
     def runs_on(self, method: str, task: str) -> bool:
         """Whether ``method`` runs on ``task`` (``method_tasks`` restricts a method to some tasks)."""
@@ -528,7 +530,8 @@ RECIPE = TABLE3.replace(
                   **{key: ("shelf-place-v3",) for key in _RECIPE_PHYSICS_TERMS}},
     # seed 1: GeoDiff on pick-place (and geodiff_eq16, the recipe's GeoDiff before L_goal's reference);
     # and GeoDiff on hand-insert (fit 5/10 at seed 0, DP3-style 9/10)
-    method_seeds={key: (0,) for key in _RECIPE_METHODS if key not in ("geodiff", "geodiff_eq16")},
+    method_seeds={**{key: (0,) for key in _RECIPE_METHODS if key not in ("geodiff", "geodiff_eq16")},
+                  "geodiff_eq16": {"hand-insert-v3": (0,)}},
     checkpoints=2,
     demo_episodes=10,
     convergence_tasks=None,
