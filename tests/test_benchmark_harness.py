@@ -658,6 +658,7 @@ def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_p
     assert recipe.seeds_for("hand-insert-v3", "geodiff_no_task_label") == (0,)
     assert recipe.seeds_for("hand-insert-v3", "geodiff_eq16") == (0,)  # a per-task restriction
     assert recipe.seeds_for("pick-place-v3", "geodiff_eq16") == (0, 1)
+    assert (recipe.seeds_for("hand-insert-v3", "dp3"), recipe.seeds_for("pick-place-v3", "dp3")) == ((0, 1), (0,))
     assert not recipe.runs_on("geodiff_no_task_label", "pick-place-v3")
     assert [METHODS["geodiff"].recording_for(t) for t in ("pick-place-v3", "shelf-place-v3")] == ["cloud-goal", "cloud"]
     assert METHODS["geodiff_goal_blind"].recording_for("pick-place-v3") == "cloud"

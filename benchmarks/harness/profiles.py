@@ -495,7 +495,7 @@ of evaluations); each run gets 20 held-out and 10 demo-layout episodes at the fi
                 #   its own --output with results/recipe's datasets linked: geodiff --tasks
                 #   pick-place-v3 --seeds 1; geodiff_goal_blind,dp3_goal_blind --tasks pick-place-v3 --seeds 0;
                 #   wo_cluster --tasks hand-insert-v3 --seeds 0; then side by side geodiff --tasks hand-insert-v3
-                #   --seeds 1 and geodiff_no_task_label (its own --output each)
+                #   --seeds 1 and geodiff_no_task_label; dp3 --tasks hand-insert-v3 --seeds 1
 
 Three trainings side by side (``--train-jobs 3``) took 2205-2371 s each, the same wall time as a
 pair (a run uses ~0.75 CPU-s a step, so a pair leaves a quarter of the 2 cores idle).
@@ -515,8 +515,8 @@ RECIPE = TABLE3.replace(
     label=(
         "recipe (issue 25: GeoDiff's recipe levers screened one at a time on pick-place, then the final recipe on "
         "pick-place, shelf-place and hand-insert, GeoDiff and DP3-style; 10 demos, 2000 steps at batch 64, seed 0 "
-        "(GeoDiff on pick-place and hand-insert: 0, 1); 20 held-out + 10 demo-layout episodes at the final "
-        "checkpoint, 10 held-out at step 1000) -- CPU scale"
+        "(GeoDiff on pick-place; GeoDiff, DP3-style on hand-insert: 0, 1); 20 held-out + 10 demo-layout episodes "
+        "at the final checkpoint, 10 held-out at step 1000) -- CPU scale"
     ),
     tasks=("pick-place-v3", "shelf-place-v3", "hand-insert-v3"),
     methods=_RECIPE_METHODS,
@@ -529,9 +529,9 @@ RECIPE = TABLE3.replace(
                   **{key: ("hand-insert-v3",) for key in ("wo_cluster", "geodiff_no_task_label")},
                   **{key: ("shelf-place-v3",) for key in _RECIPE_PHYSICS_TERMS}},
     # seed 1: GeoDiff on pick-place (and geodiff_eq16, the recipe's GeoDiff before L_goal's reference);
-    # and GeoDiff on hand-insert (fit 5/10 at seed 0, DP3-style 9/10)
+    # and GeoDiff and DP3-style on hand-insert (fits 5/10 and 9/10 at seed 0)
     method_seeds={**{key: (0,) for key in _RECIPE_METHODS if key not in ("geodiff", "geodiff_eq16")},
-                  "geodiff_eq16": {"hand-insert-v3": (0,)}},
+                  "geodiff_eq16": {"hand-insert-v3": (0,)}, "dp3": {"pick-place-v3": (0,)}},
     checkpoints=2,
     demo_episodes=10,
     convergence_tasks=None,
