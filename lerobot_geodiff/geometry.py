@@ -946,9 +946,9 @@ def target_support_mask(
     where that level lies between ``min_drop`` below c_target and ``gap`` below its extent
     (c_target z - ``target_radius`` (B,)); none elsewhere.
 
-    A grasp's fingertips reach that surface (pick-out-of-hole: the hole's floor at z = 0, 2.5-4.6 cm
-    from the puck on it); the contact metric allows the same contacts (``ContactMonitor``'s
-    supports). Walls above the level stay obstacles."""
+    A grasp's fingertips reach that surface (a hole's floor around the object in it); the contact
+    metric allows the same contacts (``ContactMonitor``'s supports). Walls above the level stay
+    obstacles."""
     horizontal = torch.linalg.vector_norm(points[..., :2] - target_centroid.unsqueeze(1)[..., :2], dim=-1)
     near = candidates & (horizontal <= (target_radius + target_margin + reach).unsqueeze(1))
     height = points[..., 2]
