@@ -57,7 +57,10 @@ from torch import Tensor, nn
 
 from lerobot_geodiff.envs.adroit_pc import FINGERTIP_SITES, PALM_SITE, TASKS, make_adroit_simulator, normalize_task_name
 
-__all__ = ["AdroitForwardKinematics", "FINGERTIP_SITES", "PALM_SITE"]
+__all__ = ["AdroitForwardKinematics", "COLLISION_SITES", "FINGERTIP_SITES", "PALM_SITE"]
+
+# The hand's collision body for eqs. 10 / 17 and the evaluator's model-based rate: palm and fingertips.
+COLLISION_SITES = (PALM_SITE, *FINGERTIP_SITES)
 
 
 def _quat_to_matrix(quat: np.ndarray) -> np.ndarray:

@@ -154,6 +154,17 @@ def expert_chunk_smoothness(
 # Collision criterion (eq. 10 on executed paths)
 
 
+CRITERION_BODIES = ("sawyer_gripper", "grasp_points", "fk_sites")
+
+
+@functools.lru_cache(maxsize=4)
+def _hand_kinematics(task: str):
+    """Adroit's palm and fingertip FK (the policy's ``collision_kinematics``), built once per task."""
+    from lerobot_geodiff.adroit_kinematics import COLLISION_SITES, AdroitForwardKinematics
+
+    return AdroitForwardKinematics(task, sites=COLLISION_SITES)
+
+
 @dataclass(frozen=True)
 class CollisionCriterion:
     """Model-based collision check: eq. 10 against the point-cloud SDF of a decision-time cloud,
@@ -170,10 +181,14 @@ class CollisionCriterion:
         grasp_offset: end-effector -> grasp point (m); the target counts as held within
             ``hold_distance`` of the grasp point (then its whole object is no obstacle).
         geometry_params: clustering that finds the target (the dataset's).
-        collision_body: what is checked along the executed path, as ``GeodiffConfig.collision_body``:
-            ``"sawyer_gripper"`` (the gripper's boxes, ``gripper_model``, fingers opened by the
-            observed opening of each step) or ``"grasp_points"`` (the hand and grasp points: Adroit's
-            palm path, other robots).
+        collision_body: what is checked along the executed path, the policy's own body
+            (``GeodiffModel.body_clearance``): ``"sawyer_gripper"`` (the gripper's boxes,
+            ``gripper_model``, fingers opened by the observed opening of each step),
+            ``"grasp_points"`` (the hand and grasp points: other robots) or ``"fk_sites"`` (Adroit:
+            the palm and five fingertips, ``adroit_kinematics.COLLISION_SITES``, by forward
+            kinematics of the observed joint positions of each step).
+        kinematics_task: the Adroit task whose hand ``"fk_sites"`` moves (``door`` / ``hammer`` /
+            ``pen``); None for the other bodies.
     """
 
     margin: float = DEFAULT_COLLISION_MARGIN
@@ -183,6 +198,14 @@ class CollisionCriterion:
     grasp_offset: tuple[float, float, float] = geometry.GeometryParams().grasp_offset
     geometry_params: geometry.GeometryParams = field(default_factory=geometry.GeometryParams)
     collision_body: str = "sawyer_gripper"
+    kinematics_task: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.collision_body not in CRITERION_BODIES:
+            raise ValueError(f"collision_body must be one of {CRITERION_BODIES}, got {self.collision_body!r}")
+        if (self.collision_body == "fk_sites") != (self.kinematics_task is not None):
+            raise ValueError(f"kinematics_task names the Adroit hand of collision_body='fk_sites' and only it; got "
+                             f"collision_body={self.collision_body!r}, kinematics_task={self.kinematics_task!r}")
 
     def obstacle_field(
         self,
@@ -229,18 +252,27 @@ class CollisionCriterion:
         robot_mask: np.ndarray | None = None,
         gripper_opening: float | None = None,
         path_openings: np.ndarray | None = None,
+        path_joints: np.ndarray | None = None,
     ) -> tuple[bool, float]:
         """(collides, min signed distance) of the collision body along the executed hand positions
         ``path`` (T, 3) against the cloud (obstacles as in :meth:`obstacle_field`);
-        ``path_openings`` (T,): the observed gripper opening at each of them (None: open)."""
+        ``path_openings`` (T,): the observed gripper opening at each of them (None: open);
+        ``path_joints`` (T, A): the observed joint positions at each of them ("fk_sites", required)."""
         from lerobot_geodiff import gripper_model
 
         path = np.asarray(path, dtype=np.float32)
         if path.size == 0:
             return False, float("inf")
+        if self.collision_body == "fk_sites" and (path_joints is None or len(path_joints) != len(path)):
+            raise ValueError(f"collision_body='fk_sites' needs path_joints (T, A) for the {len(path)} path steps, got "
+                             f"{None if path_joints is None else np.shape(path_joints)}")
         sdf = self.obstacle_field(cloud, ee_position, robot_mask, gripper_opening)["sdf"]
         hand = torch.from_numpy(path)[None]
-        if self.collision_body == "sawyer_gripper":
+        if self.collision_body == "fk_sites":
+            joints = torch.as_tensor(np.asarray(path_joints, dtype=np.float64))
+            sites = _hand_kinematics(self.kinematics_task).site_positions(joints, normalized=False)  # (T, S, 3)
+            distances = sdf(sites.to(torch.float32)[None])[0].amin(dim=-1)
+        elif self.collision_body == "sawyer_gripper":
             openings = None if path_openings is None else torch.as_tensor(np.asarray(path_openings, np.float32))[None]
             distances = sdf.box_distance(*gripper_model.gripper_boxes(hand, openings))[0]
         else:
@@ -249,7 +281,10 @@ class CollisionCriterion:
         return bool((distances < self.margin).any()), float(distances.min())
 
     def to_dict(self) -> dict[str, Any]:
-        return json_ready(dataclasses.asdict(self))
+        out = json_ready(dataclasses.asdict(self))
+        if out["kinematics_task"] is None:  # absent before "fk_sites": earlier criteria (and the keys hashing them) stay as they were
+            del out["kinematics_task"]
+        return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -266,6 +301,7 @@ class _Chunk:
     path: list[np.ndarray]
     decision_s: float
     openings: list[float] = field(default_factory=list)  # observed gripper opening at each path point
+    joints: list[np.ndarray] = field(default_factory=list)  # observed joint positions at each ("fk_sites")
 
 
 def _will_decide(policy) -> bool:
@@ -409,6 +445,8 @@ def rollout_episode(
         chunks[-1].path.append(agent_pos[:3].copy())
         if opening_index is not None:
             chunks[-1].openings.append(float(agent_pos[opening_index]))
+        if criterion.collision_body == "fk_sites":  # Adroit's agent_pos: palm xyz, then qpos[:A]
+            chunks[-1].joints.append(agent_pos[3:].copy())
         done = bool(np.asarray(terminated)[0] or np.asarray(truncated)[0])
         step += 1
 
@@ -422,7 +460,7 @@ def rollout_episode(
         if chunk.cloud is not None and len(path) > 1:
             collides, clearance = criterion.check(
                 chunk.cloud, chunk.ee, path[1:], chunk.robot_mask, chunk.gripper_opening,
-                path_openings=chunk.openings or None,
+                path_openings=chunk.openings or None, path_joints=np.stack(chunk.joints) if chunk.joints else None,
             )
             colliding += int(collides)
             clearances.append(clearance)

@@ -192,13 +192,11 @@ class GeodiffModel(DiffusionModel):
         # Joint-space actions (Adroit): differentiable FK to palm positions, for scoring and loss.
         self.joint_kinematics = None
         if config.action_space == "joint":
-            from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+            from lerobot_geodiff.adroit_kinematics import COLLISION_SITES, AdroitForwardKinematics
 
             self.joint_kinematics = AdroitForwardKinematics(config.kinematics_task)
             # The collision body of a joint-space hand: its palm and five fingertips (FK sites).
-            from lerobot_geodiff.adroit_kinematics import FINGERTIP_SITES, PALM_SITE
-
-            self.collision_kinematics = AdroitForwardKinematics(config.kinematics_task, sites=(PALM_SITE, *FINGERTIP_SITES))
+            self.collision_kinematics = AdroitForwardKinematics(config.kinematics_task, sites=COLLISION_SITES)
 
         self.register_buffer("pointcloud_low", torch.full((3,), -1.0))
         self.register_buffer("pointcloud_high", torch.full((3,), 1.0))

@@ -77,6 +77,44 @@ def test_collision_criterion_uses_obstacles_not_the_gripper():
     assert not criterion.check(gripper, ee, np.linspace(ee, ee + [0.02, 0, 0], 4))[0]
 
 
+def test_adroit_criterion_checks_the_policys_fingertips_by_forward_kinematics():
+    """Adroit's model-based rate checks the policy's body (palm and five fingertips by FK of the
+    observed joints), not the palm point alone: a wall through the thumb tip, 7 cm from the palm."""
+    from lerobot_geodiff.adroit_kinematics import COLLISION_SITES, AdroitForwardKinematics
+    from lerobot_geodiff.data.adroit_dataset import adroit_geometry_params
+
+    kinematics = AdroitForwardKinematics("door", sites=COLLISION_SITES)
+    joints = kinematics.joint_targets(torch.zeros(kinematics.action_dim, dtype=torch.float64)).numpy()
+    sites = kinematics.mujoco_site_positions(joints, normalized=False)  # (6, 3): palm, then fingertips
+    palm, thumb = sites[0], sites[-1]
+    normal = (thumb - palm) / np.linalg.norm(thumb - palm)
+    across = np.cross(normal, [0.0, 0.0, 1.0])
+    across /= np.linalg.norm(across)
+    up = np.cross(normal, across)
+    grid = np.stack(np.meshgrid(np.linspace(-0.2, 0.2, 41), np.linspace(-0.2, 0.2, 41)), -1).reshape(-1, 2)
+    target = palm + [0.2, 0.0, 0.0] + np.random.default_rng(0).normal(scale=0.005, size=(10, 3))  # elsewhere
+
+    def cloud(offset):
+        wall = thumb + offset * normal + grid[:, :1] * across + grid[:, 1:] * up  # 40 x 40 cm, 1 cm grid
+        return np.concatenate([wall, target])
+
+    params = adroit_geometry_params("table")
+    fingers = CollisionCriterion(geometry_params=params, grasp_offset=(0.0, 0.0, 0.0), collision_body="fk_sites",
+                                 kinematics_task="door")
+    palm_only = CollisionCriterion(geometry_params=params, grasp_offset=(0.0, 0.0, 0.0), collision_body="grasp_points")
+    for offset, collides in ((0.0, True), (0.05, False)):
+        points = cloud(offset)
+        mask = np.zeros(len(points))
+        hit, clearance = fingers.check(points, palm, palm[None], mask, path_joints=joints[None])
+        assert hit is collides and (clearance < 0 if collides else clearance > 0.02)
+        assert palm_only.check(points, palm, palm[None], mask)[0] is False  # 7 cm from the palm
+    with pytest.raises(ValueError, match="path_joints"):
+        fingers.check(cloud(0.0), palm, palm[None], np.zeros(len(grid) + 10))
+    with pytest.raises(ValueError, match="kinematics_task"):
+        CollisionCriterion(collision_body="fk_sites")
+    assert "kinematics_task" not in CollisionCriterion().to_dict()  # Meta-World criteria (and their keys) as before
+
+
 def test_summarize_aggregates_episodes():
     eps = [
         {"success": True, "collided": False, "chunks_checked": 3, "colliding_chunks": 0, "smoothness": 0.5,
@@ -497,6 +535,9 @@ def test_tiny_adroit_profile_end_to_end(tmp_path):
     assert "| Dexterous Hand | adroit-door |" in md and "73.33" in md and "paper: Adroit" in md
     selection = np.load(next(output.rglob("heldout-step2-selection.npz")))
     assert selection["positions"].shape[1] == 5  # N candidates mapped to palm positions by FK
+    # The model-based rate checks the policy's own body: palm and fingertips by FK of the observed joints.
+    criteria = [json.loads(p.read_text())["criterion"] for p in output.rglob("heldout-step*.json")]
+    assert criteria and all(c["collision_body"] == "fk_sites" and c["kinematics_task"] == "door" for c in criteria)
     # The same checkpoint through LeRobot 0.7's lerobot-eval on adroit_pc (checkpoint validation,
     # the env integration, a video drawn from the env's frame).
     checkpoint = Path(runs["geodiff"]["run_dir"]) / "train" / "checkpoints" / "last" / "pretrained_model"

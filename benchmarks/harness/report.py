@@ -46,7 +46,7 @@ PROTOCOL = {
     "colliding episodes with a Wilson 95% interval, for every method.",
     "collision": "model CR (second column): an episode collides when, at any executed step of a chunk, GeoDiff's "
     "collision body (Meta-World: the hand, claws, pads and fingers as boxes in the hand frame, opened by the gripper "
-    "channel; Adroit: the palm and grasp points, runner.criterion_dict) comes within epsilon (eq. 10, 5 mm) of the point-cloud SDF (1 cm spheres) "
+    "channel; Adroit: the palm and five fingertips by forward kinematics of the observed joints, the policy's body; runner.criterion_dict) comes within epsilon (eq. 10, 5 mm) of the point-cloud SDF (1 cm spheres) "
     "of the decision-time cloud with the robot's own points (the env's self-filter) and the perceived or held target "
     "removed -- GeoDiff's own obstacle model (geometry.obstacle_mask), computed by the evaluator for every method; it "
     "sees only what the camera sees. 'colliding chunks' = share of decisions whose executed chunk collides; 'verdicts "

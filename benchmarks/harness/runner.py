@@ -535,9 +535,15 @@ def criterion_dict(dataset: DatasetInfo) -> dict[str, Any]:
     from lerobot_geodiff.geometry import GeometryParams
 
     params = GeometryParams(**dataset.meta["geometry_params"]) if dataset.meta.get("geometry_params") else GeometryParams()
-    # Meta-World's Sawyer gripper as boxes; Adroit's path is the palm's (its hand and grasp points).
-    body = "sawyer_gripper" if dataset.suite.name == "metaworld" else "grasp_points"
-    return CollisionCriterion(geometry_params=params, collision_body=body).to_dict()
+    # The policy's own collision body and held rule: Meta-World's Sawyer gripper as boxes; Adroit's
+    # palm and fingertips by FK of the observed joints, its grasp point the palm site itself
+    # (GeodiffModel.goal_point_offset is zero for joint actions).
+    if dataset.suite.name == "metaworld":
+        return CollisionCriterion(geometry_params=params).to_dict()
+    from lerobot_geodiff.envs.adroit_pc import normalize_task_name
+
+    return CollisionCriterion(geometry_params=params, grasp_offset=(0.0, 0.0, 0.0), collision_body="fk_sites",
+                              kinematics_task=normalize_task_name(dataset.task)).to_dict()
 
 
 def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, dataset: DatasetInfo) -> list[EvalItem]:
