@@ -741,19 +741,26 @@ def test_committed_recipe_records_are_found_by_todays_methods(tmp_path):
 
 
 def test_table4_and_adroit_train_like_the_recipe(tmp_path):
-    """``table4``'s GeoDiff runs are ``recipe``'s on the same demos (same command, same key), so a
-    machine that holds recipe's shelf-place / hand-insert runs need not train them again; ``adroit``
+    """``table4``'s GeoDiff runs are trained with ``recipe``'s command on the same demos, but with
+    today's obstacle model: the recipe's closed study (obstacle model 3) keys its runs apart, and
+    refuses to train a missing one rather than train today's model under its key; ``adroit``
     trains with the recipe's command on its own tasks and evaluates Adroit's 200-step episodes."""
     from benchmarks.harness.methods import METHODS
     from benchmarks.harness.profiles import PROFILES
-    from benchmarks.harness.runner import DatasetInfo, plan_train_run
+    from benchmarks.harness.runner import OBSTACLE_MODEL_VERSION, BenchmarkError, DatasetInfo, plan_train_run, train_runs
 
     recipe, table4, adroit = PROFILES["recipe"], PROFILES["table4"], PROFILES["adroit"]
     meta = {"num_points": 512, "sigma_s": 0.002, "tasks": {"shelf-place-v3": {"kept_seeds": [0, 3]}},
             "seeds": {"candidate_seed_range": [0, 50]}, "env": {"camera_names": "corner2"}}
     dataset = DatasetInfo("shelf-place-v3", "x", tmp_path, "local/x", meta, {"total_frames": 893, "total_episodes": 10})
     runs = [plan_train_run(p, METHODS["geodiff"], dataset, 0, tmp_path / p.name) for p in (recipe, table4)]
-    assert runs[0].key == runs[1].key and runs[0].command[:-1] == runs[1].command[:-1]
+    assert runs[0].command[:-1] == runs[1].command[:-1]
+    assert recipe.obstacle_model == 3 < OBSTACLE_MODEL_VERSION and table4.obstacle_model is adroit.obstacle_model is None
+    assert runs[0].key != runs[1].key and runs[1].stale is None and "obstacle model 3" in runs[0].stale
+    with pytest.raises(BenchmarkError, match="not trained here"):
+        train_runs([("x", runs[0])], recipe, print)
+    dp3 = plan_train_run(recipe, METHODS["dp3"], dataset, 0, tmp_path / "recipe")  # no obstacles in its loss
+    assert dp3.stale is None and dp3.key == plan_train_run(table4, METHODS["dp3"], dataset, 0, tmp_path).key
     assert table4.seeds_for("shelf-place-v3", "geodiff") == (0,) and table4.eval_episodes == 50
     assert adroit.tasks == ("adroit-door", "adroit-hammer", "adroit-pen") and adroit.episode_length == 200
     assert adroit.seeds_for("adroit-door", "dp3") == (0, 1) and adroit.seeds_for("adroit-pen", "geodiff") == (0,)

@@ -92,6 +92,10 @@ class Profile:
         method_seeds: method -> the only seeds it trains with (of its task's; methods not named: all),
             or a task -> seeds mapping (tasks not named in it: all of the task's).
         sizing: how the profile was sized (measurements and arithmetic), copied into results.json.
+        obstacle_model: the obstacle model (``runner.OBSTACLE_MODEL_VERSION``) a closed study's
+            physics-loss runs were trained with, when it predates the checkout's: they plan under
+            their recorded keys (their records render), and a missing one is refused instead of
+            trained (this checkout would train today's model under the old key). None: today's.
     """
 
     name: str
@@ -127,6 +131,7 @@ class Profile:
     task_seeds: dict[str, tuple[int, ...]] = field(default_factory=dict)
     method_seeds: dict[str, tuple[int, ...] | dict[str, tuple[int, ...]]] = field(default_factory=dict)
     sizing: str = ""
+    obstacle_model: int | None = None
 
     def __post_init__(self):
         if (self.steps is None) == (self.epochs is None):
@@ -537,6 +542,7 @@ RECIPE = TABLE3.replace(
     convergence_tasks=None,
     convergence_methods=None,
     sizing=RECIPE_SIZING,
+    obstacle_model=3,  # closed 2026-12-18 (issue 25): trained before the target's support was free
 )
 
 TABLE4_SIZING = """Sizing of ``table4`` (issue 26: Table IV with the recipe of issue 25).
@@ -611,6 +617,7 @@ ADROIT = RECIPE.replace(
     episode_length=200,
     dataset_args={"adroit": {"mppi.nthread": 2}},
     sizing=ADROIT_SIZING,
+    obstacle_model=None,
 )
 
 PROFILES: dict[str, Profile] = {

@@ -71,8 +71,11 @@ LEGACY_TRACKER_FLAG = "--wandb.enable=false"
 # Bumped when geometry.obstacle_mask changes; in the keys of the runs that train with it (the
 # physics loss, eq. 17), so the others are kept (2: a grasp-point target's points, the held
 # object, are not obstacles; 3: the gripper's boxes, the whole held object, the phase goal of
-# issue 26). EVAL_FORMAT_VERSION 3 / 4 are the same changes for every evaluation.
-OBSTACLE_MODEL_VERSION = 3
+# issue 26; 4: the target's support is free, geometry.target_support_mask). EVAL_FORMAT_VERSION
+# 3 / 4 are the changes of 2 / 3 for every evaluation; 4's support rule is not in the evaluation
+# keys, so the model CR of a version-4 evaluation recorded before it (commit in its record) is the
+# model without it.
+OBSTACLE_MODEL_VERSION = 4
 # Policy fields added after runs were keyed, with the behaviour those runs trained with: a config
 # that spells one out hashes like a config written before the field existed (same run, same key).
 LEGACY_POLICY_DEFAULTS = {"goal_loss_reference": "none"}
@@ -269,6 +272,7 @@ class TrainRun:
     run_dir: Path
     command: list[str]
     ema: str | None = None  # lerobot-train --ema.type; evaluations then roll out the averaged weights
+    stale: str | None = None  # why this run must not be trained by this checkout (Profile.obstacle_model)
 
     @property
     def train_dir(self) -> Path:
@@ -348,7 +352,7 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
         payload = {"version": TRAIN_FORMAT_VERSION, "args": kept, "config": keyed_config(method.config()),
                    "dataset": dataset.meta.get("generation_signature")}
         if trains_with_obstacles:
-            payload["obstacle_model"] = OBSTACLE_MODEL_VERSION
+            payload["obstacle_model"] = profile.obstacle_model or OBSTACLE_MODEL_VERSION
         return stable_hash(payload)
 
     key = train_key(None)
@@ -364,7 +368,12 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
                 key, run_dir = record["key"], record_path.parent
                 break
     command = [str(BIN / "lerobot-train"), *args, f"--output_dir={run_dir / 'train'}"]
-    return TrainRun(method, dataset.task, seed, steps, key, run_dir, command, ema=method.ema)
+    stale = None
+    if trains_with_obstacles and profile.obstacle_model not in (None, OBSTACLE_MODEL_VERSION):
+        stale = (f"profile {profile.name}'s runs were trained with obstacle model {profile.obstacle_model}, this "
+                 f"checkout has {OBSTACLE_MODEL_VERSION}: its records render, a missing one is not trained here "
+                 f"({run_dir.relative_to(output)})")
+    return TrainRun(method, dataset.task, seed, steps, key, run_dir, command, ema=method.ema, stale=stale)
 
 
 def existing_checkpoints(run: TrainRun) -> list[int]:
@@ -482,6 +491,9 @@ def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable
     (Ctrl-C) kills (cancels) the running trainings and starts no more."""
 
     executor = executor or LocalExecutor()
+    refused = [run.stale for _, run in runs if run.stale and run.record() is None]
+    if refused:
+        raise BenchmarkError("; ".join(refused))
     jobs = executor.parallel(profile.train_jobs, sum(run.record() is None for _, run in runs))
     if jobs <= 1:
         return {key: ensure_trained(run, profile, log, executor=executor) for key, run in runs}
