@@ -549,20 +549,20 @@ TABLE4_SIZING = """Sizing of ``table4`` (issue 26: Table IV with the recipe of i
 
 Every run is trained like ``recipe``'s GeoDiff (10 demos of 500-step scripted rollouts, 2000 steps
 at batch 64, checkpoints at 1000 / 2000, 0 DataLoader workers, seed 0; the goal given on the tasks
-whose goal the cloud does not show), so the shelf-place and hand-insert GeoDiff runs have the
-``recipe`` runs' keys: ``--reuse-runs results/recipe`` links them into ``results/table4`` on a
-machine that keeps them (same key, same weights; ``runner.reuse_trained``). The variants w/o physics-aware selection
-and + guidance roll out GeoDiff's weights; w/o physics loss trains its own.
-- training: ~37 min a pair side by side on the 2-core machine (recipe: 2006-2310 s a run).
+whose goal the cloud does not show), with today's obstacle model (4: the target's support free), so
+its keys differ from the recipe's runs (model 3) and ``--reuse-runs results/recipe`` links none.
+The variants w/o physics-aware selection and + guidance roll out GeoDiff's weights; w/o physics
+loss trains its own.
+- training: two runs side by side, one thread each, on the 2-core machine: 1.4-1.6 s a step, ~50 min
+  a pair (2026-12-23, four GeoDiff runs in ~100 min).
 - evaluation: 50 held-out episodes of <= 500 steps per (variant, task), so that contact collision
   rates 30 points apart have disjoint Wilson intervals; ~6-10 s an episode, 2 jobs in parallel:
   ~5 min per (variant, task).
 Parts (R = ``--output results/table4 --import-records benchmarks/results/table4/records
 --export-records benchmarks/results/table4/records``)::
 
-    nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods geodiff,wo_physics_selection \
-        --reuse-runs results/recipe
-    nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods wo_physics_loss,geodiff_guided
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods geodiff,wo_physics_selection --train-jobs 2 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods wo_physics_loss,geodiff_guided --train-jobs 2 --eval-jobs 2
 """
 
 TABLE4 = TABLE3.replace(
