@@ -101,6 +101,7 @@ def geometry_accuracy(task: str, episodes: list, stride: int = 5, tolerance: flo
     ("policy", the dataset default; "table") and for ``GeometryParams()``."""
     from lerobot_geodiff.data.adroit_dataset import adroit_geometry_params
     from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv, distance_to_geoms
+    from lerobot_geodiff.envs.base import ROBOT_MASK_OBS
     from lerobot_geodiff.geometry import GeometryParams, geometric_feature_vector
 
     variants = {"policy": adroit_geometry_params("policy"), "table": adroit_geometry_params("table"), "default": GeometryParams()}
@@ -116,7 +117,9 @@ def geometry_accuracy(task: str, episodes: list, stride: int = 5, tolerance: flo
                 observation = env.observation()
                 total += 1
                 for name, params in variants.items():
-                    features = geometric_feature_vector(observation["pointcloud"], observation["agent_pos"][:3], params)
+                    # The policy's input: the cloud with the env's robot self-filter mask.
+                    features = geometric_feature_vector(observation["pointcloud"], observation["agent_pos"][:3], params,
+                                                        robot_mask=observation[ROBOT_MASK_OBS])
                     distance = distance_to_geoms(features.vector[None, :3], env.model, env.data, env.object_geom_ids())[0]
                     hits[name] += distance < tolerance
                     valid[name] += not features.fallback
