@@ -216,18 +216,24 @@ def test_tiny_dataset_round_trip(tiny_dataset):
 
 
 def test_default_geometry_preset_is_accepted_by_the_policy(tiny_dataset):
-    """The "policy" preset differs from GeometryParams() only in fields GeodiffConfig exposes."""
+    """The default "table" preset (the Adroit table top as the target region) is what a policy
+    configured with the dataset's geometry overrides (the harness's, docs/usage's flags) clusters
+    with; a policy left at Meta-World's region is refused with the fields to set."""
     from lerobot_geodiff.configuration_geodiff import GeodiffConfig
     from lerobot_geodiff.modeling_geodiff import _check_geometry_params
 
     recorded = load_geodiff_meta(tiny_dataset)["geometry_params"]
-    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, gripper_state_index=None), recorded)
-    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, action_space="joint", kinematics_task="door"), recorded)
-    with pytest.raises(ValueError, match="ee_exclusion_radius"):
-        _check_geometry_params(GeodiffConfig(gripper_state_index=None), recorded)
     table = json.loads(json.dumps(dataclasses.asdict(adroit_dataset.adroit_geometry_params("table"))))
+    assert recorded == table and table["target_region_low"] == [-0.45, -0.45, 0.0] and table["grasp_offset"] == [0, 0, 0]
+    overrides = GeodiffConfig().geometry_overrides(recorded)
+    assert set(overrides) == {"ee_exclusion_radius", "max_target_radius", "target_region_low", "target_region_high",
+                              "grasp_offset", "gripper_state_index"}
+    _check_geometry_params(GeodiffConfig(**overrides), recorded)
+    _check_geometry_params(GeodiffConfig(**overrides, action_space="joint", kinematics_task="door"), recorded)
     with pytest.raises(ValueError, match="target_region"):
-        _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, gripper_state_index=None), table)
+        _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, gripper_state_index=None), recorded)
+    legacy = json.loads(json.dumps(dataclasses.asdict(adroit_dataset.adroit_geometry_params("policy"))))
+    _check_geometry_params(GeodiffConfig(ee_exclusion_radius=0.10, gripper_state_index=None), legacy)
 
 
 def test_policy_refuses_to_read_joint_actions_as_end_effector_deltas(tiny_dataset):
@@ -238,12 +244,13 @@ def test_policy_refuses_to_read_joint_actions_as_end_effector_deltas(tiny_datase
     from lerobot_geodiff.modeling_geodiff import resolve_physics_constants
 
     meta = SimpleNamespace(root=tiny_dataset, repo_id="local/x")
+    geometry = GeodiffConfig().geometry_overrides(load_geodiff_meta(tiny_dataset)["geometry_params"])  # the table preset
     with pytest.raises(ValueError, match="action_space=joint --policy.kinematics_task=door"):
-        resolve_physics_constants(GeodiffConfig(ee_exclusion_radius=0.10, sigma_s=1e-3, d_max=0.5), meta)
+        resolve_physics_constants(GeodiffConfig(**geometry, sigma_s=1e-3, d_max=0.5), meta)
     with pytest.raises(ValueError, match="kinematics_task=door"):
-        resolve_physics_constants(GeodiffConfig(ee_exclusion_radius=0.10, action_space="joint",
+        resolve_physics_constants(GeodiffConfig(**geometry, action_space="joint",
                                                 kinematics_task="pen"), meta)
-    config = GeodiffConfig(ee_exclusion_radius=0.10, action_space="joint", kinematics_task="door")
+    config = GeodiffConfig(**geometry, action_space="joint", kinematics_task="door")
     resolve_physics_constants(config, meta)
     recorded = load_geodiff_meta(tiny_dataset)
     assert config.sigma_s == pytest.approx(recorded["sigma_s"]) and config.d_max == pytest.approx(recorded["d_max"])

@@ -215,6 +215,11 @@ def test_suites_name_tasks_and_dictate_policy_fields():
     # exclusion is Adroit's own, and its joint state has no gripper opening.)
     assert overrides == {"action_space": "joint", "kinematics_task": "door", "ee_exclusion_radius": 0.10,
                          "gripper_state_index": None}
+    # The default "table" preset adds the Adroit table top as the target region (lists, as JSON has them).
+    meta["geometry_params"] = json.loads(json.dumps(dataclasses.asdict(adroit_geometry_params())))
+    assert ADROIT.geodiff_overrides(meta) == {**overrides, "max_target_radius": 0.15, "grasp_offset": [0.0, 0.0, 0.0],
+                                              "target_region_low": [-0.45, -0.45, 0.0],
+                                              "target_region_high": [0.45, 0.45, 0.45]}
     # Meta-World datasets use GeodiffConfig's defaults: nothing to pass, command lines unchanged.
     from lerobot_geodiff.geometry import GeometryParams
 

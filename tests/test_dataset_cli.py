@@ -63,10 +63,10 @@ def test_adroit_argv_round_trip(tmp_path):
     ]
     door = config.task_configs[0]
     assert door.repo_id == "org/adroit_door" and door.geometry_params == adroit_geometry_params("table")
-    # Defaults: the policy preset, 200 steps, the shared default MPPI settings.
+    # Defaults: the table preset, 200 steps, the shared default MPPI settings.
     (only,) = parse_config(AdroitDatasetsConfig, ["--tasks=[door]", f"--output={tmp_path}"]).task_configs
     assert only == AdroitDemoConfig(task="door", output=tmp_path / "door")
-    assert only.geometry_params == adroit_geometry_params("policy") and only.mppi == MPPIConfig()
+    assert only.geometry_params == adroit_geometry_params("table") and only.mppi == MPPIConfig()
 
 
 def test_config_args_is_what_parse_config_reads_back(tmp_path):

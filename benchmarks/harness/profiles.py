@@ -615,7 +615,9 @@ ADROIT = RECIPE.replace(
     method_tasks={},
     method_seeds={},
     episode_length=200,
-    dataset_args={"adroit": {"mppi.nthread": 2}},
+    # The table preset named (it is the generator's default since 2026-12-23): demos recorded with
+    # the "policy" preset before (door, hammer) have another name and are not reused.
+    dataset_args={"adroit": {"mppi.nthread": 2, "geometry_preset": "table"}},
     sizing=ADROIT_SIZING,
     obstacle_model=None,
 )

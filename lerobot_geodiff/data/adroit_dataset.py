@@ -138,29 +138,31 @@ ExpertFn = Callable[[AdroitPointCloudEnv, int, int], ExpertEpisode]
 GEOMETRY_PRESETS = ("policy", "table")
 
 
-def adroit_geometry_params(preset: str = "policy"):
+def adroit_geometry_params(preset: str = "table"):
     """GeometryParams for Adroit clouds (``observation.geometry``; the policy must cluster alike).
 
     Two presets, both with eps 0.05 m / min_samples 3 (the 512-point FPS clouds have median
     nearest-neighbour spacing 0.9 cm (pen), 1.2 cm (hammer), 2.2 cm (door), so eps must clearly
-    exceed 2.2 cm) and ee_exclusion_radius 0.10 m (Adroit's palm point ``S_grasp`` is 9-11 cm from
-    the fingertips; Meta-World's 0.07 leaves finger fragments as "objects"):
+    exceed 2.2 cm), ee_exclusion_radius 0.10 m (Adroit's palm point ``S_grasp`` is 9-11 cm from
+    the fingertips; Meta-World's 0.07 leaves finger fragments as "objects") and the held rule off
+    (the state has joint angles, no gripper opening):
 
-    - ``"policy"`` (default): every other field at ``GeometryParams()``'s default. GeodiffConfig
-      can only express eps / min_samples / ee_exclusion_radius / max_clusters, and
-      ``modeling_geodiff._check_geometry_params`` refuses a dataset whose other fields differ, so
-      this is the preset a policy can train on today (``--policy.ee_exclusion_radius=0.10``). Its
-      target region is Meta-World's hand workspace (y in [0.35, 0.95]), which no Adroit object is
-      in: c_target is always the grasp-point fallback (target_valid = 0) and the K other
-      centroids carry the scene.
-    - ``"table"``: target region = the Adroit table top (|x|, |y| < 0.45 m, z < 0.45 m),
+    - ``"table"`` (default): target region = the Adroit table top (|x|, |y| < 0.45 m, z < 0.45 m),
       max_target_radius 0.15 m (the hammer is 33 cm long), grasp_offset 0 (``S_grasp`` already is
-      the grasp point). Valid targets on 19-84 % of expert frames, but the selected cluster is
-      rarely the task object (the door handle merges with the door through the lock cylinder; the
-      pen and the held hammer fall inside the exclusion sphere): see benchmarks/bench_adroit.py.
-      Needs a policy config that carries all GeometryParams fields.
+      the grasp point, as ``GeodiffModel.goal_point_offset`` has it for joint actions). c_target
+      is a cluster on every expert frame and lies within 3 cm of the door handle / hammer / pen on
+      78 / 89 / 33 % of them (``benchmarks/bench_adroit.py``; the pen and the held hammer often
+      fall inside the exclusion sphere).
+    - ``"policy"`` (the default before 2026-12-23, when GeodiffConfig could express only eps /
+      min_samples / ee_exclusion_radius / max_clusters): every other field at
+      ``GeometryParams()``'s, whose target region is Meta-World's hand workspace (y in
+      [0.35, 0.95]), which no Adroit object is in: c_target is always the grasp-point fallback
+      (target_valid = 0), on the object on 12 / 37 / 14 % of frames, and the K other centroids
+      carry the scene.
 
-    Fields this version of :class:`GeometryParams` does not have are skipped (logged).
+    A policy repeats the dataset's values (``GeodiffConfig.geometry_overrides`` names the fields;
+    the harness passes them). Fields this version of :class:`GeometryParams` does not have are
+    skipped (logged).
     """
     from lerobot_geodiff.geometry import GeometryParams
 
@@ -202,8 +204,8 @@ class AdroitSettings(DemoConfig):
         expert_retries: extra reseeded planner attempts for a failed candidate (>= 0).
         mppi: the planner's settings (``--mppi.num_samples=32``; checks: :class:`MPPIConfig`).
         geometry_params: for observation.geometry (None: ``adroit_geometry_params(geometry_preset)``).
-        geometry_preset: ``"policy"`` or ``"table"`` (see :func:`adroit_geometry_params`); None =
-            ``"policy"``. Only for ``geometry_params=None``: passing both is an error.
+        geometry_preset: ``"table"`` or ``"policy"`` (see :func:`adroit_geometry_params`); None =
+            ``"table"``. Only for ``geometry_params=None``: passing both is an error.
         require_success: keep successes only (may keep fewer than N); False: fill with the best
             failures (lets tiny test budgets produce a dataset).
         require_head_strike: hammer successes must be head strikes to count (hammer only).
@@ -254,7 +256,7 @@ class AdroitDemoConfig(AdroitSettings):
         self.repo_id = self.repo_id.format(task=self.task)
         self._check_adroit()
         if self.geometry_params is None:
-            self.geometry_params = adroit_geometry_params(self.geometry_preset or "policy")
+            self.geometry_params = adroit_geometry_params(self.geometry_preset or "table")
 
     @property
     def tasks(self) -> list[str]:
