@@ -98,7 +98,7 @@ def bench_fk(task: str) -> float:
 def geometry_accuracy(task: str, episodes: list, stride: int = 5, tolerance: float = 0.03) -> dict:
     """Fraction of (every ``stride``-th) expert frames whose c_target lies within ``tolerance`` of the
     object's surface, and with target_valid = 1, for the two ``adroit_geometry_params`` presets
-    ("policy", the dataset default; "table") and for ``GeometryParams()``."""
+    ("table", the dataset default; "policy", the default before 2026-12-23) and for ``GeometryParams()``."""
     from lerobot_geodiff.data.adroit_dataset import adroit_geometry_params
     from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv, distance_to_geoms
     from lerobot_geodiff.envs.base import ROBOT_MASK_OBS

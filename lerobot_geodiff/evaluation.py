@@ -73,6 +73,7 @@ import numpy as np
 import torch
 
 from lerobot_geodiff import geometry, physics
+from lerobot_geodiff.configuration_geodiff import COLLISION_BODIES
 from lerobot_geodiff.features import OBS_POINTCLOUD, OBS_POINTCLOUD_ROBOT_MASK
 
 def _geodiff_default(name: str):
@@ -154,7 +155,8 @@ def expert_chunk_smoothness(
 # Collision criterion (eq. 10 on executed paths)
 
 
-CRITERION_BODIES = ("sawyer_gripper", "grasp_points", "fk_sites")
+# The policy's end-effector bodies (GeodiffConfig.collision_body) and Adroit's FK sites.
+CRITERION_BODIES = (*COLLISION_BODIES, "fk_sites")
 
 
 @functools.lru_cache(maxsize=4)

@@ -491,10 +491,11 @@ def train_runs(runs: list[tuple[Any, TrainRun]], profile: Profile, log: Callable
     (Ctrl-C) kills (cancels) the running trainings and starts no more."""
 
     executor = executor or LocalExecutor()
-    refused = [run.stale for _, run in runs if run.stale and run.record() is None]
+    pending = [run for _, run in runs if run.record() is None]
+    refused = [run.stale for run in pending if run.stale]
     if refused:
         raise BenchmarkError("; ".join(refused))
-    jobs = executor.parallel(profile.train_jobs, sum(run.record() is None for _, run in runs))
+    jobs = executor.parallel(profile.train_jobs, len(pending))
     if jobs <= 1:
         return {key: ensure_trained(run, profile, log, executor=executor) for key, run in runs}
     lock = threading.Lock()
