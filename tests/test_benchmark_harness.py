@@ -315,9 +315,14 @@ def test_tiny_profile_end_to_end_writes_every_output(tiny_run):
     data = np.load(selection)
     assert data["positions"].ndim == 4 and data["positions"].shape[1] == 5
     assert data["gripper_opening"].shape == data["positions"].shape[:1]  # the evaluator's obstacle model needs it
+    # What best-of-N had to choose from, on the recorded decisions; none for one candidate.
+    candidates = res["results"]["geodiff"][task]["candidates"]
+    assert candidates["decisions"] == data["positions"].shape[0] and candidates["spread_cm_median"] >= 0
+    assert res["results"]["wo_physics_selection"][task]["candidates"] is None
     md = (output / "results.md").read_text()
     assert f"runs trained at {head[:10]}, evaluated at {head[:10]}" in md
     assert "Table II" in md and "Table III" in md and "Table IV" in md and "Fig. 5" in md and "Fig. 4" in md
+    assert "| candidate spread cm | decisions with mixed verdicts % |" in md
 
 
 def test_tiny_profile_rerun_uses_the_cache(tiny_run):
@@ -797,3 +802,23 @@ def test_table4_and_adroit_train_like_the_recipe(tmp_path):
     assert adroit.tasks == ("adroit-door", "adroit-hammer", "adroit-pen") and adroit.episode_length == 200
     assert adroit.seeds_for("adroit-door", "dp3") == (0, 1) and adroit.seeds_for("adroit-pen", "geodiff") == (0,)
     assert (adroit.steps, adroit.batch_size, adroit.checkpoints) == (recipe.steps, recipe.batch_size, recipe.checkpoints)
+
+
+def test_candidate_spread_reads_what_best_of_n_had_to_choose_from(tmp_path):
+    """Two recorded decisions of N = 3 candidates: one with candidates 0 / +2 / -2 cm apart in x at
+    the last step (spread 2 cm from their mean) and verdicts mixed, one collapsed (spread 0) whose
+    candidates all collide; a one-candidate record (w/o selection) is not a spread."""
+    from benchmarks.harness.report import candidate_spread
+
+    positions = np.zeros((2, 3, 4, 3), dtype=np.float32)
+    positions[0, 1, -1, 0], positions[0, 2, -1, 0] = 0.02, -0.02
+    collides = np.array([[True, False, False], [True, True, True]])
+    path = tmp_path / "heldout-step2-selection.npz"
+    np.savez(path, positions=positions, collides=collides)
+    single = tmp_path / "single-selection.npz"
+    np.savez(single, positions=np.zeros((5, 1, 4, 3), np.float32), collides=np.zeros((5, 1), bool))
+    out = candidate_spread([path, single])
+    assert out["decisions"] == 2
+    assert out["spread_cm_median"] == pytest.approx(1.0, abs=1e-5)  # median of 2 cm and 0 cm
+    assert out["mixed_verdicts"] == 0.5 and out["all_colliding"] == 0.5
+    assert candidate_spread([single]) is None and candidate_spread([]) is None

@@ -110,13 +110,42 @@ def expert_reference(dataset, chunk_steps: int = 8) -> dict[str, Any] | None:
     return result
 
 
+def candidate_spread(npz_paths: list[Path]) -> dict[str, Any] | None:
+    """What best-of-N had to choose from on the recorded decisions (``*-selection.npz``, the first
+    held-out episode of a run): per decision the spread of the N candidates' scored end-effector
+    paths (positions (D, N, T, 3): the largest distance of a candidate from the candidates' mean,
+    over steps), and the decisions whose candidates' collision verdicts differ (selection can
+    avoid a predicted collision only there) or all collide. None without a recorded decision."""
+    spreads, mixed, all_colliding = [], 0, 0
+    for path in npz_paths:
+        data = np.load(path)
+        if "positions" not in data.files or data["positions"].ndim != 4 or data["positions"].shape[1] < 2:
+            continue
+        positions = data["positions"]
+        spreads += list(np.linalg.norm(positions - positions.mean(axis=1, keepdims=True), axis=-1).max(axis=(1, 2)))
+        if "collides" in data.files:
+            collides = data["collides"].astype(bool)
+            mixed += int((collides.any(axis=1) & ~collides.all(axis=1)).sum())
+            all_colliding += int(collides.all(axis=1).sum())
+    if not spreads:
+        return None
+    n = len(spreads)
+    return {"decisions": n, "spread_cm_median": float(np.median(spreads) * 100),
+            "spread_cm_p90": float(np.percentile(spreads, 90) * 100),
+            "mixed_verdicts": mixed / n, "all_colliding": all_colliding / n}
+
+
 def build_results(profile: Profile, output: Path, methods: list[Method], datasets: dict, records: dict,
                   items: list, inv) -> dict[str, Any]:
     evals: dict[tuple, dict] = {}
+    selection_npz: dict[tuple, list[Path]] = {}
     for item in items:
         data = item.cached()
         if data is not None:
             evals[(item.variant, item.task, item.seed, item.step, item.split)] = data
+            npz = item.out.with_name(item.out.stem + "-selection.npz")
+            if item.record_selection and item.final and item.split == "heldout" and npz.is_file():
+                selection_npz.setdefault((item.variant, item.task), []).append(npz)
 
     results: dict[str, dict[str, Any]] = {}
     for method in methods:
@@ -166,6 +195,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
                 "demo": summarize(demo_eps) if demo_eps else None,
                 "per_seed": per_seed,
                 "convergence": convergence,
+                "candidates": candidate_spread(selection_npz.get((method.key, task), [])),
             }
         results[method.key] = per_task
 
@@ -424,8 +454,9 @@ def render_markdown(res: dict[str, Any]) -> str:
     if len(physics) > 1:
         lines += ["## The physics half: selection, loss and guidance on and off (Table IV layout)", "",
                   "| Task | Method | held-out SR | S | CR % contact | CR % model | verdicts agree % | CR % carried object "
-                  "| ms/decision | paper S (w/o / ours) | paper CR % (w/o / ours) | expert-demo S |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| candidate spread cm | decisions with mixed verdicts % | ms/decision | paper S (w/o / ours) "
+                  "| paper CR % (w/o / ours) | expert-demo S |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for t in tasks:
             p = paper.TABLE_IV.get(t)
             ps = f"{p['S'][0]} / {p['S'][1]}" if p else "-"
@@ -436,17 +467,22 @@ def render_markdown(res: dict[str, Any]) -> str:
                 if not h:
                     continue
                 first = i == 0
+                cand = results.get(m, {}).get(t, {}).get("candidates") or {}
                 lines.append(
                     f"| {_short_task(t) if first else ''} | {label[m]} | {_cell(results, m, t)} | {_num(h['smoothness'])} | "
                     f"{_pct(h.get('contact_collision_rate'), 0)}{_ci(h.get('contact_collision_ci95')) if h.get('contact_collision_rate') is not None else ''} | "
                     f"{_pct(h['collision_rate'], 0)}{_ci(h['collision_ci95'])} | {_pct(h.get('verdict_agreement'), 0)} | "
-                    f"{_pct(h.get('object_contact_collision_rate'), 0)} | {_num(h['decision_ms_mean'], 0)} | "
+                    f"{_pct(h.get('object_contact_collision_rate'), 0)} | {_num(cand.get('spread_cm_median'))} | "
+                    f"{_pct(cand.get('mixed_verdicts'), 0)} | {_num(h['decision_ms_mean'], 0)} | "
                     f"{ps if first else ''} | {pc if first else ''} | {_num(expert) if first else ''} |")
         lines += ["", "w/o physics selection = GeoDiff's checkpoint with use_physics_selection=false (N = 1); "
                   "w/o physics loss = trained with use_physics_loss=false, selection on; + guidance = GeoDiff's checkpoint "
                   "with guidance_scale > 0. Paper 'w/o' is without physics-aware evaluation. Verdicts agree = episodes whose "
                   "model-based verdict (eq. 10 on the cloud) equals the contact one; CR % carried object = episodes where the "
-                  "object in the gripper touched a fixture (not a robot contact; '-' in records made before the column).", ""]
+                  "object in the gripper touched a fixture (not a robot contact; '-' in records made before the column). "
+                  "Candidate spread = median over the recorded episode's decisions of the N candidates' largest distance "
+                  "from their mean path; mixed verdicts = its decisions where some candidates collide and some do not, the "
+                  "only ones where best-of-N can avoid a predicted collision ('-': one candidate).", ""]
         for key, title in (("contact_bodies", "What the robot hit (robot body > other body"),
                            ("object_contact_bodies", "What the carried object hit (object > fixture")):
             bodies = {}
