@@ -222,7 +222,7 @@ def _draw_decision(ax, data: dict[str, np.ndarray], k: int, field: dict[str, Any
 def plot_candidates(res: dict[str, Any], items: list, path: Path) -> None:
     source = None
     for item in items:
-        npz = item.out.with_name(item.out.stem + "-selection.npz")
+        npz = item.selection_path
         if item.record_selection and npz.is_file():
             source = (item, npz)
             break

@@ -143,7 +143,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
         data = item.cached()
         if data is not None:
             evals[(item.variant, item.task, item.seed, item.step, item.split)] = data
-            npz = item.out.with_name(item.out.stem + "-selection.npz")
+            npz = item.selection_path
             if item.record_selection and item.final and item.split == "heldout" and npz.is_file():
                 selection_npz.setdefault((item.variant, item.task), []).append(npz)
 

@@ -547,6 +547,11 @@ class EvalItem:
     overrides: dict[str, Any]
     key: str = ""
 
+    @property
+    def selection_path(self) -> Path:
+        """Where ``evaluate_job`` saves the recorded decisions (``record_selection``)."""
+        return self.out.with_name(self.out.stem + "-selection.npz")
+
     def cached(self) -> dict | None:
         result = read_json(self.out)
         return result if result and result.get("key") == self.key else None
