@@ -163,6 +163,10 @@ class GeodiffConfig(DiffusionConfig):
             goal terms (``GeodiffModel.guidance_cost``): proportional to the gradient, capped at
             ``guidance_scale`` normalized action units an entry (0.1 = 1 mm per Meta-World step per
             DDIM step), before the candidates are scored; 0 = plain best-of-N (the paper).
+        guidance_final_step: also guide the last DDIM step, so the returned x0 itself moves
+            (needs ``guidance_scale > 0``). Off, a clean-sample model that maps every x_t to about
+            one x0 (candidate spread ~0) predicts the unguided x0 again at the last step and undoes
+            every earlier shift.
         collision_body: what eq. 10 / 17 check at every step of an end-effector chunk:
             ``"sawyer_gripper"``: the hand base, claws and pads as boxes
             (``lerobot_geodiff.gripper_model``, from Meta-World's MJCF), fingers opened by the
@@ -292,6 +296,7 @@ class GeodiffConfig(DiffusionConfig):
     gripper_exclusion_radius: float = 0.08
     target_exclusion_margin: float = 0.02
     guidance_scale: float = 0.0
+    guidance_final_step: bool = False
     collision_body: str = "sawyer_gripper"
 
     # Action space.
@@ -343,6 +348,8 @@ class GeodiffConfig(DiffusionConfig):
                      "max_clusters", "gripper_exclusion_radius", "target_exclusion_margin",
                      "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision", "guidance_scale"):
             non_negative(name)
+        if self.guidance_final_step and self.guidance_scale <= 0:
+            raise ValueError("`guidance_final_step` needs `guidance_scale` > 0 (there is no guidance to extend).")
         if self.collision_body not in COLLISION_BODIES:
             raise ValueError(f"`collision_body` must be one of {COLLISION_BODIES}, got {self.collision_body!r}.")
         if self.physics_loss_units not in ("normalized", "metres"):

@@ -551,7 +551,8 @@ class GeodiffModel(DiffusionModel):
         steps ``self.noise_scheduler`` (the DDPM training schedule) and has no hook on the
         predicted clean trajectory. With ``guide`` (a :class:`Scene` with one row per sample) and
         ``guidance_scale > 0``, every step but the last moves the predicted clean trajectory down the
-        gradient of the collision and goal terms (:meth:`guidance_cost`) before the scheduler step.
+        gradient of the collision and goal terms (:meth:`guidance_cost`) before the scheduler step;
+        the last step too with ``guidance_final_step``.
         """
         sample = noise
         if sample is None:
@@ -568,13 +569,14 @@ class GeodiffModel(DiffusionModel):
             with torch.inference_mode(False):
                 guide = guide.clone()  # tensors autograd may save (inference tensors cannot be)
         unet = None  # resolved once per sample (the frozen-trace cache key spans every U-Net tensor)
-        last = len(scheduler.timesteps) - 1
+        # Unguided last step: what is scored is the model's own x0 (``guidance_final_step``: the shifted one).
+        last = len(scheduler.timesteps) - (0 if self.config.guidance_final_step else 1)
         for step, t in enumerate(scheduler.timesteps):
             timestep = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)
             if unet is None:
                 unet = self._sampling_unet(sample, timestep, global_cond)
             model_output = unet(sample, timestep, global_cond=global_cond)
-            if guided and step < last:  # none at the last step: what is scored is the model's own x0
+            if guided and step < last:
                 model_output = self._guided_output(model_output, sample, int(t), guide)
             sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
         return sample

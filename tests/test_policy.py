@@ -554,8 +554,41 @@ def test_guidance_step_follows_the_cost_capped_and_none_at_the_last_step(rng, mo
     assert GeodiffConfig().guidance_scale == 0.0
 
 
+def test_guidance_of_a_model_that_ignores_x_t_acts_only_at_the_final_step(rng, monkeypatch):
+    """A clean-sample model whose x0 does not depend on x_t (the recipe's collapsed candidates)
+    predicts the same x0 after every guided step: guidance leaves its output unchanged, and only
+    ``guidance_final_step`` moves it, by exactly -s * grad / max(1, peak) once."""
+    cfg = make_config(num_candidates=4, guidance_scale=0.1, prediction_type="sample")
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    model = policy.diffusion
+    batch = _batch(cfg, rng, batch_size=2, with_action=False)
+    scene = model.scene_physics(batch).repeat_interleave(4)
+    slope = torch.zeros(cfg.horizon, 4)
+    slope[3, 0], slope[5, 1] = 40.0, -20.0
+    monkeypatch.setattr(model, "guidance_cost", lambda clean, scene: (clean * slope).sum(dim=(-2, -1)))
+    fixed = torch.rand(cfg.horizon, 4, generator=torch.Generator().manual_seed(2)) * 1.6 - 0.8
+    monkeypatch.setattr(model, "_sampling_unet", lambda *args: lambda x, t, global_cond: fixed.expand_as(x).clone())
+    cond = model._prepare_global_conditioning(batch).repeat_interleave(4, dim=0)
+    noise = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        plain = model.conditional_sample(8, global_cond=cond, noise=noise.clone())
+        guided = model.conditional_sample(8, global_cond=cond, noise=noise.clone(), guide=scene)
+        model.config.guidance_final_step = True
+        final = model.conditional_sample(8, global_cond=cond, noise=noise.clone(), guide=scene)
+    torch.testing.assert_close(plain, fixed.expand_as(plain), atol=1e-6, rtol=0)
+    torch.testing.assert_close(guided, plain, atol=1e-6, rtol=0)
+    expected = fixed.clone()
+    expected[3, 0] -= 0.1
+    expected[5, 1] += 0.05
+    torch.testing.assert_close(final, expected.expand_as(final), atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="guidance_final_step"):
+        make_config(guidance_final_step=True)
+
+
 def test_guidance_lowers_the_collision_cost_of_the_whole_gripper(rng):
     """With the real cost (body_clearance of the gripper boxes), guided samples collide less."""
+    torch.manual_seed(0)  # the weights: this test must not depend on which tests ran before it
     cfg = make_config(num_candidates=4, guidance_scale=0.1, collision_margin=0.1)
     policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
     policy.eval()

@@ -33,6 +33,9 @@ wo_physics_loss        "w/o physics loss": use_physics_loss=false (L = L_recon),
 geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated with
                        guidance_scale=GUIDANCE_SCALE (collision + goal gradient on the predicted
                        clean trajectory at every DDIM step, then the same best-of-N selection).
+geodiff_guided_final   geodiff_guided with the last DDIM step guided too (guidance_final_step): a
+                       clean-sample model that maps every x_t to about one x0 undoes the earlier
+                       steps' shifts, so only the last one can move what is executed.
 geodiff_goal_blind     GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind         the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe      GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -210,6 +213,14 @@ METHODS: dict[str, Method] = {
             eval_overrides={"guidance_scale": GUIDANCE_SCALE},
             goal_observable="hidden",
         ),
+        Method(
+            "geodiff_guided_final",
+            "GeoDiff + guidance, last step too",
+            "geodiff.json",
+            trained_as="geodiff",
+            eval_overrides={"guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True},
+            goal_observable="hidden",
+        ),
         Method("geodiff_depth", "GeoDiff (depth data)", "geodiff.json", geometry_obs="depth"),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
         *RECIPE_LEVERS,
@@ -218,7 +229,7 @@ METHODS: dict[str, Method] = {
 MAIN_METHODS = ("dp", "dp3", "geodiff")
 ABLATION_METHODS = ("geodiff", "proprio_only", "wo_cluster", "wo_physics_selection", "wo_physics_loss", "dp3")
 # Table IV: the physics half of the method, on and off (and the guidance beyond the paper).
-PHYSICS_METHODS = ("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided")
+PHYSICS_METHODS = ("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided", "geodiff_guided_final")
 
 
 def get_methods(keys) -> list[Method]:

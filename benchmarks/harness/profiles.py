@@ -570,7 +570,7 @@ Parts (R = ``--output results/table4 --import-records benchmarks/results/table4/
 --export-records benchmarks/results/table4/records``)::
 
     nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods geodiff,wo_physics_selection --train-jobs 2 --eval-jobs 2
-    nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods wo_physics_loss,geodiff_guided --train-jobs 2 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4 R --methods wo_physics_loss,geodiff_guided,geodiff_guided_final --train-jobs 2 --eval-jobs 2
 """
 
 TABLE4 = TABLE3.replace(
@@ -581,7 +581,7 @@ TABLE4 = TABLE3.replace(
         "seed 0; 50 held-out episodes of 500 steps) -- NOT comparable with the paper's numbers"
     ),
     tasks=("pick-out-of-hole-v3", "hand-insert-v3", "shelf-place-v3", "handle-pull-v3"),
-    methods=("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided"),
+    methods=("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided", "geodiff_guided_final"),
     task_seeds={},
     method_tasks={},
     method_seeds={},
