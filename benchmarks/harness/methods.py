@@ -36,6 +36,8 @@ geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated wit
 geodiff_guided_final   geodiff_guided with the last DDIM step guided too (guidance_final_step): a
                        clean-sample model that maps every x_t to about one x0 undoes the earlier
                        steps' shifts, so only the last one can move what is executed.
+geodiff_epsilon        The recipe predicting the noise (epsilon) instead of the clean sample
+                       (``--profile spread``): do its N candidates differ again?
 geodiff_goal_blind     GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind         the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe      GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -221,6 +223,8 @@ METHODS: dict[str, Method] = {
             eval_overrides={"guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True},
             goal_observable="hidden",
         ),
+        Method("geodiff_epsilon", "GeoDiff, the recipe predicting epsilon", "geodiff.json",
+               goal_observable="hidden", train_overrides={"prediction_type": "epsilon"}),
         Method("geodiff_depth", "GeoDiff (depth data)", "geodiff.json", geometry_obs="depth"),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
         *RECIPE_LEVERS,

@@ -14,6 +14,7 @@
            raw depth frames + calibration (issue 13), ``quick``'s training and evaluation sizes.
 ``table3`` / ``table4``  the paper's Table III Meta-World tasks / Table IV's physics variants at CPU scale.
 ``recipe`` issue 25's recipe study (levers screened on pick-place, the recipe on three tasks).
+``spread`` issue 26's screen of candidate spread: the recipe with epsilon prediction on pick-place.
 ``adroit`` GeoDiff vs DP3-style on Adroit door, hammer and pen with the recipe (issue 27).
 ``paper``  the paper's settings for a GPU machine: the ten Meta-World and three Adroit tasks of
            Table III, 10 demos (best 10 of 50), 1000 epochs at batch 128, the 512-1024-2048
@@ -597,6 +598,34 @@ TABLE4 = TABLE3.replace(
     target_rule=None,
 )
 
+SPREAD_SIZING = """Sizing of ``spread`` (issue 26: can the candidates differ again?).
+
+The recipe's N = 5 candidates are one (0.02-0.03 cm apart on pick-place,
+``benchmarks/bench_candidate_spread.py``), so best-of-N has nothing to choose from. This screen
+trains the recipe with epsilon prediction on pick-place (the one lever of the recipe that concerns
+how noise maps to a chunk), with table4's training and today's obstacle model and target rule; the
+report's candidate-spread column reads its first held-out episode.
+- training: one run, 2000 steps at batch 64, ~30 min alone on the 2-core machine.
+- evaluation: 20 held-out episodes of <= 500 steps and 10 on the demo layouts, as ``recipe``.
+Command::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile spread --output results/spread \\
+        --export-records benchmarks/results/spread/records --methods geodiff_epsilon
+"""
+
+SPREAD = TABLE4.replace(
+    name="spread",
+    label=(
+        "spread (issue 26: the recipe with epsilon prediction against the recipe, pick-place, 10 demos, 2000 steps "
+        "at batch 64, seed 0; 20 held-out + 10 demo-layout episodes) -- CPU scale"
+    ),
+    tasks=("pick-place-v3",),
+    methods=("geodiff_epsilon", "geodiff"),
+    eval_episodes=20,
+    demo_episodes=10,
+    sizing=SPREAD_SIZING,
+)
+
 ADROIT_SIZING = """Sizing of ``adroit`` (issue 27).
 
 - data: 10 kept of 50 MPPI rollouts per task, clouds + RGB, 2 planner threads: door 12.1 min,
@@ -635,7 +664,7 @@ ADROIT = RECIPE.replace(
 )
 
 PROFILES: dict[str, Profile] = {
-    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE3, DEPTH, PAPER, RECIPE, ADROIT)
+    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, SPREAD, TABLE3, DEPTH, PAPER, RECIPE, ADROIT)
 }
 
 
