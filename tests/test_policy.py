@@ -500,17 +500,22 @@ def test_joint_actions_are_scored_through_forward_kinematics(rng):
     assert torch.isfinite(loss) and logs["loss_cont"] > 0
 
 
+def _guided_setup(cfg: GeodiffConfig, rng: np.random.Generator):
+    """An eval-mode policy, a 2-observation batch and its scene repeated for 4 candidates each."""
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    batch = _batch(cfg, rng, batch_size=2, with_action=False)
+    return policy, batch, policy.diffusion.scene_physics(batch).repeat_interleave(4)
+
+
 @pytest.mark.parametrize("prediction_type", ["epsilon", "sample"])
 def test_guidance_step_follows_the_cost_capped_and_none_at_the_last_step(rng, monkeypatch, prediction_type):
     """x0 moves by -s * grad / max(1, peak|grad|) (s = guidance_scale): proportional to a small
     gradient, capped at s an entry for a large one, zero for zero cost, and not at the last DDIM step;
     for an epsilon model (x0 recovered from epsilon and x_t) and a clean-sample model alike."""
     cfg = make_config(num_candidates=4, guidance_scale=0.1, prediction_type=prediction_type)
-    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
-    policy.eval()
+    policy, batch, scene = _guided_setup(cfg, rng)
     model = policy.diffusion
-    batch = _batch(cfg, rng, batch_size=2, with_action=False)
-    scene = model.scene_physics(batch).repeat_interleave(4)
     slope = torch.zeros(cfg.horizon, 4)
     monkeypatch.setattr(model, "guidance_cost", lambda clean, scene: (clean * slope).sum(dim=(-2, -1)))
     sample = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
@@ -559,11 +564,8 @@ def test_guidance_of_a_model_that_ignores_x_t_acts_only_at_the_final_step(rng, m
     predicts the same x0 after every guided step: guidance leaves its output unchanged, and only
     ``guidance_final_step`` moves it, by exactly -s * grad / max(1, peak) once."""
     cfg = make_config(num_candidates=4, guidance_scale=0.1, prediction_type="sample")
-    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
-    policy.eval()
+    policy, batch, scene = _guided_setup(cfg, rng)
     model = policy.diffusion
-    batch = _batch(cfg, rng, batch_size=2, with_action=False)
-    scene = model.scene_physics(batch).repeat_interleave(4)
     slope = torch.zeros(cfg.horizon, 4)
     slope[3, 0], slope[5, 1] = 40.0, -20.0
     monkeypatch.setattr(model, "guidance_cost", lambda clean, scene: (clean * slope).sum(dim=(-2, -1)))
@@ -590,11 +592,8 @@ def test_guidance_lowers_the_collision_cost_of_the_whole_gripper(rng):
     """With the real cost (body_clearance of the gripper boxes), guided samples collide less."""
     torch.manual_seed(0)  # the weights: this test must not depend on which tests ran before it
     cfg = make_config(num_candidates=4, guidance_scale=0.1, collision_margin=0.1)
-    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
-    policy.eval()
+    policy, batch, scene = _guided_setup(cfg, rng)
     model = policy.diffusion
-    batch = _batch(cfg, rng, batch_size=2, with_action=False)
-    scene = model.scene_physics(batch).repeat_interleave(4)
     cond = model._prepare_global_conditioning(batch).repeat_interleave(4, dim=0)
     noise = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
