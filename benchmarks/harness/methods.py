@@ -115,8 +115,9 @@ class Method:
     @property
     def records_selection(self) -> bool:
         """Its final held-out evaluation records every decision's candidates (the candidates plot):
-        GeoDiff itself and the earlier recipes its runs were trained with under that name."""
-        return self.key in ("geodiff", "geodiff_prerecipe", "geodiff_goal_sample", "geodiff_eq16")
+        GeoDiff itself, the earlier recipes its runs were trained with under that name, and the
+        spread screen's epsilon recipe."""
+        return self.key in ("geodiff", "geodiff_prerecipe", "geodiff_goal_sample", "geodiff_eq16", "geodiff_epsilon")
 
     def __post_init__(self) -> None:
         if self.goal_observable not in (True, False, "hidden"):
