@@ -38,6 +38,7 @@ geodiff_guided_final   geodiff_guided with the last DDIM step guided too (guidan
                        steps' shifts, so only the last one can move what is executed.
 geodiff_epsilon        The recipe predicting the noise (epsilon) instead of the clean sample
                        (``--profile spread``): do its N candidates differ again?
+epsilon_wo_selection   geodiff_epsilon's checkpoints with use_physics_selection=false (one candidate).
 geodiff_goal_blind     GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind         the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe      GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -226,6 +227,9 @@ METHODS: dict[str, Method] = {
         ),
         Method("geodiff_epsilon", "GeoDiff, the recipe predicting epsilon", "geodiff.json",
                goal_observable="hidden", train_overrides={"prediction_type": "epsilon"}),
+        Method("epsilon_wo_selection", "GeoDiff predicting epsilon, w/o physics selection", "geodiff.json",
+               trained_as="geodiff_epsilon", goal_observable="hidden",
+               eval_overrides={"use_physics_selection": False}),
         Method("geodiff_depth", "GeoDiff (depth data)", "geodiff.json", geometry_obs="depth"),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
         *RECIPE_LEVERS,

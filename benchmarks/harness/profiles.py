@@ -611,6 +611,13 @@ Command::
 
     nice -n 10 python benchmarks/run_benchmark.py --profile spread --output results/spread \\
         --export-records benchmarks/results/spread/records --methods geodiff_epsilon
+
+and, where the screen shows spread, on shelf-place (Table IV's task with contacts), with and
+without physics-aware selection on the same weights at table4's 50 episodes::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile spread --output results/spread \\
+        --export-records benchmarks/results/spread/records --tasks shelf-place-v3 \\
+        --methods geodiff_epsilon,epsilon_wo_selection --eval-episodes 50 --demo-episodes 0
 """
 
 SPREAD = TABLE4.replace(
@@ -620,7 +627,7 @@ SPREAD = TABLE4.replace(
         "at batch 64, seed 0; 20 held-out + 10 demo-layout episodes) -- CPU scale"
     ),
     tasks=("pick-place-v3",),
-    methods=("geodiff_epsilon", "geodiff"),
+    methods=("geodiff_epsilon", "epsilon_wo_selection", "geodiff"),
     eval_episodes=20,
     demo_episodes=10,
     sizing=SPREAD_SIZING,
