@@ -39,6 +39,9 @@ geodiff_guided_final   geodiff_guided with the last DDIM step guided too (guidan
 geodiff_epsilon        The recipe predicting the noise (epsilon) instead of the clean sample
                        (``--profile spread``): do its N candidates differ again?
 epsilon_wo_selection   geodiff_epsilon's checkpoints with use_physics_selection=false (one candidate).
+epsilon_margin2        geodiff_epsilon's checkpoints selecting at collision_margin=SELECTION_MARGIN
+                       (2 cm, which catches 92 % of shelf-place's first contacts, docs/benchmarks.md);
+                       the evaluator's model-based verdict keeps the default margin.
 geodiff_goal_blind     GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind         the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe      GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -69,6 +72,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = REPO_ROOT / "configs" / "policy"
 # Step of the sampling-time guidance (GeodiffConfig.guidance_scale) the geodiff_guided variant uses.
 GUIDANCE_SCALE = 0.1
+SELECTION_MARGIN = 0.02  # metres: epsilon_margin2's eq. 10 margin at evaluation
 
 
 @dataclass(frozen=True)
@@ -230,6 +234,9 @@ METHODS: dict[str, Method] = {
         Method("epsilon_wo_selection", "GeoDiff predicting epsilon, w/o physics selection", "geodiff.json",
                trained_as="geodiff_epsilon", goal_observable="hidden",
                eval_overrides={"use_physics_selection": False}),
+        Method("epsilon_margin2", "GeoDiff predicting epsilon, 2 cm selection margin", "geodiff.json",
+               trained_as="geodiff_epsilon", goal_observable="hidden",
+               eval_overrides={"collision_margin": SELECTION_MARGIN}),
         Method("geodiff_depth", "GeoDiff (depth data)", "geodiff.json", geometry_obs="depth"),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
         *RECIPE_LEVERS,

@@ -617,7 +617,9 @@ without physics-aware selection on the same weights at table4's 50 episodes::
 
     nice -n 10 python benchmarks/run_benchmark.py --profile spread --output results/spread \\
         --export-records benchmarks/results/spread/records --tasks shelf-place-v3 \\
-        --methods geodiff_epsilon,epsilon_wo_selection --eval-episodes 50 --demo-episodes 0
+        --methods geodiff_epsilon,epsilon_wo_selection,epsilon_margin2 --eval-episodes 50 --demo-episodes 0
+
+(``epsilon_margin2``: the same weights selecting at a 2 cm margin.)
 """
 
 SPREAD = TABLE4.replace(
