@@ -18,12 +18,17 @@ never touches a fixture but "collides" in the model is a false alarm the selecti
 on (renders the cloud once a chunk).
 
     python benchmarks/bench_expert_collisions.py --tasks hand-insert-v3,shelf-place-v3 --episodes 10 --model
+
+``--hold-distance``: the model's target rule with another ``GeometryParams.hold_distance`` (how far
+from the closed claws' axis a fixture is taken as the part they grip), to see what a rule change
+would do to the verdict before any data is recorded with it.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -33,6 +38,7 @@ from lerobot.sim.integrations.metaworld import TASK_POLICY_MAPPING  # noqa: E402
 import numpy as np  # noqa: E402
 
 from lerobot_geodiff.data.metaworld_demos import scripted_action  # noqa: E402
+from lerobot_geodiff.geometry import GeometryParams  # noqa: E402
 from lerobot_geodiff.evaluation import CollisionCriterion  # noqa: E402
 from lerobot_geodiff.envs.metaworld_pc import METAWORLD_MAX_PATH_LENGTH, MetaworldPointCloudEnv  # noqa: E402
 
@@ -53,8 +59,13 @@ def main(argv=None) -> None:
     parser.add_argument("--max-steps", type=int, default=METAWORLD_MAX_PATH_LENGTH)
     parser.add_argument("--model", action="store_true", help="also the model-based verdict on the expert's chunks")
     parser.add_argument("--chunk", type=int, default=8, help="executed steps per decision (n_action_steps)")
+    parser.add_argument("--hold-distance", type=float, default=None,
+                        help="GeometryParams.hold_distance of the model's target rule (m; default: the datasets')")
     args = parser.parse_args(argv)
-    criterion = CollisionCriterion() if args.model else None  # Meta-World defaults, as the datasets record
+    params = GeometryParams()  # Meta-World defaults, as the datasets record
+    if args.hold_distance is not None:
+        params = dataclasses.replace(params, hold_distance=args.hold_distance)
+    criterion = CollisionCriterion(geometry_params=params) if args.model else None
     model_head = f" {'model':>9} {'agree':>9} {'model chunks':>12}" if args.model else ""
     print(f"{'task':<20} {'expert SR':>9} {'colliding':>9}{model_head}  bodies hit (episodes); mean colliding steps")
     for task in args.tasks.split(","):
