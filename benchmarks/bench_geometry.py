@@ -217,10 +217,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--skip-accuracy", action="store_true", help="timings only (no simulator)")
+    parser.add_argument("--hold-distance", type=float, default=None,
+                        help="GeometryParams.hold_distance of the new rule (m; default: the datasets')")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.ERROR)  # fallbacks are expected here; keep the table readable
     params = GeometryParams()
+    if args.hold_distance is not None:
+        params = dataclasses.replace(params, hold_distance=args.hold_distance)
     print(f"GeometryParams: {params}")
     print(f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}, load average {os.getloadavg()[0]:.1f}")
 
