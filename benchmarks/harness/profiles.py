@@ -605,8 +605,10 @@ The recipe's N = 5 candidates are one (0.02-0.03 cm apart on pick-place,
 trains the recipe with epsilon prediction on pick-place (the one lever of the recipe that concerns
 how noise maps to a chunk), with table4's training and today's obstacle model and target rule; the
 report's candidate-spread column reads its first held-out episode.
-- training: one run, 2000 steps at batch 64, ~30 min alone on the 2-core machine.
-- evaluation: 20 held-out episodes of <= 500 steps and 10 on the demo layouts, as ``recipe``.
+- training: one run, 2000 steps at batch 64, ~30 min alone on the 2-core machine; pick-place and
+  shelf-place side by side at one thread each 2098 / 2236 s (2026-12-24).
+- evaluation: 20 held-out episodes of <= 500 steps and 10 on the demo layouts, as ``recipe``; at
+  50 held-out episodes a variant took 3 min on pick-place and 7-14 min on shelf-place (two jobs).
 Command::
 
     nice -n 10 python benchmarks/run_benchmark.py --profile spread --output results/spread \\
