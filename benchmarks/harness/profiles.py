@@ -637,6 +637,38 @@ SPREAD = TABLE4.replace(
     sizing=SPREAD_SIZING,
 )
 
+SPREAD_LONG_SIZING = """Sizing of ``spread_long`` (issue 26: epsilon prediction trained three times as long).
+
+``spread`` trained epsilon prediction for 2000 steps (143-247 epochs; DP3 trains 3000): its
+candidates differ (2.2 cm) but its shelf-place policy fails (4 %). This part trains it for 6000
+steps on shelf-place, Table IV's task with contacts, and evaluates the checkpoints at 2000 / 4000
+steps on 20 held-out layouts and the final one on 50, with and without physics-aware selection on
+the same weights.
+- training: 2000 steps took 1303 s alone on the 2-core machine (2026-12-24), so ~65 min.
+- evaluation: 50 held-out episodes of <= 500 steps took 7-14 min a variant on shelf-place (two jobs).
+Command::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile spread_long \\
+        --export-records benchmarks/results/spread_long/records --train-jobs 1 --eval-jobs 2
+"""
+
+SPREAD_LONG = SPREAD.replace(
+    name="spread_long",
+    label=(
+        "spread_long (issue 26: the recipe with epsilon prediction, 6000 steps at batch 64, seed 0, shelf-place, 10 demos; "
+        "50 held-out episodes at the final checkpoint, 20 at 2000 / 4000 steps) -- CPU scale"
+    ),
+    tasks=("shelf-place-v3",),
+    methods=("geodiff_epsilon", "epsilon_wo_selection"),
+    steps=6000,
+    checkpoints=3,
+    eval_episodes=50,
+    demo_episodes=0,
+    convergence_episodes=20,
+    convergence_methods=("geodiff_epsilon",),
+    sizing=SPREAD_LONG_SIZING,
+)
+
 ADROIT_SIZING = """Sizing of ``adroit`` (issue 27).
 
 - data: 10 kept of 50 MPPI rollouts per task, clouds + RGB, 2 planner threads: door 12.1 min,
@@ -675,7 +707,7 @@ ADROIT = RECIPE.replace(
 )
 
 PROFILES: dict[str, Profile] = {
-    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, SPREAD, TABLE3, DEPTH, PAPER, RECIPE, ADROIT)
+    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, SPREAD, SPREAD_LONG, TABLE3, DEPTH, PAPER, RECIPE, ADROIT)
 }
 
 
