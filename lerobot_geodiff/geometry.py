@@ -63,8 +63,9 @@ EMPTY_SDF_DISTANCE = 1e3
 
 # Bumped when the target rule of a gripper with an opening (``GeometryParams.gripper_state_index``)
 # changes what ``observation.geometry`` holds; in such datasets' generation signature (2: a closed
-# gripper's fixture part is measured from the claws' axis and wins over a farther compact cluster).
-TARGET_RULE_VERSION = 2
+# gripper's fixture part is measured from the claws' axis and wins over a farther compact cluster;
+# 3: ``hold_distance`` 5 -> 6 cm, and unclustered residue between the claws holds the fixture off too).
+TARGET_RULE_VERSION = 3
 
 # Offsets of the fixed part of the feature vector (see module docstring).
 _TARGET = slice(0, 3)
@@ -142,8 +143,8 @@ class GeometryParams:
             None when the state has none (joint-space Adroit).
         held_opening: the gripper counts as closed on something when its opening is below this
             (the state's own unit). Then a fixture within ``hold_distance`` of the claws' axis
-            and nearer to it than every compact cluster is the target's (the gripped or lifted
-            handle), and with no compact cluster left (the held object is masked with the hand
+            and nearer to it than every compact cluster and unclustered point is the target's
+            (the gripped or lifted handle), and with no compact cluster left (the held object is masked with the hand
             or occluded by it) the target is the grasp point (rules 1 and 3 of
             :func:`geometric_feature_vector`).
         hold_distance: see ``held_opening`` (m).
@@ -164,7 +165,7 @@ class GeometryParams:
     fixture_part_radius: float = 0.04
     gripper_state_index: int | None = 3
     held_opening: float = 0.8
-    hold_distance: float = 0.05
+    hold_distance: float = 0.06
 
     def __post_init__(self) -> None:
         for name in ("grasp_offset", "target_region_low", "target_region_high"):
@@ -219,6 +220,8 @@ class Clusters:
         extents: (N, 3) half side lengths of each cluster's axis-aligned bounding box.
         mins: (N, 3) and maxs: (N, 3) bounding-box corners.
         labels: (P,) cluster index per input point, -1 for noise, excluded or non-finite points.
+        noise: (P,) bool, the points DBSCAN left unclustered (finite, neither robot nor support
+            plane): the residue of an object too small or too hidden to make a cluster.
         min_ee_distance: (N,) distance from the end-effector to the cluster's nearest point
             (inf when no end-effector was given).
         min_grasp_distance: (N,) the same from the grasp point ``ee + params.grasp_offset``.
@@ -233,6 +236,7 @@ class Clusters:
     labels: np.ndarray
     min_ee_distance: np.ndarray
     min_grasp_distance: np.ndarray
+    noise: np.ndarray
 
     def __len__(self) -> int:
         return int(self.centroids.shape[0])
@@ -280,7 +284,7 @@ def _check_ee(ee_position: np.ndarray | None) -> np.ndarray | None:
     return ee
 
 
-def _empty_clusters(num_points: int) -> Clusters:
+def _empty_clusters(num_points: int, noise: np.ndarray | None = None) -> Clusters:
     return Clusters(
         centroids=np.zeros((0, 3)),
         counts=np.zeros((0,), dtype=np.int64),
@@ -291,6 +295,7 @@ def _empty_clusters(num_points: int) -> Clusters:
         labels=np.full((num_points,), -1, dtype=np.int64),
         min_ee_distance=np.zeros((0,)),
         min_grasp_distance=np.zeros((0,)),
+        noise=np.zeros((num_points,), dtype=bool) if noise is None else noise,
     )
 
 
@@ -378,16 +383,19 @@ def cluster_point_cloud(
         keep &= np.linalg.norm(points - ee, axis=1) > params.ee_exclusion_radius
     kept_index = np.flatnonzero(keep)
     kept_index = kept_index[~support_plane_mask(points[kept_index], params.support_plane_max_z, params.eps)]
+    noise = np.zeros((num_points,), dtype=bool)
     if kept_index.size < params.min_samples:
-        return _empty_clusters(num_points)
+        noise[kept_index] = True
+        return _empty_clusters(num_points, noise)
 
     kept_points = points[kept_index]
     kept_labels = DBSCAN(eps=params.eps, min_samples=params.min_samples).fit_predict(kept_points)
     labels = np.full((num_points,), -1, dtype=np.int64)
     labels[kept_index] = kept_labels
+    noise[kept_index[kept_labels < 0]] = True
     num_clusters = int(kept_labels.max()) + 1 if kept_labels.size else 0
     if num_clusters == 0:
-        return _empty_clusters(num_points)
+        return _empty_clusters(num_points, noise)
 
     in_cluster = kept_labels >= 0
     cluster_points = kept_points[in_cluster]
@@ -419,6 +427,7 @@ def cluster_point_cloud(
         labels=labels,
         min_ee_distance=min_ee_distance,
         min_grasp_distance=min_grasp_distance,
+        noise=noise,
     )
 
 
@@ -558,8 +567,10 @@ def choose_target(
     if held and len(clusters):
         claws = _fixture_part(points, clusters, grasp_point, params, exclude, claw_top=ee)
         compact = np.isin(clusters.labels, np.flatnonzero((clusters.radii <= params.max_target_radius) & ~exclude))
-        # An object between the claws is nearer their axis than the fixture it touches.
-        nearest = segment_distance(points[compact], ee, grasp_point).min() if compact.any() else np.inf
+        # An object between the claws is nearer their axis than the fixture it touches: a compact
+        # cluster, or the residue of one too small or hidden to cluster (unclustered points).
+        between = compact | clusters.noise
+        nearest = segment_distance(points[between], ee, grasp_point).min() if between.any() else np.inf
         if claws is not None and claws[3] <= params.hold_distance and claws[3] < nearest:
             return TargetChoice(claws[1], claws[2], True, claws[0], "part")
     if index >= 0:
@@ -595,9 +606,10 @@ def geometric_feature_vector(
     1. ``"part"``: the gripper is closed (``gripper_opening < params.held_opening``) and a
        fixture's nearest point lies within ``hold_distance`` of the claws' axis (the segment from
        the end-effector down to the grasp point ``ee + grasp_offset``), nearer to it than every
-       compact cluster (the arm's excepted; inside the target region or not): that fixture's part (``fixture_part_radius`` about that point), the
-       handle the closed claws grip or lift (handle-pull's lies at hand height 3.5-5 cm ahead of
-       them, 5-8 cm from the grasp point), target_valid = 1.
+       compact cluster (the arm's excepted; inside the target region or not) and every
+       unclustered point (``Clusters.noise``: the residue of a held object): that fixture's part
+       (``fixture_part_radius`` about that point), the handle the closed claws grip or lift
+       (handle-pull's expert lifts it 3.6-5.2 cm off the axis, p10-p90), target_valid = 1.
     2. ``"cluster"``: the compact cluster nearest the grasp point (:func:`select_target`),
        target_valid = 1.
     3. ``"held"``: the gripper is closed and no compact cluster is left: the grasp point (the

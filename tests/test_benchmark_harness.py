@@ -737,39 +737,50 @@ def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_p
     assert "goal_observable" not in plan_evals(recipe, METHODS["geodiff"], run, {"checkpoints": [2000]}, dataset)[0].env_kwargs
 
 
-def test_committed_recipe_records_are_found_by_todays_methods(tmp_path):
-    """Every committed ``recipe`` run is planned again under its method name with its recorded key
-    (configs, overrides and recordings unchanged), so its records keep rendering and are never retrained."""
+@pytest.mark.parametrize("study, least", [("recipe", 10), ("table4", 4), ("spread", 2)])
+def test_committed_records_are_found_by_todays_methods(tmp_path, study, least):
+    """Every committed run of a closed study (``recipe``: target rule 1; ``table4`` and ``spread``:
+    rule 2) is planned again under its method name with its recorded key (configs, overrides,
+    recordings and the pinned rule unchanged), so its records keep rendering and are never retrained.
+    (``table4``'s records also hold its 20-episode part at rule 1, which 8620493's harness renders.)"""
     from benchmarks.harness.methods import METHODS
     from benchmarks.harness.profiles import PROFILES
     from benchmarks.harness.runner import dataset_name, load_dataset_info, plan_train_run
 
-    recipe, root = PROFILES["recipe"], Path(__file__).resolve().parents[1] / "benchmarks/results/recipe/records"
-    records = sorted(root.glob("runs/*/*/seed*-*/train.json"))
-    assert len(records) >= 10
-    for path in records:
+    profile, root = PROFILES[study], Path(__file__).resolve().parents[1] / f"benchmarks/results/{study}/records"
+    planned = 0
+    for path in sorted(root.glob("runs/*/*/seed*-*/train.json")):
         record = json.loads(path.read_text())
         method, task = METHODS[record["method"]], record["task"]
-        name = dataset_name(recipe, task, method.recording_for(task))
+        name = dataset_name(profile, task, method.recording_for(task))
         dataset = load_dataset_info(task, name, root / "datasets" / name)
         assert dataset is not None, name
-        assert plan_train_run(recipe, method, dataset, record["seed"], tmp_path).key == record["key"], path
+        if f"--dataset.repo_id={dataset.repo_id}" not in record["command"]:
+            continue  # trained on other demos (table4's rule-1 part)
+        assert plan_train_run(profile, method, dataset, record["seed"], tmp_path).key == record["key"], path
+        planned += 1
+    assert planned >= least
 
 
 def test_demos_of_another_target_rule_never_share_a_dataset_name(tmp_path):
     """Meta-World demos recorded under today's target rule (geometry.TARGET_RULE_VERSION) are named
-    apart from those of the closed recipe and table3 studies (rule 1, names as recorded); recording
-    a study's demos again under its names is refused; Adroit (no gripper opening) keeps its names."""
+    apart from those of the closed studies (recipe and table3: rule 1, names as recorded; table4:
+    rule 2, -t2); recording a study's demos again under its names is refused; Adroit (no gripper
+    opening) keeps its names."""
     from benchmarks.harness.profiles import PROFILES
     from benchmarks.harness.runner import BenchmarkError, dataset_name, ensure_dataset
     from lerobot_geodiff.geometry import TARGET_RULE_VERSION
 
     recipe, table4, adroit = PROFILES["recipe"], PROFILES["table4"], PROFILES["adroit"]
     assert dataset_name(recipe, "shelf-place-v3") == "shelf-place-v3-n10-c5-p512-m500"
-    table3 = Path(__file__).resolve().parents[1] / "benchmarks/results/table3/records/datasets"
-    assert (table3 / dataset_name(PROFILES["table3"], "soccer-v3")).is_dir()  # its records as recorded
-    assert dataset_name(table4, "shelf-place-v3") == f"shelf-place-v3-n10-c5-p512-m500-t{TARGET_RULE_VERSION}"
-    assert dataset_name(table4, "pick-place-v3", "cloud-goal").endswith(f"-t{TARGET_RULE_VERSION}-cloud-goal")
+    results = Path(__file__).resolve().parents[1] / "benchmarks/results"
+    assert (results / "table3/records/datasets" / dataset_name(PROFILES["table3"], "soccer-v3")).is_dir()  # as recorded
+    assert dataset_name(table4, "shelf-place-v3") == "shelf-place-v3-n10-c5-p512-m500-t2"
+    assert (results / "table4/records/datasets" / dataset_name(table4, "shelf-place-v3")).is_dir()
+    assert TARGET_RULE_VERSION > 2
+    today = PROFILES["table4_t3"]
+    assert dataset_name(today, "shelf-place-v3") == f"shelf-place-v3-n10-c5-p512-m500-t{TARGET_RULE_VERSION}"
+    assert dataset_name(today, "pick-place-v3", "cloud-goal").endswith(f"-t{TARGET_RULE_VERSION}-cloud-goal")
     assert dataset_name(adroit, "adroit-door") == dataset_name(recipe.replace(dataset_args=adroit.dataset_args), "adroit-door")
     assert "-t" not in dataset_name(adroit, "adroit-door").removeprefix("adroit-door")
     with pytest.raises(BenchmarkError, match="target rule 1, this checkout has"):

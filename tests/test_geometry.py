@@ -414,8 +414,10 @@ def test_the_floor_a_target_rests_on_is_not_an_obstacle_a_wall_beside_it_is():
 def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
     """Two non-robot points between closed fingertips form no cluster, so the target is the grasp
     point (rule "held": target_valid = 0, radius 0). They are the held object, not an obstacle;
-    a wall 6 cm beside them still is. The evaluator's criterion, given the same gripper opening,
-    agrees: a hand that stays put does not collide, one that moves 5.5 cm toward the wall does."""
+    a wall 6 cm beside them (within hold_distance of the claws' axis) still is: the residue is
+    nearer the axis. Without it the wall would be the closed claws' fixture part. The evaluator's
+    criterion, given the same gripper opening, agrees: a hand that stays put does not collide,
+    one that moves 5.5 cm toward the wall does."""
     from lerobot_geodiff.evaluation import CollisionCriterion
 
     params = GeometryParams()
@@ -423,7 +425,7 @@ def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
     grasp = ee + np.asarray(params.grasp_offset)
     robot = ee + np.array([[dx, 0.0, dz] for dx in (-0.02, 0.0, 0.02) for dz in (-0.03, 0.0, 0.05)])
     held = grasp + np.array([[0.006, 0.0, 0.0], [-0.006, 0.004, -0.005]])
-    grid = np.linspace(-0.09, 0.09, 7)  # an 18 cm wall: not compact, and 6 cm > hold_distance away
+    grid = np.linspace(-0.09, 0.09, 7)  # an 18 cm wall: not compact, 6 cm from the claws' axis
     wall = grasp + np.array([[0.06, dy, dz] for dy in grid for dz in grid])
     cloud = torch.from_numpy(np.concatenate([robot, held, wall]).astype(np.float32))[None]
     robot_mask = torch.cat([torch.ones(len(robot)), torch.zeros(len(held) + len(wall))])[None]
@@ -433,6 +435,10 @@ def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
     parts = geometry.split_geometric_features(torch.from_numpy(features.vector)[None], params.max_clusters)
     assert float(parts["target_valid"][0]) == 0.0 and float(parts["target_radius"][0]) == 0.0
     np.testing.assert_allclose(parts["target"][0].numpy(), grasp, atol=1e-6)
+    bare = np.concatenate([robot, wall])
+    unheld = geometry.geometric_feature_vector(bare, ee, params, robot_mask=np.r_[np.ones(len(robot)), np.zeros(len(wall))],
+                                              gripper_opening=0.3)
+    assert not unheld.fallback and abs(unheld.vector[0] - grasp[0] - 0.06) < 1e-6  # the wall's part
     mask = obstacle_mask(cloud, parts["target"], parts["target_radius"], target_margin=0.02, robot_mask=robot_mask)
     assert mask[0].tolist() == [False] * (len(robot) + len(held)) + [True] * len(wall)
 
@@ -535,13 +541,14 @@ def test_a_closed_gripper_targets_its_grasp_point_or_the_handle_it_holds():
 
 
 def test_a_closed_gripper_pulling_a_handle_ahead_of_its_claws_targets_the_handle():
-    """handle-pull's expert lifts the handle with the front of its closed claws: the handle is at
-    hand height 4 cm ahead of them, 5.3 cm from the grasp point (beyond hold_distance, 5 cm) but
-    4 cm from the claws' axis (hand to grasp point), and a compact object lies 15 cm away."""
+    """handle-pull's expert lifts the handle with the front of its closed claws (3.6-5.2 cm off
+    their axis, p10-p90; the policy's up to 6.6 cm): here the handle is at hand height 5.8 cm ahead
+    of them, 6.3 cm from the grasp point (beyond hold_distance, 6 cm) but 5.8 cm from the claws'
+    axis (hand to grasp point), and a compact object lies 15 cm away. Rule 2's 5 cm misses it."""
     cloud, _ = _box_with_handle()
     distractor = blob((0.15, 0.6, 0.02))
     cloud = np.concatenate([cloud, distractor])
-    ee = np.array([0.0, 0.64, 0.06])
+    ee = np.array([0.0, 0.622, 0.07])
     grasp_point = ee + np.asarray(PARAMS.grasp_offset)
     handle_tip = cloud[np.linalg.norm(cloud - [0.0, 0.68, 0.05], axis=1) < 1e-9]
     assert np.linalg.norm(handle_tip - grasp_point, axis=1).min() > PARAMS.hold_distance
@@ -549,6 +556,9 @@ def test_a_closed_gripper_pulling_a_handle_ahead_of_its_claws_targets_the_handle
     closed = geometric_feature_vector(cloud, ee, PARAMS, robot_mask=no_robot, gripper_opening=0.3)
     assert not closed.fallback and closed.target_index == -1  # a part of the box-and-handle, not the object
     assert 0.68 <= closed.vector[1] < 0.715 and abs(closed.vector[2] - 0.06) < 0.011
+    rule2 = dataclasses.replace(PARAMS, hold_distance=0.05)
+    missed = geometric_feature_vector(cloud, ee, rule2, robot_mask=no_robot, gripper_opening=0.3)
+    np.testing.assert_allclose(missed.vector[:3], distractor.mean(axis=0), atol=1e-9)
     # The handle's points are the target's, not obstacles; the box behind it stays one.
     parts = split_geometric_features(torch.from_numpy(closed.vector)[None], PARAMS.max_clusters)
     mask = obstacle_mask(torch.from_numpy(cloud)[None], parts["target"], parts["target_radius"], target_margin=0.005,

@@ -593,8 +593,34 @@ TABLE4 = TABLE3.replace(
     convergence_tasks=None,
     convergence_methods=None,
     sizing=TABLE4_SIZING,
-    # Today's rule (-t2 names), not table3's pin: the 20-episode part recorded at rule 1 (8620493)
-    # renders with that commit's harness; a rerun here records and trains anew.
+    # Complete 2026-12-24 under rule 2 (-t2 names; ``spread`` and ``spread_long`` inherit the pin);
+    # the 20-episode part recorded at rule 1 (8620493) renders with that commit's harness.
+    target_rule=2,
+)
+
+TABLE4_T3_SIZING = """Sizing of ``table4_t3`` (issue 26: Table IV's GeoDiff / w/o selection again under target rule 3).
+
+Target rule 3 (``geometry.TARGET_RULE_VERSION``: ``hold_distance`` 6 cm, residue points between the
+claws hold a fixture off) names handle-pull's lifted handle where rule 2 took the grasp point and
+kept the handle an obstacle (the model's false alarms: 98-100 % of episodes, agreement 0-2 %).
+Training and evaluation as ``table4`` (``-t3`` demos, new keys): two runs side by side ~50 min a pair
+on the 2-core machine, ~5-14 min per (variant, task) of 50 held-out episodes with 2 jobs.
+Parts (R = ``--output results/table4_t3 --import-records benchmarks/results/table4_t3/records
+--export-records benchmarks/results/table4_t3/records``)::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_t3 R --tasks handle-pull-v3,hand-insert-v3 --train-jobs 2 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_t3 R --tasks pick-out-of-hole-v3,shelf-place-v3 --train-jobs 2 --eval-jobs 2
+"""
+
+TABLE4_T3 = TABLE4.replace(
+    name="table4_t3",
+    label=(
+        "table4_t3 (CPU scale, Table IV's GeoDiff with / without physics-aware selection under target rule 3; "
+        "10 demos, 2000 steps at batch 64, seed 0; 50 held-out episodes of 500 steps) -- NOT comparable with the "
+        "paper's numbers"
+    ),
+    methods=("geodiff", "wo_physics_selection"),
+    sizing=TABLE4_T3_SIZING,
     target_rule=None,
 )
 
@@ -707,7 +733,7 @@ ADROIT = RECIPE.replace(
 )
 
 PROFILES: dict[str, Profile] = {
-    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, SPREAD, SPREAD_LONG, TABLE3, DEPTH, PAPER, RECIPE, ADROIT)
+    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE4_T3, SPREAD, SPREAD_LONG, TABLE3, DEPTH, PAPER, RECIPE, ADROIT)
 }
 
 

@@ -80,6 +80,10 @@ OBSTACLE_MODEL_VERSION = 4
 # Policy fields added after runs were keyed, with the behaviour those runs trained with: a config
 # that spells one out hashes like a config written before the field existed (same run, same key).
 LEGACY_POLICY_DEFAULTS = {"goal_loss_reference": "none"}
+# Geometry fields' defaults before they changed (target rule 3: hold_distance 5 -> 6 cm). A dataset
+# recorded with them now gets them as --policy.* overrides; their value is in the dataset's keyed
+# signature already, so they stay out of the key and the runs keyed before the change keep theirs.
+LEGACY_GEOMETRY_DEFAULTS = {"hold_distance": 0.05}
 STAGES = ("data", "train", "eval", "report")
 
 
@@ -357,8 +361,9 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
         # The config's content is in the key; its path is the checkout's (None: left out). The
         # tracker flag is no training setting: it keeps LeRobot 0.6's spelling, so the keys of
         # runs recorded then stay valid.
+        legacy = {f"--policy.{k}={cli_value(v)}" for k, v in LEGACY_GEOMETRY_DEFAULTS.items()}
         kept = [LEGACY_TRACKER_FLAG if a == TRACKER_FLAG else a for a in args
-                if not a.startswith(("--dataset.root=", "--config_path="))]
+                if not a.startswith(("--dataset.root=", "--config_path=")) and a not in legacy]
         if config_path is not None:
             kept.insert(0, f"--config_path={config_path}")
         payload = {"version": TRAIN_FORMAT_VERSION, "args": kept, "config": keyed_config(method.config()),
