@@ -670,8 +670,10 @@ candidates differ (2.2 cm) but its shelf-place policy fails (4 %). This part tra
 steps on shelf-place, Table IV's task with contacts, and evaluates the checkpoints at 2000 / 4000
 steps on 20 held-out layouts and the final one on 50, with and without physics-aware selection on
 the same weights.
-- training: 2000 steps took 1303 s alone on the 2-core machine (2026-12-24), so ~65 min.
-- evaluation: 50 held-out episodes of <= 500 steps took 7-14 min a variant on shelf-place (two jobs).
+- training: 2000 steps took 1303 s alone on the 2-core machine, so ~65 min; 6000 took 4176 s
+  (2026-12-24, beside short diagnostics for its first 20 min).
+- evaluation: 50 held-out episodes of <= 500 steps took 7-14 min a variant on shelf-place (two jobs);
+  all 140 episodes of this part 20.9 min of jobs, two at a time.
 Command::
 
     nice -n 10 python benchmarks/run_benchmark.py --profile spread_long \\
