@@ -604,7 +604,8 @@ Target rule 3 (``geometry.TARGET_RULE_VERSION``: ``hold_distance`` 6 cm, residue
 claws hold a fixture off) names handle-pull's lifted handle where rule 2 took the grasp point and
 kept the handle an obstacle (the model's false alarms: 98-100 % of episodes, agreement 0-2 %).
 Training and evaluation as ``table4`` (``-t3`` demos, new keys): two runs side by side ~50 min a pair
-on the 2-core machine, ~5-14 min per (variant, task) of 50 held-out episodes with 2 jobs.
+on the 2-core machine, ~5-14 min per (variant, task) of 50 held-out episodes with 2 jobs. Measured
+2026-12-24: handle-pull alone 1198 s of training, its two variants' 100 episodes 12.5 min of jobs.
 Parts (R = ``--output results/table4_t3 --import-records benchmarks/results/table4_t3/records
 --export-records benchmarks/results/table4_t3/records``)::
 
