@@ -144,9 +144,9 @@ class GeometryParams:
         held_opening: the gripper counts as closed on something when its opening is below this
             (the state's own unit). Then a fixture within ``hold_distance`` of the claws' axis
             and nearer to it than every compact cluster and unclustered point is the target's
-            (the gripped or lifted handle), and with no compact cluster left (the held object is masked with the hand
-            or occluded by it) the target is the grasp point (rules 1 and 3 of
-            :func:`geometric_feature_vector`).
+            (the gripped or lifted handle), and with no compact cluster left (the held object is
+            masked with the hand or occluded by it) the target is the grasp point (rules 1 and 3
+            of :func:`geometric_feature_vector`).
         hold_distance: see ``held_opening`` (m).
     """
 

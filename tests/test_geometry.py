@@ -436,8 +436,8 @@ def test_an_object_held_at_the_grasp_point_is_not_an_obstacle():
     assert float(parts["target_valid"][0]) == 0.0 and float(parts["target_radius"][0]) == 0.0
     np.testing.assert_allclose(parts["target"][0].numpy(), grasp, atol=1e-6)
     bare = np.concatenate([robot, wall])
-    unheld = geometry.geometric_feature_vector(bare, ee, params, robot_mask=np.r_[np.ones(len(robot)), np.zeros(len(wall))],
-                                              gripper_opening=0.3)
+    bare_mask = np.r_[np.ones(len(robot)), np.zeros(len(wall))]
+    unheld = geometry.geometric_feature_vector(bare, ee, params, robot_mask=bare_mask, gripper_opening=0.3)
     assert not unheld.fallback and abs(unheld.vector[0] - grasp[0] - 0.06) < 1e-6  # the wall's part
     mask = obstacle_mask(cloud, parts["target"], parts["target_radius"], target_margin=0.02, robot_mask=robot_mask)
     assert mask[0].tolist() == [False] * (len(robot) + len(held)) + [True] * len(wall)
