@@ -284,7 +284,8 @@ def _check_ee(ee_position: np.ndarray | None) -> np.ndarray | None:
     return ee
 
 
-def _empty_clusters(num_points: int, noise: np.ndarray | None = None) -> Clusters:
+def _empty_clusters(noise: np.ndarray) -> Clusters:
+    """No cluster; ``noise`` (P,) bool: the kept points, all unclustered."""
     return Clusters(
         centroids=np.zeros((0, 3)),
         counts=np.zeros((0,), dtype=np.int64),
@@ -292,10 +293,10 @@ def _empty_clusters(num_points: int, noise: np.ndarray | None = None) -> Cluster
         extents=np.zeros((0, 3)),
         mins=np.zeros((0, 3)),
         maxs=np.zeros((0, 3)),
-        labels=np.full((num_points,), -1, dtype=np.int64),
+        labels=np.full(noise.shape, -1, dtype=np.int64),
         min_ee_distance=np.zeros((0,)),
         min_grasp_distance=np.zeros((0,)),
-        noise=np.zeros((num_points,), dtype=bool) if noise is None else noise,
+        noise=noise,
     )
 
 
@@ -386,7 +387,7 @@ def cluster_point_cloud(
     noise = np.zeros((num_points,), dtype=bool)
     if kept_index.size < params.min_samples:
         noise[kept_index] = True
-        return _empty_clusters(num_points, noise)
+        return _empty_clusters(noise)
 
     kept_points = points[kept_index]
     kept_labels = DBSCAN(eps=params.eps, min_samples=params.min_samples).fit_predict(kept_points)
@@ -395,7 +396,7 @@ def cluster_point_cloud(
     noise[kept_index[kept_labels < 0]] = True
     num_clusters = int(kept_labels.max()) + 1 if kept_labels.size else 0
     if num_clusters == 0:
-        return _empty_clusters(num_points, noise)
+        return _empty_clusters(noise)
 
     in_cluster = kept_labels >= 0
     cluster_points = kept_points[in_cluster]
