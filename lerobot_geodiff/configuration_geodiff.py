@@ -306,9 +306,9 @@ class GeodiffConfig(DiffusionConfig):
 
     # Physical-consistency loss.
     lambda_phys: float = 1.0
-    # physics_loss_units="normalized", 400 steps on 10 pick-place demos: at lambda_s = 1, L_cont took
-    # 94-99 % of the gradient on the U-Net output, at 0.01 still 58 % (L_recon +44 %); these give
-    # each physics term 5-20 % (benchmarks/bench_loss_scales.py).
+    # With physics_loss_units="normalized" these give each physics term 5-20 percent of the gradient
+    # on the U-Net output (benchmarks/bench_loss_scales.py). No percent sign in a field's comment:
+    # it becomes argparse help, where a percent sign starts a format code (tests/test_cli_help.py).
     lambda_smooth: float = 0.001
     lambda_goal: float = 0.1
     lambda_collision: float = 1.0
