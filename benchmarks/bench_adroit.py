@@ -6,6 +6,7 @@ Usage (one core is enough; results depend on machine load)::
 
     MUJOCO_GL=egl python benchmarks/bench_adroit.py                 # 3 expert tries per task
     MUJOCO_GL=egl python benchmarks/bench_adroit.py --tries 5 --tasks door
+    python benchmarks/bench_adroit.py --fk --tasks door                   # FK only: vectorized vs loop
 
 Measured, per task:
 
@@ -14,7 +15,11 @@ Measured, per task:
 - cloud: ms per ``AdroitPointCloudEnv.point_cloud()`` (depth render, unproject, crop, FPS) and per
   ``geometric_feature_vector`` (DBSCAN, eq. 1-2) with ``adroit_geometry_params()``;
 - forward kinematics: ms for a (64, 16, 16, A) batch of palm positions (a GeoDiff decision's
-  candidates x horizon);
+  candidates x horizon); ``--fk`` instead times only the FK, forward and forward + backward, of
+  ``AdroitForwardKinematics.site_positions`` against the per-body loop it replaced
+  (``LoopForwardKinematics`` in ``tests/test_adroit_kinematics_vectorized.py``), on one thread, for
+  the palm and the six collision sites, (16, A) and (64, 14, A) actions, float32 and float64 (best
+  of 5 rounds, process CPU time);
 - expert: MPPI s per control step and s per episode, success over ``--tries`` layout seeds (first
   planner attempt, no retries), first-success step; hammer: head-strike report of every success;
 - geometry: over every 5th expert frame, how often c_target (eq. 1, from the cloud only) is within
@@ -93,6 +98,51 @@ def bench_fk(task: str) -> float:
     for _ in range(5):
         fk.positions(actions)
     return 1e3 * (time.perf_counter() - start) / 5
+
+
+def _best_ms(function, calls: int, rounds: int = 5) -> float:
+    """Minimum over ``rounds`` of the mean ms per call of ``calls`` calls (after one warm-up call), in
+    process CPU time (one thread: the work itself, not the waits for cores shared with other jobs)."""
+    function()
+    best = float("inf")
+    for _ in range(rounds):
+        start = time.process_time()
+        for _ in range(calls):
+            function()
+        best = min(best, 1e3 * (time.process_time() - start) / calls)
+    return best
+
+
+def bench_fk_against_loop(tasks: list[str]) -> None:
+    """``--fk``: vectorized ``site_positions`` vs the per-body loop, forward and forward + backward (ms, ratio)."""
+    import importlib.util
+    from pathlib import Path
+
+    from lerobot_geodiff.adroit_kinematics import COLLISION_SITES, PALM_SITE, AdroitForwardKinematics
+
+    path = Path(__file__).resolve().parents[1] / "tests" / "test_adroit_kinematics_vectorized.py"
+    spec = importlib.util.spec_from_file_location("_adroit_fk_loop_reference", path)
+    reference = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reference)
+
+    print("task    sites  actions        dtype    | fwd ms: loop    new   ratio | fwd+bwd ms: loop    new   ratio")
+    for task in tasks:
+        model = AdroitForwardKinematics(task).model
+        for sites in ((PALM_SITE,), COLLISION_SITES):
+            new = AdroitForwardKinematics(task, sites=sites, model=model)
+            loop = reference.LoopForwardKinematics(new)
+            for shape in ((16, new.action_dim), (64, 14, new.action_dim)):
+                for dtype in (torch.float32, torch.float64):
+                    generator = torch.Generator().manual_seed(0)
+                    actions = (torch.rand(*shape, dtype=dtype, generator=generator) * 2 - 1).requires_grad_()
+                    row = []
+                    for fk, calls in ((loop, 3), (new, 20)):
+                        forward = _best_ms(lambda fk=fk, a=actions: fk.site_positions(a.detach()), calls)
+                        backward = _best_ms(lambda fk=fk, a=actions: fk.site_positions(a).sum().backward(), calls)
+                        row.append((forward, backward))
+                    (loop_f, loop_b), (new_f, new_b) = row
+                    print(f"{task:<7} {len(sites):>5}  {str(shape):<14} {str(dtype)[6:]:<8} | {loop_f:>12.2f} {new_f:>6.2f} "
+                          f"{loop_f / new_f:>6.1f}x | {loop_b:>16.2f} {new_b:>6.2f} {loop_b / new_b:>6.1f}x", flush=True)
 
 
 def geometry_accuracy(task: str, episodes: list, stride: int = 5, tolerance: float = 0.03) -> dict:
@@ -195,9 +245,13 @@ def main() -> None:
     parser.add_argument("--kept", type=int, default=10)
     parser.add_argument("--candidate-factor", type=int, default=5)
     parser.add_argument("--retries", type=int, default=2, help="expert_retries assumed in the build-time estimate")
+    parser.add_argument("--fk", action="store_true", help="only time the vectorized FK against the per-body loop")
     args = parser.parse_args()
     torch.set_num_threads(1)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    if args.fk:
+        bench_fk_against_loop(tasks)
+        return
 
     rows = {}
     for task in tasks:

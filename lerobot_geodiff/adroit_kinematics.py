@@ -35,6 +35,26 @@ The clamp to joint limits has zero gradient outside the limits (like ``torch.cla
 Only hand joints move the hand: object joints (door hinge, hammer, pen) are not in the chain, and
 the per-episode randomisation only moves object bodies, so the FK needs no simulator state.
 
+Evaluation
+----------
+One node per joint on the paths world -> sites (door 28, hammer 26, pen 24 for all six sites).
+A node's transform from its parent node is ``fixed prefix o joint(theta)``: the prefix folds the
+body offsets (``body_pos``, ``body_quat``; jointless bodies such as pen's forearm included) and is
+combined with the joint at init, so each node's 4x4 transform is a constant linear map of
+``[1, cos(theta), sin(theta), theta]`` (hinge: Rodrigues about the axis through the anchor; slide:
+``theta * axis``), theta = q - qpos0. Per call, with the batch (all leading dims, M) as the last,
+contiguous dim:
+
+- all local transforms in one ``bmm``: (J, 16, F) @ (J, F, M);
+- nodes on the paths of >= 2 sites (the six sites: door's 4 arm + 2 wrist joints) get world
+  transforms top-down, nodes of one depth together (3x4 o 4x4 per node);
+- every other node lies on one site's tail below its last shared node; tails run right to left
+  on the site's point (4x4 @ 4-vector per joint, the five fingers side by side: door 5 steps of
+  5, 5, 5, 5, 2 nodes), then the shared node's world transform applies. The palm alone is one
+  tail of 6 joints (door), no matrix products.
+
+Every constant is a buffer, so any device works.
+
 Sites: ``S_grasp`` (the palm point that the Adroit rewards and ``agent_pos[:3]`` use; the default,
 eqs. 6-17's "end-effector") and the five fingertips ``S_fftip`` ... ``S_thtip``.
 
@@ -69,27 +89,42 @@ def _quat_to_matrix(quat: np.ndarray) -> np.ndarray:
     return matrix.reshape(3, 3)
 
 
-def _rotate(rot: Tensor, vec: Tensor) -> Tensor:
-    """(..., 3, 3) @ (..., 3) -> (..., 3), elementwise (batched 3x3 matmuls are slow on CPU)."""
-    return (rot * vec.unsqueeze(-2)).sum(-1)
+# Init-time (numpy, float64) rigid transforms are 3x4 ``[R | t]``: x -> R x + t.
+_IDENTITY = np.concatenate([np.eye(3), np.zeros((3, 1))], axis=1)
 
 
-def _compose(left: Tensor, right: Tensor) -> Tensor:
-    """(..., 3, 3) @ (..., 3, 3), elementwise."""
-    return (left.unsqueeze(-1) * right.unsqueeze(-3)).sum(-2)
+def _affine(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    return np.concatenate([rot, np.asarray(pos, dtype=np.float64).reshape(3, 1)], axis=1)
 
 
-def _axis_angle_matrix(axis: Tensor, angle: Tensor) -> Tensor:
-    """Rodrigues: unit ``axis`` (3,), ``angle`` (...) -> (..., 3, 3) rotation matrices."""
-    x, y, z = axis[0], axis[1], axis[2]
-    cos, sin = torch.cos(angle), torch.sin(angle)
-    one_minus = 1 - cos
-    rows = [
-        [cos + x * x * one_minus, x * y * one_minus - z * sin, x * z * one_minus + y * sin],
-        [y * x * one_minus + z * sin, cos + y * y * one_minus, y * z * one_minus - x * sin],
-        [z * x * one_minus - y * sin, z * y * one_minus + x * sin, cos + z * z * one_minus],
-    ]
-    return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)
+def _then(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """3x4 ``first`` o ``second`` (apply ``second``, then ``first``)."""
+    return _affine(first[:, :3] @ second[:, :3], first[:, :3] @ second[:, 3] + first[:, 3])
+
+
+def _joint_coefficients(hinge: bool, axis: np.ndarray, anchor: np.ndarray, prefix: np.ndarray) -> np.ndarray:
+    """(4, 4, 4) coefficients of ``[1, cos(theta), sin(theta), theta]`` in the 4x4 transform ``prefix o joint(theta)``.
+
+    Hinge (unit ``axis`` through ``anchor``): R = a a^T + cos (I - a a^T) + sin [a]_x (Rodrigues),
+    t = anchor - R anchor. Slide: R = I, t = theta a. Row 3 is ``[0, 0, 0, 1]`` (constant term).
+    """
+    axis, anchor = np.asarray(axis, dtype=np.float64), np.asarray(anchor, dtype=np.float64)
+    terms = np.zeros((4, 3, 4))
+    if hinge:
+        outer = np.outer(axis, axis)
+        cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+        terms[0] = _affine(outer, anchor - outer @ anchor)
+        terms[1] = _affine(np.eye(3) - outer, -(np.eye(3) - outer) @ anchor)
+        terms[2] = _affine(cross, -cross @ anchor)
+    else:
+        terms[0] = _IDENTITY
+        terms[3] = _affine(np.zeros((3, 3)), axis)
+    # prefix o X = R_prefix X + [0 | t_prefix]; the offset belongs to the constant term.
+    out = np.zeros((4, 4, 4))
+    out[:, :3] = np.einsum("ik,nkj->nij", prefix[:, :3], terms)
+    out[0, :3, 3] += prefix[:, 3]
+    out[0, 3, 3] = 1.0
+    return out
 
 
 class AdroitForwardKinematics(nn.Module):
@@ -101,8 +136,8 @@ class AdroitForwardKinematics(nn.Module):
             Default ``("S_grasp",)``, the palm; add :data:`FINGERTIP_SITES` for the fingertips.
         model: an ``MjModel`` of the task (default: a fresh gymnasium-robotics one).
 
-    Constants are float64 non-persistent buffers (``.to(device)`` moves them; nothing is saved in
-    a policy checkpoint); computation runs in the input's dtype.
+    Constants are non-persistent buffers, float64 and int64 index tensors (``.to(device)`` moves
+    them; nothing is saved in a policy checkpoint); computation runs in the input's dtype.
     """
 
     def __init__(self, task: str, sites: Sequence[str] = (PALM_SITE,), model: mujoco.MjModel | None = None):
@@ -138,40 +173,132 @@ class AdroitForwardKinematics(nn.Module):
             while body != 0:
                 chain.add(body)
                 body = int(model.body_parentid[body])
-        self._bodies = sorted(chain)
-        slot = {body: k for k, body in enumerate(self._bodies)}
-        self._parent_slot = [slot.get(int(model.body_parentid[b]), -1) for b in self._bodies]  # -1 = world
-        # Per body: fixed offset in the parent frame, then its joints in MuJoCo's order.
-        self.register_buffer("body_pos", torch.from_numpy(model.body_pos[self._bodies].copy()), persistent=False)
-        self.register_buffer(
-            "body_rot", torch.from_numpy(np.stack([_quat_to_matrix(model.body_quat[b]) for b in self._bodies])), persistent=False
-        )
-        joint_axes, joint_anchors, self._joints = [], [], []
-        for k, body in enumerate(self._bodies):
+        # One node per joint. A node's frame is its body's frame after the body's joints up to that one
+        # (mj_kinematics composes a body's joints in order); its transform from the parent node's frame
+        # is ``fixed prefix o joint(theta)``, the prefix holding the body offsets (body_pos, body_quat)
+        # since the parent node. frame[body] = (node of the body's last joint, -1 = world; fixed 3x4
+        # transform from that node's frame to the body's frame).
+        frame: dict[int, tuple[int, np.ndarray]] = {0: (-1, _IDENTITY)}
+        parents, coefficients, actuators, qpos0, slides = [], [], [], [], []
+        for body in sorted(chain):
             if model.body_mocapid[body] >= 0:
                 raise ValueError(f"body {model.body(body).name!r} is a mocap body; its pose is not kinematic")
-            body_joints = []
+            node, offset = frame[int(model.body_parentid[body])]
+            offset = _then(offset, _affine(_quat_to_matrix(model.body_quat[body]), model.body_pos[body]))
             for joint in range(model.body_jntadr[body], model.body_jntadr[body] + model.body_jntnum[body]):
                 joint_type = int(model.jnt_type[joint])
                 if joint_type not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
                     raise ValueError(f"joint {model.joint(joint).name!r}: only hinge/slide joints are supported")
-                # (kind, slot in the axis/anchor buffers, actuator index or -1, reference qpos0)
-                body_joints.append(
-                    (
-                        "hinge" if joint_type == int(mujoco.mjtJoint.mjJNT_HINGE) else "slide",
-                        len(joint_axes),
-                        joint_to_actuator.get(joint, -1),
-                        float(model.qpos0[model.jnt_qposadr[joint]]),
-                    )
-                )
-                joint_axes.append(model.jnt_axis[joint].copy())
-                joint_anchors.append(model.jnt_pos[joint].copy())
-            self._joints.append(body_joints)
-        self.register_buffer("joint_axis", torch.from_numpy(np.array(joint_axes).reshape(-1, 3)), persistent=False)
-        self.register_buffer("joint_anchor", torch.from_numpy(np.array(joint_anchors).reshape(-1, 3)), persistent=False)
-        self._site_slots = [slot[int(model.site_bodyid[s])] for s in site_ids]
-        self.register_buffer("site_pos", torch.from_numpy(model.site_pos[site_ids].copy()), persistent=False)
+                hinge = joint_type == int(mujoco.mjtJoint.mjJNT_HINGE)
+                coefficients.append(_joint_coefficients(hinge, model.jnt_axis[joint], model.jnt_pos[joint], offset))
+                parents.append(node)
+                actuators.append(joint_to_actuator.get(joint, -1))
+                qpos0.append(float(model.qpos0[model.jnt_qposadr[joint]]))
+                slides.append(not hinge)
+                node, offset = len(parents) - 1, _IDENTITY
+            frame[body] = (node, offset)
+
+        # Sites: frame node (-1: fixed in the world) and homogeneous point in that node's frame.
+        site_frame, site_points = [], []
+        for site_id in site_ids:
+            node, offset = frame[int(model.site_bodyid[site_id])]
+            site_frame.append(node)
+            site_points.append(np.append(offset[:, :3] @ model.site_pos[site_id] + offset[:, 3], 1.0))
+        # A node on the paths of >= 2 sites is shared: its world transform is composed top-down, level
+        # by level (nodes of one depth together). Every other node is on one site's tail: the chain
+        # below the site's last shared node (its anchor; -1 = the world), applied right to left to the
+        # site's point (a 4x4 times a 4-vector per joint; tails side by side, bottom first).
+        uses = [0] * len(parents)
+        for node in site_frame:
+            while node >= 0:
+                uses[node] += 1
+                node = parents[node]
+        shared = [k for k in range(len(parents)) if uses[k] >= 2]  # ancestors before descendants
+        tails: dict[int, list[int]] = {}  # site -> tail nodes, bottom first
+        anchors: dict[int, int] = {}
+        for s, node in enumerate(site_frame):
+            if node >= 0 and uses[node] < 2:
+                tails[s] = []
+                while node >= 0 and uses[node] < 2:
+                    tails[s].append(node)
+                    node = parents[node]
+                anchors[s] = node
+        depth: dict[int, int] = {}
+        for k in shared:
+            depth[k] = 0 if parents[k] < 0 else depth[parents[k]] + 1
+        shared_order = sorted(shared, key=lambda k: depth[k])
+        self._level_sizes = [sum(depth[k] == d for k in shared) for d in range(max(depth.values(), default=-1) + 1)]
+        level_start = [int(x) for x in np.cumsum([0, *self._level_sizes])]
+        position = {node: i for i, node in enumerate(shared_order)}  # index in the concatenated levels
+        in_level = [i - level_start[depth[node]] for i, node in enumerate(shared_order)]
+        node_parent = [0 if parents[node] < 0 else in_level[position[parents[node]]] for node in shared_order]
+        # How a level reads its parents' world transforms: "first" (level 0: children of the world),
+        # "same" (the previous level in order), "broadcast" (a single parent) or "index" (node_parent).
+        self._level_gather: list[str] = []
+        for d in range(len(self._level_sizes)):
+            rel = node_parent[level_start[d] : level_start[d + 1]]
+            if d == 0:
+                self._level_gather.append("first")
+            elif rel == list(range(self._level_sizes[d - 1])):
+                self._level_gather.append("same")
+            elif self._level_sizes[d - 1] == 1:
+                self._level_gather.append("broadcast")
+            else:
+                self._level_gather.append("index")
+        self._level_start = level_start
+        # Tails longest first; step k holds the k-th node from the bottom of every tail longer than k.
+        tail_sites = sorted(tails, key=lambda s: -len(tails[s]))
+        longest = max((len(t) for t in tails.values()), default=0)
+        self._tail_sizes = [sum(len(tails[s]) > k for s in tail_sites) for k in range(longest)]
+        order = shared_order + [tails[s][k] for k in range(longest) for s in tail_sites if len(tails[s]) > k]
+        assert sorted(order) == list(range(len(parents)))
+
+        self._all_actuated = all(actuator >= 0 for actuator in actuators)
+        self._has_slide = any(slides)
+        # (J, 16, F): node, row-major 4x4 entry, term [1, cos, sin] (+ theta with a slide joint).
+        coef = np.array([coefficients[k] for k in order]).reshape(len(order), 4, 16).transpose(0, 2, 1)
+        coef = coef[:, :, : 4 if self._has_slide else 3]
+        self.register_buffer("joint_coef", torch.from_numpy(coef.copy()), persistent=False)
+        actuator_index = [max(actuators[k], 0) for k in order]
+        self.register_buffer("joint_actuator", torch.tensor(actuator_index, dtype=torch.long), persistent=False)
+        # (J, 1): 1 for an actuated joint, 0 for one held at 0 (theta = -qpos0); qpos0 of each joint.
+        actuated = [float(actuators[k] >= 0) for k in order]
+        self.register_buffer("joint_actuated", torch.tensor(actuated, dtype=torch.float64).reshape(-1, 1), persistent=False)
+        joint_qpos0 = torch.tensor([qpos0[k] for k in order], dtype=torch.float64).reshape(-1, 1)
+        self.register_buffer("joint_qpos0", joint_qpos0, persistent=False)
+        self.register_buffer("node_parent", torch.tensor(node_parent, dtype=torch.long), persistent=False)
+
+        # Output groups, in this order: sites fixed in the world, sites on a shared node, tail sites.
+        fixed_sites = [s for s, node in enumerate(site_frame) if node < 0]
+        shared_sites = [s for s, node in enumerate(site_frame) if node >= 0 and uses[node] >= 2]
+        grouped = fixed_sites + shared_sites + tail_sites
+        self._site_counts = (len(fixed_sites), len(shared_sites), len(tail_sites))
+        self._site_order_identity = grouped == list(range(len(site_ids)))
+        # (S, 1, 4, 1) homogeneous points, grouped order; site_order maps it back to site_names'.
+        points = np.array([site_points[s] for s in grouped]).reshape(-1, 1, 4, 1)
+        self.register_buffer("site_point", torch.from_numpy(points), persistent=False)
+        self.register_buffer("site_order", torch.tensor(np.argsort(grouped), dtype=torch.long), persistent=False)
+        site_node = [position[site_frame[s]] for s in shared_sites]  # index in the concatenated levels
+        self.register_buffer("site_node", torch.tensor(site_node, dtype=torch.long), persistent=False)
+        # Tail anchors: "world" (all -1), "single" (one shared node for all), else "index" (an
+        # identity world appended at index len(shared) when some anchor is the world).
+        tail_anchor = [anchors[s] for s in tail_sites]
+        self._anchor_identity = -1 in tail_anchor and any(a >= 0 for a in tail_anchor)
+        if all(a < 0 for a in tail_anchor):
+            self._anchor_mode = "world"
+        elif len(set(tail_anchor)) == 1:
+            self._anchor_mode = "single"
+        else:
+            self._anchor_mode = "index"
+        anchor_index = [position[a] if a >= 0 else len(shared) for a in tail_anchor]
+        self.register_buffer("tail_anchor", torch.tensor(anchor_index, dtype=torch.long), persistent=False)
+        self._single_anchor = anchor_index[0] if anchor_index else 0
+        self.register_buffer("identity", torch.from_numpy(_IDENTITY.reshape(1, 3, 4, 1).copy()), persistent=False)
         self._site_ids = site_ids
+        # numpy copies of the action map for mujoco_site_positions (valid whatever device the buffers are on).
+        self._numpy_action_map = tuple(
+            np.array(x, dtype=np.float64) for x in ((ctrl_low + ctrl_high) / 2, (ctrl_high - ctrl_low) / 2, joint_low, joint_high)
+        )
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -211,38 +338,62 @@ class AdroitForwardKinematics(nn.Module):
         """
         self._check_actions(joint_actions)
         q = self.joint_targets(joint_actions) if normalized else joint_actions
-        dtype = q.dtype
-        lead = q.shape[:-1]
-        body_pos, body_rot = self.body_pos.to(dtype), self.body_rot.to(dtype)
-        axes, anchors = self.joint_axis.to(dtype), self.joint_anchor.to(dtype)
-        positions: list[Tensor] = []
-        rotations: list[Tensor] = []
-        for k, body_joints in enumerate(self._joints):
-            parent = self._parent_slot[k]
-            if parent < 0:  # child of the world body (at the origin, identity rotation)
-                pos = body_pos[k].expand(*lead, 3)
-                rot = body_rot[k].expand(*lead, 3, 3)
-            else:
-                parent_pos, parent_rot = positions[parent], rotations[parent]
-                pos = parent_pos + _rotate(parent_rot, body_pos[k])
-                rot = _compose(parent_rot, body_rot[k])
-            # mj_kinematics: joints of one body compose in order; a hinge rotates about its anchor.
-            for kind, j, actuator, qpos0 in body_joints:
-                angle = (q[..., actuator] if actuator >= 0 else torch.zeros(lead, dtype=dtype, device=q.device)) - qpos0
-                if kind == "slide":
-                    pos = pos + _rotate(rot, axes[j]) * angle.unsqueeze(-1)
+        dtype, lead = q.dtype, q.shape[:-1]
+        flat = q.reshape(-1, self.action_dim)  # (M, A)
+        batch = flat.shape[0]
+        site_point = self.site_point.to(dtype)
+        fixed, on_shared, on_tails = self._site_counts
+        parts: list[Tensor] = []  # (s, 3, M) per output group
+        if fixed:
+            parts.append(site_point[:fixed, 0, :3].expand(fixed, 3, batch))
+        if self.joint_coef.shape[0]:
+            # Every joint at once: theta (J, M); local 4x4 transforms (J, 4, 4, M) = coef @ [1, cos, sin(, theta)].
+            theta = flat.T.index_select(0, self.joint_actuator)  # contiguous: the batch is the fast dim
+            if not self._all_actuated:
+                theta = theta * self.joint_actuated.to(dtype)
+            theta = theta - self.joint_qpos0.to(dtype)
+            terms = [torch.ones_like(theta), torch.cos(theta), torch.sin(theta)] + ([theta] if self._has_slide else [])
+            local = torch.bmm(self.joint_coef.to(dtype), torch.stack(terms, dim=1)).view(theta.shape[0], 4, 4, batch)
+            chunks = local.split(self._level_sizes + self._tail_sizes)
+            # Shared nodes: world 3x4 transforms (n, 3, 4, M), level by level: world = parent_world o local.
+            worlds: list[Tensor] = []
+            for d, gather in enumerate(self._level_gather):
+                if gather == "first":
+                    worlds.append(chunks[d][:, :3])
+                    continue
+                parent = worlds[-1]
+                if gather == "index":
+                    parent = parent.index_select(0, self.node_parent[self._level_start[d] : self._level_start[d + 1]])
+                worlds.append((parent.unsqueeze(-2) * chunks[d].unsqueeze(1)).sum(2))
+            if self._anchor_identity:
+                worlds.append(self.identity.to(dtype).expand(1, 3, 4, batch))
+            shared = torch.cat(worlds) if len(worlds) > 1 else (worlds[0] if worlds else None)
+            if on_shared:
+                point = site_point[fixed : fixed + on_shared]
+                parts.append((shared.index_select(0, self.site_node) * point).sum(2))
+            if on_tails:
+                # Tails, bottom first: v = local @ v (n, 4, M); tails that end drop off the back.
+                steps = chunks[len(self._level_sizes) :]
+                v = (steps[0] * site_point[fixed + on_shared :]).sum(2)
+                ended: list[Tensor] = []
+                for step in steps[1:]:
+                    if step.shape[0] < v.shape[0]:
+                        v, done = v.split([step.shape[0], v.shape[0] - step.shape[0]])
+                        ended.append(done)
+                    v = (step * v.unsqueeze(1)).sum(2)
+                v = torch.cat([v, *reversed(ended)]) if ended else v
+                if self._anchor_mode == "world":
+                    parts.append(v[:, :3])
                 else:
-                    anchor_world = pos + _rotate(rot, anchors[j])
-                    rot = _compose(rot, _axis_angle_matrix(axes[j], angle))
-                    pos = anchor_world - _rotate(rot, anchors[j])
-            positions.append(pos)
-            rotations.append(rot)
-        site_pos = self.site_pos.to(dtype)
-        out = [
-            positions[slot] + _rotate(rotations[slot], site_pos[s])
-            for s, slot in enumerate(self._site_slots)
-        ]
-        return torch.stack(out, dim=-2)
+                    if self._anchor_mode == "single":
+                        anchor = shared[self._single_anchor : self._single_anchor + 1]
+                    else:
+                        anchor = shared.index_select(0, self.tail_anchor)
+                    parts.append((anchor * v.unsqueeze(1)).sum(2))
+        out = torch.cat(parts) if len(parts) > 1 else parts[0]
+        if not self._site_order_identity:
+            out = out.index_select(0, self.site_order)
+        return out.permute(2, 0, 1).reshape(*lead, len(self._site_ids), 3)
 
     def positions(self, joint_actions: Tensor, normalized: bool = True) -> Tensor:
         """Position of the first site (the palm by default): (..., T, A) -> (..., T, 3).
@@ -261,7 +412,12 @@ class AdroitForwardKinematics(nn.Module):
         configuration), so prefer :meth:`site_positions` for batches.
         """
         joint_actions = np.asarray(joint_actions, dtype=np.float64)
-        q = self.joint_targets(torch.from_numpy(joint_actions)).numpy() if normalized else joint_actions
+        if joint_actions.ndim < 1 or joint_actions.shape[-1] != self.action_dim:
+            raise ValueError(f"{self.task} actions must have shape (..., {self.action_dim}), got {joint_actions.shape}")
+        q = joint_actions
+        if normalized:  # joint_targets on the CPU copies (the buffers may be on any device)
+            mean, rng, low, high = self._numpy_action_map
+            q = np.maximum(np.minimum(mean + np.clip(joint_actions, -1.0, 1.0) * rng, high), low)
         flat = q.reshape(-1, self.action_dim)
         data = mujoco.MjData(self._model)
         actuated_qpos = self._model.jnt_qposadr[self._model.actuator_trnid[:, 0]]
