@@ -9,10 +9,11 @@ in ``GeodiffPolicy.from_pretrained``, ``evaluation.load_policy`` and (through
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
+
+from lerobot_geodiff.dataset_meta import read_json_file
 
 CONFIG_NAME = "config.json"
 PREPROCESSOR_NAME = "policy_preprocessor.json"
@@ -46,20 +47,6 @@ def check_pretrained_path(path: str | Path) -> Path | None:
             "outputs/train/<run>/checkpoints/last/pretrained_model."
         )
     return None
-
-
-def read_json_file(path: Path, what: str) -> Any:
-    """JSON of ``path``; ValueError naming the file for an unreadable, empty or invalid one."""
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: the {what} cannot be read ({err}).") from err
-    if not text.strip():
-        raise ValueError(f"{path}: the {what} is empty.")
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: the {what} is not valid JSON ({err}).") from err
 
 
 def check_pretrained_config(path: str | Path) -> dict[str, Any] | None:

@@ -154,21 +154,28 @@ def read_geodiff_meta(root: str | Path, *, required: bool = True) -> dict[str, A
         raise FileNotFoundError(
             f"{path} not found: {root} was not written by lerobot_geodiff.data (or is incomplete)."
         )
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as err:
-        raise GeodiffMetaError(f"{path}: cannot be read ({err}).") from err
-    if not text.strip():
-        raise GeodiffMetaError(f"{path}: the file is empty; regenerate the dataset.")
-    try:
-        meta = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise GeodiffMetaError(f"{path}: not valid JSON ({err}).") from err
-    meta = validate_geodiff_meta(meta, path)
+    meta = validate_geodiff_meta(read_json_file(path, "file", GeodiffMetaError, "; regenerate the dataset"), path)
     written_before = isinstance(meta.get("format_version"), int) and meta["format_version"] < 3
     if written_before and isinstance(meta.get("geometry_params"), dict):
         meta["geometry_params"] = {**LEGACY_GEOMETRY_PARAMS, **meta["geometry_params"]}
     return meta
+
+
+def read_json_file(path: Path, what: str, error: type[ValueError] = ValueError, remedy: str = "") -> Any:
+    """JSON of ``path``; ``error`` (a ValueError) naming the file and ``what`` it holds for an
+    unreadable, empty (white space only) or invalid one, ``remedy`` appended to the empty one's
+    message. The one reader of the package's own JSON files (``meta/geodiff.json``, a
+    checkpoint's ``config.json`` and preprocessor)."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise error(f"{path}: the {what} cannot be read ({err}).") from err
+    if not text.strip():
+        raise error(f"{path}: the {what} is empty{remedy}.")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise error(f"{path}: the {what} is not valid JSON ({err}).") from err
 
 
 def write_json_atomic(path: str | Path, payload: Any) -> None:

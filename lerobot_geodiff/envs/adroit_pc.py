@@ -73,7 +73,7 @@ import mujoco
 import numpy as np
 from lerobot.envs.configs import EnvConfig
 
-from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, split_task_groups
+from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, TaskNames
 
 logger = logging.getLogger(__name__)
 
@@ -151,35 +151,23 @@ TASKS: dict[str, AdroitTaskSpec] = {
 ALL_TASKS: tuple[str, ...] = tuple(TASKS)
 TASK_GROUPS: dict[str, tuple[str, ...]] = {"all": ALL_TASKS}
 TASK_DESCRIPTIONS: dict[str, str] = {name: spec.description for name, spec in TASKS.items()}
-_GYM_ID_TO_TASK = {spec.gym_id.lower(): name for name, spec in TASKS.items()}
 
 
 # ---------------------------------------------------------------------------------------------------
 # task names
 
 
-def normalize_task_name(task: str) -> str:
-    """``"Adroit-Door"`` / ``"AdroitHandDoor-v1"`` / ``" door "`` -> ``"door"``; ValueError if unknown."""
-    name = task.strip().lower()
-    if name in _GYM_ID_TO_TASK:
-        return _GYM_ID_TO_TASK[name]
-    name = name.removeprefix("adroit-").removeprefix("adroit_")
-    if name not in TASKS:
-        raise ValueError(
-            f"Unknown Adroit task {task!r}. Valid tasks: {', '.join(ALL_TASKS)} (or their gymnasium-robotics "
-            f"ids {', '.join(s.gym_id for s in TASKS.values())}); or the group 'all'; or a comma-separated list."
-        )
-    return name
-
-
-def resolve_task_groups(task: str) -> dict[str, list[str]]:
-    """``"door,pen"`` -> ``{"door": ["door"], "pen": ["pen"]}``; ``"all"`` -> ``{"all": [door, hammer, pen]}``."""
-    return split_task_groups(task, TASK_GROUPS, normalize_task_name, "Adroit task (door, hammer, pen) or 'all'")
-
-
-def task_description(task: str) -> str:
-    """The natural-language task text of an Adroit task (the policy's ``task`` input)."""
-    return TASK_DESCRIPTIONS[normalize_task_name(task)]
+TASK_NAMES = TaskNames(
+    suite="Adroit", descriptions=TASK_DESCRIPTIONS, groups=TASK_GROUPS, what="Adroit task (door, hammer, pen) or 'all'",
+    valid=f"Valid tasks: {', '.join(ALL_TASKS)} (or their gymnasium-robotics ids "
+    f"{', '.join(s.gym_id for s in TASKS.values())}); or the group 'all'; or a comma-separated list.",
+    prefixes=("adroit-", "adroit_"), aliases={spec.gym_id.lower(): name for name, spec in TASKS.items()},
+)
+# ``"Adroit-Door"`` / ``"AdroitHandDoor-v1"`` / ``" door "`` -> ``"door"`` (ValueError if unknown);
+# ``"door,pen"`` -> ``{"door": ["door"], "pen": ["pen"]}``; ``"all"`` -> ``{"all": [door, hammer, pen]}``.
+normalize_task_name = TASK_NAMES.normalize
+resolve_task_groups = TASK_NAMES.resolve_groups
+task_description = TASK_NAMES.description
 
 
 def make_adroit_simulator(task: str):
@@ -277,11 +265,8 @@ class AdroitPointCloudEnv(MujocoPointCloudEnv):
             self._object_geoms = [body_geoms[i] if isinstance(i, int) else env.model.geom(i).id for i in self.spec_task.object_geoms]
         return env
 
-    @property
-    def unwrapped_adroit(self):
-        """The underlying gymnasium-robotics ``AdroitHand*Env`` (built on first use)."""
-        self._ensure_env()
-        return self._env
+    # The underlying gymnasium-robotics ``AdroitHand*Env`` (built on first use).
+    unwrapped_adroit = MujocoPointCloudEnv.simulator
 
     def palm_position(self) -> np.ndarray:
         """(3,) world position of the palm site ``S_grasp`` (= ``agent_pos[:3]``)."""

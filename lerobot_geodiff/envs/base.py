@@ -17,7 +17,7 @@ through the simulator integration :mod:`lerobot_geodiff.envs.integration`).
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -69,6 +69,56 @@ def split_task_groups(
         members = groups.get(part, groups.get(part.lower()))
         resolved[part] = [normalize(name) for name in members] if members is not None else [normalize(part)]
     return resolved
+
+
+@dataclass(frozen=True)
+class TaskNames:
+    """A suite's ``--env.task`` vocabulary: the task names it accepts and what they stand for.
+
+    :meth:`normalize` strips white space, lower-cases unless ``case_sensitive``, returns the task of
+    an ``aliases`` spelling, else removes ``prefixes`` in order; a name that is then no key of
+    ``descriptions`` is a ValueError ``Unknown <suite> task '<task>'. <valid>``.
+    :meth:`resolve_groups` is :func:`split_task_groups` over ``groups``; :meth:`description` is the
+    task text given to the policy (``env.call("task_description")``).
+
+    Attributes:
+        suite: the suite's name in errors ("Adroit", "Meta-World").
+        descriptions: task name -> its task text; the keys are the valid names.
+        groups: group name -> its tasks (matched as written or lower-cased).
+        valid: the error's sentence naming what is accepted.
+        what: the accepted values in the error for an empty ``task``.
+        prefixes: removed in this order (after the alias look-up).
+        aliases: a stripped (and lower-cased) spelling -> its task name.
+        case_sensitive: keep the name's case.
+    """
+
+    suite: str
+    descriptions: Mapping[str, str]
+    groups: Mapping[str, Sequence[str]]
+    valid: str
+    what: str
+    prefixes: tuple[str, ...] = ()
+    aliases: Mapping[str, str] = field(default_factory=dict)
+    case_sensitive: bool = False
+
+    def normalize(self, task: str) -> str:
+        """The task name of one spelling (class docstring); ValueError if unknown."""
+        name = task.strip() if self.case_sensitive else task.strip().lower()
+        if name in self.aliases:
+            return self.aliases[name]
+        for prefix in self.prefixes:
+            name = name.removeprefix(prefix)
+        if name not in self.descriptions:
+            raise ValueError(f"Unknown {self.suite} task {task!r}. {self.valid}")
+        return name
+
+    def resolve_groups(self, task: str) -> dict[str, list[str]]:
+        """``{group: [task names]}`` of an ``--env.task`` string (:func:`split_task_groups`)."""
+        return split_task_groups(task, self.groups, self.normalize, self.what)
+
+    def description(self, task: str) -> str:
+        """The natural-language text of a task (the policy's ``task`` input)."""
+        return self.descriptions[self.normalize(task)]
 
 
 class MujocoPointCloudEnv(gym.Env):
@@ -212,14 +262,19 @@ class MujocoPointCloudEnv(gym.Env):
         self._contacts.watch_substeps(env)  # contacts of every simulator substep, not the last only
 
     @property
-    def model(self) -> mujoco.MjModel:
+    def simulator(self):
+        """The suite's simulator (:meth:`_build_simulator`'s object), built on first use; each
+        suite also names it (``unwrapped_metaworld``, ``unwrapped_adroit``)."""
         self._ensure_env()
-        return self._env.model
+        return self._env
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self.simulator.model
 
     @property
     def data(self) -> mujoco.MjData:
-        self._ensure_env()
-        return self._env.data
+        return self.simulator.data
 
     @property
     def raw_observation(self) -> np.ndarray:

@@ -93,7 +93,7 @@ import numpy as np
 from lerobot.envs.configs import EnvConfig
 from lerobot.sim.integrations.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, TASK_POLICY_MAPPING
 
-from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, split_task_groups
+from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, TaskNames
 from lerobot_geodiff.patches import apply_metaworld_patches
 from lerobot_geodiff.physics import METAWORLD_ACTION_SCALE  # noqa: F401 - SawyerXYZEnv.action_scale
 
@@ -134,29 +134,19 @@ TABLE_BODY = "tablelink"
 HIDDEN_GOAL_TASKS = frozenset({"pick-place-v3", "pick-out-of-hole-v3", "push-wall-v3", "stick-pull-v3"})
 
 
-def normalize_task_name(task: str) -> str:
-    """``"metaworld-pick-place-v3"`` / ``" pick-place-v3 "`` -> ``"pick-place-v3"``; ValueError if unknown."""
-    name = task.strip().removeprefix("metaworld-")
-    if name not in TASK_DESCRIPTIONS:
-        raise ValueError(
-            f"Unknown Meta-World task {task!r}. Valid tasks ({len(ALL_TASKS)}): {', '.join(ALL_TASKS)}; "
-            f"or a difficulty group: {', '.join(DIFFICULTY_TO_TASKS)}; or a comma-separated list of these."
-        )
-    return name
-
-
-def resolve_task_groups(task: str) -> dict[str, list[str]]:
-    """Parse ``task`` the way LeRobot's metaworld env does: ``{group: [task names]}``.
-
-    ``"pick-place-v3,push-v3"`` -> ``{"pick-place-v3": ["pick-place-v3"], "push-v3": ["push-v3"]}``;
-    ``"easy"`` -> ``{"easy": [... the easy tasks ...]}``.
-    """
-    return split_task_groups(task, DIFFICULTY_TO_TASKS, normalize_task_name, "Meta-World task or difficulty group")
-
-
-def task_description(task: str) -> str:
-    """LeRobot's natural-language description of a Meta-World task (the policy's task text)."""
-    return TASK_DESCRIPTIONS[normalize_task_name(task)]
+TASK_NAMES = TaskNames(
+    suite="Meta-World", descriptions=TASK_DESCRIPTIONS, groups=DIFFICULTY_TO_TASKS, what="Meta-World task or difficulty group",
+    valid=f"Valid tasks ({len(ALL_TASKS)}): {', '.join(ALL_TASKS)}; "
+    f"or a difficulty group: {', '.join(DIFFICULTY_TO_TASKS)}; or a comma-separated list of these.",
+    prefixes=("metaworld-",), case_sensitive=True,
+)
+# Parsed the way LeRobot's metaworld env does: ``"metaworld-pick-place-v3"`` / ``" pick-place-v3 "`` ->
+# ``"pick-place-v3"`` (ValueError if unknown); ``"pick-place-v3,push-v3"`` ->
+# ``{"pick-place-v3": ["pick-place-v3"], "push-v3": ["push-v3"]}``; ``"easy"`` -> ``{"easy": [... the easy tasks ...]}``.
+# The task text is LeRobot's description of the task.
+normalize_task_name = TASK_NAMES.normalize
+resolve_task_groups = TASK_NAMES.resolve_groups
+task_description = TASK_NAMES.description
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -217,11 +207,8 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
             env.model.geom_group[env.model.geom_bodyid == wall_body] = HIDDEN_GEOM_GROUP
         return env
 
-    @property
-    def unwrapped_metaworld(self):
-        """The underlying Meta-World ``SawyerXYZEnv`` (built on first use)."""
-        self._ensure_env()
-        return self._env
+    # The underlying Meta-World ``SawyerXYZEnv`` (built on first use).
+    unwrapped_metaworld = MujocoPointCloudEnv.simulator
 
     def object_position(self) -> np.ndarray:
         """(3,) true position of the task's main object, from the simulator (Meta-World ``obs[4:7]``).
