@@ -22,9 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import warnings
-import zlib
 from collections import Counter, deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,92 +44,13 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_geodiff import geometry, gripper_model, physics
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.encoders import HashedTextEmbedding, PointCloudEncoder
 from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
 from lerobot_geodiff.patches import patch_dataset_reads
 from lerobot_geodiff.input_checks import GeodiffInputError, check_finite_actions, check_policy_observation
 from lerobot_geodiff.features import OBS_POINTCLOUD_ROBOT_MASK
 
 logger = logging.getLogger(__name__)
-
-
-# ---------------------------------------------------------------------------------------------
-# Encoders
-# ---------------------------------------------------------------------------------------------
-
-
-# Normalized cloud coordinates are clamped to this magnitude before the encoder's MLP.
-POINT_COORD_LIMIT = 1e6
-
-
-class PointCloudEncoder(nn.Module):
-    """DP3-style encoder: per-point MLP (Linear, LayerNorm, ReLU), max-pool over points, projection.
-
-    (..., P, 3) normalized xyz -> (..., out_dim). Max-pooling makes it invariant to point order.
-
-    Non-finite points are masked, as ``geometry.cluster_point_cloud`` drops them: a point with a
-    NaN or inf coordinate never enters the max-pool; finite coordinates are clamped to
-    +-``POINT_COORD_LIMIT`` (normalized units) so no finite point overflows. The per-point MLP ends in
-    a ReLU, so features are >= 0 and 0 is the max-pool's neutral value: masking a point sets its
-    features to 0, which leaves the max over the other points unchanged (all-finite clouds encode
-    exactly as without the mask), and a cloud with no finite point (P = 0 or all NaN/inf) pools to
-    the zero vector, a fixed "empty cloud" embedding (the geometry's empty-cloud fallback).
-    """
-
-    def __init__(self, hidden_dims: tuple[int, ...], out_dim: int):
-        super().__init__()
-        layers: list[nn.Module] = []
-        in_dim = 3
-        for width in hidden_dims:
-            layers += [nn.Linear(in_dim, width), nn.LayerNorm(width), nn.ReLU()]
-            in_dim = width
-        self.point_mlp = nn.Sequential(*layers)
-        self.projection = nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim))
-
-    def encode(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        """(..., P, 3) -> ((..., out_dim) embedding, (..., P) bool: the points that were pooled)."""
-        valid = torch.isfinite(points).all(dim=-1)
-        all_valid = bool(valid.all())
-        if not all_valid:
-            points = torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points))
-        # Finite outliers cannot overflow the MLP: |coordinate| <= 1e6 (the workspace is [-1, 1]).
-        features = self.point_mlp(points.clamp(-POINT_COORD_LIMIT, POINT_COORD_LIMIT))
-        if not all_valid:
-            features = features.masked_fill(~valid.unsqueeze(-1), 0.0)
-        if features.shape[-2] == 0:
-            pooled = features.new_zeros(features.shape[:-2] + features.shape[-1:])
-        else:
-            pooled = features.max(dim=-2).values
-        return self.projection(pooled), valid
-
-    def forward(self, points: Tensor) -> Tensor:
-        return self.encode(points)[0]
-
-
-class HashedTextEmbedding(nn.Module):
-    """Bag-of-words embedding of the task / sub-goal text l (eq. 2), words hashed into buckets.
-
-    Hashing (crc32, stable across processes) needs no vocabulary file and embeds unseen strings;
-    a learned per-bucket vector is averaged over the words.
-    """
-
-    def __init__(self, num_buckets: int, dim: int):
-        super().__init__()
-        self.num_buckets = num_buckets
-        self.embedding = nn.EmbeddingBag(num_buckets, dim, mode="mean")
-        self._cache: dict[str, list[int]] = {}
-
-    def _bucket_ids(self, text: str) -> list[int]:
-        if text not in self._cache:
-            words = re.findall(r"[a-z0-9]+", text.lower()) or [""]
-            self._cache[text] = [zlib.crc32(w.encode()) % self.num_buckets for w in words]
-        return self._cache[text]
-
-    def forward(self, texts: list[str]) -> Tensor:
-        device = self.embedding.weight.device
-        ids = [self._bucket_ids(t) for t in texts]
-        flat = torch.tensor([i for row in ids for i in row], dtype=torch.long, device=device)
-        offsets = torch.tensor([0] + [len(r) for r in ids[:-1]], dtype=torch.long, device=device).cumsum(0)
-        return self.embedding(flat, offsets)
 
 
 # ---------------------------------------------------------------------------------------------
