@@ -351,7 +351,13 @@ def test_reuse_runs_links_a_finished_run_of_the_same_key(tiny_run, tmp_path):
     assert (run_dir / "train").is_symlink()
     assert (run_dir / "train").resolve() == (source / run_dir.relative_to(output) / "train").resolve()
     record = json.loads((run_dir / "train.json").read_text())
-    assert record["reused_from"] == str((source / run_dir.relative_to(output)).resolve())
+    from benchmarks.harness.paths import absolute_paths, resolve_path
+
+    # Portable: the source named relative to this output ($OUTPUT/../...), its command's paths too.
+    assert record["reused_from"].startswith("$OUTPUT/") and not absolute_paths(record)
+    assert resolve_path(record["reused_from"], output.resolve()) == (source / run_dir.relative_to(output)).resolve()
+    (out_dir,) = [a.split("=", 1)[1] for a in record["command"] if a.startswith("--output_dir=")]
+    assert resolve_path(out_dir, output.resolve()) == (source / run_dir.relative_to(output) / "train").resolve()
     assert len(list((run_dir / "eval" / "geodiff").glob("*.json"))) == 3
     assert {p: p.stat().st_mtime_ns for p in source_files} == before
 
@@ -459,6 +465,20 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
     found = plan_train_run(profile, method, dataset, 0, output)
     assert found.run_dir == moved and found.key == legacy and found.record() is not None
 
+    # Keyed by the earlier layout from this checkout, its record made portable since (config path
+    # relative to the repository root): found by this checkout's absolute path.
+    here = [f"--config_path={method.config_path}" if a.startswith("--config_path=") else a for a in args]
+    portable_key = stable_hash({**settings, "args": here, "obstacle_model": OBSTACLE_MODEL_VERSION})
+    rel = method.config_path.relative_to(REPO_ROOT)
+    portable_record = {**record, "key": portable_key, "command": [
+        f"--config_path={rel}" if a.startswith("--config_path=") else a for a in record["command"]]}
+    (moved / "train.json").write_text(json.dumps(portable_record))
+    here_dir = moved.rename(moved.with_name(f"seed0-{portable_key}"))
+    found = plan_train_run(profile, method, dataset, 0, output)
+    assert found.run_dir == here_dir and found.key == portable_key and found.record() is not None
+    moved = here_dir.rename(moved)
+    (moved / "train.json").write_text(json.dumps(record))
+
     # Keyed from other settings (one more training step), it is another run.
     assert "--steps=2" in args
     longer = stable_hash({**settings, "args": [a.replace("--steps=2", "--steps=3") for a in args],
@@ -468,6 +488,93 @@ def test_a_run_trained_from_another_checkout_is_found_by_its_settings(tiny_run, 
     moved.rename(moved.with_name(f"seed0-{longer}"))
     again = plan_train_run(profile, method, dataset, 0, output)
     assert again.run_dir.name == f"seed0-{run.key}" and again.record() is None
+
+
+def test_records_the_harness_writes_hold_no_absolute_path(tiny_run, tmp_path):
+    """train.json, every evaluation's JSON and the exported records (lerobot-train's
+    train_config.json included) name paths relative to the output ($OUTPUT/...) or the checkout,
+    never this machine's absolute ones; they resolve to the output's own files."""
+    from benchmarks.harness.paths import absolute_paths, resolve_path
+    from benchmarks.harness.records import copy_records
+
+    output = tiny_run[0]
+    written = sorted(output.glob("runs/*/*/*/train.json")) + sorted(output.glob("runs/*/*/*/eval/*/*.json"))
+    assert len(written) == 2 + 9
+    records = tmp_path / "records"
+    copy_records(output, records)
+    exported = sorted(records.rglob("*.json"))
+    assert [p for p in exported if p.name == "train_config.json"]
+    for path in written + exported:
+        text = path.read_text()
+        assert str(REPO_ROOT) not in text and str(output.parent) not in text, path
+        assert not absolute_paths(json.loads(text)), path
+    for path in sorted(output.glob("runs/*/*/*/train.json")):
+        command = json.loads(path.read_text())["command"]
+        (out_dir,) = [a.split("=", 1)[1] for a in command if a.startswith("--output_dir=")]
+        assert out_dir.startswith("$OUTPUT/runs/") and resolve_path(out_dir, output) == path.parent / "train"
+        (config,) = [a.split("=", 1)[1] for a in command if a.startswith("--config_path=")]
+        assert config.startswith("configs/policy/") and resolve_path(config, output).is_file()
+    for path in sorted(output.glob("runs/*/*/*/eval/*/*.json")):
+        checkpoint = json.loads(path.read_text())["item"]["checkpoint"]
+        assert checkpoint.startswith("$OUTPUT/runs/") and (resolve_path(checkpoint, output) / "config.json").is_file()
+
+
+def test_records_of_the_earlier_form_import_portable_and_match_the_portable_ones(tmp_path):
+    """Records exported by an earlier harness on another machine (absolute paths of its output and
+    checkout) are copied in portable form and are the same records as their portable copies; a
+    record that differs beyond its paths is still refused."""
+    from benchmarks.harness.paths import absolute_paths
+    from benchmarks.harness.records import copy_records, make_portable
+
+    run = "runs/pick-place-v3/geodiff/seed0-abc"
+    old_output, checkout = "/elsewhere/results/part2", "/elsewhere/checkout"
+    old = {"key": "abc", "steps": 2, "checkpoints": [], "command": [
+        f"{checkout}/.venv/bin/lerobot-train", f"--config_path={checkout}/configs/policy/geodiff.json",
+        f"--dataset.root={old_output}/datasets/pick-place-v3-n2", "--steps=2", f"--output_dir={old_output}/{run}/train"]}
+    evaluation = {"key": "e1", "item": {"checkpoint": f"{old_output}/{run}/train/checkpoints/000002/pretrained_model",
+                                        "seeds": [7]}, "pretrained_path": f"{old_output}/{run}/train/checkpoints/000002/pretrained_model"}
+    src = tmp_path / "old"
+    (src / run / "eval" / "geodiff").mkdir(parents=True)
+    (src / run / "train.json").write_text(json.dumps(old, indent=2))
+    (src / run / "eval" / "geodiff" / "heldout-step2.json").write_text(json.dumps(evaluation, indent=1))
+
+    dest = tmp_path / "new"
+    assert len(copy_records(src, dest)) == 2
+    new = json.loads((dest / run / "train.json").read_text())
+    assert new["command"] == [".venv/bin/lerobot-train", "--config_path=configs/policy/geodiff.json",
+                              "--dataset.root=$OUTPUT/datasets/pick-place-v3-n2", "--steps=2",
+                              f"--output_dir=$OUTPUT/{run}/train"]
+    assert {k: v for k, v in new.items() if k != "command"} == {k: v for k, v in old.items() if k != "command"}
+    moved = json.loads((dest / run / "eval" / "geodiff" / "heldout-step2.json").read_text())
+    assert moved["item"]["checkpoint"] == moved["pretrained_path"] == f"$OUTPUT/{run}/train/checkpoints/000002/pretrained_model"
+    assert (dest / run / "train.json").read_text().startswith('{\n  "key"')  # its own layout (indent 2)
+    assert copy_records(src, dest) == [] and copy_records(dest, src) == []  # the same records, either form
+
+    assert make_portable(src) == [Path(run) / "eval/geodiff/heldout-step2.json", Path(run) / "train.json"]
+    assert all(not absolute_paths(json.loads(p.read_text())) for p in src.rglob("*.json"))
+    assert [p.read_bytes() for p in sorted(src.rglob("*.json"))] == [p.read_bytes() for p in sorted(dest.rglob("*.json"))]
+
+    (src / run / "train.json").write_text(json.dumps({**old, "steps": 3}, indent=2))
+    with pytest.raises(ValueError, match="train.json differs"):
+        copy_records(src, dest)
+
+
+@pytest.mark.parametrize("study", sorted(p.relative_to(REPO_ROOT / "benchmarks/results").as_posix()
+                                         for p in (REPO_ROOT / "benchmarks/results").rglob("records") if p.is_dir()))
+def test_committed_records_hold_no_absolute_path(study):
+    """No JSON value of a committed record (train.json, evaluations, final configs, dataset meta)
+    is an absolute path, nor names this checkout; their paths are $OUTPUT/... or repo-relative."""
+    from benchmarks.harness.paths import absolute_paths
+
+    root = REPO_ROOT / "benchmarks/results" / study
+    files = sorted(root.rglob("*.json"))
+    assert any(p.name == "train.json" for p in files)
+    for path in files:
+        text = path.read_text()
+        assert str(REPO_ROOT) not in text, path
+        assert not absolute_paths(json.loads(text)), path
+    md = root.parent / "results.md"
+    assert not md.is_file() or str(REPO_ROOT) not in md.read_text()
 
 
 def test_records_alone_render_the_same_report_and_never_overwrite(tiny_run, tmp_path):

@@ -108,3 +108,102 @@ def test_tiny_profile_through_submitit_then_cached_for_local(tmp_path):
     again = json.loads((output / "results.json").read_text())
     assert again["results"] == report["results"] and again["runs"] == report["runs"]
     assert again["evaluations"] == report["evaluations"]
+
+
+def _mock_gpus(monkeypatch, count: int, visible: str | None = None) -> None:
+    """torch sees ``count`` GPUs (there is none here); ``visible``: this process's CUDA_VISIBLE_DEVICES."""
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: count)
+    if visible is None:
+        monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    else:
+        monkeypatch.setenv("CUDA_VISIBLE_DEVICES", visible)
+
+
+_PRINT_GPU = [sys.executable, "-c", "import os; print('gpu', repr(os.environ.get('CUDA_VISIBLE_DEVICES')))"]
+
+
+def test_gpu_pool_spreads_jobs_over_the_visible_gpus(monkeypatch):
+    """Jobs one after another go round-robin over torch's GPUs, jobs side by side each get a GPU
+    of their own while there are enough (then the least used), and the GPUs are the ones this
+    process's CUDA_VISIBLE_DEVICES names; no CUDA: no GPU handed out."""
+    from benchmarks.harness.executors import GpuPool, visible_gpus
+
+    _mock_gpus(monkeypatch, 3)
+    assert visible_gpus() == ["0", "1", "2"]
+    pool = GpuPool()
+    order = []
+    for _ in range(4):
+        with pool.lease(1) as gpus:
+            order.append(gpus)
+    assert order == [["0"], ["1"], ["2"], ["0"]]
+    with pool.lease(1) as a, pool.lease(1) as b, pool.lease(1) as c, pool.lease(1) as d:
+        assert sorted(a + b + c) == ["0", "1", "2"] and d in (a, b, c)
+    with pool.lease(2) as two:
+        assert len(set(two)) == 2
+    with pool.lease(0) as none:
+        assert none is None
+
+    _mock_gpus(monkeypatch, 2, visible="4,6")
+    assert visible_gpus() == ["4", "6"]
+    _mock_gpus(monkeypatch, 0)
+    with GpuPool().lease(1) as gpus:
+        assert gpus is None
+
+
+def test_local_executor_runs_each_cuda_job_on_its_own_gpu(monkeypatch, tmp_path):
+    """The paper profile (device cuda) asks one GPU per job; the local executor sets each job's
+    CUDA_VISIBLE_DEVICES to the next GPU (its ``cuda`` is that GPU, not everyone's cuda:0), side
+    by side as in run_eval_jobs; a CPU job's environment is left alone."""
+    from benchmarks.harness.executors import LocalExecutor, job_resources
+    from benchmarks.harness.runner import run_pooled
+
+    _mock_gpus(monkeypatch, 2, visible="3,5")
+    resources = job_resources(get_profile("paper"), "eval")
+    assert resources.gpus == 1
+    executor = LocalExecutor()
+    env = subprocess_env()
+    results = [executor.run(f"j{i}", _PRINT_GPU, tmp_path / f"j{i}.log", env, resources) for i in range(3)]
+    assert [r["gpus"] for r in results] == [["3"], ["5"], ["3"]]
+    assert ["gpu '3'" in (tmp_path / f"j{i}.log").read_text() for i in range(3)] == [True, False, True]
+    assert "gpu '5'" in (tmp_path / "j1.log").read_text()
+
+    # Two jobs side by side (the evaluation pool): a GPU each.
+    slow = [sys.executable, "-c", "import os, time; time.sleep(1.5); print('gpu', os.environ['CUDA_VISIBLE_DEVICES'])"]
+    calls = [(executor.run, (f"p{i}", slow, tmp_path / f"p{i}.log", env, resources)) for i in range(2)]
+    futures = run_pooled(calls, 2, executor)
+    assert sorted(g for f in futures for g in f.result()["gpus"]) == ["3", "5"]
+
+    cpu = executor.run("cpu", _PRINT_GPU, tmp_path / "cpu.log", env, job_resources(get_profile("tiny"), "eval"))
+    assert "gpus" not in cpu and "gpu '3,5'" in (tmp_path / "cpu.log").read_text()
+
+
+def test_submitit_local_jobs_get_the_pools_gpus(monkeypatch, tmp_path):
+    """submitit's local cluster gives every job GPUs 0..n-1 by itself (all on GPU 0); the
+    executor passes each job its GPU (``visible_gpus``); a Slurm job's are the scheduler's."""
+    _mock_gpus(monkeypatch, 2)
+    executor = SubmititExecutor(tmp_path / "submitit", cluster="local")
+    resources = JobResources(gpus=1, timeout_min=5)
+    assert executor._executor("x", resources, ["1"]).parameters["visible_gpus"] == (1,)
+    results = [executor.run(f"g{i}", _PRINT_GPU, tmp_path / f"g{i}.log", subprocess_env(), resources) for i in range(2)]
+    assert [r["gpus"] for r in results] == [["0"], ["1"]]
+    assert "gpu '0'" in (tmp_path / "g0.log").read_text() and "gpu '1'" in (tmp_path / "g1.log").read_text()
+
+    # On Slurm (no srun here: a stand-in job) the pool hands out nothing: the allocation is Slurm's.
+    class _Job:
+        job_id = "42"
+
+        def result(self):
+            return {"rc": 0, "wall_s": 0.0, "cpu_s": 0.0}
+
+    asked = []
+
+    class _Slurm:
+        def submit(self, *args):
+            return _Job()
+
+    monkeypatch.setattr(executor, "resolved_cluster", lambda: "slurm")
+    monkeypatch.setattr(executor, "_executor", lambda name, res, gpus=None: asked.append(gpus) or _Slurm())
+    assert "gpus" not in executor.run("s", _PRINT_GPU, tmp_path / "s.log", subprocess_env(), resources)
+    assert asked == [None]

@@ -55,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     import lerobot_geodiff  # noqa: F401
+    from benchmarks.harness.paths import portable
     from benchmarks.harness.suites import env_config
     from lerobot_geodiff.evaluation import CollisionCriterion, evaluate_checkpoint, json_ready
     from lerobot_geodiff.geometry import GeometryParams
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             save_selection(out.with_name(out.stem + "-selection.npz"), record or [])
         for episode in result["episodes"]:
             episode.pop("selection_record", None)
-        payload = {
+        payload = {  # its paths portable: $OUTPUT/runs/... (benchmarks.harness.paths)
             "key": item["key"],
             "item": {**{k: item[k] for k in ("variant", "task", "seed", "step", "final", "split", "seeds", "checkpoint",
                                              "overrides", "env_kwargs", "sigma_s")},
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         }
         tmp = out.with_name(out.name + f".tmp{os.getpid()}")
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(payload, indent=1))
+        tmp.write_text(json.dumps(portable(payload, spec.get("output")), indent=1))
         os.replace(tmp, out)
     return 0
 

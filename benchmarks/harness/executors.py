@@ -8,14 +8,18 @@ the cache, the records and the report are the same whichever executor ran the co
 where they ran and how many at a time differ.
 
 - ``local`` (default): child processes of the harness, ``train_jobs`` / ``eval_jobs`` at a
-  time, the usable cores shared among them (what the harness always did).
+  time, the usable cores shared among them (what the harness always did); on CUDA each job sees
+  one of the visible GPUs (``CUDA_VISIBLE_DEVICES``, :class:`GpuPool`), so ``--device=cuda``
+  jobs side by side spread over the GPUs instead of all landing on cuda:0.
 - ``submitit``: each command is a submitit job: a Slurm job (``--cluster=slurm``, what a lab's
   cluster runs; resources from :func:`job_resources`), or submitit's local executor
   (``--cluster=local``: a process per job on this machine, what the tests run). Up to
   ``max_jobs`` are in flight; the scheduler queues them. The nodes must see this checkout, its
   venv and ``--output`` at the same paths (a shared filesystem); a job gets this machine's
   harness settings (``HF_HUB_OFFLINE``, ``OMP_NUM_THREADS``, ``PYTHONPATH`` ...) on top of the
-  node's own environment (its ``CUDA_VISIBLE_DEVICES`` stays the scheduler's).
+  node's own environment (its ``CUDA_VISIBLE_DEVICES`` stays the scheduler's: Slurm gives each
+  job the GPU it allocated; submitit's local executor, which would give every job GPU 0, gets
+  each job's GPU from the :class:`GpuPool` as ``visible_gpus``).
 
 Why submitit: it is a small pure-Python dependency (``pip install .[cluster]``), talks to
 Slurm (the scheduler most labs' GPU clusters run) through ``sbatch`` / ``sacct`` with no daemon to
@@ -28,6 +32,9 @@ from __future__ import annotations
 
 import os
 import threading
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -52,7 +59,9 @@ def job_resources(profile: Any, kind: str) -> JobResources:
     """Resources of a ``kind`` ("train" / "eval") job of ``profile``: one GPU per job where the
     profile runs on CUDA (a training run is ~10-15 GPU-min, an evaluation job 60-240 episodes
     of CPU-bound rollouts: one GPU each keeps them independent; ``PAPER_SIZING``); training gets
-    its dataloader workers + 1 cores, an evaluation job 2 (its torch threads); timeouts with ~4x
+    its dataloader workers + 1 cores, an evaluation job 2 (its torch threads); the job's ``cuda`` is
+    the GPU its executor gives it (``CUDA_VISIBLE_DEVICES``: :class:`GpuPool` here, the scheduler
+    on Slurm), never every job cuda:0; timeouts with ~4x
     margin over the paper profile's estimates (a timed-out training resumes from its last
     checkpoint on the next invocation, a timed-out evaluation job keeps its finished items)."""
     gpus = 1 if str(profile.device).startswith("cuda") else 0
@@ -61,6 +70,62 @@ def job_resources(profile: Any, kind: str) -> JobResources:
     if kind == "eval":
         return JobResources(gpus=gpus, cpus=2, mem_gb=16, timeout_min=240)
     raise ValueError(f"unknown job kind {kind!r} (train / eval)")
+
+
+def visible_gpus() -> list[str]:
+    """The GPUs this process may hand to its jobs, as ``CUDA_VISIBLE_DEVICES`` names them: the
+    entries of this process's ``CUDA_VISIBLE_DEVICES`` where it is set (as many as torch counts),
+    else ``0 .. torch.cuda.device_count() - 1``; none without CUDA."""
+    try:
+        import torch
+
+        count = int(torch.cuda.device_count())
+    except Exception:  # noqa: BLE001 - no torch / no driver: no GPU to hand out
+        count = 0
+    listed = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if listed is not None:
+        return [d.strip() for d in listed.split(",") if d.strip()][:count]
+    return [str(i) for i in range(count)]
+
+
+class GpuPool:
+    """The GPUs an executor's jobs run on: each job leases the ``n`` GPUs that the fewest running
+    jobs use, then the ones leased least often, then the lowest (so jobs one after another go
+    round-robin, and up to one job per GPU runs side by side alone on it). ``gpus``: the GPU names
+    (None: :func:`visible_gpus`, read at the first lease)."""
+
+    def __init__(self, gpus: list[str] | None = None):
+        self._gpus = None if gpus is None else [str(g) for g in gpus]
+        self._busy: Counter[str] = Counter()
+        self._leased: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    @property
+    def gpus(self) -> list[str]:
+        with self._lock:
+            if self._gpus is None:
+                self._gpus = visible_gpus()
+            return list(self._gpus)
+
+    @contextmanager
+    def lease(self, n: int) -> Iterator[list[str] | None]:
+        """The GPUs of one job while it runs (None: no GPU asked for, or none visible)."""
+        gpus = self.gpus if n > 0 else []
+        if not gpus:
+            yield None
+            return
+        with self._lock:
+            order = sorted(range(len(gpus)), key=lambda i: (self._busy[gpus[i]], self._leased[gpus[i]], i))
+            chosen = [gpus[i] for i in sorted(order[: min(n, len(gpus))])]
+            for g in chosen:
+                self._busy[g] += 1
+                self._leased[g] += 1
+        try:
+            yield chosen
+        finally:
+            with self._lock:
+                for g in chosen:
+                    self._busy[g] -= 1
 
 
 def env_overrides(env: dict[str, str]) -> dict[str, str]:
@@ -78,9 +143,14 @@ def run_command(cmd: list[str], log_path: str, overrides: dict[str, str], append
 
 
 class LocalExecutor:
-    """Child processes of the harness (``processes.run_logged``)."""
+    """Child processes of the harness (``processes.run_logged``); a job that asks for GPUs
+    (:func:`job_resources`: ``--device=cuda``) sees the ones ``gpus`` leases it as its
+    ``CUDA_VISIBLE_DEVICES`` (its ``cuda`` is then that GPU)."""
 
     name = "local"
+
+    def __init__(self, gpus: GpuPool | None = None):
+        self.gpus = gpus or GpuPool()
 
     def parallel(self, local_jobs: int, pending: int) -> int:
         return min(local_jobs, pending)
@@ -95,7 +165,11 @@ class LocalExecutor:
             append: bool = False) -> dict:
         from benchmarks.harness.processes import run_logged
 
-        return run_logged(cmd, log_path, env=env, append=append)
+        with self.gpus.lease(resources.gpus) as gpus:
+            if gpus is not None:
+                env = {**env, "CUDA_VISIBLE_DEVICES": ",".join(gpus)}
+            result = run_logged(cmd, log_path, env=env, append=append)
+        return result if gpus is None else {**result, "gpus": gpus}
 
     def cancel_all(self) -> None:
         from benchmarks.harness.processes import kill_children
@@ -115,7 +189,7 @@ class SubmititExecutor:
     name = "submitit"
 
     def __init__(self, folder: Path, cluster: str | None = None, max_jobs: int = 256,
-                 slurm: dict[str, Any] | None = None, poll_s: float = 1.0):
+                 slurm: dict[str, Any] | None = None, poll_s: float = 1.0, gpus: GpuPool | None = None):
         try:
             import submitit
         except ImportError as err:  # the optional extra
@@ -133,6 +207,7 @@ class SubmititExecutor:
         self.max_jobs = max(1, int(max_jobs))
         self.slurm = dict(slurm or {})
         self.poll_s = poll_s
+        self.gpus = gpus or GpuPool()  # submitit's local cluster only (Slurm allocates its own)
         self._live: set[Any] = set()
         self._lock = threading.Lock()
 
@@ -142,30 +217,46 @@ class SubmititExecutor:
     def threads(self, jobs: int, resources: JobResources) -> int | None:
         return resources.cpus  # each job has its own cores
 
-    def _executor(self, name: str, resources: JobResources):
-        executor = self._submitit.AutoExecutor(folder=self.folder, cluster=self.cluster)
+    def resolved_cluster(self) -> str:
+        """The cluster jobs go to: ``cluster``, or submitit's choice (Slurm where ``sbatch`` is found)."""
+        return self.cluster or self._submitit.AutoExecutor.which()
+
+    def _executor(self, name: str, resources: JobResources, gpus: list[str] | None = None):
+        """A submitit executor for one job; ``gpus``: the GPUs a local-cluster job sees (the pool's)."""
         params: dict[str, Any] = dict(name=name, timeout_min=resources.timeout_min, cpus_per_task=resources.cpus,
                                       mem_gb=resources.mem_gb, nodes=1, tasks_per_node=1)
         if resources.gpus:
             params["gpus_per_node"] = resources.gpus
-        params.update({f"slurm_{k}": v for k, v in self.slurm.items()})
+        if self.resolved_cluster() == "local":
+            # submitit's local executor itself: AutoExecutor does not pass ``visible_gpus`` on, and
+            # without it every job sees GPUs 0..gpus_per_node-1 (all of them GPU 0).
+            executor = self._submitit.LocalExecutor(folder=self.folder)
+            if gpus and all(g.isdigit() for g in gpus):
+                params["visible_gpus"] = tuple(int(g) for g in gpus)
+        else:
+            executor = self._submitit.AutoExecutor(folder=self.folder, cluster=self.cluster)
+            params.update({f"slurm_{k}": v for k, v in self.slurm.items()})
         executor.update_parameters(**params)
         return executor
 
     def run(self, name: str, cmd: list[str], log_path: Path, env: dict[str, str], resources: JobResources,
             append: bool = False) -> dict:
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        job = self._executor(name, resources).submit(run_command, cmd, str(log_path), env_overrides(env), append)
-        with self._lock:
-            self._live.add(job)
-        try:
-            # submitit's result() polls the scheduler; a job that died (timeout, preemption, node
-            # failure) raises here with its stderr, as a failed command does locally.
-            result = job.result()
-        finally:
+        # On submitit's local cluster each job gets the pool's GPUs; Slurm sets CUDA_VISIBLE_DEVICES
+        # to the GPUs it allocated.
+        local = self.resolved_cluster() == "local"
+        with self.gpus.lease(resources.gpus) if local else nullcontext(None) as gpus:
+            job = self._executor(name, resources, gpus).submit(run_command, cmd, str(log_path), env_overrides(env), append)
             with self._lock:
-                self._live.discard(job)
-        return {**result, "job_id": str(job.job_id)}
+                self._live.add(job)
+            try:
+                # submitit's result() polls the scheduler; a job that died (timeout, preemption, node
+                # failure) raises here with its stderr, as a failed command does locally.
+                result = job.result()
+            finally:
+                with self._lock:
+                    self._live.discard(job)
+        return {**result, "job_id": str(job.job_id), **({"gpus": gpus} if gpus is not None else {})}
 
     def cancel_all(self) -> None:
         with self._lock:

@@ -8,7 +8,7 @@ Layout under ``output``::
                               LeRobotDataset v3 with clouds + RGB (Adroit: in its <env task>/ subfolder)
     runs/<task>/<method>/seed<k>-<train key>/
         train/                lerobot-train --output_dir (checkpoints/<step>/pretrained_model)
-        train.log, train.json log and done-marker (exact command, key, wall/CPU seconds)
+        train.log, train.json log and done-marker (exact command, its paths portable: .paths; key, wall/CPU s)
         eval/<variant>/<split>-step<step>.json           one evaluation (key-checked)
         eval/<variant>/heldout-step<step>-selection.npz  GeoDiff's recorded candidates (episode 0)
     jobs/                     evaluation job specs and logs
@@ -42,6 +42,7 @@ from typing import Any
 from benchmarks.harness.executors import LocalExecutor, job_resources
 from benchmarks.harness.jsonio import read_json
 from benchmarks.harness.methods import METHODS, REPO_ROOT, Method, get_methods, trained_methods
+from benchmarks.harness.paths import portable, portable_path, resolve, resolve_path
 from benchmarks.harness.profiles import Profile
 from benchmarks.harness.processes import (
     children_cpu_s,
@@ -289,6 +290,7 @@ class TrainRun:
     command: list[str]
     ema: str | None = None  # lerobot-train --ema.type; evaluations then roll out the averaged weights
     stale: str | None = None  # why this run must not be trained by this checkout (Profile.obstacle_model)
+    output: Path | None = None  # the benchmark's --output (its records name paths under it as $OUTPUT/...)
 
     @property
     def train_dir(self) -> Path:
@@ -381,7 +383,10 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
         for record_path in sorted(method_dir.glob(f"seed{seed}-*/train.json")):
             record = read_json(record_path) or {}
             paths = [a.split("=", 1)[1] for a in record.get("command", []) if a.startswith("--config_path=")]
-            if paths and record.get("key") == record_path.parent.name.split("-", 1)[1] == train_key(paths[0]):
+            # As recorded (absolute: a record of the earlier form) or, portable, this checkout's.
+            candidates = dict.fromkeys(paths[:1] + [str(resolve_path(p, output)) for p in paths[:1]])
+            if paths and record.get("key") == record_path.parent.name.split("-", 1)[1] and any(
+                    train_key(p) == record["key"] for p in candidates):
                 key, run_dir = record["key"], record_path.parent
                 break
     command = [str(BIN / "lerobot-train"), *args, f"--output_dir={run_dir / 'train'}"]
@@ -390,7 +395,7 @@ def plan_train_run(profile: Profile, method: Method, dataset: DatasetInfo, seed:
         stale = (f"profile {profile.name}'s runs were trained with obstacle model {profile.obstacle_model}, this "
                  f"checkout has {OBSTACLE_MODEL_VERSION}: its records render, a missing one is not trained here "
                  f"({run_dir.relative_to(output)})")
-    return TrainRun(method, dataset.task, seed, steps, key, run_dir, command, ema=method.ema, stale=stale)
+    return TrainRun(method, dataset.task, seed, steps, key, run_dir, command, ema=method.ema, stale=stale, output=output)
 
 
 def existing_checkpoints(run: TrainRun) -> list[int]:
@@ -444,7 +449,7 @@ def ensure_trained(run: TrainRun, profile: Profile, log: Callable[[str], None], 
         "seed": run.seed,
         "steps": run.steps,
         "checkpoints": checkpoints,
-        "command": run.command,
+        "command": portable(run.command, run.output),  # paths portable: $OUTPUT/..., configs/... (.paths)
         "resumed": resumed,
         "ema": run.ema,  # lerobot-train --ema.type (None: none); evaluations roll out pretrained_model_ema
         "wall_s": result["wall_s"],
@@ -494,7 +499,9 @@ def reuse_trained(run: TrainRun, output: Path, others: tuple[Path, ...], log: Ca
         if run.train_dir.is_symlink() or run.train_dir.exists():
             raise BenchmarkError(f"{run.train_dir} exists but has no finished record; remove it to reuse {source}")
         run.train_dir.symlink_to((source / "train").resolve(), target_is_directory=True)
-        write_json_atomic(run.record_path, {**record, "reused_from": str(source.resolve())})
+        # The source's record, its paths portable from this output ($OUTPUT/../<other>/runs/...).
+        record = portable(resolve(record, Path(other).resolve()), output)
+        write_json_atomic(run.record_path, {**record, "reused_from": portable_path(str(source.resolve()), output)})
         log(f"[train] {run.method.key} {run.task} seed {run.seed}: reused {source} (same key {run.key})")
         return True
     return False
@@ -642,7 +649,9 @@ def run_eval_jobs(items: list[EvalItem], profile: Profile, output: Path, log: Ca
     def one_job(name: str, group: list[EvalItem]) -> str | None:
         spec_path = jobs_dir / f"{name}.json"
         # Written at launch: "git" is the checkout the job starts from (HEAD may move meanwhile).
-        write_json_atomic(spec_path, {"device": profile.device, "git": git_info(), "items": [i.spec() for i in group]})
+        # "output": the job writes the paths under it as $OUTPUT/... (benchmarks.harness.paths).
+        write_json_atomic(spec_path, {"device": profile.device, "git": git_info(), "output": str(output),
+                                      "items": [i.spec() for i in group]})
         cmd = [sys.executable, "-m", "benchmarks.harness.evaluate_job", str(spec_path)]
         with lock:
             log(f"[eval] {group[0].variant} {group[0].task} seed {group[0].seed}: "

@@ -13,7 +13,7 @@ suite the harness needs four things, and only these:
   scores and trains through forward kinematics (``action_space=joint``, ``kinematics_task``), and
   its ``observation.geometry`` was clustered with Adroit parameters
   (``data.adroit_dataset.adroit_geometry_params``) that the policy must repeat
-  (``modeling_geodiff._check_geometry_params`` refuses a mismatch).
+  (``dataset_config._check_geometry_params`` refuses a mismatch).
 
 Everything else (methods, seeds, protocol, metrics, report) is shared.
 """
