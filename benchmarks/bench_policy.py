@@ -5,9 +5,8 @@
   U-Net alone), the point-cloud encoder alone, GeoDiff without and with the physics loss.
   Target: GeoDiff within 1.2x of (DP + encoder).
 - ``select_action`` latency of one decision (a fresh action chunk: clustering, N candidates in one
-  DDIM-10 pass, scoring) for N = 1 and N = 5, each with the eager U-Net and with the frozen
-  TorchScript U-Net (``GeodiffConfig.frozen_inference_unet``, the default), the four variants
-  interleaved decision by decision so that machine load hits them alike; one batched pass, no
+  DDIM-10 pass, scoring) for N = 1 and N = 5, interleaved decision by decision so that machine
+  load hits them alike; one batched pass, no
   resampling (each resample, eq. 11's fallback when every candidate collides, adds one more).
   Target: N=5 under 1.5x of N=1.
 
@@ -37,7 +36,8 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.geometry import GeometryParams, geometric_feature_dim, geometric_feature_vector
-from lerobot_geodiff.modeling_geodiff import GeodiffPolicy, PointCloudEncoder
+from lerobot_geodiff.encoders import PointCloudEncoder
+from lerobot_geodiff.modeling_geodiff import GeodiffPolicy
 from lerobot_geodiff.processor_geodiff import make_geodiff_pre_post_processors
 
 GEOMETRY_DIM = geometric_feature_dim(GeometryParams().max_clusters)
@@ -179,24 +179,22 @@ def main() -> None:
             "observation.state": torch.tensor([[0.0, 0.6, 0.2, 0.5]]),
             "task": ["pick and place the puck"],
         }
-        for frozen in (False, True):
-            def decide(policy=policy, pre=pre, observation=observation, frozen=frozen):
-                policy.config.frozen_inference_unet = frozen
-                policy.reset()  # empty action queue -> a full decision every call
-                policy.select_action(pre(observation))
+        def decide(policy=policy, pre=pre, observation=observation):
+            policy.reset()  # empty action queue -> a full decision every call
+            policy.select_action(pre(observation))
 
-            deciders[(n, frozen)] = decide
+        deciders[n] = decide
     samples = {key: [] for key in deciders}
     for decide in deciders.values():
-        decide(), decide()  # warm-up (and the frozen trace)
+        decide(), decide()  # warm-up
     for _ in range(args.repeats):
         for key, decide in deciders.items():
             start = time.perf_counter()
             decide()
             samples[key].append(time.perf_counter() - start)
     latencies = {key: float(np.median(values)) for key, values in samples.items()}
-    for (n, frozen), seconds in latencies.items():
-        rows.append((f"select_action decision, N={n}, {'frozen' if frozen else 'eager'} U-Net", seconds))
+    for n, seconds in latencies.items():
+        rows.append((f"select_action decision, N={n}", seconds))
 
     print(f"# bench_policy: {platform.processor() or platform.machine()}, torch threads {args.threads}, "
           f"batch {args.batch}, {args.points} points, U-Net down_dims (64, 128, 256)")
@@ -205,11 +203,7 @@ def main() -> None:
         print(f"{what:52s} {seconds * 1e3:9.1f}")
     if t_full is not None:
         print(f"GeoDiff train step / (DP + encoder): {t_full / (t_dp + t_enc):.2f} (target <= 1.2)")
-    print(f"select_action N=5 / N=1, eager U-Net:  {latencies[5, False] / latencies[1, False]:.2f}")
-    print(f"select_action N=5 / N=1, frozen U-Net: {latencies[5, True] / latencies[1, True]:.2f} (target < 1.5)")
-    print(f"N=5 frozen / N=1 eager:                {latencies[5, True] / latencies[1, False]:.2f}")
-    print(f"frozen / eager U-Net decision, N=1: {latencies[1, True] / latencies[1, False]:.2f}, "
-          f"N=5: {latencies[5, True] / latencies[5, False]:.2f}")
+    print(f"select_action N=5 / N=1: {latencies[5] / latencies[1]:.2f} (target <= 1.5)")
 
 
 def checkpoint_decisions(checkpoint: str, task: str, seeds, inference_steps: list[int], threads: int) -> None:

@@ -86,9 +86,9 @@ def worker_train(args: dict) -> dict:
     meters = {name: AverageMeter(name, ":.3f") for name in ("loss", "grad_norm", "lr", "update_s", "dataloading_s")}
     tracker = MetricsTracker(cfg.batch_size, dataset.num_frames, dataset.num_episodes, meters)
     iterator = iter(loader)
-    wall, cpu, losses = [], [], []
+    wall, cpu, system, losses = [], [], [], []
     for _ in range(cfg.steps):
-        start, cpu_start = time.perf_counter(), time.process_time()
+        start, times_start = time.perf_counter(), os.times()
         try:
             batch = next(iterator)
         except StopIteration:
@@ -98,7 +98,9 @@ def worker_train(args: dict) -> dict:
         tracker, _ = update_policy(tracker, policy, batch, optimizer, cfg.optimizer.grad_clip_norm,
                                    accelerator=accelerator, lr_scheduler=scheduler)
         wall.append(time.perf_counter() - start)
-        cpu.append(time.process_time() - cpu_start)
+        times = os.times()
+        cpu.append(times.user + times.system - times_start.user - times_start.system)
+        system.append(times.system - times_start.system)
         losses.append(float(tracker.loss.val))
     save_dir = Path(args["output_dir"]) / "pretrained_model"
     accelerator.unwrap_model(policy).save_pretrained(save_dir)
@@ -106,7 +108,7 @@ def worker_train(args: dict) -> dict:
     postprocessor.save_pretrained(save_dir)
     measured = slice(args["warmup"], None)
     return {"wall_s": statistics.median(wall[measured]), "cpu_s": statistics.median(cpu[measured]),
-            "losses": losses, "threads": torch.get_num_threads(), "frames": dataset.num_frames}
+            "sys_share": sum(system[measured]) / max(sum(cpu[measured]), 1e-9), "losses": losses, "threads": torch.get_num_threads(), "frames": dataset.num_frames}
 
 
 def worker_decide(args: dict) -> dict:
@@ -198,6 +200,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--decisions", type=int, default=60)
     parser.add_argument("--methods", default="geodiff,dp3")
     parser.add_argument("--only", choices=("train", "decide"), default=None)
+    parser.add_argument("--side-by-side", action="store_true",
+                        help="also run the new tree's GeoDiff and DP3-style trainings together, one thread each")
     args = parser.parse_args(argv)
     dataset = ensure_dataset(args.dataset).resolve()
     methods = args.methods.split(",")
@@ -229,8 +233,8 @@ def main(argv: list[str] | None = None) -> None:
         if args.only != "decide":
             print(f"\ntraining step (lerobot-train's, {train[methods[0], 'new'][0]['threads']} threads, batch "
                   f"{args.batch_size}, {train[methods[0], 'new'][0]['frames']} frames)")
-            print(f"{'method':8s} {'baseline s':>10s} {'new s':>8s} {'ratio':>6s} {'CPU ratio':>9s} {'max |loss diff|':>15s} "
-                  f"{'max rel':>8s}")
+            print(f"{'method':8s} {'baseline s':>10s} {'new s':>8s} {'ratio':>6s} {'CPU ratio':>9s} {'sys share':>9s} "
+                  f"{'max |loss diff|':>15s} {'max rel':>8s}")
             for method in methods:
                 base, new = train[method, "baseline"], train[method, "new"]
                 wall_b = statistics.median(x["wall_s"] for x in base)
@@ -239,9 +243,22 @@ def main(argv: list[str] | None = None) -> None:
                 cpu_n = statistics.median(x["cpu_s"] for x in new)
                 diffs = [abs(a - b) for a, b in zip(base[0]["losses"], new[0]["losses"], strict=True)]
                 rel = [d / max(abs(a), 1e-12) for d, a in zip(diffs, base[0]["losses"], strict=True)]
-                print(f"{method:8s} {wall_b:10.3f} {wall_n:8.3f} {wall_n / wall_b:6.2f} {cpu_n / cpu_b:9.2f} "
+                shares = "/".join(f"{statistics.median(x['sys_share'] for x in runs):.2f}" for runs in (base, new))
+                print(f"{method:8s} {wall_b:10.3f} {wall_n:8.3f} {wall_n / wall_b:6.2f} {cpu_n / cpu_b:9.2f} {shares:>9s} "
                       f"{max(diffs):15.2e} {max(rel):8.1e}")
-            print(f"(losses of the first {args.steps} steps at seed 0, baseline vs new)")
+            print(f"(sys share: system / (user + system) CPU time, baseline/new; losses of the first {args.steps} steps at "
+                  "seed 0, baseline vs new)")
+        if args.side_by_side:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(len(methods)) as pool:
+                futures = {method: pool.submit(run_worker, REPO_ROOT, "train", {
+                    "method": method, "dataset": str(dataset), "batch_size": args.batch_size, "steps": args.steps,
+                    "warmup": min(args.warmup, args.steps - 1), "output_dir": str(Path(tmp) / f"pair_{method}")}, 1)
+                    for method in methods}
+            pair = {method: future.result()["wall_s"] for method, future in futures.items()}
+            print("side by side (new tree, one thread each): "
+                  + ", ".join(f"{method} {seconds:.3f} s/step" for method, seconds in pair.items()))
         if args.only == "train":
             return
         variants = {"geodiff": {"N=5 DDIM 10": {"num_inference_steps": 10},

@@ -9,7 +9,6 @@ in ``GeodiffPolicy.from_pretrained``, ``evaluation.load_policy`` and (through
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 

@@ -10,6 +10,7 @@ settings live in ``configs/policy/``.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,6 +20,8 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot_geodiff.features import OBS_GEOMETRY, OBS_GOAL, OBS_POINTCLOUD
 from lerobot_geodiff.geometry import GeometryParams
 from lerobot_geodiff.physics import ACTION_SPACES, METAWORLD_ACTION_SCALE
+
+logger = logging.getLogger(__name__)
 
 # Clustering defaults come from geometry.py, where they were measured on metaworld_pc clouds.
 _GEOMETRY_DEFAULTS = GeometryParams()
@@ -47,6 +50,16 @@ def check_ee_source(ee_from: str, urdf_path: str | None, joint_slice: Any) -> No
                 f"`ee_from='kinematics'` needs `ee_joint_slice` = (start, stop) of the joint positions in "
                 f"observation.state, got {joint_slice!r}."
             )
+
+
+def _warn_use_amp_once() -> None:
+    if getattr(_warn_use_amp_once, "done", False):
+        return
+    _warn_use_amp_once.done = True
+    logger.warning(
+        "GeoDiff: --policy.use_amp=true does not change training: lerobot-train 0.7.1 reads "
+        "--accelerator.mixed_precision=bf16|fp16 instead (lerobot-eval still autocasts with use_amp)."
+    )
 
 
 @PreTrainedConfig.register_subclass("geodiff")
@@ -83,7 +96,7 @@ class GeodiffConfig(DiffusionConfig):
             ``observation.images.front_depth``) that the preprocessor turns into ``pointcloud_key``
             (``processor_geodiff.DepthToPointCloudProcessorStep``). ``()``: the data holds the cloud;
             a dataset with depth maps and no ``pointcloud_key`` fills it at policy creation
-            (``modeling_geodiff.detect_depth_inputs``).
+            (``dataset_config.detect_depth_inputs``).
         calibration_path: the calibration JSON (``calibration`` module docstring). ``None``: the
             dataset's ``meta/geodiff_calibration.json`` at policy creation. Its content is saved
             in the preprocessor, so deployment needs no separate copy.
@@ -135,12 +148,14 @@ class GeodiffConfig(DiffusionConfig):
             the dataset's ``meta/geodiff.json`` when ``observation.geometry`` comes from the data.
 
     Inference speed:
-        frozen_inference_unet: on a CPU, sample with a frozen TorchScript trace of the U-Net
-            (``torch.jit.freeze`` + ``optimize_for_inference``: weights folded in as constants,
-            oneDNN convolutions), traced on the first decision and again whenever the weights
-            change; same outputs to float rounding (~1e-6 per U-Net output, <= 5e-5 after 10 DDIM
-            steps). Training, autograd, GPUs and ``compile_model`` use the eager U-Net. False:
-            always eager.
+        frozen_inference_unet: no effect; accepted so that a config.json saved before issue 42 loads.
+            The U-Net samples eagerly: the TorchScript freeze it selected (``torch.jit.freeze``) is
+            deprecated in torch 2.15 and measured no faster (``benchmarks/bench_speed.py``).
+
+    Mixed precision: ``use_amp`` (LeRobot's field) is read by ``lerobot-eval`` (autocast around
+    the rollout) but not by ``lerobot-train`` 0.7.1, which takes
+    ``--accelerator.mixed_precision=bf16`` (or ``fp16``) instead; ``use_amp=true`` warns once at
+    config creation.
 
     Physics-aware selection (eqs. 6-11):
         num_candidates: N trajectories sampled in ONE batched denoising pass per decision.
@@ -226,7 +241,7 @@ class GeodiffConfig(DiffusionConfig):
     # Inference sampler (the paper: DDIM with 10 steps; training keeps DDPM 100).
     inference_scheduler_type: str = "DDIM"
     num_inference_steps: int | None = 10
-    frozen_inference_unet: bool = True
+    frozen_inference_unet: bool = False
 
     # Inputs.
     pointcloud_key: str = OBS_POINTCLOUD
@@ -324,6 +339,8 @@ class GeodiffConfig(DiffusionConfig):
     def __post_init__(self):
         super().__post_init__()
         self._validate_geodiff_fields()
+        if self.use_amp:
+            _warn_use_amp_once()
 
     def _validate_geodiff_fields(self) -> None:
         def positive(name: str, allow_none: bool = False) -> None:

@@ -1,7 +1,7 @@
 """The owner of a dataset's ``meta/geodiff.json``: its path, version, schema, reader and writer.
 
 The generators build a :class:`GeodiffMeta` and write it with :func:`write_geodiff_meta`
-(validated, atomic); every reader of the file (policy creation in ``modeling_geodiff.resolve_physics_constants``, the
+(validated, atomic); every reader of the file (policy creation in ``dataset_config.resolve_physics_constants``, the
 generators' ``load_geodiff_meta``, the benchmark harness) goes through :func:`read_geodiff_meta`,
 so a broken file fails at the first read with the file and the field named, not later (e.g. a
 ``sigma_s`` of NaN copied into a policy config after the config's own checks ran).

@@ -12,6 +12,8 @@ import zlib
 import torch
 from torch import Tensor, nn
 
+from lerobot_geodiff.geometry import host_reads_are_free
+
 # Normalized cloud coordinates are clamped to this magnitude before the encoder's MLP. fp16-safe:
 # the first Linear sums 3 terms |x * w| <= 3 * 1e3 * |w|, far below fp16's largest 65504 (the
 # workspace is [-1, 1]).
@@ -61,7 +63,7 @@ class PointCloudEncoder(nn.Module):
         """(..., P, 3) -> ((..., out_dim) embedding, (..., P) bool: the points that were pooled)."""
         valid = torch.isfinite(points).all(dim=-1)
         # On the CPU a host read is free and skips two passes over finite clouds; elsewhere mask always.
-        all_valid = points.device.type == "cpu" and bool(valid.all())
+        all_valid = host_reads_are_free(points.device) and bool(valid.all())
         if not all_valid:
             points = torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points))
         points = points.clamp(-POINT_COORD_LIMIT, POINT_COORD_LIMIT)
@@ -94,7 +96,10 @@ class PointCloudEncoder(nn.Module):
         with torch.no_grad():
             is_winner = torch.zeros(points.shape[:2], dtype=points.dtype, device=points.device)
             is_winner.scatter_(1, winners, 1.0)
-            size = int(is_winner.sum(dim=1).max()) if points.device.type == "cpu" else min(winners.shape[1], points.shape[1])
+            if host_reads_are_free(points.device):
+                size = int(is_winner.sum(dim=1).max())
+            else:  # no host sync: every winner fits in min(P, C)
+                size = min(winners.shape[1], points.shape[1])
             # Every winner, then non-winners: a non-winner is <= the max on every channel, so it changes nothing.
             subset = is_winner.topk(size, dim=1, sorted=False).indices  # (M, size)
         chosen = points.gather(1, subset.unsqueeze(-1).expand(-1, -1, 3))

@@ -771,6 +771,12 @@ def geometric_features_batch(
     return torch.from_numpy(out).to(points.device)
 
 
+def host_reads_are_free(device: torch.device) -> bool:
+    """Whether reading a tensor's value on the host costs no device sync (the CPU): code that
+    branches on a value does so only there, and takes a branch-free path elsewhere."""
+    return device.type == "cpu"
+
+
 class PointCloudSDF:
     """Signed distance field D(.) of a union of spheres (eqs. 10 and 17).
 
@@ -896,7 +902,8 @@ class PointCloudSDF:
         M'-th nearest, d_k) cannot beat the nearest one (d_0) when d_k >= d_0 + 2R. Otherwise (or
         with a soft min) all points are kept, as (B, 1, M, 3)."""
         num_points = points.shape[1]
-        if self.smoothing > 0 or num_points <= BOX_DISTANCE_POINTS:
+        # Off the CPU all points are kept: the pruning's exactness check is a host read (a sync).
+        if self.smoothing > 0 or num_points <= BOX_DISTANCE_POINTS or not host_reads_are_free(points.device):
             return points[:, None], valid[:, None]
         with torch.no_grad():
             centre = centres.mean(dim=-2)  # (B, Q, 3)

@@ -19,13 +19,8 @@ T future steps (H - S + 1), D geometric-feature dim, K max clusters.
 
 from __future__ import annotations
 
-import json
 import logging
-import math
-import warnings
 from collections import Counter, deque
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -42,10 +37,11 @@ from lerobot.policies.diffusion.modeling_diffusion import (
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_geodiff import geometry, gripper_model, physics
+from lerobot_geodiff import candidate_selection, geometry, gripper_model, physics
+from lerobot_geodiff.candidate_selection import Scene
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+from lerobot_geodiff.dataset_config import detect_depth_inputs, resolve_depth_inputs, resolve_physics_constants
 from lerobot_geodiff.encoders import HashedTextEmbedding, PointCloudEncoder
-from lerobot_geodiff.dataset_meta import GEODIFF_META_RELPATH, read_geodiff_meta
 from lerobot_geodiff.patches import patch_dataset_reads
 from lerobot_geodiff.input_checks import GeodiffInputError, check_finite_actions, check_policy_observation
 from lerobot_geodiff.features import OBS_POINTCLOUD_ROBOT_MASK
@@ -126,8 +122,10 @@ class GeodiffModel(DiffusionModel):
         )
         # The horizon the U-Net was trained on: a 1-D conv net loads with any horizon, so an edited
         # config.json would silently change the actions; from_pretrained compares the two.
+        # goal_point_offset's value, on the model's device (no host copy per step; not in the state dict).
+        offset = [0.0, 0.0, 0.0] if self.joint_kinematics is not None else list(config.grasp_offset)
+        self.register_buffer("grasp_point_offset", torch.tensor(offset, dtype=torch.float32), persistent=False)
         self.register_buffer("trained_horizon", torch.tensor(config.horizon, dtype=torch.long))
-        self._frozen_unet = _FrozenUnetCache()
 
     @staticmethod
     def geometry_condition_dim(max_clusters: int) -> int:
@@ -308,9 +306,7 @@ class GeodiffModel(DiffusionModel):
         body); zero for joint actions, whose forward kinematics give the grasp point (Adroit's
         ``S_grasp``) directly.
         """
-        if self.joint_kinematics is not None:
-            return like.new_zeros(3)
-        return torch.as_tensor(self.config.grasp_offset, dtype=like.dtype, device=like.device)
+        return self.grasp_point_offset.to(like.dtype)
 
     def future_positions(self, normalized_actions: Tensor, ee_position: Tensor) -> Tensor:
         """(..., H, A) normalized actions -> (..., T, 3) end-effector positions in metres (eq. 3)."""
@@ -332,15 +328,16 @@ class GeodiffModel(DiffusionModel):
         cfg = self.config
         terms = self.loss_terms(batch)
         loss = terms["loss_recon"]
-        logs = {"loss_recon": loss.item(), "loss_phys": 0.0, "loss_cont": 0.0, "loss_goal": 0.0, "loss_col": 0.0}
+        names = ("loss_recon", "loss_phys", "loss_cont", "loss_goal", "loss_col")
         if "loss_cont" not in terms:
-            return loss, logs
+            return loss, dict(zip(names, [loss.item(), 0.0, 0.0, 0.0, 0.0], strict=True))
         loss_phys = (
             cfg.lambda_smooth * terms["loss_cont"] + cfg.lambda_goal * terms["loss_goal"]
             + cfg.lambda_collision * terms["loss_col"]
         )
-        logs.update({name: terms[name].item() for name in ("loss_cont", "loss_goal", "loss_col")}, loss_phys=loss_phys.item())
-        return loss + cfg.lambda_phys * loss_phys, logs
+        terms["loss_phys"] = loss_phys
+        logged = torch.stack([terms[name].detach() for name in names]).tolist()  # one host read, not five
+        return loss + cfg.lambda_phys * loss_phys, dict(zip(names, logged, strict=True))
 
     def loss_terms(self, batch: dict[str, Any]) -> dict[str, Tensor]:
         """The unweighted terms of eq. 12: ``loss_recon`` and, with the physics loss active,
@@ -470,10 +467,11 @@ class GeodiffModel(DiffusionModel):
         steps ``self.noise_scheduler`` (the DDPM training schedule) and has no hook on the
         predicted clean trajectory. With ``guide`` (a :class:`Scene` with one row per sample) and
         ``guidance_scale > 0``, every step but the last moves the predicted clean trajectory down the
-        gradient of the collision and goal terms (:meth:`guidance_cost`) before the scheduler step;
+        gradient of the collision and goal terms (``candidate_selection.guidance_cost``) before the scheduler step;
         the last step too with ``guidance_final_step``.
         """
-        sample = noise
+        # Caller-supplied noise goes to the model's device and dtype; else it is drawn there.
+        sample = None if noise is None else noise.to(device=self.action_scale.device, dtype=self.action_scale.dtype)
         if sample is None:
             sample = torch.randn(
                 size=(batch_size, self.config.horizon, self.config.action_feature.shape[0]),
@@ -487,92 +485,15 @@ class GeodiffModel(DiffusionModel):
         if guided:
             with torch.inference_mode(False):
                 guide = guide.clone()  # tensors autograd may save (inference tensors cannot be)
-        unet = None  # resolved once per sample (the frozen-trace cache key spans every U-Net tensor)
         # Unguided last step: what is scored is the model's own x0 (``guidance_final_step``: the shifted one).
         last = len(scheduler.timesteps) - (0 if self.config.guidance_final_step else 1)
         for step, t in enumerate(scheduler.timesteps):
             timestep = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)
-            if unet is None:
-                unet = self._sampling_unet(sample, timestep, global_cond)
-            model_output = unet(sample, timestep, global_cond=global_cond)
+            model_output = self.unet(sample, timestep, global_cond=global_cond)
             if guided and step < last:
-                model_output = self._guided_output(model_output, sample, int(t), guide)
+                model_output = candidate_selection.guided_output(self, model_output, sample, int(t), guide)
             sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
         return sample
-
-    def _sampling_unet(self, sample: Tensor, timestep: Tensor, global_cond: Tensor | None) -> nn.Module:
-        """The U-Net that :meth:`conditional_sample` calls: the frozen trace of
-        ``GeodiffConfig.frozen_inference_unet`` where it applies (CPU, eval mode, no autograd, no
-        ``compile_model``), else ``self.unet``. The trace is rebuilt when a parameter or buffer of
-        the U-Net changed in place (optimizer steps, ``load_state_dict``) or the dtype changed."""
-        cfg = self.config
-        if not (cfg.frozen_inference_unet and not cfg.compile_model and not self.training
-                and not torch.is_grad_enabled() and sample.device.type == "cpu" and global_cond is not None):
-            return self.unet
-        tensors = [*self.unet.parameters(), *self.unet.buffers()]
-        key = (sample.dtype, tuple((t.data_ptr(), t._version) for t in tensors))
-        cache = self._frozen_unet
-        if cache.key != key:
-            # A failed trace is remembered too (module None): eager until the weights change.
-            cache.key, cache.module = key, self._trace_frozen_unet(sample, timestep, global_cond)
-        return cache.module if cache.module is not None else self.unet
-
-    def _trace_frozen_unet(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> nn.Module | None:
-        """``torch.jit.freeze(torch.jit.trace(unet))`` optimized for inference, or None (logged once)
-        if TorchScript cannot trace it. The trace holds no batch size: one trace serves every batch."""
-        # Traced outside inference mode on fresh tensors: inference tensors cannot enter a trace.
-        with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore", torch.jit.TracerWarning)
-            example = (torch.zeros(sample.shape, dtype=sample.dtype), torch.zeros(timestep.shape, dtype=timestep.dtype),
-                       torch.zeros(global_cond.shape, dtype=global_cond.dtype))
-            try:
-                traced = torch.jit.trace(self.unet, example, check_trace=False)
-                return torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
-            except Exception as error:  # noqa: BLE001 - any TorchScript failure falls back to eager
-                if not getattr(self, "_warned_no_trace", False):
-                    logger.warning("GeoDiff: sampling with the eager U-Net, TorchScript could not freeze it: %s", error)
-                    self._warned_no_trace = True
-                return None
-
-    def guidance_cost(self, clean: Tensor, scene: Scene) -> Tensor:
-        """Per-sample cost the guidance descends, (B, H, A) normalized actions -> (B,):
-        lambda_c * sum_t min(0, (D - margin)/r)^2 (eq. 17 with the eq. 10 margin, D of
-        :meth:`body_clearance`) + lambda_g * (||grasp_T - goal|| / D_max)^2 (eq. 16 toward the
-        phase goal, ``scene.goal_active`` rows)."""
-        cfg = self.config
-        _, goal_unit, col_unit = self.loss_scales()
-        positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
-        clearance = self.body_clearance(clean, positions, scene)
-        penetration = torch.clamp(clearance - cfg.collision_margin, max=0.0) / col_unit
-        cost = cfg.lambda_collision * (penetration**2).sum(dim=-1)
-        end_error = (positions[:, -1] + scene.grasp_offset - scene.goal) / goal_unit
-        goal = (end_error**2).sum(dim=-1) * scene.goal_active.to(cost.dtype)
-        return cost + cfg.lambda_goal * goal
-
-    def _guided_output(self, model_output: Tensor, sample: Tensor, t: int, scene: Scene) -> Tensor:
-        """Shift the predicted clean trajectory x0 (B, H, A) by -s * grad(cost)(x0) / max(1, peak),
-        s = ``guidance_scale``, peak = the sample's largest |gradient| entry: proportional to the
-        gradient while it is below 1 (a small cost moves x0 little, zero cost not at all), capped at
-        s normalized units per entry above; then return the model output (epsilon or x0) that
-        predicts the shifted x0 from the same x_t."""
-        cfg = self.config
-        alpha_bar = self.alphas_cumprod[t].to(sample.dtype)
-        if cfg.prediction_type == "epsilon":
-            clean = (sample - (1 - alpha_bar).sqrt() * model_output) / alpha_bar.sqrt()
-        else:
-            clean = model_output
-        # lerobot-eval samples under torch.inference_mode, where enable_grad alone records nothing.
-        with torch.inference_mode(False), torch.enable_grad():
-            clean = clean.clone().requires_grad_(True)
-            (grad,) = torch.autograd.grad(self.guidance_cost(clean, scene).sum(), clean)
-        # Proportional below a unit peak gradient, capped at guidance_scale per entry above it (the
-        # collision term's gradient is ~1e3x the goal term's; the cap keeps a deep penetration from
-        # throwing x0 out of the data).
-        peak = grad.abs().amax(dim=(-2, -1), keepdim=True)
-        shifted = clean.detach() - cfg.guidance_scale * grad / peak.clamp_min(1.0)
-        if cfg.prediction_type == "epsilon":
-            return (sample - alpha_bar.sqrt() * shifted) / (1 - alpha_bar).sqrt()
-        return shifted
 
     def sample_candidates(
         self, global_cond: Tensor, num_candidates: int, noise: Tensor | None = None, scene: Scene | None = None
@@ -589,13 +510,11 @@ class GeodiffModel(DiffusionModel):
     def generate_actions(self, batch: dict[str, Any], noise: Tensor | None = None) -> tuple[Tensor, dict]:
         """Sample, score (eq. 6) and select (eq. 11): returns (B, n_action_steps, A) and a report.
 
-        Every collision-free candidate outranks every colliding one (``physics.select_best``);
-        rows whose N candidates all collide are re-sampled up to ``max_resamples`` times, then the
-        candidate with the largest clearance is executed (counted as a fallback).
+        With selection (``physics_selection_active``) :func:`candidate_selection.select_candidates`
+        picks the executed chunk out of N; else the one candidate sampled is executed.
         """
         cfg = self.config
         global_cond, valid = self._conditioning(batch)
-        bsize = global_cond.shape[0]
         inputs: dict[str, Tensor] = {}
         if valid is not None:
             # (B,) per decision: any encoded cloud point masked / no finite point in an encoded cloud.
@@ -605,55 +524,9 @@ class GeodiffModel(DiffusionModel):
             actions = self.sample_candidates(global_cond, 1, noise=noise)[:, 0]
             return self._executed_part(actions), inputs
 
-        n = cfg.num_candidates
-        scene = self.scene_physics(batch)
-        candidates = self.sample_candidates(global_cond, n, noise=noise, scene=scene)  # (B, N, H, A)
-        report = self._score(candidates, scene)
-        resamples = torch.zeros(bsize, dtype=torch.long, device=global_cond.device)
-        for _ in range(cfg.max_resamples):
-            all_invalid = report["collides"].all(dim=1)  # (B,)
-            if not all_invalid.any():
-                break
-            rows = all_invalid.nonzero().squeeze(1)
-            fresh = self.sample_candidates(global_cond[rows], n, scene=scene.rows(rows))
-            fresh_report = self._score(fresh, scene.rows(rows))
-            candidates[rows] = fresh
-            for key, value in fresh_report.items():
-                report[key][rows] = value
-            resamples[rows] += 1
-
-        chosen, all_invalid = physics.select_best(report["score"], report["collides"], report["min_clearance"])
-        actions = candidates[torch.arange(bsize, device=candidates.device), chosen]
-        report.update(chosen=chosen, resamples=resamples, fallback=all_invalid, candidates=candidates, **inputs)
+        actions, report = candidate_selection.select_candidates(self, global_cond, self.scene_physics(batch), noise)
+        report.update(inputs)
         return self._executed_part(actions), report
-
-    def _score(self, candidates: Tensor, scene: Scene) -> dict[str, Tensor]:
-        """Eq. 6 for (B, N, H, A) candidates -> dict of (B, N) tensors (+ positions (B, N, T, 3)).
-
-        S on the end-effector path, G at the grasp point toward the phase goal (rows with
-        ``scene.goal_active``; G counts 0 elsewhere), C on :meth:`body_clearance` at every step."""
-        cfg = self.config
-        positions = self.future_positions(candidates, scene.ee_position)  # (B, N, T, 3)
-        grasp = positions + scene.grasp_offset
-        clearance = self.body_clearance(candidates, positions, scene)
-        result = physics.trajectory_score(
-            grasp,
-            scene.goal.unsqueeze(1),
-            clearance,
-            alpha=cfg.alpha,
-            beta=cfg.beta * scene.goal_active.to(positions.dtype).unsqueeze(1),
-            sigma_s=cfg.sigma_s,
-            d_max=cfg.d_max,
-            margin=cfg.collision_margin,
-        )
-        return {
-            "score": result.score,
-            "smoothness": result.smoothness,
-            "goal": result.goal,
-            "collides": result.collides,
-            "min_clearance": result.min_clearance,
-            "positions": positions,
-        }
 
     def _executed_part(self, actions: Tensor) -> Tensor:
         start = self.config.n_obs_steps - 1
@@ -698,81 +571,6 @@ def _data_parallel_factors(local_sums: Tensor) -> Tensor:
     total = local.clone()
     torch.distributed.all_reduce(total)
     return world * local / total.clamp_min(1e-12)
-
-
-class _FrozenUnetCache:
-    """The frozen U-Net trace and the weights it was traced from, kept outside the module tree (no
-    submodule, nothing in the state dict); deep copies and pickles start empty and trace again."""
-
-    def __init__(self):
-        self.key: tuple | None = None
-        self.module: nn.Module | None = None
-
-    def __deepcopy__(self, memo) -> _FrozenUnetCache:
-        return _FrozenUnetCache()
-
-    def __getstate__(self) -> dict:
-        return {}
-
-    def __setstate__(self, state: dict) -> None:
-        self.__init__()
-
-
-@dataclass
-class Scene:
-    """Per-observation physics inputs in metres: target (B, 3), target_valid (B,), ee_position (B, 3),
-    cloud points (B, P, 3), their obstacle mask (B, P) (``geometry.obstacle_mask``), the SDF
-    point radius, the grasp offset (3,) from the end-effector to the grasp point, the phase goal
-    (B, 3) and whether it is on (B,) (``geometry.phase_goal``), and the collision body
-    ("sawyer_gripper", "grasp_points" or "fk_sites", :meth:`GeodiffModel.body_clearance`)."""
-
-    target: Tensor
-    target_valid: Tensor
-    ee_position: Tensor
-    points: Tensor
-    obstacle_mask: Tensor
-    sdf_radius: float
-    grasp_offset: Tensor
-    goal: Tensor | None = None
-    goal_active: Tensor | None = None
-    collision_body: str = "sawyer_gripper"
-
-    def __post_init__(self):
-        if self.goal is None:
-            self.goal = self.target
-        if self.goal_active is None:
-            self.goal_active = self.target_valid > 0.5
-        self.sdf = geometry.PointCloudSDF(self.points, radius=self.sdf_radius, mask=self.obstacle_mask)
-
-    def gripper_sdf(self, positions: Tensor, openings: Tensor | None = None) -> Tensor:
-        """(B, ..., T, 3) end-effector positions [, (B, ..., T) finger openings, None: open] ->
-        (B, ..., T) signed clearance of the collision body: the Sawyer gripper's boxes
-        (``gripper_model.gripper_boxes``) or, for "grasp_points" / "fk_sites" (a point body), the
-        smaller distance of the hand and of the grasp point."""
-        if self.collision_body == "sawyer_gripper":
-            return self.sdf.box_distance(*gripper_model.gripper_boxes(positions, openings))
-        return torch.minimum(self.sdf(positions), self.sdf(positions + self.grasp_offset))
-
-    def _select(self, index: Tensor) -> Scene:
-        return Scene(
-            self.target[index], self.target_valid[index], self.ee_position[index],
-            self.points[index], self.obstacle_mask[index], self.sdf_radius, self.grasp_offset,
-            self.goal[index], self.goal_active[index], self.collision_body,
-        )
-
-    def rows(self, rows: Tensor) -> Scene:
-        return self._select(rows)
-
-    def clone(self) -> Scene:
-        return Scene(
-            self.target.clone(), self.target_valid.clone(), self.ee_position.clone(), self.points.clone(),
-            self.obstacle_mask.clone(), self.sdf_radius, self.grasp_offset.clone(), self.goal.clone(),
-            self.goal_active.clone(), self.collision_body,
-        )
-
-    def repeat_interleave(self, repeats: int) -> Scene:
-        """Each row ``repeats`` times in a row (the layout of :meth:`GeodiffModel.sample_candidates`)."""
-        return self._select(torch.arange(self.target.shape[0], device=self.target.device).repeat_interleave(repeats))
 
 
 def _task_texts(batch: dict[str, Any], batch_size: int) -> list[str]:
@@ -837,8 +635,10 @@ class GeodiffPolicy(DiffusionPolicy):
         self._queues = None
         self.diffusion = GeodiffModel(config)
         self.diffusion.set_normalization_from_stats(dataset_stats)
-        self.last_selection: dict[str, Tensor] = {}
-        self.selection_stats: Counter = Counter()
+        self._last_report: dict[str, Tensor] | None = None  # the device report, until last_selection reads it
+        self._last_selection: dict[str, Tensor] = {}
+        self._selection_stats: Counter = Counter()
+        self._pending_counts: dict[str, Tensor] = {}
         self._task: list[str] | None = None
         self._warned_tasks: set[str] = set()
         self.reset()
@@ -914,16 +714,42 @@ class GeodiffPolicy(DiffusionPolicy):
             stacked["task"] = self._task
         actions, report = self.diffusion.generate_actions(stacked, noise=noise)
         if report:
-            self.last_selection = {k: v.detach().cpu() for k, v in report.items()}
-            for key in ("non_finite_points", "empty_cloud"):
-                if key in report:
-                    self.selection_stats[key] += int(report[key].sum())
-            if "chosen" in report:
-                self.selection_stats["decisions"] += report["chosen"].numel()
-                self.selection_stats["resampled"] += int((report["resamples"] > 0).sum())
-                self.selection_stats["fallback"] += int(report["fallback"].sum())
+            self._last_report = report
+            self._count_decision(report)
         check_finite_actions(actions, "predict_action_chunk")
         return actions
+
+    def _count_decision(self, report: dict[str, Tensor]) -> None:
+        """Add a decision's counts to ``selection_stats``, on the report's device (no host read)."""
+        counts = {key: report[key].sum() for key in ("non_finite_points", "empty_cloud") if key in report}
+        if "chosen" in report:
+            counts.update(decisions=report["chosen"].new_tensor(report["chosen"].numel()),
+                          resampled=(report["resamples"] > 0).sum(), fallback=report["fallback"].sum())
+        for key, value in counts.items():
+            pending = self._pending_counts.get(key)
+            self._pending_counts[key] = value if pending is None else pending + value
+
+    @property
+    def selection_stats(self) -> Counter:
+        """Counts over every decision since the policy was built: "decisions", "resampled",
+        "fallback", "non_finite_points", "empty_cloud" (read from the device when read)."""
+        for key, value in self._pending_counts.items():
+            self._selection_stats[key] += int(value)
+        self._pending_counts = {}
+        return self._selection_stats
+
+    @property
+    def last_selection(self) -> dict[str, Tensor]:
+        """The last decision's report (candidates, positions, scores, collision flags, the chosen
+        index), copied to the CPU when first read after the decision."""
+        if self._last_report is not None:
+            self._last_selection = {k: v.detach().cpu() for k, v in self._last_report.items()}
+            self._last_report = None
+        return self._last_selection
+
+    @last_selection.setter
+    def last_selection(self, value: dict[str, Tensor]) -> None:
+        self._last_selection, self._last_report = dict(value), None
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], noise: Tensor | None = None) -> Tensor:
@@ -938,9 +764,8 @@ class GeodiffPolicy(DiffusionPolicy):
         if "task" in batch:
             self._task = batch["task"]
             self._warn_unseen_tasks(batch["task"])
-        action = super().select_action(batch, noise=noise)
-        check_finite_actions(action, "select_action")
-        return action
+        # The action comes out of a chunk predict_action_chunk checked (no per-step host read).
+        return super().select_action(batch, noise=noise)
 
     def _warn_unseen_tasks(self, task: Any) -> None:
         """Warn once per task text the training dataset did not contain (config.train_tasks)."""
@@ -959,177 +784,3 @@ class GeodiffPolicy(DiffusionPolicy):
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """Training loss (eq. 12) and its terms for lerobot-train's logger (and its tracker)."""
         return self.diffusion.compute_loss(batch)
-
-
-def detect_depth_inputs(config: GeodiffConfig, dataset_meta: Any | None) -> None:
-    """A depth-only dataset needs no ``--policy.depth_keys``: when the config names none and the
-    dataset has no ``pointcloud_key`` feature but depth maps (``LeRobotDatasetMetadata.depth_keys``),
-    those become ``depth_keys`` (in the dataset's feature order, the fusion order)."""
-    features = getattr(dataset_meta, "features", None) or {}
-    dataset_depth_keys = list(getattr(dataset_meta, "depth_keys", []) or [])
-    if config.use_pointcloud and not config.depth_keys and config.pointcloud_key not in features and dataset_depth_keys:
-        config.depth_keys = tuple(dataset_depth_keys)
-        logger.info("GeoDiff: no %s in the dataset; building it from its depth maps %s.", config.pointcloud_key,
-                    dataset_depth_keys)
-
-
-def check_stored_geometry_source(config: GeodiffConfig, meta: dict[str, Any] | None) -> None:
-    """A depth-only dataset's ``observation.geometry`` was computed from the clouds of the depth
-    step recorded in ``meta/geodiff.json["depth_cloud"]["geometry_from_depth_step"]``
-    (``data.generator.append_observation``); the policy's depth step must build the same clouds,
-    or the stored features would describe other clouds than the model sees. Compared: every field
-    of the step but ``cache_size`` and ``depth_unit`` (mm and m frames give the same cloud up to
-    float rounding), the calibration included."""
-    recorded = ((meta or {}).get("depth_cloud") or {}).get("geometry_from_depth_step")
-    if not recorded or not (config.use_pointcloud and config.depth_keys) or not config.needs_geometry:
-        return
-    from lerobot_geodiff.data.generator import depth_step_signature
-    from lerobot_geodiff.processor_geodiff import depth_step
-
-    ours = depth_step_signature(depth_step(config).get_config())
-    if "support_plane" in recorded:  # recorded before hole rims were kept: the whole plane was cut
-        recorded = {**recorded, "support_plane": {"rim_width": 0.0, **recorded["support_plane"]}}
-    flag_of = {"num_points": "pointcloud_num_points", "workspace_low": "workspace_low", "workspace_high": "workspace_high",
-              "support_plane_removal": "support_plane_removal", "depth_keys": "depth_keys",
-              "calibration": "calibration_path"}
-    differing = {name: (ours.get(name), value) for name, value in recorded.items()
-                 if name not in ("depth_unit",) and ours.get(name) != value}
-    if differing:
-        flags = {flag_of.get(name, f"support_plane_* ({name})"): value for name, (_, value) in differing.items()}
-        raise ValueError(
-            "The dataset's observation.geometry was computed from the clouds of another depth step than this "
-            f"policy's (fields differing: {sorted(differing)}; dataset values: {json.dumps(flags)[:600]}). Use the "
-            "dataset's settings, the dataset's meta/geodiff_calibration.json, or regenerate the dataset."
-        )
-
-
-def resolve_depth_inputs(config: GeodiffConfig, dataset_meta: Any | None) -> None:
-    """Depth configs: find the calibration and check it and the dataset's depth features.
-
-    ``calibration_path`` unset: ``<dataset root>/meta/geodiff_calibration.json`` when it exists
-    (written into the config, so the checkpoint names it). The file must calibrate every depth key
-    at its feature's (H, W); each depth key must be a depth map of the dataset
-    (``info["is_depth_map"]``, ``LeRobotDatasetMetadata.depth_keys``). A feature without a recorded
-    ``depth_unit`` is read as stored, so ``depth_unit`` is trusted for it (warning).
-    """
-    if not (config.use_pointcloud and config.depth_keys):
-        return
-    from lerobot_geodiff.calibration import CALIBRATION_RELPATH, Calibration
-
-    root = getattr(dataset_meta, "root", None)
-    if config.calibration_path is None and root is not None and (Path(root) / CALIBRATION_RELPATH).is_file():
-        config.calibration_path = str(Path(root) / CALIBRATION_RELPATH)
-    if config.calibration_path is not None:
-        Calibration.read(config.calibration_path).check_depth_features(config.depth_image_sizes(), config.calibration_path)
-    features = getattr(dataset_meta, "features", None)
-    if not features:
-        return
-    dataset_depth_keys = set(getattr(dataset_meta, "depth_keys", []) or [])
-    for key in config.depth_keys:
-        if key not in dataset_depth_keys:
-            raise ValueError(
-                f"`depth_keys` names {key!r}, which the dataset does not mark as a depth map "
-                f"(features[{key!r}]['info']['is_depth_map']); its depth features: {sorted(dataset_depth_keys)}."
-            )
-        if (features[key].get("info") or {}).get("depth_unit") is None:
-            logger.warning(
-                "GeoDiff: depth feature %s records no depth_unit; LeRobot returns it as stored, read as %r "
-                "(--policy.depth_unit).", key, config.depth_unit,
-            )
-
-
-def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -> None:
-    """Fill ``sigma_s`` (eq. 8) and ``d_max`` (eq. 9) from the dataset when the config leaves them None.
-
-    Source, in order: the config; the dataset's ``meta/geodiff.json`` (written by the demo
-    scripts); ``physics.physics_stats_from_dataset`` on the local dataset. The values are written
-    into the config, so they are saved with the checkpoint.
-    """
-    stats: dict[str, Any] = {}
-    root = getattr(dataset_meta, "root", None)
-    meta = read_geodiff_meta(root, required=False) if root is not None else None  # schema-checked
-    if meta is not None:
-        stats = meta
-        _check_action_space(config, stats)
-        _check_geometry_params(config, stats.get("geometry_params"))
-        _check_target_rule(config, stats)
-        check_stored_geometry_source(config, meta)
-    if config.sigma_s is not None and config.d_max is not None:
-        return
-    if not stats and root is not None and config.needs_geometry:
-        from lerobot.datasets import LeRobotDataset
-
-        logger.info("GeoDiff: %s missing, computing sigma_s and d_max from the dataset.", GEODIFF_META_RELPATH)
-        dataset = LeRobotDataset(dataset_meta.repo_id, root=root)
-        stats = physics.physics_stats_from_dataset(
-            dataset, action_space=config.action_space, scale=config.action_position_scale,
-            state_position_slice=tuple(config.state_position_slice), kinematics_task=config.kinematics_task,
-            horizon=config.future_steps,
-        )
-    source = Path(root) / GEODIFF_META_RELPATH if meta is not None else "physics_stats_from_dataset"
-    for name in ("sigma_s", "d_max"):
-        value = stats.get(name)
-        if getattr(config, name) is None and value is not None:
-            # The config's own > 0 check ran in __post_init__; check what is copied in after it.
-            try:
-                number = float(value)
-            except (TypeError, ValueError):
-                number = math.nan
-            if not (math.isfinite(number) and number > 0):
-                raise ValueError(f"{source}: {name}={value!r} is not a finite number > 0; set --policy.{name}.")
-            setattr(config, name, number)
-    if config.physics_selection_active and (config.sigma_s is None or config.d_max is None):
-        raise ValueError(
-            "GeoDiff physics-aware selection needs `sigma_s` and `d_max` (eqs. 8-9): set "
-            "--policy.sigma_s/--policy.d_max or train on a dataset with meta/geodiff.json."
-        )
-
-
-def _check_action_space(config: GeodiffConfig, meta: dict[str, Any]) -> None:
-    """The physics terms read actions as the dataset's action space (Adroit: joint targets)."""
-    recorded = meta.get("action_space")
-    if recorded is None:
-        return
-    task = (meta.get("kinematics") or {}).get("task")
-    if recorded != config.action_space:
-        fix = f" (--policy.action_space=joint --policy.kinematics_task={task})" if recorded == "joint" else ""
-        raise ValueError(
-            f"The dataset's actions are {recorded!r} but the policy reads them as {config.action_space!r}; "
-            f"physics-aware scoring and the physics loss would integrate the wrong positions. Set "
-            f"action_space={recorded!r}{fix}."
-        )
-    if recorded == "joint" and task and task != config.kinematics_task:
-        raise ValueError(
-            f"The dataset's forward kinematics are for {task!r}, the policy's kinematics_task is "
-            f"{config.kinematics_task!r}; set --policy.kinematics_task={task}."
-        )
-
-
-def _check_target_rule(config: GeodiffConfig, meta: dict) -> None:
-    """The stored observation.geometry of a gripper with an opening was made under this version's
-    target rule (``geometry.TARGET_RULE_VERSION``, in the generation signature; absent: rule 1)."""
-    signature = meta.get("generation_signature")
-    recorded = (meta.get("geometry_params") or {}).get("gripper_state_index")
-    if not config.use_clusters or not isinstance(signature, dict) or recorded is None:
-        return
-    rule = signature.get("target_rule", 1)
-    if rule != geometry.TARGET_RULE_VERSION:
-        raise ValueError(
-            f"The dataset's observation.geometry was recorded under target rule {rule}; this version computes rule "
-            f"{geometry.TARGET_RULE_VERSION} at inference (geometry.TARGET_RULE_VERSION), so closed-gripper frames "
-            "would differ between training and evaluation. Record the demos again with this version."
-        )
-
-
-def _check_geometry_params(config: GeodiffConfig, recorded: dict | None) -> None:
-    """The stored observation.geometry was computed with the dataset's clustering parameters."""
-    if not recorded or not config.use_clusters:
-        return
-    needed = config.geometry_overrides(recorded)
-    if needed:
-        mismatched = {name: (getattr(config, name), value) for name, value in needed.items()}
-        flags = " ".join(f"--policy.{name}={json.dumps(value).replace(' ', '')}" for name, value in needed.items())
-        raise ValueError(
-            "The dataset's observation.geometry was built with other clustering parameters "
-            f"(policy vs dataset): {mismatched}. Use the dataset's values ({flags}) or rebuild the dataset."
-        )

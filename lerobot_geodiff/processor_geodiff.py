@@ -168,7 +168,6 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
                 f"{sorted(k for k in observation if isinstance(k, str))}. In a point-cloud env: --env.geometry_obs=depth."
             )
         lead, frames = None, {}
-        device = None
         for key in self.depth_keys:
             camera = self._calibration.cameras[key]
             key_lead, frames[key] = _depth_frames(observation[key], key, camera.height, camera.width)
@@ -177,8 +176,6 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
                     f"Depth features disagree on their leading dims: `{self.depth_keys[0]}` has {lead}, `{key}` {key_lead}."
                 )
             lead = key_lead
-            if device is None and isinstance(observation[key], torch.Tensor):
-                device = observation[key].device
         clouds = np.stack([
             self.frame_cloud({key: frames[key][index] for key in self.depth_keys}) for index in range(math.prod(lead))
         ])
@@ -186,7 +183,9 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
         if self.pointcloud_key in observation:
             observation.pop(OBS_POINTCLOUD_ROBOT_MASK, None)
             observation.pop(self.geometry_key, None)
-        observation[self.pointcloud_key] = torch.from_numpy(clouds).reshape(*lead, self.num_points, 3).to(device or "cpu")
+        # On the CPU, where the geometry step clusters it; the pipeline's device step moves it once
+        # (depth maps on a GPU, e.g. after lerobot-train's GPU augmentation, came down once above).
+        observation[self.pointcloud_key] = torch.from_numpy(clouds).reshape(*lead, self.num_points, 3)
         return observation
 
     def get_config(self) -> dict[str, Any]:

@@ -220,7 +220,7 @@ def test_default_geometry_preset_is_accepted_by_the_policy(tiny_dataset):
     configured with the dataset's geometry overrides (the harness's, docs/usage's flags) clusters
     with; a policy left at Meta-World's region is refused with the fields to set."""
     from lerobot_geodiff.configuration_geodiff import GeodiffConfig
-    from lerobot_geodiff.modeling_geodiff import _check_geometry_params
+    from lerobot_geodiff.dataset_config import _check_geometry_params
 
     recorded = load_geodiff_meta(tiny_dataset)["geometry_params"]
     table = json.loads(json.dumps(dataclasses.asdict(adroit_dataset.adroit_geometry_params("table"))))
@@ -241,7 +241,7 @@ def test_policy_refuses_to_read_joint_actions_as_end_effector_deltas(tiny_datase
     from types import SimpleNamespace
 
     from lerobot_geodiff.configuration_geodiff import GeodiffConfig
-    from lerobot_geodiff.modeling_geodiff import resolve_physics_constants
+    from lerobot_geodiff.dataset_config import resolve_physics_constants
 
     meta = SimpleNamespace(root=tiny_dataset, repo_id="local/x")
     geometry = GeodiffConfig().geometry_overrides(load_geodiff_meta(tiny_dataset)["geometry_params"])  # the table preset

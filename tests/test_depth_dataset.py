@@ -152,7 +152,7 @@ def test_depth_only_geometry_is_the_preprocessors(depth_dataset):
 
 def test_policy_refuses_a_depth_step_that_differs_from_the_stored_geometrys(depth_dataset):
     from lerobot_geodiff.configuration_geodiff import GeodiffConfig
-    from lerobot_geodiff.modeling_geodiff import check_stored_geometry_source
+    from lerobot_geodiff.dataset_config import check_stored_geometry_source
 
     meta = load_geodiff_meta(depth_dataset)
     calibration = str(depth_dataset / CALIBRATION_RELPATH)

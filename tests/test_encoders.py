@@ -121,3 +121,28 @@ def test_chunked_inference_equals_one_pass():
         chunked = encoder(cloud)
         reference = encoder.projection(encoder.point_mlp(cloud).max(dim=-2).values)
     assert torch.allclose(chunked, reference, rtol=1e-12, atol=1e-12)
+
+
+def test_accelerator_branch_equals_the_cpu_branch(monkeypatch):
+    """Off the CPU the encoder reads nothing on the host (the subset is min(P, C) points, non-finite
+    points masked unconditionally): run that branch on the CPU by declaring host reads costly."""
+    from lerobot_geodiff import encoders
+
+    subset, plain = _pair(dims=(16, 32))
+    cloud = _crafted_cloud()
+    expected_loss, expected_grads = _loss_and_grads(plain, cloud)
+    monkeypatch.setattr(encoders, "host_reads_are_free", lambda device: False)
+    loss, grads = _loss_and_grads(subset, cloud)
+    assert torch.allclose(loss, expected_loss, rtol=1e-12)
+    for grad, ref in zip(grads, expected_grads, strict=True):
+        assert torch.allclose(grad, ref, rtol=1e-9, atol=1e-12)
+    finite = torch.rand(2, 1, 40, 3, dtype=torch.float64)
+    with torch.no_grad():
+        assert torch.allclose(subset(finite), plain(finite), rtol=1e-12)
+
+
+def test_encoder_runs_on_the_meta_device():
+    encoder = PointCloudEncoder((8, 16), 4).to("meta")
+    out, valid = encoder.encode(torch.empty(2, 2, 30, 3, device="meta"))
+    assert out.device.type == "meta" and out.shape == (2, 2, 4) and valid.shape == (2, 2, 30)
+    out.sum().backward()  # the training branch, no host read

@@ -19,7 +19,9 @@ from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_geodiff.dataset_meta import GeodiffMetaError, read_geodiff_meta
 from lerobot_geodiff.input_checks import GeodiffInputError, NonFiniteActionError, check_env_features
-from lerobot_geodiff.modeling_geodiff import GeodiffPolicy, PointCloudEncoder, resolve_physics_constants
+from lerobot_geodiff.dataset_config import resolve_physics_constants
+from lerobot_geodiff.encoders import PointCloudEncoder
+from lerobot_geodiff.modeling_geodiff import GeodiffPolicy
 from lerobot_geodiff.processor_geodiff import make_geodiff_pre_post_processors
 
 from .conftest import NUM_POINTS, make_config, make_stats, synthetic_scene

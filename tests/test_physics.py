@@ -370,7 +370,7 @@ def test_resolve_physics_constants_on_a_joint_dataset_without_geodiff_meta(tmp_p
     from types import SimpleNamespace
 
     from lerobot_geodiff.configuration_geodiff import GeodiffConfig
-    from lerobot_geodiff.modeling_geodiff import resolve_physics_constants
+    from lerobot_geodiff.dataset_config import resolve_physics_constants
 
     dataset, expected_d_max = _joint_dataset(tmp_path / "ds", state_offset)
     config = GeodiffConfig(action_space="joint", kinematics_task="door",

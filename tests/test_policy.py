@@ -13,10 +13,12 @@ import torch
 
 from lerobot.configs import FeatureType, PolicyFeature
 
+from lerobot_geodiff import candidate_selection
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.features import OBS_POINTCLOUD_ROBOT_MASK
 from lerobot_geodiff.geometry import GeometryParams, geometric_feature_vector
-from lerobot_geodiff.modeling_geodiff import GeodiffPolicy, HashedTextEmbedding
+from lerobot_geodiff.encoders import HashedTextEmbedding
+from lerobot_geodiff.modeling_geodiff import GeodiffPolicy
 from lerobot_geodiff.processor_geodiff import make_geodiff_pre_post_processors
 
 from .conftest import make_config, make_stats, synthetic_scene
@@ -131,7 +133,7 @@ def test_features_of_another_target_rule_are_refused_in_training_and_named_at_in
     before the rule was recorded (rule 1) still loads, with a warning; Adroit's hand (no opening)
     is neither."""
     from lerobot_geodiff.geometry import TARGET_RULE_VERSION
-    from lerobot_geodiff.modeling_geodiff import _check_target_rule
+    from lerobot_geodiff.dataset_config import _check_target_rule
     from lerobot_geodiff.processor_geodiff import GeometricFeaturesProcessorStep, geometry_step
 
     gripper = {"geometry_params": dataclasses.asdict(GeometryParams())}
@@ -298,13 +300,13 @@ def test_the_best_collision_free_candidate_is_executed_with_stubbed_scores(rng, 
     scores = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.3, 0.9, 0.6, 0.1]])
     collides = torch.tensor([[True, True, True, False], [False, True, False, False]])
 
-    def stub(candidates, scene):
+    def stub(model, candidates, scene):
         b, n = candidates.shape[:2]
         return {"score": scores.clone(), "smoothness": scores.clone(), "goal": scores.clone(),
                 "collides": collides.clone(), "min_clearance": torch.zeros(b, n),
                 "positions": torch.zeros(b, n, cfg.future_steps, 3)}
 
-    monkeypatch.setattr(policy.diffusion, "_score", stub)
+    monkeypatch.setattr(candidate_selection, "score_candidates", stub)
     actions = policy.predict_action_chunk(_batch(cfg, rng, batch_size=2, with_action=False))
     report = policy.last_selection
     assert report["chosen"].tolist() == [3, 2]
@@ -413,7 +415,7 @@ def test_goal_is_scored_at_the_grasp_point(rng, monkeypatch):
     monkeypatch.setattr(
         policy.diffusion, "future_positions", lambda actions, ee: torch.cat([hand_at_target, grasp_at_target], dim=1)
     )
-    report = policy.diffusion._score(torch.zeros(1, 2, cfg.horizon, 4), scene)
+    report = candidate_selection.score_candidates(policy.diffusion, torch.zeros(1, 2, cfg.horizon, 4), scene)
     assert report["goal"][0, 1].item() == pytest.approx(1.0)
     assert report["goal"][0, 0].item() == pytest.approx(1 - 0.045 / cfg.d_max, abs=1e-6)
 
@@ -517,7 +519,7 @@ def test_guidance_step_follows_the_cost_capped_and_none_at_the_last_step(rng, mo
     policy, batch, scene = _guided_setup(cfg, rng)
     model = policy.diffusion
     slope = torch.zeros(cfg.horizon, 4)
-    monkeypatch.setattr(model, "guidance_cost", lambda clean, scene: (clean * slope).sum(dim=(-2, -1)))
+    monkeypatch.setattr(candidate_selection, "guidance_cost", lambda model, clean, scene: (clean * slope).sum(dim=(-2, -1)))
     sample = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
     output = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(1))
     t = 10  # a low-noise step: the x0 -> epsilon -> x0 round trip keeps float32 precision
@@ -532,7 +534,7 @@ def test_guidance_step_follows_the_cost_capped_and_none_at_the_last_step(rng, mo
         slope.zero_()
         slope[3, 0] = peak
         slope[5, 1] = -peak / 2
-        shift = x0(model._guided_output(output, sample, t, scene)) - x0(output)
+        shift = x0(candidate_selection.guided_output(model, output, sample, t, scene)) - x0(output)
         torch.testing.assert_close(shift[:, 3, 0], torch.full((8,), -expected_step), atol=1e-5, rtol=0)
         torch.testing.assert_close(shift[:, 5, 1], torch.full((8,), expected_step / 2), atol=1e-5, rtol=0)
         others = torch.ones_like(shift, dtype=torch.bool)
@@ -568,9 +570,9 @@ def test_guidance_of_a_model_that_ignores_x_t_acts_only_at_the_final_step(rng, m
     model = policy.diffusion
     slope = torch.zeros(cfg.horizon, 4)
     slope[3, 0], slope[5, 1] = 40.0, -20.0
-    monkeypatch.setattr(model, "guidance_cost", lambda clean, scene: (clean * slope).sum(dim=(-2, -1)))
+    monkeypatch.setattr(candidate_selection, "guidance_cost", lambda model, clean, scene: (clean * slope).sum(dim=(-2, -1)))
     fixed = torch.rand(cfg.horizon, 4, generator=torch.Generator().manual_seed(2)) * 1.6 - 0.8
-    monkeypatch.setattr(model, "_sampling_unet", lambda *args: lambda x, t, global_cond: fixed.expand_as(x).clone())
+    monkeypatch.setattr(model.unet, "forward", lambda x, t, global_cond: fixed.expand_as(x).clone())
     cond = model._prepare_global_conditioning(batch).repeat_interleave(4, dim=0)
     noise = torch.randn(8, cfg.horizon, 4, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
@@ -600,7 +602,7 @@ def test_guidance_lowers_the_collision_cost_of_the_whole_gripper(rng):
         plain = model.conditional_sample(8, global_cond=cond, noise=noise.clone())
         guided = model.conditional_sample(8, global_cond=cond, noise=noise.clone(), guide=scene)
         actions = policy.predict_action_chunk(batch)
-    assert model.guidance_cost(guided, scene).sum() < model.guidance_cost(plain, scene).sum()
+    assert candidate_selection.guidance_cost(model, guided, scene).sum() < candidate_selection.guidance_cost(model, plain, scene).sum()
     assert torch.isfinite(actions).all()
 
 

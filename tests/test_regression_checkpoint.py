@@ -15,8 +15,8 @@ from pathlib import Path
 import torch
 
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
-# Float rounding of 10 DDIM steps across torch / LeRobot versions, the frozen U-Net's bound
-# (tests/test_frozen_unet.py): the actions pinned under LeRobot 0.6.1 / torch 2.11 come back within
+# Float rounding of 10 DDIM steps across torch / LeRobot versions and U-Net paths (eager / the TorchScript
+# trace used before issue 42): the actions pinned under LeRobot 0.6.1 / torch 2.11 come back within
 # 1.3e-5 on LeRobot 0.7.1 / torch 2.15; a changed behaviour moves them by > 1e-2.
 ATOL = 5e-5
 

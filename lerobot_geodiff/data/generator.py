@@ -53,7 +53,7 @@ Depth datasets carry ``meta/geodiff_calibration.json`` (``calibration.CALIBRATIO
 by ``calibration.mujoco_depth_calibration`` from the env's cameras (one file per dataset: every task
 must see the same cameras), and ``meta/geodiff.json["depth_cloud"]`` = ``{"geometry_obs",
 "calibration": <relative path>, "geometry_from_depth_step": <the depth step's config, "depth" only>}``,
-which policy creation checks against its own depth step (``modeling_geodiff.check_stored_geometry_source``).
+which policy creation checks against its own depth step (``dataset_config.check_stored_geometry_source``).
 """
 
 from __future__ import annotations

@@ -82,7 +82,6 @@ Building the simulator applies :func:`lerobot_geodiff.patches.apply_metaworld_pa
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -91,7 +90,7 @@ import metaworld
 import mujoco
 import numpy as np
 from lerobot.envs.configs import EnvConfig
-from lerobot.sim.integrations.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, TASK_POLICY_MAPPING
+from lerobot.sim.integrations.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, TASK_POLICY_MAPPING  # noqa: F401 (re-exported: the scripted experts)
 
 from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, TaskNames
 from lerobot_geodiff.patches import apply_metaworld_patches
