@@ -12,8 +12,11 @@ medians over rounds and the ratios are new / baseline.
   ``TrainPipelineConfig.from_pretrained`` from ``configs/policy/<method>.json`` as
   ``lerobot-train --config_path`` does), GeoDiff and DP3-style at the recipe on a pick-place
   dataset, seed 0: wall and CPU seconds per step (median over the steps after ``--warmup``), and
-  the losses of the first ``--steps`` steps, which must equal the baseline's to float rounding.
-  The worker saves its trained policy for ``decide``.
+  the losses of the first ``--steps`` steps, which must equal the baseline's to float rounding;
+  for each ``--threads`` count (torch's intra-op threads: 2 is lerobot-train's default here, 1 what
+  each of two side-by-side runs gets). ``--side-by-side`` also times this tree's GeoDiff and
+  DP3-style trained at once, one thread each (how the benchmark harness fills the 2 cores). The
+  worker saves its trained policy for ``decide``.
 - ``decide``: one decision on one thread (a fresh action chunk: the preprocessor with clustering,
   N candidates, selection), on the dataset's observations with ``observation.geometry`` dropped
   (so the preprocessor computes it from the cloud, as in ``lerobot-eval``): GeoDiff N = 1 and
@@ -21,7 +24,8 @@ medians over rounds and the ratios are new / baseline.
   median, the weights those ``train`` saved.
 
     python benchmarks/bench_speed.py [--baseline 6de3605] [--dataset outputs/bench/mw_pp_goal]
-        [--rounds 2] [--steps 50] [--warmup 10] [--decisions 60] [--only train|decide]
+        [--rounds 2] [--steps 50] [--warmup 10] [--threads 2,1] [--decisions 60] [--ddim 4]
+        [--only train|decide] [--side-by-side]
 
 Without ``--dataset`` a 10-demo pick-place dataset with the goal observable (the recipe's
 recording of the hidden-goal tasks) is made under ``outputs/bench/mw_pp_goal``.
@@ -200,6 +204,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--decisions", type=int, default=60)
     parser.add_argument("--methods", default="geodiff,dp3")
     parser.add_argument("--only", choices=("train", "decide"), default=None)
+    parser.add_argument("--threads", default="2,1", type=lambda text: [int(k) for k in text.split(",")],
+                        help="torch threads of the training workers (OMP_NUM_THREADS), each timed")
+    parser.add_argument("--ddim", default="4", type=lambda text: [int(k) for k in text.split(",")],
+                        help="DDIM step counts timed beside 10 and the shipped default")
     parser.add_argument("--side-by-side", action="store_true",
                         help="also run the new tree's GeoDiff and DP3-style trainings together, one thread each")
     args = parser.parse_args(argv)
@@ -217,37 +225,42 @@ def main(argv: list[str] | None = None) -> None:
                                     capture_output=True, text=True).stdout.strip())
         print(f"baseline {args.baseline} vs new {head}{' + uncommitted changes' if dirty else ''}; dataset {dataset}; "
               f"batch {args.batch_size}; {args.rounds} rounds; {os.cpu_count()} CPUs", flush=True)
+        checkpoints: dict[tuple[str, str], Path] = {}
         # --only decide: one short training per tree, for the weights the decisions load.
         train_rounds, train_steps = (1, 2) if args.only == "decide" else (args.rounds, args.steps)
-        train: dict[tuple[str, str], list[dict]] = {}
+        train: dict[tuple[str, int, str], list[dict]] = {}
+        thread_counts = args.threads if args.only != "decide" else args.threads[:1]
         for r in range(train_rounds):
             order = ("baseline", "new") if r % 2 == 0 else ("new", "baseline")
             for method in methods:
-                for version in order:
-                    result = run_worker(trees[version], "train", {
-                        "method": method, "dataset": str(dataset), "batch_size": args.batch_size, "steps": train_steps,
-                        "warmup": min(args.warmup, train_steps - 1), "output_dir": str(Path(tmp) / f"{version}_{method}")})
-                    train.setdefault((method, version), []).append(result)
-                    print(f"round {r} train {method:8s} {version:8s}: {result['wall_s']:.3f} s/step wall, "
-                          f"{result['cpu_s']:.3f} CPU s/step (load {os.getloadavg()[0]:.1f})", flush=True)
+                for threads in thread_counts:
+                    for version in order:
+                        out = Path(tmp) / f"{version}_{method}_t{threads}_r{r}"
+                        result = run_worker(trees[version], "train", {
+                            "method": method, "dataset": str(dataset), "batch_size": args.batch_size,
+                            "steps": train_steps, "warmup": min(args.warmup, train_steps - 1), "output_dir": str(out)},
+                            threads)
+                        train.setdefault((method, threads, version), []).append(result)
+                        checkpoints.setdefault((method, version), out / "pretrained_model")
+                        print(f"round {r} train {method:8s} {threads} thread(s) {version:8s}: {result['wall_s']:.3f} s/step "
+                              f"wall, {result['cpu_s']:.3f} CPU s/step (load {os.getloadavg()[0]:.1f})", flush=True)
         if args.only != "decide":
-            print(f"\ntraining step (lerobot-train's, {train[methods[0], 'new'][0]['threads']} threads, batch "
-                  f"{args.batch_size}, {train[methods[0], 'new'][0]['frames']} frames)")
-            print(f"{'method':8s} {'baseline s':>10s} {'new s':>8s} {'ratio':>6s} {'CPU ratio':>9s} {'sys share':>9s} "
-                  f"{'max |loss diff|':>15s} {'max rel':>8s}")
+            print(f"\ntraining step (lerobot-train's, batch {args.batch_size}, {train[next(iter(train))][0]['frames']} "
+                  "frames; median over rounds)")
+            print(f"{'method':8s} {'threads':>7s} {'baseline s':>10s} {'new s':>8s} {'ratio':>6s} {'CPU s':>11s} "
+                  f"{'CPU ratio':>9s} {'sys share':>9s} {'max |loss diff|':>15s} {'max rel':>8s}")
             for method in methods:
-                base, new = train[method, "baseline"], train[method, "new"]
-                wall_b = statistics.median(x["wall_s"] for x in base)
-                wall_n = statistics.median(x["wall_s"] for x in new)
-                cpu_b = statistics.median(x["cpu_s"] for x in base)
-                cpu_n = statistics.median(x["cpu_s"] for x in new)
-                diffs = [abs(a - b) for a, b in zip(base[0]["losses"], new[0]["losses"], strict=True)]
-                rel = [d / max(abs(a), 1e-12) for d, a in zip(diffs, base[0]["losses"], strict=True)]
-                shares = "/".join(f"{statistics.median(x['sys_share'] for x in runs):.2f}" for runs in (base, new))
-                print(f"{method:8s} {wall_b:10.3f} {wall_n:8.3f} {wall_n / wall_b:6.2f} {cpu_n / cpu_b:9.2f} {shares:>9s} "
-                      f"{max(diffs):15.2e} {max(rel):8.1e}")
-            print(f"(sys share: system / (user + system) CPU time, baseline/new; losses of the first {args.steps} steps at "
-                  "seed 0, baseline vs new)")
+                for threads in thread_counts:
+                    base, new = train[method, threads, "baseline"], train[method, threads, "new"]
+                    wall_b, wall_n = (statistics.median(x["wall_s"] for x in runs) for runs in (base, new))
+                    cpu_b, cpu_n = (statistics.median(x["cpu_s"] for x in runs) for runs in (base, new))
+                    diffs = [abs(a - b) for a, b in zip(base[0]["losses"], new[0]["losses"], strict=True)]
+                    rel = [d / max(abs(a), 1e-12) for d, a in zip(diffs, base[0]["losses"], strict=True)]
+                    shares = "/".join(f"{statistics.median(x['sys_share'] for x in runs):.2f}" for runs in (base, new))
+                    print(f"{method:8s} {threads:7d} {wall_b:10.3f} {wall_n:8.3f} {wall_n / wall_b:6.2f} "
+                          f"{cpu_b:5.3f}/{cpu_n:5.3f} {cpu_n / cpu_b:9.2f} {shares:>9s} {max(diffs):15.2e} {max(rel):8.1e}")
+            print(f"(CPU s and sys share: baseline/new, sys share = system / (user + system) CPU time; losses of the first "
+                  f"{args.steps} steps at seed 0, baseline vs new)")
         if args.side_by_side:
             from concurrent.futures import ThreadPoolExecutor
 
@@ -261,19 +274,17 @@ def main(argv: list[str] | None = None) -> None:
                   + ", ".join(f"{method} {seconds:.3f} s/step" for method, seconds in pair.items()))
         if args.only == "train":
             return
-        variants = {"geodiff": {"N=5 DDIM 10": {"num_inference_steps": 10},
-                                "N=1 DDIM 10": {"num_inference_steps": 10, "num_candidates": 1, "use_physics_selection": False},
-                                f"N=5 DDIM {shipped} (shipped)": {"num_inference_steps": shipped},
-                                f"N=1 DDIM {shipped} (shipped)": {"num_inference_steps": shipped, "num_candidates": 1,
-                                                                  "use_physics_selection": False}},
-                    "dp3": {"N=1 DDIM 10": {"num_inference_steps": 10},
-                            f"N=1 DDIM {shipped} (shipped)": {"num_inference_steps": shipped}}}
+        one = {"num_candidates": 1, "use_physics_selection": False}
+        steps = sorted({10, shipped, *args.ddim}, reverse=True)
+        variants = {"geodiff": {**{f"N=5 DDIM {k}": {"num_inference_steps": k} for k in steps},
+                                **{f"N=1 DDIM {k}": {"num_inference_steps": k, **one} for k in steps}},
+                    "dp3": {f"N=1 DDIM {k}": {"num_inference_steps": k} for k in steps}}
         decide: dict[tuple[str, str, str], list[float]] = {}
         for r in range(args.rounds):
             order = ("baseline", "new") if r % 2 == 0 else ("new", "baseline")
             for method in methods:
                 for version in order:
-                    checkpoint = Path(tmp) / f"{version}_{method}" / "pretrained_model"
+                    checkpoint = checkpoints[method, version]
                     result = run_worker(trees[version], "decide", {
                         "dataset": str(dataset), "checkpoint": str(checkpoint), "decisions": args.decisions,
                         "variants": variants[method]}, threads=1)
@@ -289,12 +300,13 @@ def main(argv: list[str] | None = None) -> None:
         for (method, name), row in table.items():
             print(f"{method:8s} {name:24s} {row['baseline']:8.1f} {row['new']:8.1f} {row['new'] / row['baseline']:6.2f}")
         if "geodiff" in methods:
-            for version in ("baseline", "new"):
-                n5, n1 = table["geodiff", "N=5 DDIM 10"][version], table["geodiff", "N=1 DDIM 10"][version]
-                line = f"{version}: GeoDiff N=5 / N=1 at DDIM 10 = {n5 / n1:.2f}"
-                if "dp3" in methods:
-                    line += f"; GeoDiff N=5 / DP3-style at DDIM 10 = {n5 / table['dp3', 'N=1 DDIM 10'][version]:.2f}"
-                print(line)
+            for k in steps:
+                for version in ("baseline", "new"):
+                    n5, n1 = table["geodiff", f"N=5 DDIM {k}"][version], table["geodiff", f"N=1 DDIM {k}"][version]
+                    line = f"{version:8s} DDIM {k:2d}{' (shipped)' if k == shipped else ''}: GeoDiff N=5 / N=1 = {n5 / n1:.2f}"
+                    if "dp3" in methods:
+                        line += f"; GeoDiff N=5 / DP3-style = {n5 / table['dp3', f'N=1 DDIM {k}'][version]:.2f}"
+                    print(line)
 
 
 if __name__ == "__main__":

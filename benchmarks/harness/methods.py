@@ -36,6 +36,8 @@ geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated wit
 geodiff_guided_final   geodiff_guided with the last DDIM step guided too (guidance_final_step): a
                        clean-sample model that maps every x_t to about one x0 undoes the earlier
                        steps' shifts, so only the last one can move what is executed.
+geodiff_sampler_ddim4  geodiff's checkpoints sampled with 4 (5) DDIM steps instead of 10 (issue
+geodiff_sampler_ddim5  42's decision-time target; evaluated beside geodiff on the same weights).
 geodiff_epsilon        The recipe predicting the noise (epsilon) instead of the clean sample
                        (``--profile spread``): do its N candidates differ again?
 epsilon_wo_selection   geodiff_epsilon's checkpoints with use_physics_selection=false (one candidate).
@@ -229,6 +231,10 @@ METHODS: dict[str, Method] = {
             eval_overrides={"guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True},
             goal_observable="hidden",
         ),
+        # Issue 42: the decision-time target (<= 60 ms at N = 5 on one thread) needs fewer DDIM steps;
+        # the default changes only if these match geodiff's success on the same weights.
+        *(Method(f"geodiff_sampler_ddim{k}", f"GeoDiff, DDIM {k} steps", "geodiff.json", trained_as="geodiff",
+                 goal_observable="hidden", eval_overrides={"num_inference_steps": k}) for k in (4, 5)),
         Method("geodiff_epsilon", "GeoDiff, the recipe predicting epsilon", "geodiff.json",
                goal_observable="hidden", train_overrides={"prediction_type": "epsilon"}),
         Method("epsilon_wo_selection", "GeoDiff predicting epsilon, w/o physics selection", "geodiff.json",
