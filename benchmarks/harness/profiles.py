@@ -232,6 +232,20 @@ TINY_ADROIT = TINY.replace(
     dataset_args={"adroit": {"mppi.num_samples": 8, "mppi.horizon": 8, "expert_retries": 0, "require_success": False}},
 )
 
+SESSION_SIZING = """What a training step costs since issue 42, for sizing a profile's parts (measured 2026-12-25 at
+457a77d, ``python benchmarks/bench_speed.py --rounds 2 --steps 40 --warmup 8 --side-by-side``,
+docs/benchmarks.md "Speed"; the earlier sizing notes below were measured at ~0.75 CPU-s a step).
+
+- GeoDiff and DP3-style at the recipe, batch 64: 0.34-0.35 s a step on one thread, 0.31-0.37 s on
+  two; two runs side by side, one thread each: 0.34-0.35 s a step each. Plan with 0.40 s (the
+  machine drifts +-20 % between runs).
+- Epochs an hour for one run at 0.40 s (10 demos): pick-place (518 frames) 1112, shelf-place
+  (893) 645, the largest Table III task (pick-out-of-hole, 1142) 504.
+- One three-hour session leaves ~120 min of training (set-up, evaluations and the closing test
+  run taken out): two side-by-side runs of ~18,000 steps each. On pick-place that is 2 x 2224
+  epochs, on shelf-place 2 x 1290.
+"""
+
 SMOKE_SIZING = """Sizing of ``smoke`` (to fit 60 minutes on an idle 2-core CPU machine).
 
 Measured on the 2-core development machine while other jobs loaded it (load average 4-5, so wall
