@@ -186,9 +186,6 @@ def test_submitit_local_jobs_get_the_pools_gpus(monkeypatch, tmp_path):
     executor = SubmititExecutor(tmp_path / "submitit", cluster="local")
     resources = JobResources(gpus=1, timeout_min=5)
     assert executor._executor("x", resources, ["1"]).parameters["visible_gpus"] == (1,)
-    results = [executor.run(f"g{i}", _PRINT_GPU, tmp_path / f"g{i}.log", subprocess_env(), resources) for i in range(2)]
-    assert [r["gpus"] for r in results] == [["0"], ["1"]]
-    assert "gpu '0'" in (tmp_path / "g0.log").read_text() and "gpu '1'" in (tmp_path / "g1.log").read_text()
 
     # On Slurm (no srun here: a stand-in job) the pool hands out nothing: the allocation is Slurm's.
     class _Job:
@@ -207,3 +204,14 @@ def test_submitit_local_jobs_get_the_pools_gpus(monkeypatch, tmp_path):
     monkeypatch.setattr(executor, "_executor", lambda name, res, gpus=None: asked.append(gpus) or _Slurm())
     assert "gpus" not in executor.run("s", _PRINT_GPU, tmp_path / "s.log", subprocess_env(), resources)
     assert asked == [None]
+
+
+@pytest.mark.slow
+def test_submitit_local_jobs_run_on_their_pools_gpu(monkeypatch, tmp_path):
+    """Two real submitit local jobs, one after the other: each sees its own GPU (38 s: slow)."""
+    _mock_gpus(monkeypatch, 2)
+    executor = SubmititExecutor(tmp_path / "submitit", cluster="local")
+    resources = JobResources(gpus=1, timeout_min=5)
+    results = [executor.run(f"g{i}", _PRINT_GPU, tmp_path / f"g{i}.log", subprocess_env(), resources) for i in range(2)]
+    assert [r["gpus"] for r in results] == [["0"], ["1"]]
+    assert "gpu '0'" in (tmp_path / "g0.log").read_text() and "gpu '1'" in (tmp_path / "g1.log").read_text()
