@@ -19,15 +19,14 @@ Shapes: B observations, N candidates, H horizon, A action dim, T future steps, P
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from lerobot_geodiff import geometry, gripper_model, physics
 
-if TYPE_CHECKING:
-    from lerobot_geodiff.modeling_geodiff import GeodiffModel
+# The model argument: a ``modeling_geodiff.GeodiffModel`` (not imported: that module imports this one).
+GeodiffModel = nn.Module
 
 
 @dataclass
