@@ -232,19 +232,6 @@ class AdroitForwardKinematics(nn.Module):
         position = {node: i for i, node in enumerate(shared_order)}  # index in the concatenated levels
         in_level = [i - level_start[depth[node]] for i, node in enumerate(shared_order)]
         node_parent = [0 if parents[node] < 0 else in_level[position[parents[node]]] for node in shared_order]
-        # How a level reads its parents' world transforms: "first" (level 0: children of the world),
-        # "same" (the previous level in order), "broadcast" (a single parent) or "index" (node_parent).
-        self._level_gather: list[str] = []
-        for d in range(len(self._level_sizes)):
-            rel = node_parent[level_start[d] : level_start[d + 1]]
-            if d == 0:
-                self._level_gather.append("first")
-            elif rel == list(range(self._level_sizes[d - 1])):
-                self._level_gather.append("same")
-            elif self._level_sizes[d - 1] == 1:
-                self._level_gather.append("broadcast")
-            else:
-                self._level_gather.append("index")
         self._level_start = level_start
         # Tails longest first; step k holds the k-th node from the bottom of every tail longer than k.
         tail_sites = sorted(tails, key=lambda s: -len(tails[s]))
@@ -280,19 +267,12 @@ class AdroitForwardKinematics(nn.Module):
         self.register_buffer("site_order", torch.tensor(np.argsort(grouped), dtype=torch.long), persistent=False)
         site_node = [position[site_frame[s]] for s in shared_sites]  # index in the concatenated levels
         self.register_buffer("site_node", torch.tensor(site_node, dtype=torch.long), persistent=False)
-        # Tail anchors: "world" (all -1), "single" (one shared node for all), else "index" (an
-        # identity world appended at index len(shared) when some anchor is the world).
+        # Tail anchors: index into the shared nodes' world transforms, with an identity (the world)
+        # appended at index len(shared) for tails that hang from the world.
         tail_anchor = [anchors[s] for s in tail_sites]
-        self._anchor_identity = -1 in tail_anchor and any(a >= 0 for a in tail_anchor)
-        if all(a < 0 for a in tail_anchor):
-            self._anchor_mode = "world"
-        elif len(set(tail_anchor)) == 1:
-            self._anchor_mode = "single"
-        else:
-            self._anchor_mode = "index"
+        self._anchor_identity = -1 in tail_anchor
         anchor_index = [position[a] if a >= 0 else len(shared) for a in tail_anchor]
         self.register_buffer("tail_anchor", torch.tensor(anchor_index, dtype=torch.long), persistent=False)
-        self._single_anchor = anchor_index[0] if anchor_index else 0
         self.register_buffer("identity", torch.from_numpy(_IDENTITY.reshape(1, 3, 4, 1).copy()), persistent=False)
         self._site_ids = site_ids
         # numpy copies of the action map for mujoco_site_positions (valid whatever device the buffers are on).
@@ -357,13 +337,11 @@ class AdroitForwardKinematics(nn.Module):
             chunks = local.split(self._level_sizes + self._tail_sizes)
             # Shared nodes: world 3x4 transforms (n, 3, 4, M), level by level: world = parent_world o local.
             worlds: list[Tensor] = []
-            for d, gather in enumerate(self._level_gather):
-                if gather == "first":
+            for d in range(len(self._level_sizes)):
+                if d == 0:  # children of the world
                     worlds.append(chunks[d][:, :3])
                     continue
-                parent = worlds[-1]
-                if gather == "index":
-                    parent = parent.index_select(0, self.node_parent[self._level_start[d] : self._level_start[d + 1]])
+                parent = worlds[-1].index_select(0, self.node_parent[self._level_start[d] : self._level_start[d + 1]])
                 worlds.append((parent.unsqueeze(-2) * chunks[d].unsqueeze(1)).sum(2))
             if self._anchor_identity:
                 worlds.append(self.identity.to(dtype).expand(1, 3, 4, batch))
@@ -382,14 +360,8 @@ class AdroitForwardKinematics(nn.Module):
                         ended.append(done)
                     v = (step * v.unsqueeze(1)).sum(2)
                 v = torch.cat([v, *reversed(ended)]) if ended else v
-                if self._anchor_mode == "world":
-                    parts.append(v[:, :3])
-                else:
-                    if self._anchor_mode == "single":
-                        anchor = shared[self._single_anchor : self._single_anchor + 1]
-                    else:
-                        anchor = shared.index_select(0, self.tail_anchor)
-                    parts.append((anchor * v.unsqueeze(1)).sum(2))
+                anchor = shared.index_select(0, self.tail_anchor)
+                parts.append((anchor * v.unsqueeze(1)).sum(2))
         out = torch.cat(parts) if len(parts) > 1 else parts[0]
         if not self._site_order_identity:
             out = out.index_select(0, self.site_order)

@@ -10,6 +10,7 @@ settings live in ``configs/policy/``.
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -52,10 +53,8 @@ def check_ee_source(ee_from: str, urdf_path: str | None, joint_slice: Any) -> No
             )
 
 
+@functools.cache
 def _warn_use_amp_once() -> None:
-    if getattr(_warn_use_amp_once, "done", False):
-        return
-    _warn_use_amp_once.done = True
     logger.warning(
         "GeoDiff: --policy.use_amp=true does not change training: lerobot-train 0.7.1 reads "
         "--accelerator.mixed_precision=bf16|fp16 instead (lerobot-eval still autocasts with use_amp)."
