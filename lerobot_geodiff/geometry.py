@@ -64,8 +64,10 @@ EMPTY_SDF_DISTANCE = 1e3
 # Bumped when the target rule of a gripper with an opening (``GeometryParams.gripper_state_index``)
 # changes what ``observation.geometry`` holds; in such datasets' generation signature (2: a closed
 # gripper's fixture part is measured from the claws' axis and wins over a farther compact cluster;
-# 3: ``hold_distance`` 5 -> 6 cm, and unclustered residue between the claws holds the fixture off too).
-TARGET_RULE_VERSION = 3
+# 3: ``hold_distance`` 5 -> 6 cm, and unclustered residue between the claws holds the fixture off too;
+# 4: a compact piece of a fixture off its faces comes before the fixture's part, rule 4 of
+# :func:`geometric_feature_vector`).
+TARGET_RULE_VERSION = 4
 
 # Offsets of the fixed part of the feature vector (see module docstring).
 _TARGET = slice(0, 3)
@@ -136,7 +138,7 @@ class GeometryParams:
         fixture_part_radius: a fixture's part is its points within this distance (m) of its
             point nearest the grasp point (or, with the gripper closed, the claws' axis): the
             target when no compact cluster qualifies (a handle protruding from its box) or the
-            closed claws grip it (rules 1 and 4 of :func:`geometric_feature_vector`). 0 disables
+            closed claws grip it (rules 1 and 5 of :func:`geometric_feature_vector`). 0 disables
             both rules.
         gripper_state_index: index of the gripper opening in ``observation.state`` (Meta-World's
             ``obs[3]``: 1 open, about 0.3 closed on nothing, 0.3-0.5 around a held object), or
@@ -326,19 +328,60 @@ def support_plane_mask(points: np.ndarray, max_z: float, eps: float) -> np.ndarr
     if low.sum() < SUPPORT_PLANE_MIN_POINTS:
         return removed
     edges = np.arange(z[low].min(), max_z + 2 * SUPPORT_PLANE_BIN, SUPPORT_PLANE_BIN)
-    counts, edges = np.histogram(z[low], bins=edges)
-    for b in np.flatnonzero(counts >= SUPPORT_PLANE_MIN_POINTS):
-        in_bin = np.flatnonzero((z >= edges[b]) & (z < edges[b + 1]))
-        pieces = DBSCAN(eps=eps, min_samples=1).fit_predict(points[in_bin, :2])
+    return _axis_plane_mask(points, 2, z[low], edges, SUPPORT_PLANE_MIN_POINTS, SUPPORT_PLANE_MIN_EXTENT,
+                            SUPPORT_PLANE_MARGIN, eps, max_z)
+
+
+def _axis_plane_mask(points: np.ndarray, axis: int, counted: np.ndarray, edges: np.ndarray, min_points: int,
+                     min_extent: float, margin: float, eps: float, max_coordinate: float = np.inf) -> np.ndarray:
+    """(N,) bool: points on planes normal to ``axis``: a histogram bin of ``counted`` (the
+    ``axis`` coordinates binned by ``edges``) with at least ``min_points``, split into pieces
+    connected within ``eps`` in the other two coordinates; a piece of at least ``min_points``
+    spanning ``min_extent`` in both, whose median coordinate is at most ``max_coordinate``,
+    removes the points within ``margin`` of that median inside its bounding box."""
+    removed = np.zeros(points.shape[0], dtype=bool)
+    other = [a for a in range(3) if a != axis]
+    coordinate = points[:, axis]
+    counts, edges = np.histogram(counted, bins=edges)
+    for b in np.flatnonzero(counts >= min_points):
+        in_bin = np.flatnonzero((coordinate >= edges[b]) & (coordinate < edges[b + 1]))
+        pieces = DBSCAN(eps=eps, min_samples=1).fit_predict(points[in_bin][:, other])
         for piece in np.unique(pieces):
             members = in_bin[pieces == piece]
-            xy = points[members, :2]
-            lo, hi = xy.min(axis=0), xy.max(axis=0)
-            height = float(np.median(z[members]))
-            if members.size < SUPPORT_PLANE_MIN_POINTS or height > max_z or ((hi - lo) < SUPPORT_PLANE_MIN_EXTENT).any():
+            span = points[members][:, other]
+            lo, hi = span.min(axis=0), span.max(axis=0)
+            height = float(np.median(coordinate[members]))
+            if members.size < min_points or height > max_coordinate or ((hi - lo) < min_extent).any():
                 continue
-            inside = ((points[:, :2] >= lo) & (points[:, :2] <= hi)).all(axis=1)
-            removed |= inside & (np.abs(z - height) <= SUPPORT_PLANE_MARGIN)
+            inside = ((points[:, other] >= lo) & (points[:, other] <= hi)).all(axis=1)
+            removed |= inside & (np.abs(coordinate - height) <= margin)
+    return removed
+
+
+# Faces of a fixture (:func:`fixture_face_mask`): planes normal to x, y or z found as support planes
+# are (:func:`_axis_plane_mask`), with FIXTURE_FACE_MIN_POINTS points in a FIXTURE_FACE_BIN (m) slab
+# spanning FIXTURE_FACE_MIN_EXTENT (m) in both other axes; FIXTURE_FACE_MARGIN (m) about the face is
+# removed. Bin walls (6 cm tall) and box faces qualify; a 4 cm cube's face (2-4 of 512 points) does not.
+FIXTURE_FACE_BIN = 0.006
+FIXTURE_FACE_MIN_POINTS = 8
+FIXTURE_FACE_MIN_EXTENT = 0.04
+FIXTURE_FACE_MARGIN = 0.008
+# A piece left off the faces is an object when this compact (m): bin-picking's cube measures 1-3 cm,
+# handle-pull's 14 cm grip 5-8 cm (its target is the fixture's part, rule 5).
+FIXTURE_PIECE_MAX_RADIUS = 0.045
+
+
+def fixture_face_mask(points: np.ndarray, eps: float) -> np.ndarray:
+    """(N,) bool: the points of one fixture's (finite (N, 3)) axis-aligned faces (constants above;
+    ``eps``: in-plane connectivity, m)."""
+    removed = np.zeros(points.shape[0], dtype=bool)
+    if points.shape[0] < FIXTURE_FACE_MIN_POINTS:
+        return removed
+    for axis in range(3):
+        coordinate = points[:, axis]
+        edges = np.arange(coordinate.min(), coordinate.max() + 2 * FIXTURE_FACE_BIN, FIXTURE_FACE_BIN)
+        removed |= _axis_plane_mask(points, axis, coordinate, edges, FIXTURE_FACE_MIN_POINTS,
+                                    FIXTURE_FACE_MIN_EXTENT, FIXTURE_FACE_MARGIN, eps)
     return removed
 
 
@@ -507,7 +550,7 @@ class TargetChoice:
         valid: True when the target is a cluster or a fixture part (feature ``target_valid``).
         cluster_index: index into the clusters of the chosen cluster (or of the fixture the part
             belongs to), -1 for a point target.
-        kind: ``"cluster"``, ``"part"``, ``"held"`` (the grasp point, gripper closed on
+        kind: ``"cluster"``, ``"piece"``, ``"part"``, ``"held"`` (the grasp point, gripper closed on
             something), ``"at_gripper"`` (the grasp point, points inside the exclusion sphere),
             ``"nearest_point"`` or ``"end_effector"``.
     """
@@ -551,6 +594,40 @@ def _fixture_part(
     return best
 
 
+def _fixture_piece(
+    points: np.ndarray, clusters: Clusters, grasp_point: np.ndarray, params: GeometryParams, exclude: np.ndarray,
+) -> tuple[int, np.ndarray, float, float] | None:
+    """(cluster, piece centroid, piece radius, distance) of the compact piece nearest the grasp
+    point among the fixtures' points off their faces (:func:`fixture_face_mask`), clustered again
+    with ``eps`` / ``min_samples``: an object inside a container (bin-picking's cube against its
+    bin's wall), which DBSCAN merged with it. A piece counts when it is compact (radius <=
+    ``FIXTURE_PIECE_MAX_RADIUS``), its centroid in the target region and inside the horizontal bounding
+    box of its fixture's faces (enclosed); None when none does."""
+    low, high = np.asarray(params.target_region_low), np.asarray(params.target_region_high)
+    best = None
+    for index in np.flatnonzero((clusters.radii > params.max_target_radius) & ~exclude):
+        members = points[clusters.labels == index]
+        faces = fixture_face_mask(members, params.eps)
+        rest = members[~faces]
+        if rest.shape[0] < params.min_samples or not faces.any():
+            continue
+        # Enclosed: inside the faces' horizontal bounding box (a container's walls all around it;
+        # a handle protruding from its box's front lies outside).
+        face_lo, face_hi = members[faces, :2].min(axis=0), members[faces, :2].max(axis=0)
+        labels = DBSCAN(eps=params.eps, min_samples=params.min_samples).fit_predict(rest)
+        for label in range(int(labels.max()) + 1):
+            piece = rest[labels == label]
+            centroid = piece.mean(axis=0)
+            radius = float(np.linalg.norm(piece - centroid, axis=1).max())
+            enclosed = ((centroid[:2] > face_lo) & (centroid[:2] < face_hi)).all()
+            if radius > FIXTURE_PIECE_MAX_RADIUS or not enclosed or not ((centroid >= low) & (centroid <= high)).all():
+                continue
+            distance = float(np.linalg.norm(piece - grasp_point, axis=1).min())
+            if best is None or distance < best[3]:
+                best = (int(index), centroid, radius, distance)
+    return best
+
+
 def choose_target(
     points: np.ndarray,
     clusters: Clusters,
@@ -578,6 +655,9 @@ def choose_target(
         return TargetChoice(clusters.centroids[index].copy(), float(clusters.radii[index]), True, index, "cluster")
     if held:
         return TargetChoice(grasp_point, 0.0, False, -1, "held")
+    piece = _fixture_piece(points, clusters, grasp_point, params, exclude) if len(clusters) else None
+    if piece is not None:
+        return TargetChoice(piece[1], piece[2], True, piece[0], "piece")
     part = _fixture_part(points, clusters, grasp_point, params, exclude) if len(clusters) else None
     if part is not None:
         return TargetChoice(part[1], part[2], True, part[0], "part")
@@ -615,9 +695,12 @@ def geometric_feature_vector(
        target_valid = 1.
     3. ``"held"``: the gripper is closed and no compact cluster is left: the grasp point (the
        held object, masked with the hand or hidden by it; target_valid = 0).
-    4. ``"part"``: the part of the nearest large cluster within ``fixture_part_radius`` of its
+    4. ``"piece"``: the compact piece nearest the grasp point among the large clusters' points
+       off their axis-aligned faces (:func:`fixture_face_mask`), clustered again (an object in a
+       container, merged with its walls: bin-picking's cube), target_valid = 1.
+    5. ``"part"``: the part of the nearest large cluster within ``fixture_part_radius`` of its
        point nearest the grasp point (a handle on its box), target_valid = 1.
-    5. Fallbacks (target_radius = 0, target_valid = 0): the grasp point if some cloud point lies
+    6. Fallbacks (target_radius = 0, target_valid = 0): the grasp point if some cloud point lies
        inside the exclusion sphere (the gripper is visible, an object it holds or touches sits
        between the fingertips), else the nearest finite point to the end-effector, else the
        end-effector itself.

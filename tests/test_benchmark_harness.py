@@ -848,7 +848,7 @@ def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_p
                                          ("table4_t3", 1)])
 def test_committed_records_are_found_by_todays_methods(tmp_path, study, least):
     """Every committed run of a closed study (``recipe``: target rule 1; ``table4``, ``spread`` and
-    ``spread_long``: rule 2; ``table4_t3``, today's rule 3) is planned again under its method name with its recorded key (configs, overrides,
+    ``spread_long``: rule 2; ``table4_t3``: rule 3) is planned again under its method name with its recorded key (configs, overrides,
     recordings and the pinned rule unchanged), so its records keep rendering and are never retrained.
     (``table4``'s records also hold its 20-episode part at rule 1, which 8620493's harness renders.)"""
     from benchmarks.harness.methods import METHODS
@@ -873,7 +873,7 @@ def test_committed_records_are_found_by_todays_methods(tmp_path, study, least):
 def test_demos_of_another_target_rule_never_share_a_dataset_name(tmp_path):
     """Meta-World demos recorded under today's target rule (geometry.TARGET_RULE_VERSION) are named
     apart from those of the closed studies (recipe and table3: rule 1, names as recorded; table4:
-    rule 2, -t2); recording a study's demos again under its names is refused; Adroit (no gripper
+    rule 2, -t2; table4_t3: rule 3, -t3); recording a study's demos again under its names is refused; Adroit (no gripper
     opening) keeps its names."""
     from benchmarks.harness.profiles import PROFILES
     from benchmarks.harness.runner import BenchmarkError, dataset_name, ensure_dataset
@@ -885,8 +885,9 @@ def test_demos_of_another_target_rule_never_share_a_dataset_name(tmp_path):
     assert (results / "table3/records/datasets" / dataset_name(PROFILES["table3"], "soccer-v3")).is_dir()  # as recorded
     assert dataset_name(table4, "shelf-place-v3") == "shelf-place-v3-n10-c5-p512-m500-t2"
     assert (results / "table4/records/datasets" / dataset_name(table4, "shelf-place-v3")).is_dir()
-    assert TARGET_RULE_VERSION > 2
-    today = PROFILES["table4_t3"]
+    assert TARGET_RULE_VERSION > 3
+    assert dataset_name(PROFILES["table4_t3"], "shelf-place-v3") == "shelf-place-v3-n10-c5-p512-m500-t3"
+    today = PROFILES["table3_v2"]
     assert dataset_name(today, "shelf-place-v3") == f"shelf-place-v3-n10-c5-p512-m500-t{TARGET_RULE_VERSION}"
     assert dataset_name(today, "pick-place-v3", "cloud-goal").endswith(f"-t{TARGET_RULE_VERSION}-cloud-goal")
     assert dataset_name(adroit, "adroit-door") == dataset_name(recipe.replace(dataset_args=adroit.dataset_args), "adroit-door")

@@ -487,9 +487,54 @@ def test_an_object_on_a_bin_floor_is_found_once_the_floor_is_removed():
     assert not features.fallback
     np.testing.assert_allclose(features.vector[:3], puck.mean(axis=0), atol=1e-9)
     assert (features.clusters.labels[: len(floor)] == -1).all()
-    # A plane higher than support_plane_max_z (a shelf board) stays: the puck merges into it.
+    # A plane higher than support_plane_max_z (a shelf board) stays: the puck merges into it, and
+    # the board's pieces off its faces (rule 4) give it back, from the merged cluster.
     kept = geometric_feature_vector(cloud, ee, dataclasses.replace(PARAMS, support_plane_max_z=0.0))
-    assert kept.target_index == -1 and not np.allclose(kept.vector[:3], puck.mean(axis=0), atol=0.01)
+    assert kept.target_index == -1 and len(kept.clusters) == 1 and not kept.fallback
+    np.testing.assert_allclose(kept.vector[:3], puck.mean(axis=0), atol=1e-9)
+
+
+def _bin_with_cube(cube_center):
+    """A 20 x 20 cm bin as a 512-point sampled cloud shows it once its floor is removed
+    (``support_plane_mask``): walls of 20 scattered points up to their rim, a ring of 40 points at
+    z = 6 cm; and a 3 cm cube of 8 corner points + centre 3.5 cm from a wall: DBSCAN (eps 5 cm)
+    merges them into one fixture."""
+    rng = np.random.default_rng(0)
+    sides = [((-0.2, 0.6), (-0.2, 0.8)), ((0.0, 0.6), (0.0, 0.8)), ((-0.2, 0.6), (0.0, 0.6)), ((-0.2, 0.8), (0.0, 0.8))]
+    walls = [np.column_stack([rng.uniform(lo, hi, (20, 2)), rng.uniform(0.015, 0.05, 20)]) for lo, hi in sides]
+    rims = [np.column_stack([rng.uniform(lo, hi, (10, 2)), np.full(10, 0.06)]) for lo, hi in sides]
+    corners = np.array([[x, y, z] for x in (-0.015, 0.015) for y in (-0.015, 0.015) for z in (-0.015, 0.015)])
+    cube = np.asarray(cube_center) + np.concatenate([corners, np.zeros((1, 3))])
+    return np.concatenate([*walls, *rims, cube]), cube
+
+
+def test_fixture_faces_are_the_walls_not_the_cube():
+    cloud, cube = _bin_with_cube((-0.15, 0.7, 0.035))
+    bin_points = cloud[: len(cloud) - len(cube)]
+    faces = geometry.fixture_face_mask(cloud, PARAMS.eps)
+    # Every cube point stays; the faces take most of the walls (a few points where a wall is too
+    # sparse to be a plane remain, as scattered pieces).
+    assert not faces[len(bin_points):].any() and faces[: len(bin_points)].mean() > 0.8
+    assert faces[np.isclose(cloud[:, 2], 0.06)].all()  # the rim's ring
+    # A cloud smaller than a face removes nothing.
+    assert not geometry.fixture_face_mask(cube, PARAMS.eps).any()
+
+
+def test_a_cube_merged_with_its_bin_is_the_target_piece():
+    cloud, cube = _bin_with_cube((-0.15, 0.7, 0.035))
+    ee = np.array([-0.05, 0.7, 0.25])
+    params = PARAMS
+    clusters = cluster_point_cloud(cloud, params, ee)
+    assert len(clusters) == 1 and clusters.radii[0] > PARAMS.max_target_radius  # one merged fixture
+    choice = geometry.choose_target(cloud, clusters, ee, params, robot_masked=True, gripper_opening=1.0)
+    assert choice.kind == "piece" and choice.valid and choice.cluster_index == 0
+    np.testing.assert_allclose(choice.position, cube.mean(axis=0), atol=1e-12)
+    # Outside the walls' horizontal extent (a handle in front of its box) the piece does not
+    # count: the fixture's part nearest the grasp point is the target (rule 5).
+    outside = np.concatenate([cloud[: len(cloud) - len(cube)], cube + np.array([0.0, -0.135, 0.0])])
+    clusters = cluster_point_cloud(outside, params, ee)
+    choice = geometry.choose_target(outside, clusters, ee, params, robot_masked=True, gripper_opening=1.0)
+    assert choice.kind == "part"
 
 
 def test_separate_objects_at_one_height_are_not_a_plane():

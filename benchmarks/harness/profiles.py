@@ -37,6 +37,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from lerobot_geodiff.envs.metaworld_pc import HIDDEN_GOAL_TASKS
+
 TABLE_III_METAWORLD_TASKS = (
     "pick-place-v3",
     "shelf-place-v3",
@@ -636,7 +638,7 @@ TABLE4_T3 = TABLE4.replace(
     ),
     methods=("geodiff", "wo_physics_selection"),
     sizing=TABLE4_T3_SIZING,
-    target_rule=None,
+    target_rule=3,  # complete 2026-12-24, before rule 4's fixture pieces
 )
 
 SPREAD_SIZING = """Sizing of ``spread`` (issue 26: can the candidates differ again?).
@@ -749,8 +751,62 @@ ADROIT = RECIPE.replace(
     target_rule=None,  # no gripper opening: Adroit's demos do not depend on it
 )
 
+TABLE3_V2_SIZING = """Sizing of ``table3_v2`` (issue 43: Table III again under the recipe, at 300 epochs).
+
+Runs: GeoDiff and DP3-style on the ten Table III Meta-World tasks, training seeds 0 and 1, the goal
+given on the four hidden-goal tasks (``HIDDEN_GOAL_TASKS``); both goal-blind on those four with
+seed 0 (DP3's own protocol); GeoDiff's weights sampled with DDIM 4 / 5 on pick-place and shelf-place
+(issue 42's decision-time check, no training). 10 demos of 50 scripted rollouts, today's target
+rule; 300 epochs of each task's demo frames at batch 64 (``ceil(300 * frames / 64)`` steps: 2429 on
+pick-place's 518 frames, 5354 on pick-out-of-hole's 1142), one checkpoint (the final).
+- training (``SESSION_SIZING``): two runs side by side at ~0.35-0.40 s a step each, so a task's
+  four runs take 2 x steps x 0.4 s: 32 min on pick-place, 71 min on pick-out-of-hole; 40 + 8
+  runs, 161,400 + ~24,000 steps, ~10 h paired in all: one or two tasks a session.
+- evaluation at the final checkpoint: 25 held-out layouts (seeds from 100000) and the 10 demo
+  layouts per run, Meta-World's 500 steps, two jobs in parallel (~6-10 s an episode).
+Parts (R = ``--output results/table3_v2 --import-records benchmarks/results/table3_v2/records
+--export-records benchmarks/results/table3_v2/records``), each inside one session::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile table3_v2 R --tasks pick-place-v3 --methods geodiff,dp3,geodiff_sampler_ddim4,geodiff_sampler_ddim5
+    # ... one such part per task (--methods geodiff,dp3 where the samplers do not run), then
+    nice -n 10 python benchmarks/run_benchmark.py --profile table3_v2 R --methods geodiff_goal_blind,dp3_goal_blind --tasks pick-place-v3
+"""
+
+_TABLE3_V2_SAMPLERS = ("geodiff_sampler_ddim4", "geodiff_sampler_ddim5")
+_TABLE3_V2_BLIND = ("geodiff_goal_blind", "dp3_goal_blind")
+
+TABLE3_V2 = Profile(
+    name="table3_v2",
+    label=(
+        "table3_v2 (issue 43: the ten Table III Meta-World tasks under the recipe, GeoDiff vs DP3-style, the goal given "
+        "on the four hidden-goal tasks; 10 demos, 300 epochs at batch 64 (the paper: 1000), training seeds 0 and 1; "
+        "25 held-out + 10 demo-layout episodes of 500 steps at the final checkpoint) -- CPU scale"
+    ),
+    tasks=TABLE_III_METAWORLD_TASKS,
+    methods=("geodiff", "dp3", *_TABLE3_V2_BLIND, *_TABLE3_V2_SAMPLERS),
+    train_seeds=(0, 1),
+    method_tasks={**{key: tuple(sorted(HIDDEN_GOAL_TASKS, key=TABLE_III_METAWORLD_TASKS.index)) for key in _TABLE3_V2_BLIND},
+                  **{key: ("pick-place-v3", "shelf-place-v3") for key in _TABLE3_V2_SAMPLERS}},
+    method_seeds={key: (0,) for key in _TABLE3_V2_BLIND},
+    demos=10,
+    batch_size=64,
+    epochs=300,
+    checkpoints=1,
+    eval_episodes=25,
+    demo_episodes=10,
+    convergence_episodes=0,
+    episode_length=500,
+    num_workers=0,  # the frame cache (patches.py) makes 0 workers the fastest
+    eval_jobs=2,
+    train_jobs=2,  # two runs side by side, one thread each (SESSION_SIZING)
+    warmup_steps=500,
+    log_freq=100,
+    sizing=TABLE3_V2_SIZING,
+)
+
 PROFILES: dict[str, Profile] = {
-    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE4_T3, SPREAD, SPREAD_LONG, TABLE3, DEPTH, PAPER, RECIPE, ADROIT)
+    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE4_T3, SPREAD, SPREAD_LONG, TABLE3, TABLE3_V2, DEPTH, PAPER,
+                         RECIPE, ADROIT)
 }
 
 
