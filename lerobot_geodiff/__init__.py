@@ -5,10 +5,11 @@ Importing this package registers with LeRobot's draccus registries:
 - its custom processor steps (so checkpoints reload them),
 - the point-cloud env configs (``metaworld_pc``, ``adroit_pc``).
 
-It also applies two patches of :mod:`lerobot_geodiff.patches`: the checkpoint-path check (named
-errors for a missing ``--policy.path`` or an unreadable config.json; valid ones load as before)
-and the checkpoint validation of ``lerobot-eval`` (a GeoDiff checkpoint is admitted on the
-features its preprocessor derives). The other patches there are applied where they are needed (a
+It also applies three patches of :mod:`lerobot_geodiff.patches`: the checkpoint-path check (named
+errors for a missing ``--policy.path`` or an unreadable config.json; valid ones load as before),
+the checkpoint validation of ``lerobot-eval`` (a GeoDiff checkpoint is admitted on the
+features its preprocessor derives) and the model card (a pushed GeoDiff checkpoint's README.md
+holds its config, dataset, training length and evaluation: :mod:`lerobot_geodiff.model_card`). The other patches there are applied where they are needed (a
 GeoDiff policy's dataset reads, the ``metaworld_pc`` simulator); with
 ``GEODIFF_PATCH_DATASET_READS=1`` the frame cache is applied at import, for any policy's training
 (the benchmark's LeRobot ``diffusion`` baseline).
@@ -16,10 +17,16 @@ GeoDiff policy's dataset reads, the ``metaworld_pc`` simulator); with
 
 import os
 
-from lerobot_geodiff.patches import patch_checkpoint_validation, patch_dataset_reads, patch_pretrained_config_checks
+from lerobot_geodiff.patches import (
+    patch_checkpoint_validation,
+    patch_dataset_reads,
+    patch_model_card,
+    patch_pretrained_config_checks,
+)
 
 patch_pretrained_config_checks()
 patch_checkpoint_validation()
+patch_model_card()
 if os.environ.get("GEODIFF_PATCH_DATASET_READS") == "1":
     patch_dataset_reads()
 

@@ -13,13 +13,17 @@ patch                                       applied by             upstream fix 
 :func:`patch_checkpoint_validation`         package import         ``validate_checkpoint`` admitting the features
   (lerobot-eval admits GeoDiff's derived                           a policy's own preprocessor derives
   ``observation.geometry``)
+:func:`patch_model_card`                    package import         a policy hook in LeRobot's card rendering
+  (a GeoDiff checkpoint's Hub card holds                           (``generate_model_card`` is a free function)
+  its config, dataset, training length and
+  evaluation)
 :func:`apply_metaworld_patches`             ``metaworld_pc``'s     metaworld > 3.0.0 writing only the weld
   (mocap weld reset on MuJoCo >= 3.3.1)       simulator build      ``eq_data`` entries it knows
 =========================================== ====================== ============================================
 
 A patch whose target version does not match, or whose target is missing, is not applied and a
 warning says so (the unpatched upstream code then runs). ``GEODIFF_NO_LEROBOT_PATCHES=1``
-disables the three LeRobot patches, ``GEODIFF_NO_FRAME_CACHE=1`` the frame cache alone. A plain
+disables the four LeRobot patches, ``GEODIFF_NO_FRAME_CACHE=1`` the frame cache alone. A plain
 LeRobot ``diffusion`` training in the same environment imports this plugin (LeRobot imports every
 ``lerobot_policy_*`` package) but creates no ``GeodiffPolicy``, so its dataset reads are LeRobot's
 own unless ``GEODIFF_PATCH_DATASET_READS=1`` asks for the frame cache at the package's import (the
@@ -72,6 +76,16 @@ the checkpoint on the simulator's features passed through those preprocessor ste
 The name is rebound in ``lerobot.envs``, ``lerobot.envs.utils`` and, when already imported,
 ``lerobot.scripts.lerobot_eval`` and ``lerobot.rollout.context`` (they import it by name before
 the plugin loads).
+
+Model-card patch
+----------------
+LeRobot 0.7 renders the README.md of every pushed policy (``publish_trained_model``, what
+``lerobot-train --policy.push_to_hub=true`` calls) with the free function
+``lerobot.common.train_utils.generate_model_card``; a policy cannot extend it. The patched function
+renders LeRobot's card, then, for a ``GeodiffConfig`` only, adds the sections of
+:mod:`lerobot_geodiff.model_card` (config, dataset geometry, training length, evaluation). The name
+is rebound in ``lerobot.common.train_utils``, where ``publish_trained_model`` and
+``lerobot-convert-dcp`` look it up when they run.
 
 Meta-World weld patch
 ---------------------
@@ -385,6 +399,42 @@ def patch_checkpoint_validation() -> bool:
         module = sys.modules.get(name)
         if module is not None and getattr(module, "validate_checkpoint", None) is original:
             module.validate_checkpoint = patched
+    return True
+
+
+def patch_model_card() -> bool:
+    """Wrap LeRobot 0.7's ``train_utils.generate_model_card`` so a GeoDiff card gets
+    :func:`lerobot_geodiff.model_card.add_geodiff_sections` (module docstring). Idempotent; False
+    when disabled or not applicable."""
+    if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES") or not _lerobot_version_supported("the model-card patch"):
+        return False
+    try:
+        from lerobot.common import train_utils
+    except ImportError:
+        _warn_once("model_card", "lerobot_geodiff: no lerobot.common.train_utils; the model-card patch is not applied.")
+        return False
+    original = getattr(train_utils, "generate_model_card", None)
+    if original is None:
+        _warn_once("model_card", "lerobot_geodiff: no lerobot.common.train_utils.generate_model_card; the "
+                   "model-card patch is not applied.")
+        return False
+    if getattr(original, _PATCHED_ATTR, False):
+        return True
+
+    def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
+        from lerobot_geodiff.configuration_geodiff import GeodiffConfig
+
+        card = original(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
+        if isinstance(model_cfg, GeodiffConfig):
+            from lerobot_geodiff.model_card import add_geodiff_sections
+
+            add_geodiff_sections(card, model_cfg, cfg, dataset_meta)
+        return card
+
+    setattr(generate_model_card, _PATCHED_ATTR, True)
+    generate_model_card.__wrapped__ = original
+    generate_model_card.__doc__ = original.__doc__
+    train_utils.generate_model_card = generate_model_card
     return True
 
 
