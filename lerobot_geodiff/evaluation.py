@@ -39,6 +39,11 @@ Metrics (per episode, then aggregated by :func:`summarize`)
   obstacle model of GeoDiff's own selection, with GeodiffConfig's default margins), computed by
   the evaluator for every method, DP included (the env always renders the cloud). An episode
   collides when any of its chunks does; the collision rate (CR) is the share of such episodes.
+- contacts (simulator, never a policy input): ``contact_*`` (a robot contact,
+  ``info["robot_collision"]``), ``object_contact_*`` (a carried object against a fixture) and,
+  on an env with an added obstacle (``metaworld_pc``'s ``obstacle``), ``obstacle_contact_*``:
+  anything touched the obstacle (``info["obstacle_collision"]``; also counted in the two before);
+  None where the env does not report them.
 - time per decision: wall time from the raw observation to the env action (env/policy
   preprocessors, ``select_action``, postprocessors) on decision steps; ``step_ms`` is the same
   averaged over every step (GeoDiff clusters the cloud at every step, not only at decisions).
@@ -395,7 +400,8 @@ def rollout_episode(
     record: list[dict[str, Any]] = []
     contact_steps, contact_bodies = 0, Counter()
     object_steps, object_bodies = 0, Counter()  # a carried object against a fixture
-    reports_contacts = None
+    obstacle_steps, obstacle_bodies = 0, Counter()  # anything against the env's added obstacle
+    reports_contacts = reports_obstacle = None
     step = 0
     done = False
     while not done and step < max_steps:
@@ -439,10 +445,12 @@ def rollout_episode(
 
         observation, reward, terminated, truncated, info = env.step(action_numpy)
         reports_contacts = "robot_collision" in info if reports_contacts is None else reports_contacts
+        reports_obstacle = "obstacle_collision" in info if reports_obstacle is None else reports_obstacle
         rewards.append(float(np.asarray(reward)[0]))
         success = success or bool(_successes(info, 1)[0])
         contact_steps += _count_contact(info, "robot_collision", contact_bodies)
         object_steps += _count_contact(info, "object_collision", object_bodies)
+        obstacle_steps += _count_contact(info, "obstacle_collision", obstacle_bodies)
         agent_pos = np.asarray(observation["agent_pos"], dtype=np.float64)[0]
         chunks[-1].path.append(agent_pos[:3].copy())
         if opening_index is not None:
@@ -489,6 +497,11 @@ def rollout_episode(
         "object_contact_collided": (object_steps > 0) if reports_contacts else None,
         "object_contact_steps": object_steps if reports_contacts else None,
         "object_contact_bodies": dict(object_bodies),
+        # The env's obstacle (metaworld_pc ``obstacle``): anything touching it, its own column (those
+        # contacts also count above); None when the env has no obstacle.
+        "obstacle_contact_collided": (obstacle_steps > 0) if reports_obstacle else None,
+        "obstacle_contact_steps": obstacle_steps if reports_obstacle else None,
+        "obstacle_contact_bodies": dict(obstacle_bodies),
         "chunks_checked": len(clearances),
         "min_clearance": float(np.min(clearances)) if clearances else None,
         "decision_ms": [1000 * c.decision_s for c in chunks],
@@ -648,6 +661,8 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     contact_collided = sum(bool(e["contact_collided"]) for e in contact_known)
     object_known = [e for e in episodes if e.get("object_contact_collided") is not None]
     object_collided = sum(bool(e["object_contact_collided"]) for e in object_known)
+    obstacle_known = [e for e in episodes if e.get("obstacle_contact_collided") is not None]
+    obstacle_collided = sum(bool(e["obstacle_contact_collided"]) for e in obstacle_known)
     both_known = [e for e in contact_known if e.get("chunks_checked")]
     agree = sum(bool(e["collided"]) == bool(e["contact_collided"]) for e in both_known)
     checked = sum(1 for e in episodes if e.get("chunks_checked"))
@@ -675,6 +690,10 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "object_contact_collision_rate": object_collided / len(object_known) if object_known else None,
         "object_contact_collision_ci95": list(wilson_interval(object_collided, len(object_known))),
         "object_contact_bodies": dict(sum((Counter(e.get("object_contact_bodies") or {}) for e in episodes), Counter())),
+        # Episodes that touched the env's obstacle (metaworld_pc ``obstacle``); None without one.
+        "obstacle_contact_collision_rate": obstacle_collided / len(obstacle_known) if obstacle_known else None,
+        "obstacle_contact_collision_ci95": list(wilson_interval(obstacle_collided, len(obstacle_known))),
+        "obstacle_contact_bodies": dict(sum((Counter(e.get("obstacle_contact_bodies") or {}) for e in episodes), Counter())),
         # Share of episodes where the model-based verdict (eq. 10 on the cloud) equals the contact one.
         "verdict_agreement": agree / len(both_known) if both_known else None,
         "colliding_chunk_share": colliding_chunks / chunks if chunks else None,

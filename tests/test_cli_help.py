@@ -27,7 +27,7 @@ def _cli(name: str) -> str:
     [
         (["lerobot-train", "--policy.type=geodiff", "--help"], ["--ema.type", "--policy.lambda_smooth", "--policy.num_candidates"]),
         (["lerobot-train", "--config_path=configs/policy/dp3_style.json", "--help"], ["--ema.type", "--dataset.repo_id"]),
-        (["lerobot-eval", "--env.type=metaworld_pc", "--help"], ["--env.task", "--eval.n_episodes"]),
+        (["lerobot-eval", "--env.type=metaworld_pc", "--help"], ["--env.task", "--env.obstacle", "--eval.n_episodes"]),
         (["lerobot-eval", "--env.type=adroit_pc", "--help"], ["--env.task"]),
     ],
     ids=["train-geodiff", "train-dp3_style", "eval-metaworld_pc", "eval-adroit_pc"],

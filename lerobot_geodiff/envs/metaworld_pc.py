@@ -73,6 +73,39 @@ table top; pick-out-of-hole's peg, inside its hole, is now visible too). Asserte
 ``tests/test_metaworld_env.py`` (pick-place, push, reach, sweep-into, pick-out-of-hole); the per-task distances
 are measured and printed by ``benchmarks/bench_metaworld_data.py``.
 
+Obstacle (``obstacle``, issue 45)
+--------------------------------
+``obstacle="post"`` or ``"bar"`` (``--env.obstacle=post``) adds one static box that no demo ever
+had, on the path the scripted expert (and so every demo) takes: a body ``geodiff_obstacle`` with
+one geom (group 0: rendered by the depth camera, so it is in the cloud like any fixture, and not in
+the robot mask, which is built from the robot's own geoms; it collides like Meta-World's fixtures,
+contype = conaffinity = 1). The geom is added to Meta-World's XML through ``mujoco.MjSpec`` when
+the simulator is built (a subclass of the task class whose ``_initialize_simulation`` compiles
+the spec; Meta-World's reset and step are its own), and it is the model's last body and geom, so
+every other id is unchanged. Its pose follows the layout: after every reset it is placed from
+the object's position (``obs[4:7]``) and the goal (``_target_pos``) by the task's
+:class:`ObstacleLayout` (the env reads the simulator to place it; the policy only sees it in the
+cloud), so a seed fixes it. During the reset itself it is parked 2 m below the table.
+
+- ``post``: a vertical box standing on the table top at the midpoint of the object -> goal segment
+  (xy), taller than the carrying path (pick-place: 2 cm along the path, 4 cm across, 25 cm tall);
+- ``bar``: a horizontal bar across that segment (30 cm long, 2 x 2 cm) at carrying height (the
+  segment's height at that point; shelf-place: the shelf's height, 14 cm in front of the goal, in
+  front of the shelf).
+
+The box's axes are (along the path, across it, up); ``obstacle_size`` overrides its half-extents
+(m). Defaults are per task (:data:`OBSTACLE_LAYOUTS`: pick-place, shelf-place; any other task uses
+the generic layout of the kind) and sized so that the expert's own path hits the box on >= 80 %
+of layouts while a scripted detour around it succeeds: ``benchmarks/bench_obstacle.py``.
+
+Contacts: a step's ``info["obstacle_collision"]`` is True when any geom (the robot's or a
+manipulated object's) touched the obstacle at any substep of the step (``obstacle_collision_bodies``:
+"body>geodiff_obstacle" pairs), and ``info["metrics"]`` carries ``obstacle_contact_steps`` /
+``obstacle_contact_collided`` (lerobot-eval's ``eval_info.json`` per episode; the evaluation's
+``obstacle_contact_*`` columns). These contacts also count in ``robot_collision`` /
+``object_collision`` (the obstacle is a fixture); the column isolates them. Without ``obstacle``
+nothing changes: the same model, reset and clouds.
+
 Compatibility
 -------------
 Building the simulator applies :func:`lerobot_geodiff.patches.apply_metaworld_patches` (metaworld
@@ -81,6 +114,8 @@ Building the simulator applies :func:`lerobot_geodiff.patches.apply_metaworld_pa
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 from typing import Any
@@ -93,6 +128,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.sim.integrations.metaworld import DIFFICULTY_TO_TASKS, TASK_DESCRIPTIONS, TASK_POLICY_MAPPING  # noqa: F401 (re-exported: the scripted experts)
 
 from lerobot_geodiff.envs.base import MujocoPointCloudEnv, PointCloudEnvConfig, TaskNames
+from lerobot_geodiff.envs.robot_body import body_label
 from lerobot_geodiff.patches import apply_metaworld_patches
 from lerobot_geodiff.physics import METAWORLD_ACTION_SCALE  # noqa: F401 - SawyerXYZEnv.action_scale
 
@@ -119,6 +155,117 @@ HIDDEN_GEOM_GROUP = 5
 # The Sawyer arm's root body: it and every body below it (links, wrist, hand, claws, pads) are the robot.
 ROBOT_ROOT_BODY = "right_arm_base_link"
 TABLE_BODY = "tablelink"
+
+# ---------------------------------------------------------------------------------------------------
+# the obstacle option (module docstring, "Obstacle")
+
+OBSTACLE_BODY = "geodiff_obstacle"
+OBSTACLE_KINDS = ("post", "bar")
+OBSTACLE_RGBA = (0.85, 0.35, 0.1, 1.0)
+# Where the obstacle waits while Meta-World resets (below the table; static bodies never touch).
+OBSTACLE_PARKED = (0.0, 0.0, -2.0)
+# Meta-World's table top (the surface of every task with a plain table).
+TABLE_TOP_Z = 0.0
+
+
+@dataclass(frozen=True)
+class ObstacleLayout:
+    """Where one task's obstacle goes, from the layout's object position ``o`` and goal ``g``.
+
+    The anchor is ``o + fraction * (g + goal_offset - o)`` (xy; ``z`` below); the box's first axis
+    points along the path: ``direction`` "segment" (the xy direction of ``g + goal_offset - o``) or
+    "y" (Meta-World's +y, where the shelf-place expert carries). ``z``: "table" (the box stands
+    on the table top: its centre is ``TABLE_TOP_Z + half_size[2]``), "segment" (the segment's
+    height at the anchor) or "goal" (the goal's height). ``half_size``: (along, across, up), m.
+    """
+
+    half_size: tuple[float, float, float]
+    z: str
+    fraction: float = 0.5
+    goal_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    direction: str = "segment"
+
+    def __post_init__(self):
+        if self.z not in ("table", "segment", "goal") or self.direction not in ("segment", "y"):
+            raise ValueError(f"ObstacleLayout: z must be table/segment/goal and direction segment/y, got {self}")
+        if len(self.half_size) != 3 or not all(np.isfinite(v) and v > 0 for v in self.half_size):
+            raise ValueError(f"ObstacleLayout: half_size must be 3 positive numbers (m), got {self.half_size}")
+
+    def pose(self, obj: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(centre (3,), unit xy direction along the path (2,)) of the box for one layout."""
+        obj, goal = np.asarray(obj, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+        target = goal + np.asarray(self.goal_offset, dtype=np.float64)
+        centre = obj + self.fraction * (target - obj)
+        delta = (target - obj)[:2]
+        if self.direction == "y" or np.linalg.norm(delta) < 1e-6:
+            along = np.array([0.0, 1.0])
+        else:
+            along = delta / np.linalg.norm(delta)
+        if self.z == "table":
+            centre[2] = TABLE_TOP_Z + self.half_size[2]
+        elif self.z == "goal":
+            centre[2] = goal[2]
+        return centre, along
+
+
+# The generic layout of each kind (any task), then the measured per-task defaults
+# (benchmarks/bench_obstacle.py: the expert's path hits the box on >= 80 % of layouts, a scripted
+# detour succeeds without touching it).
+GENERIC_OBSTACLE_LAYOUTS = {
+    "post": ObstacleLayout(half_size=(0.01, 0.02, 0.125), z="table"),
+    "bar": ObstacleLayout(half_size=(0.01, 0.15, 0.01), z="segment"),
+}
+OBSTACLE_LAYOUTS: dict[tuple[str, str], ObstacleLayout] = {
+    # The carried puck passes the segment's midpoint within 5 cm sideways and 6 cm in height
+    # (25 layouts): a post 25 cm tall, or a 30 cm bar at the segment's height, is in the way. The
+    # post is 2 cm along the path (4 cm across): the hand body reaches ~5.5 cm ahead of the hand
+    # position, and a 4 cm post was touched at the grasp on 5 of 25 layouts.
+    ("pick-place-v3", "post"): ObstacleLayout(half_size=(0.01, 0.02, 0.125), z="table"),
+    ("pick-place-v3", "bar"): ObstacleLayout(half_size=(0.01, 0.15, 0.01), z="segment"),
+    # The expert lifts the block to the shelf's height (z 0.3) and carries it along +y into the
+    # shelf, whose front is ~11 cm before the goal: the bar lies across that path 3 cm before it
+    # (and >= 6 cm ahead of the hand's start, y 0.6).
+    ("shelf-place-v3", "bar"): ObstacleLayout(half_size=(0.01, 0.15, 0.01), z="goal", fraction=1.0,
+                                              goal_offset=(0.0, -0.14, 0.0), direction="y"),
+}
+
+
+def obstacle_layout(task: str, kind: str, half_size: tuple[float, float, float] | None = None) -> ObstacleLayout:
+    """The task's layout of an obstacle kind (``OBSTACLE_LAYOUTS``, else the generic one), with
+    ``half_size`` replacing its half-extents; ValueError on an unknown kind."""
+    if kind not in OBSTACLE_KINDS:
+        raise ValueError(f"Unknown obstacle kind {kind!r}: valid kinds are {', '.join(OBSTACLE_KINDS)} "
+                         "(or none: obstacle=null).")
+    layout = OBSTACLE_LAYOUTS.get((task, kind), GENERIC_OBSTACLE_LAYOUTS[kind])
+    if half_size is not None:
+        layout = dataclasses.replace(layout, half_size=tuple(float(v) for v in half_size))
+    return layout
+
+
+@functools.cache
+def _with_obstacle(task_class: type, half_size: tuple[float, float, float]) -> type:
+    """``task_class`` whose model has the obstacle body appended (through ``mujoco.MjSpec``)."""
+
+    def _initialize_simulation(self):
+        spec = mujoco.MjSpec.from_file(self.fullpath)
+        # The model's statistics as without the obstacle: MuJoCo scales the cameras' near / far
+        # planes (hence the depth values) with stat.extent, which a body 2 m below would grow.
+        stat = spec.compile().stat
+        body = spec.worldbody.add_body(name=OBSTACLE_BODY, pos=list(OBSTACLE_PARKED))
+        body.add_geom(name=OBSTACLE_BODY, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half_size),
+                      rgba=list(OBSTACLE_RGBA), group=0, contype=1, conaffinity=1)
+        model = spec.compile()
+        for name in ("meaninertia", "meanmass", "meansize", "extent", "center"):
+            setattr(model.stat, name, getattr(stat, name))
+        # gymnasium's MujocoEnv._initialize_simulation does the same after from_xml_path.
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
+        return model, mujoco.MjData(model)
+
+    return type(task_class.__name__, (task_class,), {
+        "_initialize_simulation": _initialize_simulation, "__module__": task_class.__module__,
+        "__qualname__": f"{task_class.__qualname__}WithObstacle",
+    })
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -172,22 +319,33 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
         "episode_length": METAWORLD_MAX_PATH_LENGTH,
     }
 
-    def __init__(self, task: str, *, lerobot_corner2_pose: bool = True, hide_table_walls: bool = True, **kwargs):
-        """``task`` (module docstring), Meta-World's camera options, and the shared keyword
-        arguments of :class:`~lerobot_geodiff.envs.base.MujocoPointCloudEnv` (defaults: ``DEFAULTS``)."""
+    def __init__(self, task: str, *, lerobot_corner2_pose: bool = True, hide_table_walls: bool = True,
+                 obstacle: str | None = None, obstacle_size: tuple[float, float, float] | None = None, **kwargs):
+        """``task`` (module docstring), Meta-World's camera options, the obstacle (``obstacle``:
+        None, "post" or "bar"; ``obstacle_size``: its half-extents, m, None = the task's default;
+        module docstring, "Obstacle") and the shared keyword arguments of
+        :class:`~lerobot_geodiff.envs.base.MujocoPointCloudEnv` (defaults: ``DEFAULTS``)."""
         self.task = normalize_task_name(task)
         self.task_description = TASK_DESCRIPTIONS[self.task]
+        if obstacle is None and obstacle_size is not None:
+            raise ValueError("obstacle_size needs an obstacle kind (obstacle='post' or 'bar').")
+        self.obstacle = obstacle
+        self.obstacle_layout = None if obstacle is None else obstacle_layout(self.task, obstacle, obstacle_size)
         super().__init__(action_dim=ACTION_DIM, state_dim=AGENT_POS_DIM, **{**self.DEFAULTS, **kwargs})
         self.lerobot_corner2_pose = lerobot_corner2_pose
         self.hide_table_walls = hide_table_walls
         self._scene_option.geomgroup[HIDDEN_GEOM_GROUP] = 1  # images keep the table walls
+        self._obstacle_pose: dict[str, Any] | None = None
 
     # -- simulator -------------------------------------------------------------------------------
 
     def _build_simulator(self):
         apply_metaworld_patches()
         benchmark = metaworld.MT1(self.task, seed=MT1_BENCHMARK_SEED)
-        env = benchmark.train_classes[self.task]()
+        task_class = benchmark.train_classes[self.task]
+        if self.obstacle_layout is not None:
+            task_class = _with_obstacle(task_class, tuple(self.obstacle_layout.half_size))
+        env = task_class()
         env.set_task(benchmark.train_tasks[0])
         # set_task freezes the layout; unfreeze and draw it from the seeded RNG so reset(seed=s) picks it.
         env._freeze_rand_vec = False
@@ -221,6 +379,66 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
         self._ensure_env()
         return np.asarray(self._env._target_pos, dtype=np.float64).copy()
 
+    # -- the obstacle (module docstring, "Obstacle"; evaluation and scripted references only) --------
+
+    def _ensure_env(self) -> None:
+        if self._env is not None:
+            return
+        super()._ensure_env()
+        if self.obstacle_layout is None:
+            return
+        model = self._env.model
+        self._obstacle_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, OBSTACLE_BODY)
+        self._obstacle_geom = np.zeros(model.ngeom, dtype=bool)
+        self._obstacle_geom[model.geom_bodyid == self._obstacle_body] = True
+        self._obstacle_hits: set[tuple[int, int]] = set()
+        self._obstacle_contact_steps = 0
+        # The contact monitor records every substep (ContactMonitor.watch_substeps calls its
+        # ``record``); the obstacle's contacts are collected at the same substeps.
+        record = self._contacts.record
+
+        def record_with_obstacle(data: mujoco.MjData) -> None:
+            record(data)
+            self._obstacle_hits |= self._obstacle_pairs(data)
+
+        self._contacts.record = record_with_obstacle
+
+    def _obstacle_pairs(self, data: mujoco.MjData) -> set[tuple[int, int]]:
+        """(other geom, obstacle geom) of the current contacts with the obstacle."""
+        pairs = np.asarray(data.contact.geom[: data.ncon], dtype=np.int64).reshape(-1, 2)
+        if pairs.size == 0:
+            return set()
+        both = np.concatenate([pairs, pairs[:, ::-1]])
+        return {(int(a), int(b)) for a, b in both[self._obstacle_geom[both[:, 1]] & ~self._obstacle_geom[both[:, 0]]]}
+
+    def obstacle_contacts(self) -> list[tuple[str, str]]:
+        """What touched the obstacle since the last call (every substep) and now:
+        [(body, obstacle body), ...]; clears the record. A metric, not a policy input."""
+        self._ensure_env()
+        if self.obstacle_layout is None:
+            return []
+        model = self._env.model
+        pairs = self._obstacle_hits | self._obstacle_pairs(self._env.data)
+        self._obstacle_hits.clear()
+        return sorted({(body_label(model, model.geom_bodyid[a]), body_label(model, model.geom_bodyid[b])) for a, b in pairs})
+
+    def _place_obstacle(self, position: np.ndarray, along: np.ndarray | None = None) -> None:
+        """Move the obstacle body (its centre to ``position``, its first axis along the xy unit
+        vector ``along``) and recompute the derived state (``mj_forward``)."""
+        model, data = self._env.model, self._env.data
+        model.body_pos[self._obstacle_body] = position
+        yaw = 0.0 if along is None else float(np.arctan2(along[1], along[0]))
+        model.body_quat[self._obstacle_body] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+        mujoco.mj_forward(model, data)
+
+    def obstacle_pose(self) -> dict[str, Any] | None:
+        """The obstacle of the current layout: kind, ``centre`` (3,), ``along`` / ``across`` (the
+        box's horizontal axes, unit (3,)), ``half_size`` (along, across, up) (3,), m; None without
+        an obstacle. For diagnostics and scripted references only: policies must not see it."""
+        if self._obstacle_pose is None:
+            return None
+        return {key: value.copy() if isinstance(value, np.ndarray) else value for key, value in self._obstacle_pose.items()}
+
     # -- observations ----------------------------------------------------------------------------
 
     def _postprocess_image(self, image: np.ndarray, camera_name: str) -> np.ndarray:
@@ -252,8 +470,20 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
         gym.Env.reset(self, seed=seed)
         if seed is not None:
             self._env.seed(int(seed))
+        if self.obstacle_layout is not None:
+            self._place_obstacle(np.asarray(OBSTACLE_PARKED))  # out of the way of Meta-World's reset
         raw_obs, _ = self._env.reset()
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
+        if self.obstacle_layout is not None:
+            # Placed from the layout (simulator state: the object and the goal), then mj_forward, so
+            # the first cloud and the contact monitor's reset see it.
+            centre, along = self.obstacle_layout.pose(self._raw_obs[4:7], self._env._target_pos)
+            self._place_obstacle(centre, along)
+            self._obstacle_pose = {
+                "kind": self.obstacle, "centre": centre, "along": np.array([along[0], along[1], 0.0]),
+                "across": np.array([-along[1], along[0], 0.0]),
+                "half_size": np.asarray(self.obstacle_layout.half_size, dtype=np.float64),
+            }
         self._reset_info = self._after_reset()
         return self._raw_obs
 
@@ -264,6 +494,25 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
         terminated, truncated, info = self._step_info(metaworld_info, self._env.curr_path_length)
         return self._raw_obs, float(reward), terminated, truncated, info
+
+    def _after_reset(self) -> dict[str, Any]:
+        info = super()._after_reset()
+        if self.obstacle_layout is not None:
+            self._obstacle_hits.clear()
+            self._obstacle_contact_steps = 0
+        return info
+
+    def _step_info(self, sim_info: dict[str, Any], elapsed_steps: int) -> tuple[bool, bool, dict[str, Any]]:
+        terminated, truncated, info = super()._step_info(sim_info, elapsed_steps)
+        if self.obstacle_layout is not None:
+            # Evaluation metric (simulator contacts), never a policy input: its own column.
+            hits = self.obstacle_contacts()
+            self._obstacle_contact_steps += bool(hits)
+            info["obstacle_collision"] = bool(hits)
+            info["obstacle_collision_bodies"] = ";".join(f"{a}>{b}" for a, b in hits)
+            info["metrics"].update({"obstacle_contact_steps": float(self._obstacle_contact_steps),
+                                    "obstacle_contact_collided": float(self._obstacle_contact_steps > 0)})
+        return terminated, truncated, info
 
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
@@ -296,6 +545,11 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
         table_z: table-top height, metres; None estimates it from the first depth frame.
         lerobot_corner2_pose: move ``corner2`` to (0.75, 0.075, 0.7) like LeRobot's metaworld env.
         hide_table_walls: keep the table's 12 cm rim out of the point cloud (it stays in images).
+        obstacle: None (default), "post" or "bar": a static obstacle no demo had, on the expert's
+            path, placed per layout (module docstring, "Obstacle"); its contacts are counted in
+            their own column (``obstacle_contact_*``).
+        obstacle_size: the obstacle's half-extents (along the path, across it, up), m; None: the
+            task's default (``OBSTACLE_LAYOUTS``).
     """
 
     task: str = "pick-place-v3"
@@ -307,6 +561,8 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
     table_z: float | None = None
     lerobot_corner2_pose: bool = True
     hide_table_walls: bool = True
+    obstacle: str | None = None
+    obstacle_size: tuple[float, float, float] | None = None
 
     env_class = MetaworldPointCloudEnv
     resolve_task_groups = staticmethod(resolve_task_groups)
@@ -315,4 +571,8 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
 
     def __post_init__(self):
         resolve_task_groups(self.task)  # fail at config time on an unknown task name
+        if self.obstacle is not None:
+            obstacle_layout("", self.obstacle, self.obstacle_size)  # an unknown kind or a bad size
+        elif self.obstacle_size is not None:
+            raise ValueError("--env.obstacle_size needs --env.obstacle (post or bar).")
         self._set_features(ACTION_DIM, AGENT_POS_DIM)
