@@ -55,6 +55,20 @@ contiguous dim:
 
 Every constant is a buffer, so any device works.
 
+Servo response (issue 44)
+-------------------------
+The commanded path is not where the palm goes: the position servos lag far behind the targets
+(door: the commanded palm is ~27 cm from the palm one step later, which moves ~1.5 cm a step).
+:func:`servo_rollout` is a per-joint first-order model of the servos' response,
+``q[t+1] = q[t] + k_j (target[t] - q[t])`` (one 10 ms env step), rolled out from the *observed*
+joints over a chunk of commanded targets; its FK (:meth:`AdroitForwardKinematics.servo_positions`,
+``servo_site_positions``) is much closer to the path the hand takes (door demos, 16-step windows:
+8.3 cm mean from the observed palm against 30.1 cm for the commanded path; ``benchmarks/bench_adroit_servo.py``
+prints both). The servos are second-order (the arm accelerates over several steps, sags under
+gravity), so the first-order model is an approximation. The gains :data:`SERVO_GAINS` are constants, least-squares fits on
+recorded MPPI demos (``bench_adroit_servo.py --fit``), so the model needs no simulator state.
+The rollout is linear in the observed joints and the targets (differentiable, any leading dims).
+
 Sites: ``S_grasp`` (the palm point that the Adroit rewards and ``agent_pos[:3]`` use; the default,
 eqs. 6-17's "end-effector") and the five fingertips ``S_fftip`` ... ``S_thtip``.
 
@@ -64,6 +78,7 @@ Usage::
     palm = fk.positions(actions)                       # (..., T, A) in [-1, 1] -> (..., T, 3)
     tips = fk.site_positions(actions)                  # (..., T, S, 3) for fk.site_names
     palm = fk.positions(q, normalized=False)           # joint targets in rad / m instead
+    palm = fk.servo_positions(actions, q_observed)     # the servo model's palm path from the observed joints
 """
 
 from __future__ import annotations
@@ -75,12 +90,79 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from lerobot_geodiff.envs.adroit_pc import FINGERTIP_SITES, PALM_SITE, TASKS, make_adroit_simulator, normalize_task_name
+from lerobot_geodiff.envs.adroit_pc import (
+    FINGERTIP_SITES,
+    PALM_SITE,
+    TASKS,
+    make_adroit_simulator,
+    normalize_task_name,
+)
 
-__all__ = ["AdroitForwardKinematics", "COLLISION_SITES", "FINGERTIP_SITES", "PALM_SITE"]
+__all__ = [
+    "COLLISION_SITES",
+    "FINGERTIP_SITES",
+    "PALM_SITE",
+    "SERVO_GAINS",
+    "SERVO_GAINS_SOURCE",
+    "AdroitForwardKinematics",
+    "servo_rollout",
+]
 
 # The hand's collision body for eqs. 10 / 17 and the evaluator's model-based rate: palm and fingertips.
 COLLISION_SITES = (PALM_SITE, *FINGERTIP_SITES)
+
+# Per-joint gains k_j of the first-order servo model q[t+1] = q[t] + k_j (target[t] - q[t]) (one env
+# step, 10 ms), actuator order (= qpos[:A]); least squares over every step of recorded MPPI demos,
+# printed by ``python benchmarks/bench_adroit_servo.py --dataset <dataset> --task <task> --fit``.
+# SERVO_GAINS_SOURCE says which demos.
+SERVO_GAINS: dict[str, tuple[float, ...]] = {
+    "door": (
+        0.0242, 0.0802, 0.0898, 0.0605, 0.0118, 0.0042, 0.0334,
+        0.0518, 0.0466, 0.0390, 0.0153, 0.0297, 0.0284, 0.0418,
+        0.0114, 0.0312, 0.0377, 0.0279, 0.0482, 0.0572, 0.0583,
+        0.0507, 0.0546, 0.0371, 0.0357, 0.0428, 0.0460, 0.1178,
+    ),
+    "hammer": (
+        0.0796, 0.0313, 0.0598, 0.0557, 0.0444, 0.0970, 0.0774,
+        0.0733, 0.0469, 0.0563, 0.0433, 0.0319, 0.0349, 0.0718,
+        0.0428, 0.0854, 0.0293, 0.0524, 0.0646, 0.0418, 0.0579,
+        0.1112, 0.0950, 0.0900, 0.0353, 0.1115,
+    ),
+    "pen": (
+        0.1196, 0.1251, 0.0905, 0.1192, 0.0405, 0.0449, 0.0787,
+        0.1215, 0.0363, 0.0279, 0.0702, 0.1172, 0.0757, 0.0863,
+        0.0454, 0.1450, 0.1318, 0.0162, 0.0596, 0.1313, 0.1087,
+        0.1264, 0.1329, 0.1443,
+    ),
+}
+SERVO_GAINS_SOURCE: dict[str, str] = {
+    "door": "6 MPPI door demos (seeds 0-5, MPPIConfig() defaults, all successes; 474 frames), 2026-12-25",
+    "hammer": "4 MPPI hammer demos (seeds 0-3, MPPIConfig() defaults, capped at 120 steps, 2 successes; 438 frames), 2026-12-25",
+    "pen": "4 MPPI pen demos (seeds 0-3, MPPIConfig() defaults, capped at 120 steps, 1 success; 373 frames), 2026-12-25",
+}
+
+
+def servo_rollout(initial_joints: Tensor, targets: Tensor, gains: Tensor) -> Tensor:
+    """The first-order servo model rolled out over a chunk: (..., J) joints now, (..., T, J) targets,
+    (J,) gains -> (..., T, J) joints after each step, ``q[t+1] = q[t] + k (target[t] - q[t])``.
+
+    ``initial_joints`` broadcasts against ``targets.shape[:-2]`` (e.g. (B, 1, J) with (B, N, T, J)).
+    Output t is the joints after target t (where ``FK(target[t])`` puts the commanded palm). k = 1
+    gives the targets, k = 0 the initial joints throughout; a constant target c is approached as
+    ``c + (1 - k)^(t+1) (q0 - c)``. Linear in the joints and targets, differentiable in all three.
+    """
+    if targets.ndim < 2 or initial_joints.shape[-1] != targets.shape[-1] or gains.shape != targets.shape[-1:]:
+        raise ValueError(
+            f"servo_rollout: joints (..., J), targets (..., T, J), gains (J,); got {tuple(initial_joints.shape)}, "
+            f"{tuple(targets.shape)}, {tuple(gains.shape)}"
+        )
+    gains = gains.to(targets.dtype)
+    current = initial_joints.to(targets.dtype)
+    steps = []
+    for target in targets.unbind(-2):
+        current = current + gains * (target - current)
+        steps.append(current)
+    return torch.stack(steps, dim=-2)
 
 
 def _quat_to_matrix(quat: np.ndarray) -> np.ndarray:
@@ -135,12 +217,15 @@ class AdroitForwardKinematics(nn.Module):
         sites: MuJoCo site names to return; the first is what :meth:`positions` returns.
             Default ``("S_grasp",)``, the palm; add :data:`FINGERTIP_SITES` for the fingertips.
         model: an ``MjModel`` of the task (default: a fresh gymnasium-robotics one).
+        servo_gains: (A,) per-joint gains of the servo model in [0, 1] (:meth:`servo_joint_path`;
+            default :data:`SERVO_GAINS` of the task).
 
     Constants are non-persistent buffers, float64 and int64 index tensors (``.to(device)`` moves
     them; nothing is saved in a policy checkpoint); computation runs in the input's dtype.
     """
 
-    def __init__(self, task: str, sites: Sequence[str] = (PALM_SITE,), model: mujoco.MjModel | None = None):
+    def __init__(self, task: str, sites: Sequence[str] = (PALM_SITE,), model: mujoco.MjModel | None = None,
+                 servo_gains: Sequence[float] | None = None):
         super().__init__()
         self.task = normalize_task_name(task)
         if model is None:
@@ -162,6 +247,10 @@ class AdroitForwardKinematics(nn.Module):
         self.register_buffer("act_rng", torch.from_numpy((ctrl_high - ctrl_low) / 2), persistent=False)
         self.register_buffer("joint_low", torch.from_numpy(joint_low), persistent=False)
         self.register_buffer("joint_high", torch.from_numpy(joint_high), persistent=False)
+        gains = np.asarray(SERVO_GAINS[self.task] if servo_gains is None else servo_gains, dtype=np.float64)
+        if gains.shape != (self.action_dim,) or not np.all((gains >= 0) & (gains <= 1)):
+            raise ValueError(f"servo_gains must be {self.action_dim} values in [0, 1], got shape {gains.shape}")
+        self.register_buffer("servo_gains", torch.from_numpy(gains.copy()), persistent=False)
         joint_to_actuator = {int(j): i for i, j in enumerate(actuated_joint)}
 
         # Bodies on the paths world -> each site's body. MuJoCo numbers bodies so that a parent's id
@@ -374,6 +463,39 @@ class AdroitForwardKinematics(nn.Module):
         ``physics.trajectory_score`` (eq. 6) and the losses of eqs. 15-17.
         """
         return self.site_positions(joint_actions, normalized=normalized)[..., 0, :]
+
+    # -- the servo model's path ----------------------------------------------------------------------
+
+    def servo_joint_path(self, joint_actions: Tensor, observed_joints: Tensor, normalized: bool = True) -> Tensor:
+        """Joints the servo model reaches: (..., T, A) commanded actions (or targets, ``normalized=False``)
+        and the observed joints ``qpos[:A]`` now -> (..., T, A) joints after each step (:func:`servo_rollout`
+        with :attr:`servo_gains`).
+
+        ``observed_joints`` has the leading dims of the actions' first ones, e.g. (B, A) with (B, N, T, A)
+        candidates; missing dims are inserted after them.
+        """
+        self._check_actions(joint_actions)
+        self._check_actions(observed_joints)
+        if joint_actions.ndim < 2:
+            raise ValueError(f"joint actions need a time dim (..., T, {self.action_dim}), got {tuple(joint_actions.shape)}")
+        lead = joint_actions.shape[:-2]
+        given = observed_joints.shape[:-1]
+        if len(given) > len(lead) or any(g not in (1, n) for g, n in zip(given, lead)):
+            raise ValueError(
+                f"observed joints {tuple(observed_joints.shape)} do not lead the actions {tuple(joint_actions.shape)}"
+            )
+        start = observed_joints.reshape(*given, *(1,) * (len(lead) - len(given)), self.action_dim)
+        targets = self.joint_targets(joint_actions) if normalized else joint_actions
+        return servo_rollout(start, targets, self.servo_gains)
+
+    def servo_site_positions(self, joint_actions: Tensor, observed_joints: Tensor, normalized: bool = True) -> Tensor:
+        """FK of :meth:`servo_joint_path`: (..., T, A) -> (..., T, S, 3) for ``site_names``."""
+        path = self.servo_joint_path(joint_actions, observed_joints, normalized=normalized)
+        return self.site_positions(path, normalized=False)
+
+    def servo_positions(self, joint_actions: Tensor, observed_joints: Tensor, normalized: bool = True) -> Tensor:
+        """The first site's (the palm's) servo-model path: (..., T, A) -> (..., T, 3)."""
+        return self.servo_site_positions(joint_actions, observed_joints, normalized=normalized)[..., 0, :]
 
     # -- reference implementation ------------------------------------------------------------------
 

@@ -320,6 +320,13 @@ class AdroitPointCloudEnv(MujocoPointCloudEnv):
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
         self._elapsed_steps += 1
         terminated, truncated, info = self._step_info(adroit_info, self._elapsed_steps)
+        # gymnasium-robotics' step ends on ``mj_step``, whose positions (site_xpos, geom poses: the
+        # palm in ``agent_pos``, the rendered cloud, its robot mask) are those of the last substep's start, 2 ms
+        # behind ``qpos`` (the palm up to ~8 mm). Recompute them, as the dataset recorder does
+        # (``set_physics_state``), so an observation is the same function of the state in both.
+        # After ``_step_info``: the contact metric stays that of the substeps. ``mj_forward`` writes
+        # no state (``qacc_warmstart`` is set by ``mj_step`` only): the next step is unchanged.
+        mujoco.mj_forward(self.model, self.data)
         return self.observation(), float(reward), terminated, truncated, info
 
 
