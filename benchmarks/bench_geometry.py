@@ -20,8 +20,11 @@ for stable figures -- with the default active wait and 2 threads, the per-decisi
 13-24 ms instead of ~3 ms on the 2-core dev machine under load 3.
 
 Selection accuracy: scripted Meta-World episodes (lerobot's expert policies) on ``metaworld_pc``
-clouds; a frame is a hit when the chosen c_target lies within 3 cm of the true object position
-(``obs[4:7]``, read only for scoring). Split by phase: "approach" = hand farther than 10 cm from
+clouds; a frame is a hit when the chosen c_target lies within 3 cm of the true object (read only for
+scoring): its position ``obs[4:7]``, except where that is a site at one end of an elongated object
+(``ELONGATED_OBJECTS``: handle-pull's ``handleRight``, 5 cm along its 14 cm grip, where the expert
+grasps), whose true object is the axis of that geom (the grip bar; the site column prints the hit
+share against ``obs[4:7]`` beside it). Split by phase: "approach" = hand farther than 10 cm from
 the object, "contact" = within 10 cm (grasped / pushed objects, where the target is usually the
 grasp-point fallback). The default seeds (100+) differ from those the defaults were tuned on (0-2).
 """
@@ -51,6 +54,24 @@ from benchmarks.harness.profiles import TABLE_III_METAWORLD_TASKS  # noqa: E402 
 TABLE_III_TASKS = ",".join(TABLE_III_METAWORLD_TASKS)
 HIT_RADIUS = 0.03
 CONTACT_DISTANCE = 0.10
+# task -> the mesh of the object's geom whose long axis is the true object (module docstring).
+ELONGATED_OBJECTS = {"handle-pull-v3": "handle_press_grip"}
+
+
+def object_segment(env, task: str) -> tuple[np.ndarray, np.ndarray]:
+    """(start, end) of the true object: the long axis of ``ELONGATED_OBJECTS[task]``'s geom (its
+    bounding box's longest half size either side of its centre), else ``obs[4:7]`` twice."""
+    import mujoco
+
+    if task not in ELONGATED_OBJECTS:
+        position = env.object_position()
+        return position, position
+    model, data = env.model, env.simulator.data
+    mesh = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MESH, ELONGATED_OBJECTS[task])
+    geom = int(np.flatnonzero((model.geom_dataid == mesh) & (model.geom_type == mujoco.mjtGeom.mjGEOM_MESH))[0])
+    longest = int(np.argmax(model.geom_size[geom]))
+    half = model.geom_size[geom][longest] * data.geom_xmat[geom].reshape(3, 3)[:, longest]
+    return data.geom_xpos[geom] - half, data.geom_xpos[geom] + half
 
 
 def median_ms(fn, repeats: int, warmup: int = 5) -> float:
@@ -73,7 +94,8 @@ def synthetic_cloud(rng: np.random.Generator, num_points: int = 512) -> tuple[np
 
 
 def collect_episodes(tasks: list[str], seeds: list[int], every: int, max_steps: int):
-    """(cloud, agent_pos, robot mask, object) frames of scripted episodes, per task."""
+    """(cloud, agent_pos, robot mask, object, (start, end) of the true object) frames of scripted
+    episodes, per task."""
     from lerobot.sim.integrations.metaworld import TASK_POLICY_MAPPING
 
     from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnv
@@ -91,6 +113,7 @@ def collect_episodes(tasks: list[str], seeds: list[int], every: int, max_steps: 
                     frames[task].append((
                         observation["pointcloud"][:, :3].copy(), observation["agent_pos"].copy(),
                         observation["pointcloud_robot_mask"].copy(), env.object_position(),
+                        object_segment(env, task),
                     ))
                 observation, _, terminated, truncated, _ = env.step(expert.get_action(raw))
                 if terminated or truncated:
@@ -115,12 +138,15 @@ def selection_accuracy(frames, params: GeometryParams, rule: str = "new") -> dic
     table = {}
     for task, task_frames in frames.items():
         hits = {"approach": [], "contact": []}
+        site_hits = {"approach": [], "contact": []}
         point_hits = []
-        for cloud, agent, mask, obj in task_frames:
+        for cloud, agent, mask, obj, (start, end) in task_frames:
             features = features_of(cloud, agent, mask, params, rule)
             phase = "contact" if np.linalg.norm(agent[:3] - obj) <= CONTACT_DISTANCE else "approach"
-            hit = np.linalg.norm(features.vector[:3] - obj) < HIT_RADIUS
+            target = features.vector[:3].astype(np.float64)
+            hit = geometry.segment_distance(target[None], start, end)[0] < HIT_RADIUS
             hits[phase].append(hit)
+            site_hits[phase].append(np.linalg.norm(target - obj) < HIT_RADIUS)
             if features.fallback:
                 point_hits.append(hit)
         everything = hits["approach"] + hits["contact"]
@@ -129,6 +155,7 @@ def selection_accuracy(frames, params: GeometryParams, rule: str = "new") -> dic
             "approach": float(np.mean(hits["approach"])) if hits["approach"] else float("nan"),
             "contact": float(np.mean(hits["contact"])) if hits["contact"] else float("nan"),
             "n_approach": len(hits["approach"]),
+            "site_approach": float(np.mean(site_hits["approach"])) if site_hits["approach"] else float("nan"),
             "point": len(point_hits) / len(everything),
             "point_hit": float(np.mean(point_hits)) if point_hits else float("nan"),
             "frames": len(everything),
@@ -233,7 +260,7 @@ def main() -> None:
         started = time.perf_counter()
         frames = collect_episodes(args.tasks.split(","), [int(s) for s in args.seeds.split(",")], args.every, args.max_steps)
         print(f"collected {sum(len(v) for v in frames.values())} frames in {time.perf_counter() - started:.0f} s")
-        cloud, agent, _, _ = next(iter(frames.values()))[0]
+        cloud, agent, _, _, _ = next(iter(frames.values()))[0]
         ee = agent[:3]
         cloud_source = "first frame of " + next(iter(frames))
     else:
@@ -251,7 +278,7 @@ def main() -> None:
     sample = [frame for task_frames in frames.values() for frame in task_frames[::5]]
     cost = {"old": [], "new": []}
     for _ in range(3):
-        for cloud_f, agent_f, mask_f, _ in sample:
+        for cloud_f, agent_f, mask_f, _, _ in sample:
             for rule in ("old", "new"):
                 start = time.perf_counter()
                 features_of(cloud_f, agent_f, mask_f, params, rule)
@@ -263,16 +290,17 @@ def main() -> None:
     tables = {rule: selection_accuracy(frames, params, rule) for rule in ("old", "new")}
     print(f"\nTarget selection: share of frames with c_target within {100 * HIT_RADIUS:.0f} cm of the true object;"
           f" approach = hand > {100 * CONTACT_DISTANCE:.0f} cm from it, contact = within;"
-          " point = share of frames whose target is a point (held / fallback), hit = hits among those")
+          " point = share of frames whose target is a point (held / fallback), hit = hits among those;"
+          " site = approach hits against obs[4:7] where the true object is a geom axis (ELONGATED_OBJECTS)")
     print(f"{'':20s} {'':6s} | {'old rule':^27s} | {'new rule (robot mask, gripper, planes, parts)':^45s}")
     print(f"{'task':20s} {'frames':>6s} | {'approach':>8s} {'contact':>8s} {'all':>6s} | {'approach':>8s} {'(n)':>5s}"
-          f" {'contact':>8s} {'all':>6s} {'point':>6s} {'hit':>6s}")
+          f" {'contact':>8s} {'all':>6s} {'point':>6s} {'hit':>6s} {'site':>6s}")
     for task, new in tables["new"].items():
         old = tables["old"][task]
         print(
             f"{task:20s} {new['frames']:6d} | {old['approach']:8.2f} {old['contact']:8.2f} {old['all']:6.2f} |"
             f" {new['approach']:8.2f} {new['n_approach']:5d} {new['contact']:8.2f} {new['all']:6.2f}"
-            f" {new['point']:6.2f} {new['point_hit']:6.2f}"
+            f" {new['point']:6.2f} {new['point_hit']:6.2f} {new['site_approach']:6.2f}"
         )
     for key in ("approach", "contact", "all"):
         means = {rule: np.nanmean([row[key] for row in tables[rule].values()]) for rule in tables}
