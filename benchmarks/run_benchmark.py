@@ -131,7 +131,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.list:
         for p in PROFILES.values():
-            print(f"{p.name}: {p.label}\n  tasks={list(p.tasks)}\n  methods={list(p.methods)} seeds={list(p.train_seeds)}")
+            print(f"{p.name}: {p.label}\n  tasks={list(p.tasks)}\n  methods={list(p.methods)} seeds={list(p.train_seeds)}"
+                  + (f"\n  evaluated with env {p.eval_env_kwargs}" if p.eval_env_kwargs else ""))
         for m in METHODS.values():
             print(f"method {m.key}: {m.label} ({m.config_file}" + (f", evaluates {m.trained_as}'s checkpoints "
                   f"with {m.eval_overrides}" if m.trained_as else "") + ")")

@@ -942,3 +942,142 @@ def test_candidate_spread_reads_what_best_of_n_had_to_choose_from(tmp_path):
     assert out["spread_cm_median"] == pytest.approx(1.0, abs=1e-5)  # median of 2 cm and 0 cm
     assert out["mixed_verdicts"] == 0.5 and out["all_colliding"] == 0.5
     assert candidate_spread([single]) is None and candidate_spread([]) is None
+
+
+def _crafted_dataset(tmp_path: Path, task: str, frames: int, goal: bool = False):
+    from benchmarks.harness.runner import DatasetInfo
+
+    meta = {"num_points": 512, "sigma_s": 0.002, "tasks": {task: {"kept_seeds": [0, 3]}},
+            "seeds": {"candidate_seed_range": [0, 50]}, "env": {"camera_names": "corner2", **({"goal_observable": True} if goal else {})}}
+    return DatasetInfo(task, f"{task}-x", tmp_path / task, f"local/{task}", meta, {"total_frames": frames, "total_episodes": 10})
+
+
+def test_table4_v2_reuses_table3_v2s_runs_and_evaluates_them_with_the_obstacle(tmp_path, monkeypatch):
+    """``table4_v2`` (issue 45): GeoDiff's and DP3-style's runs are planned with table3_v2's command and
+    key (so ``--reuse-runs`` links them); only the epsilon recipe trains. Every evaluation carries the
+    task's obstacle (post / bar) in its env, key and file name, apart from table3_v2's plain ones on the
+    same run; the variant guiding a lone candidate is skipped while the model cannot."""
+    from benchmarks.harness.methods import METHODS, OBSTACLE_METHODS, get_methods, trained_methods
+    from benchmarks.harness.profiles import PROFILES, Profile
+    from benchmarks.harness.runner import plan_evals, plan_train_run, unsupported_guidance
+    from benchmarks.harness.suites import env_config
+
+    v3, v4 = PROFILES["table3_v2"], PROFILES["table4_v2"]
+    assert v4.methods == OBSTACLE_METHODS and v4.tasks == ("pick-place-v3", "shelf-place-v3")
+    assert [m.key for m in trained_methods(get_methods(v4.methods))] == ["geodiff", "dp3", "geodiff_epsilon"]
+    assert all(v4.seeds_for(t, m) == (0,) for t in v4.tasks for m in v4.methods)
+    assert (v4.eval_episodes, v4.demo_episodes, v4.eval_seed) == (25, 0, v3.eval_seed)
+    assert v4.obstacles == {"pick-place-v3": "post", "shelf-place-v3": "bar"} and v3.obstacles == {}
+    datasets = {"pick-place-v3": _crafted_dataset(tmp_path, "pick-place-v3", 518, goal=True),
+                "shelf-place-v3": _crafted_dataset(tmp_path, "shelf-place-v3", 893)}
+    for task, dataset in datasets.items():
+        for key in ("geodiff", "dp3"):
+            a, b = (plan_train_run(p, METHODS[key], dataset, 0, tmp_path) for p in (v3, v4))
+            assert (a.key, a.command, a.run_dir) == (b.key, b.command, b.run_dir), (task, key)
+        epsilon = plan_train_run(v4, METHODS["geodiff_epsilon"], dataset, 0, tmp_path)
+        assert "--policy.prediction_type=epsilon" in epsilon.command
+        assert epsilon.key != plan_train_run(v4, METHODS["geodiff"], dataset, 0, tmp_path).key
+
+        run = plan_train_run(v4, METHODS["geodiff"], dataset, 0, tmp_path)
+        record = {"checkpoints": [run.steps], "steps": run.steps}
+        plain = plan_evals(v3, METHODS["geodiff"], run, record, dataset)
+        kind = v4.obstacles[task]
+        for key in ("geodiff", "geodiff_guided_final", "wo_physics_selection", "dp3"):
+            items = plan_evals(v4, METHODS[key], run, record, dataset)
+            assert [(i.split, i.seeds) for i in items] == [("heldout", list(range(100_000, 100_025)))]
+            assert items[0].env_kwargs == {**plain[0].env_kwargs, "obstacle": kind}
+            assert items[0].out.name == f"heldout-step{run.steps}-obstacle-{kind}.json"
+            # the spread column: every variant that selects records its first episode's candidates
+            assert items[0].record_selection == (key in ("geodiff", "geodiff_guided_final"))
+        obstacle = plan_evals(v4, METHODS["geodiff"], run, record, dataset)[0]
+        assert env_config(obstacle.env_type, obstacle.env_kwargs).obstacle == kind  # evaluate_job's --env.obstacle
+        assert obstacle.key != plain[0].key and obstacle.out.parent == plain[0].out.parent != obstacle.out
+        assert "obstacle" not in plain[0].env_kwargs and plain[0].out.name == f"heldout-step{run.steps}.json"
+    assert "goal_observable" in plan_evals(v4, METHODS["dp3"], run, record, datasets["pick-place-v3"])[0].env_kwargs
+
+    with pytest.raises(ValueError, match="fix"):
+        Profile(name="x", label="x", tasks=("pick-place-v3",), steps=1, eval_env_kwargs={"pick-place-v3": {"task": "reach-v3"}})
+    guided_alone = get_methods(["guided_final_wo_selection"])
+    assert guided_alone[0].guides_without_selection and not any(
+        m.guides_without_selection for m in get_methods([k for k in OBSTACLE_METHODS if k != "guided_final_wo_selection"]))
+    import lerobot_geodiff.modeling_geodiff as modeling
+
+    monkeypatch.delattr(modeling, "GUIDES_WITHOUT_SELECTION", raising=False)
+    assert "guided_final_wo_selection not evaluated" in unsupported_guidance(guided_alone)
+    assert unsupported_guidance(get_methods(["geodiff_guided_final", "wo_physics_selection"])) is None
+    monkeypatch.setattr(modeling, "GUIDES_WITHOUT_SELECTION", True, raising=False)
+    assert unsupported_guidance(guided_alone) is None
+
+
+def test_report_renders_the_obstacle_columns_with_wilson_intervals(tmp_path):
+    """Crafted table4_v2 records: per task and pooled, success, CR % obstacle, the robot's other
+    contacts (an episode that touched only the obstacle is not one) and the carried object's, with
+    Wilson intervals, beside the candidates' spread; the plain Table IV section is left out, and a
+    profile without an obstacle renders none of it."""
+    from benchmarks.harness.methods import get_methods
+    from benchmarks.harness.profiles import PROFILES
+    from benchmarks.harness.report import build_results, obstacle_columns, render_markdown
+    from benchmarks.harness.runner import Invocation, plan_evals, plan_train_run
+
+    profile = PROFILES["table4_v2"].replace(methods=("geodiff_guided_final", "geodiff", "wo_physics_selection"))
+    methods = get_methods(profile.methods)
+    datasets = {"pick-place-v3": _crafted_dataset(tmp_path, "pick-place-v3", 518),
+                "shelf-place-v3": _crafted_dataset(tmp_path, "shelf-place-v3", 893)}
+
+    def episodes(task: str, variant: str) -> list[dict]:
+        # pick-place: 10 of 25 succeed; 8 touch the obstacle (the robot: 5 of them only it, 3 the
+        # table fixture too); 2 more a robot contact elsewhere; 1 carried object against the obstacle.
+        out = []
+        for i in range(25):
+            robot = {"right_hand>geodiff_obstacle": 4} if i < 8 else {}
+            if 5 <= i < 8 or 8 <= i < 10:
+                robot["rightpad>table"] = 2
+            carried = {"objGeom>geodiff_obstacle": 1} if i == 24 else {}
+            touched = {**({"right_hand>geodiff_obstacle": 4} if i < 8 else {}), **carried}
+            if task == "shelf-place-v3":  # everything touches the bar; none succeeds
+                robot, touched = {"right_hand>geodiff_obstacle": 1}, {"right_hand>geodiff_obstacle": 1}
+            out.append({"success": task == "pick-place-v3" and i < 10, "collided": False, "chunks_checked": 1,
+                        "steps": 500, "decision_ms": [100.0], "step_ms": 20.0,
+                        "contact_collided": bool(robot), "contact_bodies": robot,
+                        "object_contact_collided": bool(carried), "object_contact_bodies": carried,
+                        "obstacle_contact_collided": bool(touched), "obstacle_contact_bodies": touched})
+        return out
+
+    records, items = {}, []
+    for task, dataset in datasets.items():
+        run = plan_train_run(profile, methods[1], dataset, 0, tmp_path)
+        record = {"checkpoints": [run.steps], "steps": run.steps, "key": run.key}
+        records[("geodiff", task, 0)] = (run, record)
+        for method in methods:
+            for item in plan_evals(profile, method, run, record, dataset):
+                eps = episodes(task, method.key)
+                item.out.parent.mkdir(parents=True, exist_ok=True)
+                item.out.write_text(json.dumps({"key": item.key, "item": {"seeds": item.seeds, "env_kwargs": item.env_kwargs},
+                                                "episodes": eps, "summary": summarize(eps)}))
+                if item.record_selection:  # two decisions of 5 candidates, 2 cm and 0 cm apart
+                    positions = np.zeros((2, 5, 4, 3), np.float32)
+                    positions[0, 1, -1, 0], positions[0, 2, -1, 0] = 0.02, -0.02
+                    np.savez(item.selection_path, positions=positions, collides=np.zeros((2, 5), bool))
+                items.append(item)
+    res = build_results(profile, tmp_path, methods, datasets, records, items, Invocation())
+    cols = res["results"]["geodiff"]["pick-place-v3"]["obstacle"]
+    assert {k: (v["count"], v["n"]) for k, v in cols.items()} == {
+        "success": (10, 25), "obstacle": (9, 25), "robot_other": (5, 25), "object_other": (0, 25), "any_contact": (11, 25)}
+    assert cols["obstacle"]["ci95"] == pytest.approx(list(wilson_interval(9, 25)))
+    pooled = res["obstacle_pooled"]["wo_physics_selection"]
+    assert (pooled["success"]["count"], pooled["success"]["n"], pooled["obstacle"]["count"]) == (10, 50, 34)
+    md = render_markdown(res)
+    assert "## On layouts with an obstacle no demo had (Table IV v2 layout)" in md and "CR % obstacle" in md
+    assert "pick-place: `--env.obstacle=post`, shelf-place: `--env.obstacle=bar`" in md
+    lo, hi = (round(100 * x) for x in wilson_interval(9, 25))
+    row = next(line for line in md.splitlines() if line.startswith("| pick-place (post) | GeoDiff + guidance, last step too |"))
+    assert "| 25 | 40 [" in row and f"| 36 [{lo}-{hi}] | 20 [" in row and "| 0 [0-13] |" in row and "| 1.00 / " in row
+    alone = next(line for line in md.splitlines() if line.startswith("|  | w/o physics selection |"))
+    assert "| - | - |" in alone  # one candidate: no spread
+    assert next(line for line in md.splitlines() if line.startswith("| all, pooled |")).startswith(
+        "| all, pooled | GeoDiff + guidance, last step too | 50 | 20 [")
+    assert "right_hand>geodiff_obstacle" in md and "Table IV layout)" not in md
+
+    res["profile"]["eval_env_kwargs"] = {}
+    assert "Table IV v2 layout" not in render_markdown(res) and "Table IV layout)" in render_markdown(res)
+    assert obstacle_columns([{"success": True, "obstacle_contact_collided": None}]) is None

@@ -9,56 +9,63 @@ steps and a 10-step DDIM sampler at inference, the dataset, the optimiser preset
 clouds, the goal position given on the tasks of ``HIDDEN_GOAL_TASKS``). They differ only in what
 they condition on and in the GeoDiff switches:
 
-=====================  ==========================================================================
-key                    definition
-=====================  ==========================================================================
-geodiff                GeoDiff: state + DP3-style cloud encoder + geometric (cluster) features +
-                       task label; N = 5 candidates with physics-aware selection (eqs. 6-11);
-                       physics loss (eqs. 12-17).
-dp                     LeRobot's built-in ``diffusion`` policy on the env's 84x84 RGB image
-                       (``observation.image``, random 76x76 crop in training, centre crop at
-                       eval; ResNet-18 from scratch with GroupNorm, no download) + state.
-dp3                    DP3-style: the geodiff policy with use_clusters=false,
-                       use_physics_selection=false, use_physics_loss=false, use_task_label=false,
-                       num_candidates=1: point cloud + state, same U-Net, N = 1, L = L_recon.
-proprio_only           Fig. 5 "Proprio-only": use_pointcloud=false (hence no clusters, no physics
-                       selection or loss, which need the cloud): state + task label.
-wo_cluster             Fig. 5 "w/o Cluster": use_clusters=false (the cloud embedding stays;
-                       selection and loss still derive their target and SDF from the cloud).
-wo_physics_selection   Table IV "w/o" physics-aware evaluation: GeoDiff's own checkpoints
-                       evaluated with use_physics_selection=false (one candidate). The switch does
-                       not enter training (``GeodiffModel.compute_loss``), so this equals training
-                       with it off, and isolates the selection on identical weights.
-wo_physics_loss        "w/o physics loss": use_physics_loss=false (L = L_recon), selection kept.
-geodiff_guided         Beyond the paper: GeoDiff's own checkpoints evaluated with
-                       guidance_scale=GUIDANCE_SCALE (collision + goal gradient on the predicted
-                       clean trajectory at every DDIM step, then the same best-of-N selection).
-geodiff_guided_final   geodiff_guided with the last DDIM step guided too (guidance_final_step): a
-                       clean-sample model that maps every x_t to about one x0 undoes the earlier
-                       steps' shifts, so only the last one can move what is executed.
-geodiff_sampler_ddim4  geodiff's checkpoints sampled with 4 (5) DDIM steps instead of 10 (issue
-geodiff_sampler_ddim5  42's decision-time target; evaluated beside geodiff on the same weights).
-geodiff_epsilon        The recipe predicting the noise (epsilon) instead of the clean sample
-                       (``--profile spread``): do its N candidates differ again?
-epsilon_wo_selection   geodiff_epsilon's checkpoints with use_physics_selection=false (one candidate).
-epsilon_margin2        geodiff_epsilon's checkpoints selecting at collision_margin=SELECTION_MARGIN
-                       (2 cm, which catches 92 % of shelf-place's first contacts, docs/benchmarks.md);
-                       the evaluator's model-based verdict keeps the default margin.
-geodiff_goal_blind     GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
-dp3_goal_blind         the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
-geodiff_prerecipe      GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
-                       epsilon prediction, a 32-64-128 encoder on the latest cloud; the profiles'
-                       warm-up): the recipe study's baseline, which its levers
-                       (``RECIPE_LEVERS``) change one at a time.
-geodiff_eq16           The recipe with L_goal as eq. 16 prints it, ||p_T - g||^2
-                       (``recipe_study/geodiff_eq16.json``); geodiff charges it only beyond the demo
-                       chunk's own end distance (``goal_loss_reference="demo"``).
-geodiff_depth          GeoDiff trained on the same demos recorded as raw depth frames + calibration
-                       (``--geometry_obs=depth``: no cloud in the data; the preprocessor builds it,
-                       issue 13) and evaluated on the env's depth frames (``geometry_obs=both``:
-                       the policy's depth step replaces the env cloud, which only the evaluator's
-                       collision metric reads). Same config as geodiff.
-=====================  ==========================================================================
+==========================  ==========================================================================
+key                         definition
+==========================  ==========================================================================
+geodiff                     GeoDiff: state + DP3-style cloud encoder + geometric (cluster) features +
+                            task label; N = 5 candidates with physics-aware selection (eqs. 6-11);
+                            physics loss (eqs. 12-17).
+dp                          LeRobot's built-in ``diffusion`` policy on the env's 84x84 RGB image
+                            (``observation.image``, random 76x76 crop in training, centre crop at
+                            eval; ResNet-18 from scratch with GroupNorm, no download) + state.
+dp3                         DP3-style: the geodiff policy with use_clusters=false,
+                            use_physics_selection=false, use_physics_loss=false, use_task_label=false,
+                            num_candidates=1: point cloud + state, same U-Net, N = 1, L = L_recon.
+proprio_only                Fig. 5 "Proprio-only": use_pointcloud=false (hence no clusters, no physics
+                            selection or loss, which need the cloud): state + task label.
+wo_cluster                  Fig. 5 "w/o Cluster": use_clusters=false (the cloud embedding stays;
+                            selection and loss still derive their target and SDF from the cloud).
+wo_physics_selection        Table IV "w/o" physics-aware evaluation: GeoDiff's own checkpoints
+                            evaluated with use_physics_selection=false (one candidate). The switch does
+                            not enter training (``GeodiffModel.compute_loss``), so this equals training
+                            with it off, and isolates the selection on identical weights.
+wo_physics_loss             "w/o physics loss": use_physics_loss=false (L = L_recon), selection kept.
+geodiff_guided              Beyond the paper: GeoDiff's own checkpoints evaluated with
+                            guidance_scale=GUIDANCE_SCALE (collision + goal gradient on the predicted
+                            clean trajectory at every DDIM step, then the same best-of-N selection).
+geodiff_guided_final        geodiff_guided with the last DDIM step guided too (guidance_final_step): a
+                            clean-sample model that maps every x_t to about one x0 undoes the earlier
+                            steps' shifts, so only the last one can move what is executed.
+guided_final_wo_selection   geodiff_guided_final without physics-aware selection (one candidate, guided at
+                            every DDIM step, the last included): Table IV v2's "without selection" (issue 45).
+                            Today's GeodiffModel guides only inside the selection (a lone candidate is
+                            sampled without a scene), so it would evaluate as wo_physics_selection: the runner
+                            skips it (and says so) until lerobot_geodiff.modeling_geodiff says
+                            GUIDES_WITHOUT_SELECTION.
+geodiff_sampler_ddim4       geodiff's checkpoints sampled with 4 (5) DDIM steps instead of 10 (issue
+geodiff_sampler_ddim5       42's decision-time target; evaluated beside geodiff on the same weights).
+geodiff_epsilon             The recipe predicting the noise (epsilon) instead of the clean sample
+                            (``--profile spread``): do its N candidates differ again? (Table IV v2: the
+                            GeoDiff whose candidates spread, with selection and without guidance.)
+epsilon_wo_selection        geodiff_epsilon's checkpoints with use_physics_selection=false (one candidate).
+epsilon_margin2             geodiff_epsilon's checkpoints selecting at collision_margin=SELECTION_MARGIN
+                            (2 cm, which catches 92 % of shelf-place's first contacts, docs/benchmarks.md);
+                            the evaluator's model-based verdict keeps the default margin.
+geodiff_goal_blind          GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
+dp3_goal_blind              the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
+geodiff_prerecipe           GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
+                            epsilon prediction, a 32-64-128 encoder on the latest cloud; the profiles'
+                            warm-up): the recipe study's baseline, which its levers
+                            (``RECIPE_LEVERS``) change one at a time.
+geodiff_eq16                The recipe with L_goal as eq. 16 prints it, ||p_T - g||^2
+                            (``recipe_study/geodiff_eq16.json``); geodiff charges it only beyond the demo
+                            chunk's own end distance (``goal_loss_reference="demo"``).
+geodiff_depth               GeoDiff trained on the same demos recorded as raw depth frames + calibration
+                            (``--geometry_obs=depth``: no cloud in the data; the preprocessor builds it,
+                            issue 13) and evaluated on the env's depth frames (``geometry_obs=both``:
+                            the policy's depth step replaces the env cloud, which only the evaluator's
+                            collision metric reads). Same config as geodiff.
+==========================  ==========================================================================
 """
 
 from __future__ import annotations
@@ -138,6 +145,13 @@ class Method:
         """Which recording of ``task``'s demos it trains on: ``geometry_obs``, plus ``-goal`` when it
         reads the goal position there (``runner.split_recording``)."""
         return self.geometry_obs + ("-goal" if self.goal_given(task) else "")
+
+    @property
+    def guides_without_selection(self) -> bool:
+        """It asks for sampling-time guidance on a policy that samples one candidate (selection off)."""
+        policy = {**self.config()["policy"], **self.train_overrides, **self.eval_overrides}
+        selects = policy.get("use_physics_selection", True) and policy.get("num_candidates", 5) > 1
+        return policy.get("guidance_scale", 0.0) > 0 and not selects
 
     @property
     def config_path(self) -> Path:
@@ -231,6 +245,15 @@ METHODS: dict[str, Method] = {
             eval_overrides={"guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True},
             goal_observable="hidden",
         ),
+        # Table IV v2 (issue 45): guidance without selection (runner.unsupported_guidance).
+        Method(
+            "guided_final_wo_selection",
+            "GeoDiff + guidance (last step too), w/o physics selection",
+            "geodiff.json",
+            trained_as="geodiff",
+            eval_overrides={"use_physics_selection": False, "guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True},
+            goal_observable="hidden",
+        ),
         # Issue 42: the decision-time target (<= 60 ms at N = 5 on one thread) needs fewer DDIM steps;
         # the default changes only if these match geodiff's success on the same weights.
         *(Method(f"geodiff_sampler_ddim{k}", f"GeoDiff, DDIM {k} steps", "geodiff.json", trained_as="geodiff",
@@ -252,6 +275,10 @@ MAIN_METHODS = ("dp", "dp3", "geodiff")
 ABLATION_METHODS = ("geodiff", "proprio_only", "wo_cluster", "wo_physics_selection", "wo_physics_loss", "dp3")
 # Table IV: the physics half of the method, on and off (and the guidance beyond the paper).
 PHYSICS_METHODS = ("geodiff", "wo_physics_selection", "wo_physics_loss", "geodiff_guided", "geodiff_guided_final")
+# Table IV v2 (issue 45, --profile table4_v2): selection x guidance on the same weights, DP3-style, and
+# the epsilon recipe whose candidates spread, on layouts with an obstacle.
+OBSTACLE_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodiff", "wo_physics_selection", "dp3",
+                    "geodiff_epsilon")
 
 
 def get_methods(keys) -> list[Method]:

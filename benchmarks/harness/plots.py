@@ -134,7 +134,7 @@ def plot_quality(res: dict[str, Any], path: Path) -> None:
     if methods:
         _bars(axes[0], res, tasks, methods, "smoothness", None, "S(tau), eq. 8 (executed chunks)", scale=1.0)
         for j, task in enumerate(tasks):
-            expert = res["datasets"].get(task, {}).get("expert_chunk_smoothness", {}).get("smoothness")
+            expert = (res["datasets"].get(task, {}).get("expert_chunk_smoothness") or {}).get("smoothness")
             if expert is not None:
                 axes[0].hlines(expert, j - 0.45, j + 0.45, colors="k", linestyles=":",
                                label="expert demos" if j == 0 else None)
@@ -220,12 +220,9 @@ def _draw_decision(ax, data: dict[str, np.ndarray], k: int, field: dict[str, Any
 
 
 def plot_candidates(res: dict[str, Any], items: list, path: Path) -> None:
-    source = None
-    for item in items:
-        npz = item.selection_path
-        if item.record_selection and npz.is_file():
-            source = (item, npz)
-            break
+    # GeoDiff's own evaluation where there is one (a profile may record other variants' candidates too).
+    recorded = [(item, item.selection_path) for item in items if item.record_selection and item.selection_path.is_file()]
+    source = next((r for r in recorded if r[0].variant == "geodiff"), recorded[0] if recorded else None)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
     if source is None:
         for ax in axes:

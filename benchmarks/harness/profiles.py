@@ -15,6 +15,8 @@
 ``table3`` / ``table4``  the paper's Table III Meta-World tasks / Table IV's physics variants at CPU scale.
 ``recipe`` issue 25's recipe study (levers screened on pick-place, the recipe on three tasks).
 ``spread`` issue 26's screen of candidate spread: the recipe with epsilon prediction on pick-place.
+``table3_v2`` issue 43's Table III under the recipe at 300 epochs (ten tasks, seeds 0 / 1).
+``table4_v2`` issue 45's Table IV on layouts with an obstacle (``eval_env_kwargs``), table3_v2's runs.
 ``adroit`` GeoDiff vs DP3-style on Adroit door, hammer and pen with the recipe (issue 27).
 ``paper``  the paper's settings for a GPU machine: the ten Meta-World and three Adroit tasks of
            Table III, 10 demos (best 10 of 50), 1000 epochs at batch 128, the 512-1024-2048
@@ -54,6 +56,10 @@ TABLE_III_METAWORLD_TASKS = (
 TABLE_III_ADROIT_TASKS = ("adroit-door", "adroit-hammer", "adroit-pen")
 TABLE_III_TASKS = TABLE_III_METAWORLD_TASKS + TABLE_III_ADROIT_TASKS
 ALL_METHODS = ("geodiff", "dp", "dp3", "proprio_only", "wo_cluster", "wo_physics_selection", "wo_physics_loss")
+# Env fields the dataset (task, cloud size, camera, goal recording) or the method (pixels, depth) fix:
+# not for ``Profile.eval_env_kwargs``.
+DATASET_ENV_FIELDS = frozenset({"task", "num_points", "use_pixels", "episode_length", "goal_observable", "geometry_obs",
+                                "camera_names", "depth_height", "depth_width", "image_height", "image_width"})
 
 
 @dataclass(frozen=True)
@@ -103,6 +109,15 @@ class Profile:
             gripper demos were recorded under: its dataset names stay (its records render), and
             recording new demos under them is refused. None: today's (``-t<version>`` in the names
             from version 2).
+        eval_env_kwargs: task -> env fields every evaluation on that task adds to the dataset's
+            (``lerobot-eval --env.<field>=...``), e.g. ``{"pick-place-v3": {"obstacle": "post"}}``
+            (``metaworld_pc``'s obstacle, issue 45). Training never sees them. They are in the
+            evaluation's key (``env``) and file name (``runner.eval_tag``), so such evaluations
+            never share a record with the plain ones, even in one output; a task not named is
+            evaluated as recorded.
+        record_selection: methods whose final held-out evaluation also records its first episode's
+            candidates (the candidate-spread column), beyond ``Method.records_selection``; part of
+            those evaluations' keys.
     """
 
     name: str
@@ -140,6 +155,8 @@ class Profile:
     sizing: str = ""
     obstacle_model: int | None = None
     target_rule: int | None = None
+    eval_env_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    record_selection: tuple[str, ...] = ()
 
     def __post_init__(self):
         if (self.steps is None) == (self.epochs is None):
@@ -154,6 +171,20 @@ class Profile:
             raise ValueError(f"profile {self.name}: checkpoints must be >= 1")
         if self.eval_jobs < 1 or self.train_jobs < 1:
             raise ValueError(f"profile {self.name}: eval_jobs and train_jobs must be >= 1")
+        for task, kwargs in self.eval_env_kwargs.items():
+            fixed = sorted(set(kwargs) & DATASET_ENV_FIELDS)
+            if fixed:
+                raise ValueError(f"profile {self.name}: eval_env_kwargs[{task!r}] sets {fixed}, which the dataset "
+                                 "and the method fix")
+
+    def eval_env(self, task: str) -> dict[str, Any]:
+        """The env fields ``task``'s evaluations add (``eval_env_kwargs``; {} for none)."""
+        return dict(self.eval_env_kwargs.get(task, {}))
+
+    @property
+    def obstacles(self) -> dict[str, str]:
+        """task -> the obstacle kind its evaluations add (``eval_env_kwargs``' ``obstacle``)."""
+        return {task: kw["obstacle"] for task, kw in self.eval_env_kwargs.items() if kw.get("obstacle")}
 
     def seeds_for(self, task: str, method: str | None = None) -> tuple[int, ...]:
         """Training seeds of ``task``: ``task_seeds[task]`` when given, else ``train_seeds``; for
@@ -804,9 +835,64 @@ TABLE3_V2 = Profile(
     sizing=TABLE3_V2_SIZING,
 )
 
+TABLE4_V2_SIZING = """Sizing of ``table4_v2`` (issue 45: Table IV again, on layouts with an obstacle no demo had).
+
+Evaluation env: ``--env.obstacle=post`` on pick-place and ``--env.obstacle=bar`` on shelf-place
+(``metaworld_pc``'s obstacle, placed per layout on the expert's path: the expert touches it on 100 /
+84 % of 25 held-out layouts, a scripted detour on none, ``benchmarks/bench_obstacle.py``). The two
+Table IV tasks with an obstacle layout of their own (``OBSTACLE_LAYOUTS``; push-wall has none, and
+its wall is already in every demo). Training: ``table3_v2``'s, seed 0 (10 demos, 300 epochs at batch
+64, one checkpoint): GeoDiff and DP3-style plan ``table3_v2``'s keys, so ``--reuse-runs`` links its
+runs (same weights); only the epsilon-prediction GeoDiff trains here (2429 steps on pick-place, ~4190
+on shelf-place's ~893 frames: side by side at ~0.4 s a step, ~28 min, ``SESSION_SIZING``).
+Variants on those weights (``methods.py``): selection + guidance (``geodiff_guided_final``: today's
+default guidance_scale is 0, and only a guided last step moves a clean-sample model's chunk),
+guidance without selection (``guided_final_wo_selection``: skipped until ``GeodiffModel`` guides its
+lone candidate), selection without guidance (``geodiff``), neither (``wo_physics_selection``),
+DP3-style (``dp3``) and ``geodiff_epsilon`` (selection, no guidance; its candidates spread).
+Evaluation: 25 held-out layouts (seeds 100000-100024, ``table3_v2``'s) of <= 500 steps, no demo
+layouts; the first held-out episode of every variant with selection records its candidates (the
+spread column). ~6-10 s an episode, the guided ones ~2.2x a decision (docs/benchmarks.md,
+shelf-place guidance), two jobs in parallel: ~4 min per (variant, task), ~8 for the guided ones,
+~30 min for the 10 that run now; data ~3 min (the demos again, same names and keys).
+Parts, once ``table3_v2``'s pick-place and shelf-place runs (GeoDiff, DP3-style, seed 0) are in
+``results/table3_v2`` (R = ``--output results/table4_v2 --reuse-runs results/table3_v2
+--export-records benchmarks/results/table4_v2/records``; after the first part add
+``--import-records benchmarks/results/table4_v2/records``)::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods geodiff,geodiff_guided_final,wo_physics_selection,dp3 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods geodiff_epsilon --train-jobs 2 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods guided_final_wo_selection --eval-jobs 2  # needs the model change
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --stages report
+"""
+
+# Issue 45 items 2-3: table3_v2's training (same keys), its seed 0 on two tasks, evaluated with an obstacle.
+_TABLE4_V2_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodiff", "wo_physics_selection", "dp3",
+                      "geodiff_epsilon")
+
+TABLE4_V2 = TABLE3_V2.replace(
+    name="table4_v2",
+    label=(
+        "table4_v2 (issue 45: Table IV on layouts with an obstacle no demo had, pick-place with a post and shelf-place "
+        "with a bar; GeoDiff with / without selection and guidance, DP3-style and GeoDiff predicting epsilon; "
+        "table3_v2's training, seed 0 (10 demos, 300 epochs at batch 64); 25 held-out episodes of 500 steps) -- CPU scale"
+    ),
+    tasks=("pick-place-v3", "shelf-place-v3"),
+    methods=_TABLE4_V2_METHODS,
+    train_seeds=(0,),
+    method_tasks={},
+    method_seeds={},
+    eval_episodes=25,
+    demo_episodes=0,
+    convergence_episodes=0,
+    eval_env_kwargs={"pick-place-v3": {"obstacle": "post"}, "shelf-place-v3": {"obstacle": "bar"}},
+    record_selection=("geodiff_guided_final",),
+    sizing=TABLE4_V2_SIZING,
+)
+
 PROFILES: dict[str, Profile] = {
-    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE4_T3, SPREAD, SPREAD_LONG, TABLE3, TABLE3_V2, DEPTH, PAPER,
-                         RECIPE, ADROIT)
+    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE4_T3, SPREAD, SPREAD_LONG, TABLE3, TABLE3_V2, TABLE4_V2,
+                         DEPTH, PAPER, RECIPE, ADROIT)
 }
 
 

@@ -26,6 +26,7 @@ from benchmarks.harness.profiles import Profile
 from benchmarks.harness.provenance import git_info, machine_info
 from benchmarks.harness.suites import SUITES, suite_for_task
 from lerobot_geodiff.dataset_meta import write_json_atomic
+from lerobot_geodiff.envs.metaworld_pc import OBSTACLE_BODY
 from lerobot_geodiff.evaluation import expert_chunk_smoothness, summarize, wilson_interval
 
 PROTOCOL = {
@@ -54,6 +55,11 @@ PROTOCOL = {
     "collision_carried_object": "CR % carried object: an episode counts when, at any simulator substep, the "
     "manipulated object, while a robot geom touches it, touches a fixture other than a reset support (block into "
     "shelf) -- its own column, not a robot contact (ContactMonitor.object_hits).",
+    "collision_obstacle": "CR % obstacle (profiles with eval_env_kwargs' obstacle, metaworld_pc --env.obstacle): an "
+    "episode counts when anything (a robot geom or the manipulated object) touched the added obstacle at any simulator "
+    "substep (evaluation's obstacle_contact_collided); 'other robot contact' = a robot contact of the headline "
+    "criterion with anything but the obstacle, 'carried object, not the obstacle' likewise for the carried object "
+    "(report.obstacle_columns); Wilson 95% intervals; per task and pooled over the tasks.",
     "time_per_decision": "wall ms from the raw observation to the env action (env/policy pre- and postprocessors, "
     "select_action) on steps that sample a new chunk; ms/step averages every step. Machine- and load-dependent.",
     "rollout": "lerobot_geodiff.evaluation.evaluate_checkpoint: lerobot-eval's rollout loop (make_env, make_policy, "
@@ -135,6 +141,43 @@ def candidate_spread(npz_paths: list[Path]) -> dict[str, Any] | None:
             "mixed_verdicts": mixed / n, "all_colliding": all_colliding / n}
 
 
+def _touches_obstacle(pair: str) -> bool:
+    return OBSTACLE_BODY in pair.split(">")
+
+
+def _other_than_obstacle(episode: dict[str, Any], collided_key: str, bodies_key: str) -> bool:
+    """The episode's contact of ``collided_key`` involved something other than the obstacle (a
+    contact without body names cannot be attributed to it, so it counts)."""
+    if not episode.get(collided_key):
+        return False
+    bodies = episode.get(bodies_key) or {}
+    return not bodies or any(not _touches_obstacle(pair) for pair in bodies)
+
+
+def obstacle_columns(episodes: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Success, the obstacle's contact rate and the other contacts of ``episodes`` (held-out, one
+    variant, one task or pooled over tasks), each ``{count, n, rate, ci95}`` (Wilson); None when no
+    episode was evaluated with an obstacle (``obstacle_contact_collided`` None: records without one)."""
+    known = [e for e in episodes if e.get("obstacle_contact_collided") is not None]
+    if not known:
+        return None
+
+    def share(flags: list[bool]) -> dict[str, Any]:
+        k, n = int(sum(flags)), len(flags)
+        return {"count": k, "n": n, "rate": k / n if n else None, "ci95": list(wilson_interval(k, n))}
+
+    robot = [e for e in known if e.get("contact_collided") is not None]
+    carried = [e for e in known if e.get("object_contact_collided") is not None]
+    return {
+        "success": share([bool(e["success"]) for e in known]),
+        "obstacle": share([bool(e["obstacle_contact_collided"]) for e in known]),
+        "robot_other": share([_other_than_obstacle(e, "contact_collided", "contact_bodies") for e in robot]),
+        "object_other": share([_other_than_obstacle(e, "object_contact_collided", "object_contact_bodies") for e in carried]),
+        "any_contact": share([bool(e.get("contact_collided")) or bool(e.get("object_contact_collided"))
+                              or bool(e["obstacle_contact_collided"]) for e in known]),
+    }
+
+
 def build_results(profile: Profile, output: Path, methods: list[Method], datasets: dict, records: dict,
                   items: list, inv) -> dict[str, Any]:
     evals: dict[tuple, dict] = {}
@@ -148,6 +191,7 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
                 selection_npz.setdefault((item.variant, item.task), []).append(npz)
 
     results: dict[str, dict[str, Any]] = {}
+    heldout_by_variant: dict[str, list[dict]] = {}  # held-out episodes on the obstacle tasks, for the pooled row
     for method in methods:
         per_task = {}
         for task in profile.tasks:
@@ -197,6 +241,9 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
                 "convergence": convergence,
                 "candidates": candidate_spread(selection_npz.get((method.key, task), [])),
             }
+            if task in profile.obstacles:  # Table IV v2's columns (issue 45)
+                per_task[task]["obstacle"] = obstacle_columns(heldout_eps)
+                heldout_by_variant.setdefault(method.key, []).extend(heldout_eps)
         results[method.key] = per_task
 
     def overall_of(method_key: str, tasks: list[str]) -> dict[str, Any] | None:
@@ -296,6 +343,8 @@ def build_results(profile: Profile, output: Path, methods: list[Method], dataset
         "overall": overall,
         "overall_by_suite": overall_by_suite,
         "suite_tasks": suite_tasks,
+        # Table IV v2 (profiles with an obstacle): each variant over every obstacle task's episodes.
+        "obstacle_pooled": {key: columns for key, eps in heldout_by_variant.items() if (columns := obstacle_columns(eps))},
         "paper": {"table_ii": paper.TABLE_II, "table_iii": paper.TABLE_III, "table_iv": paper.TABLE_IV,
                   "figures": paper.FIGURE_NOTES},
         "runs": runs,
@@ -403,6 +452,70 @@ def _table_ii(res: dict[str, Any], tasks: list[str], label: dict[str, str]) -> l
                     "tasks.", ""]
 
 
+def _share(col: dict[str, Any] | None) -> str:
+    """``{count, n, rate, ci95}`` -> "40 [22-61]"."""
+    return "-" if not col or col.get("rate") is None else f"{_pct(col['rate'], 0)}{_ci(col['ci95'])}"
+
+
+def _obstacle_table(res: dict[str, Any], tasks: list[str], obstacles: dict[str, str], present: list[str],
+                    label: dict[str, str]) -> list[str]:
+    """Table IV v2 (issue 45): per task with its obstacle and pooled over those tasks, each variant's
+    success, obstacle contacts and other contacts with Wilson intervals, beside the model's verdict and
+    the candidates' spread."""
+    results = res["results"]
+    lines = ["## On layouts with an obstacle no demo had (Table IV v2 layout)", "",
+             "Evaluated with " + ", ".join(f"{_short_task(t)}: `--env.obstacle={k}`" for t, k in obstacles.items())
+             + " (held-out layouts only; training never saw the obstacle).", "",
+             "| Task | Variant | n | held-out SR | CR % obstacle | CR % other robot contact | CR % carried object, not the obstacle "
+             "| CR % model | candidate spread cm (median / p90) | decisions with mixed verdicts % | ms/decision |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for t in [t for t in tasks if t in obstacles]:
+        first = True
+        for m in present:
+            row = results.get(m, {}).get(t) or {}
+            h, o = row.get("heldout"), row.get("obstacle")
+            if not h or not o:
+                continue
+            cand = row.get("candidates") or {}
+            spread = (f"{_num(cand.get('spread_cm_median'))} / {_num(cand.get('spread_cm_p90'))}"
+                      if cand.get("spread_cm_median") is not None else "-")
+            lines.append(
+                f"| {f'{_short_task(t)} ({obstacles[t]})' if first else ''} | {label[m]} | {o['success']['n']} | "
+                f"{_share(o['success'])} | {_share(o['obstacle'])} | {_share(o['robot_other'])} | {_share(o['object_other'])} | "
+                f"{_pct(h.get('collision_rate'), 0)} | {spread} | {_pct(cand.get('mixed_verdicts'), 0)} | "
+                f"{_num(h.get('decision_ms_mean'), 0)} |")
+            first = False
+    pooled = res.get("obstacle_pooled") or {}
+    first = True
+    for m in present:
+        o = pooled.get(m)
+        if not o:
+            continue
+        lines.append(f"| {'all, pooled' if first else ''} | {label[m]} | {o['success']['n']} | {_share(o['success'])} | "
+                     f"{_share(o['obstacle'])} | {_share(o['robot_other'])} | {_share(o['object_other'])} | | | | |")
+        first = False
+    lines += ["", "CR % obstacle = episodes where anything touched the added obstacle; other robot contact = a robot "
+              "contact of the headline criterion with anything else (the shelf, the table's fixtures); carried object, "
+              "not the obstacle = the object in the gripper against another fixture. Wilson 95 % intervals in brackets; "
+              "'all, pooled' pools every obstacle task's episodes. Candidate spread = median (p90) over the first "
+              "held-out episode's decisions of the N candidates' largest distance from their mean path ('-': one "
+              "candidate, no selection).", ""]
+    touched: dict[str, dict[str, int]] = {}
+    for m in present:
+        for t in obstacles:
+            h = results.get(m, {}).get(t, {}).get("heldout") or {}
+            for name, count in (h.get("obstacle_contact_bodies") or {}).items():
+                touched.setdefault(t, {}).setdefault(name, 0)
+                touched[t][name] += count
+    if touched:
+        lines += ["What touched the obstacle (body > obstacle: contact steps, all variants pooled):", ""]
+        for t, counts in touched.items():
+            top = sorted(counts.items(), key=lambda kv: -kv[1])[:6]
+            lines.append(f"- {_short_task(t)}: " + ", ".join(f"{k} ({v})" for k, v in top))
+        lines.append("")
+    return lines
+
+
 def render_markdown(res: dict[str, Any]) -> str:
     prof = res["profile"]
     results = res["results"]
@@ -449,9 +562,14 @@ def render_markdown(res: dict[str, Any]) -> str:
     lines.append("")
     lines += _table_iii_comparison(res, tasks, label)
 
+    # Table IV v2: on layouts with an obstacle no demo had (its own layout, every variant)
+    obstacles = {t: kw["obstacle"] for t, kw in (prof.get("eval_env_kwargs") or {}).items() if kw.get("obstacle")}
+    if obstacles:
+        lines += _obstacle_table(res, tasks, obstacles, present, label)
+
     # Table IV
     physics = [m for m in PHYSICS_METHODS if m in results]
-    if len(physics) > 1:
+    if len(physics) > 1 and not obstacles:
         lines += ["## The physics half: selection, loss and guidance on and off (Table IV layout)", "",
                   "| Task | Method | held-out SR | S | CR % contact | CR % model | verdicts agree % | CR % carried object "
                   "| candidate spread cm | decisions with mixed verdicts % | ms/decision | paper S (w/o / ours) "

@@ -9,8 +9,9 @@ Layout under ``output``::
     runs/<task>/<method>/seed<k>-<train key>/
         train/                lerobot-train --output_dir (checkpoints/<step>/pretrained_model)
         train.log, train.json log and done-marker (exact command, its paths portable: .paths; key, wall/CPU s)
-        eval/<variant>/<split>-step<step>.json           one evaluation (key-checked)
-        eval/<variant>/heldout-step<step>-selection.npz  GeoDiff's recorded candidates (episode 0)
+        eval/<variant>/<split>-step<step>[<env tag>].json  one evaluation (key-checked; the tag names
+                              the profile's evaluation-only env fields, e.g. -obstacle-post: eval_tag)
+        eval/<variant>/heldout-step<step>[<env tag>]-selection.npz  GeoDiff's recorded candidates (episode 0)
     jobs/                     evaluation job specs and logs
     results.json, results.md, plots/*.png, last_invocation.json
 
@@ -19,8 +20,8 @@ the output directory), the method's config file and the dataset's generation sig
 ``train.json`` is written only after lerobot-train succeeded and the final checkpoint exists. A
 run directory without ``train.json`` but with a checkpoint is resumed (``lerobot-train
 --resume=true``), otherwise restarted. An evaluation is identified by the training key, the
-checkpoint step, its seeds, the env settings, sigma_s, the collision criterion and the
-inference-time overrides.
+checkpoint step, its seeds, the env settings (the profile's ``eval_env_kwargs`` included), sigma_s,
+the collision criterion and the inference-time overrides.
 """
 
 from __future__ import annotations
@@ -588,6 +589,30 @@ def criterion_dict(dataset: DatasetInfo) -> dict[str, Any]:
                               kinematics_task=normalize_task_name(dataset.task)).to_dict()
 
 
+def eval_tag(extra_env: dict[str, Any]) -> str:
+    """The file-name tag of evaluations with extra env fields (``Profile.eval_env_kwargs``):
+    ``{"obstacle": "post"}`` -> ``"-obstacle-post"``; "" for none, so plain evaluations keep their names."""
+    def clean(value: Any) -> str:
+        return "".join(c if c.isalnum() or c in "._" else "_" for c in str(cli_value(value)))
+
+    return "".join(f"-{clean(k)}-{clean(v)}" for k, v in sorted(extra_env.items()))
+
+
+def unsupported_guidance(methods: list[Method]) -> str | None:
+    """Why variants that guide a lone candidate (``Method.guides_without_selection``) are not
+    evaluated by this checkout, or None: unless its GeodiffModel does so
+    (``modeling_geodiff.GUIDES_WITHOUT_SELECTION``), it samples one candidate without a scene when
+    selection is off, so the variant would evaluate as w/o selection and keep that record under its
+    key after the model changed."""
+    from lerobot_geodiff import modeling_geodiff
+
+    refused = [m.key for m in methods if m.guides_without_selection]
+    if refused and not getattr(modeling_geodiff, "GUIDES_WITHOUT_SELECTION", False):
+        return (f"{', '.join(refused)} not evaluated: this checkout's GeodiffModel applies guidance only inside "
+                "physics-aware selection (a lone candidate is sampled unguided)")
+    return None
+
+
 def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, dataset: DatasetInfo) -> list[EvalItem]:
     steps = record["checkpoints"]
     final = steps[-1]
@@ -600,6 +625,11 @@ def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, da
     if method.geometry_obs != "cloud":
         # Depth frames for the policy's preprocessor, the env cloud for the evaluator's metric.
         env_kwargs["geometry_obs"] = "both"
+    # The profile's evaluation-only env fields (an obstacle no demo had): in the key (env) and the name.
+    extra_env = profile.eval_env(run.task)
+    env_kwargs.update(extra_env)
+    tag = eval_tag(extra_env)
+    records_selection = method.records_selection or method.key in profile.record_selection
     criterion = criterion_dict(dataset)
     items = []
     plan = [(final, True, "heldout", heldout), (final, True, "demo", demo)]
@@ -608,11 +638,11 @@ def plan_evals(profile: Profile, method: Method, run: TrainRun, record: dict, da
     for step, is_final, split, seeds in plan:
         if not seeds:
             continue
-        out = run.run_dir / "eval" / method.key / f"{split}-step{step}.json"
+        out = run.run_dir / "eval" / method.key / f"{split}-step{step}{tag}.json"
         item = EvalItem(
             variant=method.key, task=run.task, seed=run.seed, step=step, final=is_final, split=split, seeds=seeds,
             checkpoint=run.checkpoint(step), out=out,
-            record_selection=is_final and split == "heldout" and method.records_selection,
+            record_selection=is_final and split == "heldout" and records_selection,
             env_kwargs=env_kwargs, env_type=dataset.env_type, sigma_s=dataset.sigma_s, criterion=criterion, overrides=dict(method.eval_overrides),
         )
         key_payload = {
@@ -800,6 +830,11 @@ def run_benchmark(
                     items += plan_evals(profile, method, run, record, variants[(task, method.recording_for(task))])
         pending = [i for i in items if i.cached() is None]
         inv.eval_cached = len(items) - len(pending)
+        if "eval" in stages and pending:
+            refused = unsupported_guidance([METHODS[k] for k in dict.fromkeys(i.variant for i in pending)])
+            if refused:  # the others run; the report names these as not evaluated
+                log(f"[eval] {refused}")
+                pending = [i for i in pending if not METHODS[i.variant].guides_without_selection]
         if "eval" in stages and pending:
             run_eval_jobs(pending, profile, output, log, executor)
             inv.evaluated = len(pending)
