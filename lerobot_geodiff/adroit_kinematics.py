@@ -68,6 +68,9 @@ prints both). The servos are second-order (the arm accelerates over several step
 gravity), so the first-order model is an approximation. The gains :data:`SERVO_GAINS` are constants, least-squares fits on
 recorded MPPI demos (``bench_adroit_servo.py --fit``), so the model needs no simulator state.
 The rollout is linear in the observed joints and the targets (differentiable, any leading dims).
+GeoDiff scores, guides and penalises this path instead of the commanded one with
+``GeodiffConfig.joint_path="servo"`` (the observed joints from ``observation.state[3:3 + A]``);
+the default stays ``"commanded"``.
 
 Sites: ``S_grasp`` (the palm point that the Adroit rewards and ``agent_pos[:3]`` use; the default,
 eqs. 6-17's "end-effector") and the five fingertips ``S_fftip`` ... ``S_thtip``.

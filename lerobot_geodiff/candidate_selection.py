@@ -11,7 +11,9 @@ The model samples; this module decides what it executes:
   clean trajectory at a DDIM step (``GeodiffConfig.guidance_scale``).
 
 Every function takes the model as its first argument: positions (eq. 3), clearance (eq. 10) and
-the loss units are the model's, shared with the physics loss (eqs. 15-17).
+the loss units are the model's, shared with the physics loss (eqs. 15-17). Joint actions are
+scored on the commanded path or, with ``joint_path="servo"``, on the servo path from
+``Scene.joints`` (``GeodiffModel.future_positions``).
 
 Shapes: B observations, N candidates, H horizon, A action dim, T future steps, P points.
 """
@@ -34,8 +36,10 @@ class Scene:
     """Per-observation physics inputs in metres: target (B, 3), target_valid (B,), ee_position (B, 3),
     cloud points (B, P, 3), their obstacle mask (B, P) (``geometry.obstacle_mask``), the SDF
     point radius, the grasp offset (3,) from the end-effector to the grasp point, the phase goal
-    (B, 3) and whether it is on (B,) (``geometry.phase_goal``), and the collision body
-    ("sawyer_gripper", "grasp_points" or "fk_sites", :meth:`GeodiffModel.body_clearance`)."""
+    (B, 3) and whether it is on (B,) (``geometry.phase_goal``), the collision body
+    ("sawyer_gripper", "grasp_points" or "fk_sites", :meth:`GeodiffModel.body_clearance`) and the
+    observed joints (B, A), raw, that the servo path of joint actions starts from
+    (``joint_path="servo"``; None otherwise)."""
 
     target: Tensor
     target_valid: Tensor
@@ -47,6 +51,7 @@ class Scene:
     goal: Tensor | None = None
     goal_active: Tensor | None = None
     collision_body: str = "sawyer_gripper"
+    joints: Tensor | None = None
 
     def __post_init__(self):
         if self.goal is None:
@@ -69,6 +74,7 @@ class Scene:
             self.target[index], self.target_valid[index], self.ee_position[index],
             self.points[index], self.obstacle_mask[index], self.sdf_radius, self.grasp_offset,
             self.goal[index], self.goal_active[index], self.collision_body,
+            None if self.joints is None else self.joints[index],
         )
 
     def rows(self, rows: Tensor) -> Scene:
@@ -78,7 +84,7 @@ class Scene:
         return Scene(
             self.target.clone(), self.target_valid.clone(), self.ee_position.clone(), self.points.clone(),
             self.obstacle_mask.clone(), self.sdf_radius, self.grasp_offset.clone(), self.goal.clone(),
-            self.goal_active.clone(), self.collision_body,
+            self.goal_active.clone(), self.collision_body, None if self.joints is None else self.joints.clone(),
         )
 
     def repeat_interleave(self, repeats: int) -> Scene:
@@ -131,7 +137,7 @@ def score_candidates(model: GeodiffModel, candidates: Tensor, scene: Scene) -> d
     ``scene.goal_active``; G counts 0 elsewhere), C on :meth:`GeodiffModel.body_clearance` at
     every step."""
     cfg = model.config
-    positions = model.future_positions(candidates, scene.ee_position)  # (B, N, T, 3)
+    positions = model.future_positions(candidates, scene.ee_position, scene.joints)  # (B, N, T, 3)
     grasp = positions + scene.grasp_offset
     clearance = model.body_clearance(candidates, positions, scene)
     result = physics.trajectory_score(
@@ -164,7 +170,7 @@ def guidance_cost(model: GeodiffModel, clean: Tensor, scene: Scene) -> Tensor:
     toward the phase goal, ``scene.goal_active`` rows)."""
     cfg = model.config
     _, goal_unit, col_unit = model.loss_scales()
-    positions = model.future_positions(clean, scene.ee_position)  # (B, T, 3)
+    positions = model.future_positions(clean, scene.ee_position, scene.joints)  # (B, T, 3)
     clearance = model.body_clearance(clean, positions, scene)
     penetration = torch.clamp(clearance - cfg.collision_margin, max=0.0) / col_unit
     cost = cfg.lambda_collision * (penetration**2).sum(dim=-1)

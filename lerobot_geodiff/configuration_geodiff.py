@@ -38,6 +38,10 @@ GEOMETRY_CONFIG_FIELDS = {
 # or the hand and grasp points only.
 COLLISION_BODIES = ("sawyer_gripper", "grasp_points")
 
+# The joint path a joint-space chunk is scored on (``joint_path``): FK of the commanded targets, or of
+# the first-order servo model rolled out from the observed joints (``adroit_kinematics.servo_rollout``).
+JOINT_PATHS = ("commanded", "servo")
+
 
 def check_ee_source(ee_from: str, urdf_path: str | None, joint_slice: Any) -> None:
     """Raise ValueError naming the field unless the end-effector source is complete."""
@@ -196,6 +200,17 @@ class GeodiffConfig(DiffusionConfig):
         action_position_scale: metres per unit delta action.
         kinematics_task: the Adroit task (``door``, ``hammer``, ``pen``) whose hand model the
             forward kinematics uses; required with ``action_space="joint"``.
+        joint_path: which joint path of a joint-space chunk is scored, guided and penalised
+            (eqs. 6-11, 15-17; ``action_space="joint"`` only): ``"commanded"``: the FK of the
+            commanded joint targets (where the palm would be if the servos tracked each target
+            at once); ``"servo"``: the FK of the first-order servo model
+            (``adroit_kinematics.servo_rollout`` with ``SERVO_GAINS[kinematics_task]``) rolled out
+            from the observed joints (``observation.state[3:3 + A]``, unnormalized with the
+            dataset's state stats saved in the checkpoint), the palm and fingertips alike; sigma_s
+            (eq. 8) then comes from the servo paths of the dataset's demos
+            (``physics_stats_from_dataset(joint_path="servo")``), not ``meta/geodiff.json``'s
+            commanded-path value. On door demos the servo path is 8.3 cm from the palm's path
+            (16-step windows), the commanded one 30.1 cm (``benchmarks/bench_adroit_servo.py``).
 
     Physical-consistency loss (eqs. 12-17):
         lambda_phys: lambda_1 of eq. 12.
@@ -317,6 +332,7 @@ class GeodiffConfig(DiffusionConfig):
     action_space: str = "ee_delta"
     action_position_scale: float = METAWORLD_ACTION_SCALE
     kinematics_task: str | None = None
+    joint_path: str = "commanded"
 
     # Physical-consistency loss.
     lambda_phys: float = 1.0
@@ -386,6 +402,14 @@ class GeodiffConfig(DiffusionConfig):
             raise ValueError(f"`action_space` must be one of {ACTION_SPACES}, got {self.action_space!r}.")
         if self.action_space == "joint" and not self.kinematics_task:
             raise ValueError("`action_space='joint'` needs `kinematics_task` (door, hammer or pen) for the FK.")
+        if self.joint_path not in JOINT_PATHS:
+            raise ValueError(f"`joint_path` must be one of {JOINT_PATHS}, got {self.joint_path!r}.")
+        if self.joint_path == "servo" and self.action_space != "joint":
+            raise ValueError(
+                f"`joint_path='servo'` models Adroit's joint servos and needs `action_space='joint'` (and "
+                f"`kinematics_task`), got action_space={self.action_space!r}; end-effector action spaces have "
+                "one path (leave joint_path='commanded')."
+            )
         if self.action_space == "joint":
             self.gripper_state_index = None  # Adroit's joint state has no gripper opening (held rule off)
         self.geometry_params()  # GeometryParams validates every clustering/selection field by name
@@ -507,6 +531,14 @@ class GeodiffConfig(DiffusionConfig):
             raise ValueError("GeoDiff needs an `action` output feature.")
         if self.action_feature.shape[0] < 3:
             raise ValueError(f"Actions must start with 3 translational entries, got shape {self.action_feature.shape}.")
+        if self.joint_path == "servo":
+            action_dim = self.action_feature.shape[0]
+            if state_dim != 3 + action_dim or tuple(self.state_position_slice) != (0, 3):
+                raise ValueError(
+                    f"`joint_path='servo'` reads the observed joints as observation.state[3:3 + A] after the palm "
+                    f"xyz (Adroit's layout); got a state of {state_dim} entries for A={action_dim} actions and "
+                    f"state_position_slice={tuple(self.state_position_slice)} (expected {3 + action_dim} and (0, 3))."
+                )
         if self.use_pointcloud and self.depth_keys:
             self._validate_depth_features()
         if self.use_pointcloud:

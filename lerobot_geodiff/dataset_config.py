@@ -100,7 +100,9 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
 
     Source, in order: the config; the dataset's ``meta/geodiff.json`` (written by the demo
     scripts); ``physics.physics_stats_from_dataset`` on the local dataset. The values are written
-    into the config, so they are saved with the checkpoint.
+    into the config, so they are saved with the checkpoint. With ``joint_path="servo"`` sigma_s is always
+    computed from the local dataset's servo paths (``physics_stats_from_dataset(joint_path="servo")``;
+    ``meta/geodiff.json`` stores the commanded path's).
     """
     stats: dict[str, Any] = {}
     root = getattr(dataset_meta, "root", None)
@@ -113,6 +115,19 @@ def resolve_physics_constants(config: GeodiffConfig, dataset_meta: Any | None) -
         check_stored_geometry_source(config, meta)
     if config.sigma_s is not None and config.d_max is not None:
         return
+    if config.joint_path == "servo" and config.sigma_s is None and root is not None and config.needs_geometry:
+        # meta/geodiff.json's sigma_s is the commanded path's (~9x the servo path's on door): the
+        # servo path's comes from the demos themselves; d_max (start palm to target) is the same.
+        from lerobot.datasets import LeRobotDataset
+
+        dataset = LeRobotDataset(dataset_meta.repo_id, root=root)
+        servo = physics.physics_stats_from_dataset(
+            dataset, action_space=config.action_space, kinematics_task=config.kinematics_task,
+            state_position_slice=tuple(config.state_position_slice), horizon=config.future_steps, joint_path="servo",
+        )
+        logger.info("GeoDiff: joint_path='servo': sigma_s=%.4g from the servo paths of the demos (commanded: %s).",
+                    servo["sigma_s"], stats.get("sigma_s"))
+        stats = {**stats, "sigma_s": servo["sigma_s"]} if stats else servo
     if not stats and root is not None and config.needs_geometry:
         from lerobot.datasets import LeRobotDataset
 

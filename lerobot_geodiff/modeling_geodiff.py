@@ -61,6 +61,10 @@ class GeodiffModel(DiffusionModel):
         pointcloud_low, pointcloud_high (3,): per-xyz bounds of the cloud (never per point index).
         action_offset, action_scale (A,): raw action = normalized * scale + offset, so physics runs
             in physical units whatever the ACTION normalization mode.
+        state_offset, state_scale (state_dim,), joint actions only: raw state = normalized * scale +
+            offset (the STATE normalization), NaN until filled: the servo path
+            (``joint_path="servo"``) rolls out from the observed joints ``raw state[3:3 + A]``. A
+            checkpoint saved before them loads without them (and refuses ``joint_path="servo"``).
     """
 
     def __init__(self, config: GeodiffConfig):
@@ -117,6 +121,12 @@ class GeodiffModel(DiffusionModel):
         self.register_buffer("pointcloud_high", torch.full((3,), 1.0))
         self.register_buffer("action_offset", torch.zeros(action_dim))
         self.register_buffer("action_scale", torch.ones(action_dim))
+        # Joint actions: the raw observed joints for the servo path (NaN = unset; persistent, so a
+        # checkpoint carries them; absent from checkpoints saved before issue 44, see _load_as_safetensor).
+        self._state_stats_set = False
+        if self.joint_kinematics is not None:
+            self.register_buffer("state_offset", torch.full((state_dim,), float("nan")))
+            self.register_buffer("state_scale", torch.full((state_dim,), float("nan")))
         self.register_buffer(
             "alphas_cumprod", torch.as_tensor(self.noise_scheduler.alphas_cumprod, dtype=torch.float32)
         )
@@ -142,6 +152,8 @@ class GeodiffModel(DiffusionModel):
             # Clouds computed from depth have no dataset stats; every point lies in the crop box.
             self.pointcloud_low.copy_(torch.as_tensor(cfg.workspace_low, dtype=torch.float32))
             self.pointcloud_high.copy_(torch.as_tensor(cfg.workspace_high, dtype=torch.float32))
+        if self.joint_kinematics is not None:
+            self._set_state_normalization((dataset_stats or {}).get(OBS_STATE))
         if not dataset_stats:
             return
         pc_stats = dataset_stats.get(cfg.pointcloud_key)
@@ -167,6 +179,56 @@ class GeodiffModel(DiffusionModel):
         zero, one = unnormalizer._apply_transform(probe, ACTION, FeatureType.ACTION, inverse=True).to(torch.float32)
         self.action_offset.copy_(zero)
         self.action_scale.copy_(one - zero)
+
+    def _set_state_normalization(self, state_stats: dict[str, Any] | None) -> None:
+        """state_offset / state_scale from the STATE stats, exactly as the action buffers (LeRobot's
+        unnormalizer probed at 0 and 1); identity under IDENTITY; left unset (NaN) without stats."""
+        cfg = self.config
+        mode = cfg.normalization_mapping.get("STATE", NormalizationMode.IDENTITY)
+        state_dim = self.state_offset.shape[0]
+        if mode is NormalizationMode.IDENTITY:
+            zero, one = torch.zeros(state_dim), torch.ones(state_dim)
+        elif state_stats is None:
+            return
+        else:
+            from lerobot.configs import FeatureType
+            from lerobot.processor.normalize_processor import UnnormalizerProcessorStep
+
+            unnormalizer = UnnormalizerProcessorStep(
+                features={OBS_STATE: cfg.robot_state_feature}, norm_map={FeatureType.STATE: mode},
+                stats={OBS_STATE: state_stats},
+            )
+            probe = torch.stack([torch.zeros(state_dim), torch.ones(state_dim)])
+            zero, one = unnormalizer._apply_transform(probe, OBS_STATE, FeatureType.STATE, inverse=True).to(torch.float32)
+        self.state_offset.copy_(zero)
+        self.state_scale.copy_(one - zero)
+        self._state_stats_set = bool(torch.isfinite(self.state_offset).all() and torch.isfinite(self.state_scale).all())
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Whether the loaded (or, for a checkpoint without them, the unset) state buffers are usable:
+        # read once here, not per decision.
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        if self.joint_kinematics is not None:
+            self._state_stats_set = bool(
+                torch.isfinite(self.state_offset).all() and torch.isfinite(self.state_scale).all()
+            )
+
+    def observed_joints(self, batch: dict[str, Any]) -> Tensor | None:
+        """(B, A) raw joint positions of the current observation, ``observation.state[3:3 + A]``
+        unnormalized (Adroit's state: palm xyz, then the A actuated joints; checked by
+        ``GeodiffConfig.validate_features``), for the servo path; None unless ``joint_path="servo"``."""
+        if self.config.joint_path != "servo":
+            return None
+        if not self._state_stats_set:
+            raise ValueError(
+                "GeoDiff joint_path='servo' rolls the servo model out from the observed joints, which needs the "
+                "dataset's observation.state stats (state_offset / state_scale buffers), but they are unset: the "
+                "policy was built without dataset stats, or the checkpoint predates them (saved before issue 44). "
+                "Build the policy from the dataset (lerobot-train) or use joint_path='commanded'."
+            )
+        state = self._current(batch, OBS_STATE)
+        raw = state * self.state_scale.to(state.dtype) + self.state_offset.to(state.dtype)
+        return raw[..., 3 : 3 + self.action_offset.shape[0]]
 
     def normalize_positions(self, xyz: Tensor) -> Tensor:
         """(..., 3) metres -> [-1, 1] per channel using the cloud bounds."""
@@ -263,7 +325,7 @@ class GeodiffModel(DiffusionModel):
         )
         return Scene(
             parts["target"], target_valid, parts["ee_position"], points, mask, cfg.sdf_point_radius,
-            offset, goal, goal_active, self.collision_body,
+            offset, goal, goal_active, self.collision_body, self.observed_joints(batch),
         )
 
     def place_goal(self, batch: dict[str, Any]) -> Tensor | None:
@@ -289,10 +351,15 @@ class GeodiffModel(DiffusionModel):
         "sawyer_gripper": ``gripper_model`` boxes (hand base, claws, pads) at the hand position,
         the fingers opened by the candidate's gripper channel (``opening_from_commands``);
         "grasp_points": the hand and the grasp point; "fk_sites": Adroit's palm and five fingertips
-        by forward kinematics. One function for selection, L_col and guidance."""
+        by forward kinematics (of the servo path from ``scene.joints`` with ``joint_path="servo"``).
+        One function for selection, L_col and guidance."""
         body = self.collision_body
         if body == "fk_sites":
-            sites = self.collision_kinematics.site_positions(self.future_raw_actions(normalized_actions))
+            future = self.future_raw_actions(normalized_actions)
+            if self.config.joint_path == "servo":
+                sites = self.collision_kinematics.servo_site_positions(future, self._require_joints(scene.joints))
+            else:
+                sites = self.collision_kinematics.site_positions(future)
             return scene.sdf(sites).amin(dim=-1)
         openings = None
         if body == "sawyer_gripper" and normalized_actions.shape[-1] >= 4:
@@ -308,11 +375,18 @@ class GeodiffModel(DiffusionModel):
         """
         return self.grasp_point_offset.to(like.dtype)
 
-    def future_positions(self, normalized_actions: Tensor, ee_position: Tensor) -> Tensor:
-        """(..., H, A) normalized actions -> (..., T, 3) end-effector positions in metres (eq. 3)."""
+    def future_positions(
+        self, normalized_actions: Tensor, ee_position: Tensor, joints: Tensor | None = None
+    ) -> Tensor:
+        """(B, ..., H, A) normalized actions -> (B, ..., T, 3) end-effector positions in metres (eq. 3).
+
+        Joint actions: the palm of the commanded targets, or with ``joint_path="servo"`` the palm of
+        the servo model rolled out from ``joints`` (B, A), the observed joints (``Scene.joints``)."""
         cfg = self.config
         future = self.future_raw_actions(normalized_actions)
         if self.joint_kinematics is not None:
+            if cfg.joint_path == "servo":
+                return self.joint_kinematics.servo_positions(future, self._require_joints(joints))
             # Absolute joint targets -> palm positions of the commanded configuration.
             return self.joint_kinematics.positions(future)
         start = ee_position.reshape(ee_position.shape[:1] + (1,) * (future.ndim - 3) + (3,))
@@ -320,6 +394,12 @@ class GeodiffModel(DiffusionModel):
         return physics.actions_to_positions(
             future, start, action_space=cfg.action_space, scale=cfg.action_position_scale
         )
+
+    @staticmethod
+    def _require_joints(joints: Tensor | None) -> Tensor:
+        if joints is None:
+            raise ValueError("joint_path='servo' needs the observed joints (Scene.joints, from scene_physics).")
+        return joints
 
     # ---- training (Algorithm 2) --------------------------------------------------------------
 
@@ -384,12 +464,12 @@ class GeodiffModel(DiffusionModel):
         if "action_is_pad" in batch:
             weight = weight * (~batch["action_is_pad"][:, cfg.n_obs_steps - 1 :].any(-1)).to(weight.dtype)
         scene = self.scene_physics(batch)
-        positions = self.future_positions(clean, scene.ee_position)  # (B, T, 3)
+        positions = self.future_positions(clean, scene.ee_position, scene.joints)  # (B, T, 3)
         clearance = self.body_clearance(clean, positions, scene)
         reference = None
         if cfg.goal_loss_reference == "demo":
             with torch.no_grad():  # the demo chunk's own end point: what L_goal may keep for free
-                reference = self.future_positions(trajectory, scene.ee_position)
+                reference = self.future_positions(trajectory, scene.ee_position, scene.joints)
         terms["loss_cont"], terms["loss_goal"], terms["loss_col"] = self.physics_terms(
             positions, scene, weight, clearance, reference
         )
@@ -573,6 +653,27 @@ def _data_parallel_factors(local_sums: Tensor) -> Tensor:
     return world * local / total.clamp_min(1e-12)
 
 
+def _check_servo_state_layout(config: GeodiffConfig, dataset_meta: Any | None, kinematics: Any) -> None:
+    """``joint_path="servo"`` reads the observed joints at ``observation.state[3:3 + A]``: when the
+    dataset names its state entries (Adroit datasets do), they must be the palm xyz, then the
+    actuated joints of ``kinematics_task`` in actuator order (``data.adroit_dataset.state_names``)."""
+    if config.joint_path != "servo" or kinematics is None:
+        return
+    features = getattr(dataset_meta, "features", None) or {}
+    names = (features.get(OBS_STATE) or {}).get("names")
+    if not isinstance(names, (list, tuple)):
+        return
+    model = kinematics.model
+    joints = [model.joint(int(model.actuator_trnid[i, 0])).name for i in range(kinematics.action_dim)]
+    expected = ["palm_x", "palm_y", "palm_z", *joints]
+    if list(names) != expected:
+        raise ValueError(
+            f"joint_path='servo' reads observation.state as the palm xyz then the {config.kinematics_task} hand's "
+            f"{len(joints)} actuated joints ({expected[:5]}...), but the dataset's state is named {list(names)[:5]}... "
+            f"({len(names)} entries)."
+        )
+
+
 def _task_texts(batch: dict[str, Any], batch_size: int) -> list[str]:
     """The task strings of a batch; a missing label embeds as "" (logged once)."""
     task = batch.get("task")
@@ -635,6 +736,7 @@ class GeodiffPolicy(DiffusionPolicy):
         self._queues = None
         self.diffusion = GeodiffModel(config)
         self.diffusion.set_normalization_from_stats(dataset_stats)
+        _check_servo_state_layout(config, dataset_meta, self.diffusion.joint_kinematics)
         self._last_report: dict[str, Tensor] | None = None  # the device report, until last_selection reads it
         self._last_selection: dict[str, Tensor] = {}
         self._selection_stats: Counter = Counter()
@@ -647,7 +749,8 @@ class GeodiffPolicy(DiffusionPolicy):
     def from_pretrained(cls, pretrained_name_or_path, *, config: GeodiffConfig | None = None, **kwargs):
         """LeRobot's loading, plus: a named error for a missing local path or unreadable
         config.json; refusal of a config whose horizon differs from the one the weights were
-        trained with, or whose clustering differs from the checkpoint's preprocessor."""
+        trained with, or whose clustering differs from the checkpoint's preprocessor; refusal of
+        ``joint_path="servo"`` for a checkpoint without the state stats."""
         from lerobot_geodiff.checkpoint import check_pretrained_config, saved_geometry_step_config
         from lerobot_geodiff.processor_geodiff import check_geometry_step_matches
 
@@ -662,6 +765,13 @@ class GeodiffPolicy(DiffusionPolicy):
                 f"horizon={trained} (--policy.horizon={trained}); n_action_steps and num_inference_steps are "
                 "the inference-time settings."
             )
+        if policy.config.joint_path == "servo" and not policy.diffusion._state_stats_set:
+            raise ValueError(
+                f"{pretrained_name_or_path}: joint_path='servo' rolls the servo model out from the observed joints, "
+                "which needs the observation.state stats saved with the weights (diffusion.state_offset / "
+                "state_scale); this checkpoint has none (saved before issue 44, or built without dataset stats). "
+                "Use joint_path='commanded' (--policy.joint_path=commanded) or retrain."
+            )
         if policy.config.needs_geometry:
             step_config = saved_geometry_step_config(pretrained_name_or_path)
             if step_config is not None:
@@ -672,7 +782,8 @@ class GeodiffPolicy(DiffusionPolicy):
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         """LeRobot's non-strict load, refusing missing or unexpected weights: a config.json
         edited so the architecture changed (e.g. use_task_label) would otherwise run with
-        randomly initialised modules. ``trained_horizon`` may be missing (older checkpoints)."""
+        randomly initialised modules. ``trained_horizon`` and the joint models' ``state_offset`` /
+        ``state_scale`` may be missing (older checkpoints)."""
         from safetensors.torch import load_model
 
         from lerobot.utils.device_utils import resolve_safetensors_device
@@ -684,7 +795,10 @@ class GeodiffPolicy(DiffusionPolicy):
             )
         except RuntimeError as err:  # torch's "size mismatch for <key>" list
             raise ValueError(f"{mismatch}: {err}") from err
-        missing = [k for k in missing if k != "diffusion.trained_horizon"]
+        # Optional: trained_horizon, and the state buffers of joint-action models (issue 44), which
+        # then stay unset (joint_path="servo" refuses, GeodiffModel.observed_joints).
+        optional = ("diffusion.trained_horizon", "diffusion.state_offset", "diffusion.state_scale")
+        missing = [k for k in missing if k not in optional]
         if missing or unexpected:
             raise ValueError(f"{mismatch}: missing weights {missing[:8]}, unexpected weights {unexpected[:8]}.")
         return model

@@ -445,13 +445,19 @@ def physics_stats_from_dataset(
     workspace_high: Sequence[float] = METAWORLD_WORKSPACE_HIGH,
     d_max_floor: float = 0.0,
     d_max_fallback: float | None = None,
+    joint_path: str = "commanded",
 ) -> dict:
     """:func:`physics_stats_from_paths` of a LeRobotDataset's expert episodes.
 
     Per episode, the end-effector path is rebuilt from the actions exactly as candidates are at
     inference (:func:`actions_to_positions`: deltas integrated from the episode's first
     ``observation.state[state_position_slice]``, or the forward kinematics of ``kinematics_task``
-    for joint actions), so expert and candidate kappas are comparable. d_max uses the episode's
+    for joint actions), so expert and candidate kappas are comparable. With ``joint_path="servo"``
+    (joint actions, ``GeodiffConfig.joint_path``) the path is the palm of the servo model
+    (``AdroitForwardKinematics.servo_positions``) rolled out over the whole episode from its first
+    observed joints ``observation.state[3:3 + A]``, as the candidates are over a chunk (door demos:
+    sigma_s 0.0029 against 0.0258 for the commanded path; the median of per-episode means over
+    chunk-long rollouts from every frame's observed joints is within 3 percent of it). d_max uses the episode's
     first ``observation.state[state_position_slice]`` and ``target_key`` (when it is a dataset
     feature); at or below ``d_max_floor`` it is ``d_max_fallback``, by default the diagonal of
     [workspace_low, workspace_high] (Meta-World's: ~1.25 m), the "maximum possible distance within
@@ -459,6 +465,8 @@ def physics_stats_from_dataset(
     """
     if action_space not in ACTION_SPACES:
         raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
+    if joint_path not in ("commanded", "servo") or (joint_path == "servo" and action_space != "joint"):
+        raise ValueError(f"joint_path must be 'commanded', or 'servo' with action_space='joint'; got {joint_path!r}")
     kinematics = None
     if action_space == "joint":
         if not kinematics_task:
@@ -477,6 +485,11 @@ def physics_stats_from_dataset(
     actions = np.asarray(table["action"], dtype=np.float64)
     states = np.asarray(table["observation.state"], dtype=np.float64)
     targets = np.asarray(table[target_key], dtype=np.float64) if has_target else None
+    if joint_path == "servo" and states.shape[-1] != 3 + kinematics.action_dim:
+        raise ValueError(
+            f"joint_path='servo' reads observation.state as palm xyz then {kinematics.action_dim} joints; it has "
+            f"{states.shape[-1]} entries"
+        )
 
     episode_positions: list[np.ndarray] = []
     start_to_target: list[float] = []
@@ -484,9 +497,13 @@ def physics_stats_from_dataset(
         rows = np.flatnonzero(episode_index == episode)  # frames are stored in time order
         start = states[rows[0], state_position_slice]
         with torch.no_grad():
-            positions = actions_to_positions(
-                torch.from_numpy(actions[rows]), torch.from_numpy(start), action_space, scale, kinematics
-            ).numpy()
+            if joint_path == "servo":
+                joints = torch.from_numpy(states[rows[0], 3 : 3 + kinematics.action_dim])
+                positions = kinematics.servo_positions(torch.from_numpy(actions[rows]), joints).numpy()
+            else:
+                positions = actions_to_positions(
+                    torch.from_numpy(actions[rows]), torch.from_numpy(start), action_space, scale, kinematics
+                ).numpy()
         episode_positions.append(positions)
         if targets is not None:
             start_to_target.append(float(np.linalg.norm(start - targets[rows[0], :3])))
@@ -498,4 +515,6 @@ def physics_stats_from_dataset(
     )
     if workspace and stats["d_max_source"] == "fallback":
         stats["d_max_source"] = "workspace"
+    if joint_path == "servo":
+        stats["joint_path"] = "servo"
     return stats

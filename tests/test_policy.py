@@ -413,7 +413,7 @@ def test_goal_is_scored_at_the_grasp_point(rng, monkeypatch):
     hand_at_target = target.expand(1, 1, steps, 3)
     grasp_at_target = hand_at_target - torch.tensor(cfg.grasp_offset)
     monkeypatch.setattr(
-        policy.diffusion, "future_positions", lambda actions, ee: torch.cat([hand_at_target, grasp_at_target], dim=1)
+        policy.diffusion, "future_positions", lambda actions, ee, joints=None: torch.cat([hand_at_target, grasp_at_target], dim=1)
     )
     report = candidate_selection.score_candidates(policy.diffusion, torch.zeros(1, 2, cfg.horizon, 4), scene)
     assert report["goal"][0, 1].item() == pytest.approx(1.0)
