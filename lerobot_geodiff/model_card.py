@@ -46,7 +46,7 @@ CARD_CONFIG_FIELDS = (
     "num_candidates", "alpha", "beta", "max_resamples", "guidance_scale",
     "use_pointcloud", "use_clusters", "use_physics_selection", "use_physics_loss", "use_task_label",
     "use_robot_mask", "down_dims", "pointcloud_num_points", "pointcloud_encoder_dims",
-    "pointcloud_feature_dim", "action_space", "kinematics_task", "sigma_s", "d_max", "lambda_phys",
+    "pointcloud_feature_dim", "action_space", "kinematics_task", "joint_path", "sigma_s", "d_max", "lambda_phys",
 )
 # The meta/geodiff.json fields the card lists besides geometry_params (the target rule).
 CARD_DATASET_FIELDS = ("generator", "format_version", "sigma_s", "d_max", "action_space", "num_points")
