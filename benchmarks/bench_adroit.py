@@ -7,6 +7,8 @@ Usage (one core is enough; results depend on machine load)::
     MUJOCO_GL=egl python benchmarks/bench_adroit.py                 # 3 expert tries per task
     MUJOCO_GL=egl python benchmarks/bench_adroit.py --tries 5 --tasks door
     python benchmarks/bench_adroit.py --fk --tasks door                   # FK only: vectorized vs loop
+    python benchmarks/bench_adroit.py --robustness data/adroit/door       # demos replayed under action noise
+    python benchmarks/bench_adroit.py --levers --tasks door --seeds 0,1   # issue 44's levers, each alone
 
 Measured, per task:
 
@@ -29,6 +31,25 @@ Measured, per task:
   with ``expert_retries=2`` at the measured first-try success rate, plus recording 10 episodes
   (frames rendered from saved states). It is an extrapolation from ``--tries`` episodes, not a
   full build (say so when quoting it).
+
+Demos a policy can imitate (issue 44; ``docs/benchmarks.md`` "Adroit demos under action noise"):
+
+- ``--robustness DATASET``: every demo of a recorded Adroit dataset (its ``data/`` parquet
+  actions; for a dataset of which only ``meta/`` is kept, ``--regenerate`` reruns the MPPI
+  expert from the meta's planner settings and seeds, checked against the recorded lengths)
+  replayed open loop on its own layout, each action plus N(0, std^2) noise
+  (``adroit_expert.replay_open_loop``: then the last action held 10 more decisions), ``--replays``
+  m times per ``--noise`` std; success shares per demo and overall, and how many demos pass the
+  generator's filter (k = ``--robust-k`` of m). Replay i of a demo is seeded
+  ``[layout seed, i, round(1e6 std)]`` (the generator's filter uses the same seeds).
+- ``--levers``: the MPPI expert (no rendering) on layout seeds ``--seeds`` with each lever alone
+  (baseline; ``action_repeat=2``; ``mppi.gap_cost=--gap-cost``; ``dart_noise=--dart-noise``),
+  per episode: success, length, s per decision, the commanded-target gap (median over frames of
+  the RMS normalized action minus normalized joints, and of the commanded palm's distance from
+  the palm, FK of the action vs the observed palm), and the same noisy replays of each success's
+  executed actions (for DART the noisy ones; a DART dataset's ``--robustness`` replays its clean
+  labels, which are not what ran, so it fails even without noise); the
+  ``require_noise_robust`` lever is the share of successes that pass k of m at the largest std.
 """
 
 from __future__ import annotations
@@ -118,7 +139,11 @@ def bench_fk_against_loop(tasks: list[str]) -> None:
     import importlib.util
     from pathlib import Path
 
-    from lerobot_geodiff.adroit_kinematics import COLLISION_SITES, PALM_SITE, AdroitForwardKinematics
+    from lerobot_geodiff.adroit_kinematics import (
+        COLLISION_SITES,
+        PALM_SITE,
+        AdroitForwardKinematics,
+    )
 
     path = Path(__file__).resolve().parents[1] / "tests" / "test_adroit_kinematics_vectorized.py"
     spec = importlib.util.spec_from_file_location("_adroit_fk_loop_reference", path)
@@ -141,7 +166,7 @@ def bench_fk_against_loop(tasks: list[str]) -> None:
                         backward = _best_ms(lambda fk=fk, a=actions: fk.site_positions(a).sum().backward(), calls)
                         row.append((forward, backward))
                     (loop_f, loop_b), (new_f, new_b) = row
-                    print(f"{task:<7} {len(sites):>5}  {str(shape):<14} {str(dtype)[6:]:<8} | {loop_f:>12.2f} {new_f:>6.2f} "
+                    print(f"{task:<7} {len(sites):>5}  {shape!s:<14} {str(dtype)[6:]:<8} | {loop_f:>12.2f} {new_f:>6.2f} "
                           f"{loop_f / new_f:>6.1f}x | {loop_b:>16.2f} {new_b:>6.2f} {loop_b / new_b:>6.1f}x", flush=True)
 
 
@@ -237,6 +262,178 @@ def record_seconds_per_frame(task: str, episode) -> float:
         env.close()
 
 
+# ---------------------------------------------------------------------------------------------------
+# issue 44: demos under action noise
+
+
+def load_dataset_demos(root, regenerate: bool = False) -> tuple[str, int, list[dict]]:
+    """(task, action_repeat, [{"seed", "episode_index", "actions"}]) of a recorded Adroit dataset.
+
+    Actions come from ``data/**/*.parquet``; with none there and ``regenerate``, the MPPI expert is
+    rerun from ``meta/geodiff.json`` (planner config, expert seed per episode, action_repeat,
+    dart_noise, max_steps): deterministic, so the same actions when the code's costs are the
+    recorded ones (cost weights are compared; the regenerated length must match).
+    """
+    from pathlib import Path
+
+    from lerobot_geodiff.data.adroit_expert import (
+        TASK_COSTS,
+        MPPIConfig,
+        run_expert_episode,
+    )
+    from lerobot_geodiff.data.generator import load_geodiff_meta
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
+
+    root = Path(root)
+    meta = load_geodiff_meta(root)
+    task = meta["env"]["task"]
+    action_repeat = int(meta["env"].get("action_repeat", 1))
+    episodes = meta["episodes"]
+    files = sorted((root / "data").rglob("*.parquet"))
+    if files:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.concat_tables([pq.read_table(f, columns=["episode_index", "frame_index", "action"]) for f in files])
+        index = np.asarray(table["episode_index"].to_numpy()).reshape(-1)
+        frame = np.asarray(table["frame_index"].to_numpy()).reshape(-1)
+        actions = np.stack(table["action"].to_numpy(zero_copy_only=False)).astype(np.float32)
+        demos = []
+        for entry in episodes:
+            rows = np.flatnonzero(index == entry["episode_index"])
+            rows = rows[np.argsort(frame[rows])]
+            demos.append({"seed": int(entry["seed"]), "episode_index": int(entry["episode_index"]), "actions": actions[rows]})
+        return task, action_repeat, demos
+    if not regenerate:
+        raise SystemExit(f"{root} has no data/*.parquet (only meta?): pass --regenerate to rerun the expert from its meta")
+    expert = meta["expert"]
+    if not isinstance(expert.get("config"), dict):
+        raise SystemExit(f"{root}: the demos came from a custom expert; they cannot be regenerated")
+    weights = {k: v for k, v in vars(TASK_COSTS[task]).items() if not k.startswith("_") and isinstance(v, (int, float))}
+    if expert.get("cost_weights") not in (None, weights):
+        print(f"  warning: the recorded cost weights {expert['cost_weights']} differ from the code's {weights}: "
+              "regenerated demos are not the recorded ones", flush=True)
+    config = MPPIConfig(**expert["config"])
+    max_steps = int(meta["selection"]["max_steps"]) // action_repeat
+    env = AdroitPointCloudEnv(task, num_points=64, depth_height=32, depth_width=32)
+    demos = []
+    try:
+        for entry in episodes:
+            episode = run_expert_episode(env, entry["seed"], config, expert_seed=entry["expert_seed"], max_steps=max_steps,
+                                         action_repeat=action_repeat, dart_noise=float(expert.get("dart_noise", 0.0)))
+            note = "" if episode.num_steps == entry["length"] else f" (recorded length {entry['length']}: NOT the recorded demo)"
+            print(f"  regenerated seed {entry['seed']}: {episode.num_steps} steps, success {episode.success}, "
+                  f"{episode.wall_time_s:.0f} s{note}", flush=True)
+            demos.append({"seed": int(entry["seed"]), "episode_index": int(entry["episode_index"]), "actions": episode.actions})
+    finally:
+        env.close()
+    return task, action_repeat, demos
+
+
+def demo_robustness(task: str, action_repeat: int, demos: list[dict], noise: list[float], replays: int) -> list[dict]:
+    """Per demo: ``{"seed", "length", "by_std": {std: replay_robustness report}}``."""
+    from lerobot_geodiff.data.adroit_expert import replay_robustness
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
+
+    env = AdroitPointCloudEnv(task, num_points=64, depth_height=32, depth_width=32)
+    rows = []
+    try:
+        for demo in demos:
+            by_std = {std: replay_robustness(env, demo["seed"], demo["actions"], std, replays, action_repeat=action_repeat)
+                      for std in noise}
+            rows.append({"seed": demo["seed"], "length": len(demo["actions"]), "by_std": by_std})
+    finally:
+        env.close()
+    return rows
+
+
+def print_robustness(rows: list[dict], noise: list[float], replays: int, k: int, label: str = "") -> None:
+    header = f"{'demo seed':>9} {'frames':>6} " + " ".join(f"{'std ' + format(std, 'g'):>9}" for std in noise)
+    print(("" if not label else f"-- {label}\n") + header)
+    for row in rows:
+        print(f"{row['seed']:>9} {row['length']:>6} "
+              + " ".join(f"{row['by_std'][std]['successes']:>6}/{replays:<2}" for std in noise))
+    if rows:
+        print(f"{'overall':>9} {'':>6} " + " ".join(
+            f"{100 * sum(r['by_std'][std]['successes'] for r in rows) / (replays * len(rows)):>8.0f}%" for std in noise))
+        print(f"{'pass ' + str(k) + '/' + str(replays):>9} {'':>6} " + " ".join(
+            f"{sum(r['by_std'][std]['successes'] >= k for r in rows):>6}/{len(rows):<2}" for std in noise), flush=True)
+
+
+def commanded_gap(task: str, env, episode) -> dict:
+    """Median over frames of the RMS (normalized action - normalized joints) and of the commanded
+    palm's distance (FK of the action) from the observed palm, m."""
+    from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
+    from lerobot_geodiff.envs.adroit_pc import PALM_SITE
+
+    model = env.model
+    simulator = env.unwrapped_adroit
+    data = mujoco.MjData(model)
+    palm_site = model.site(PALM_SITE).id
+    palms, joints = [], []
+    for state in episode.states:
+        mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_kinematics(model, data)
+        palms.append(data.site_xpos[palm_site].copy())
+        joints.append(np.clip((data.qpos[: model.nu] - simulator.act_mean) / simulator.act_rng, -1, 1))
+    fk = AdroitForwardKinematics(task, model=model)
+    with torch.no_grad():
+        commanded = fk.positions(torch.from_numpy(episode.actions.astype(np.float64))).numpy()
+    rms = np.sqrt(np.mean((episode.actions - np.asarray(joints)) ** 2, axis=1))
+    return {"gap_rms": float(np.median(rms)), "palm_gap_m": float(np.median(np.linalg.norm(commanded - np.asarray(palms), axis=1)))}
+
+
+def bench_levers(task: str, seeds: list[int], args) -> None:
+    """``--levers``: the expert with each issue-44 lever alone, its demos' gap and robustness."""
+    from lerobot_geodiff.data.adroit_expert import MPPIConfig, run_expert_episode
+    from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
+
+    base = {"num_samples": args.mppi_samples, "horizon": args.mppi_horizon}
+    levers = {  # short name -> (label, MPPIConfig fields, run_expert_episode kwargs)
+        "baseline": ("baseline", {}, {}),
+        "action_repeat": ("action_repeat=2", {}, {"action_repeat": 2}),
+        "gap_cost": (f"gap_cost={args.gap_cost:g}", {"gap_cost": args.gap_cost}, {}),
+        "dart_noise": (f"dart_noise={args.dart_noise:g}", {}, {"dart_noise": args.dart_noise}),
+    }
+    wanted = [name.strip() for name in args.lever_names.split(",") if name.strip()] or list(levers)
+    unknown = sorted(set(wanted) - set(levers))
+    if unknown:
+        raise SystemExit(f"--lever-names: unknown {unknown}; known {list(levers)}")
+    noise, std_max = args.noise_list, max(args.noise_list)
+    summary = []
+    for short in wanted:
+        name, mppi_kwargs, run_kwargs = levers[short]
+        repeat = run_kwargs.get("action_repeat", 1)
+        env = AdroitPointCloudEnv(task, num_points=64, depth_height=32, depth_width=32)
+        episodes, gaps = [], []
+        try:
+            for seed in seeds:
+                episode = run_expert_episode(env, seed, MPPIConfig(**base, **mppi_kwargs), max_steps=args.max_steps // repeat,
+                                             **run_kwargs)
+                gap = commanded_gap(task, env, episode)
+                episodes.append(episode)
+                gaps.append(gap)
+                print(f"  {name} seed {seed}: success {episode.success} ({episode.num_steps} decisions x {repeat}), "
+                      f"{episode.wall_time_s / episode.num_steps:.2f} s/decision, gap rms {gap['gap_rms']:.3f}, "
+                      f"commanded palm {100 * gap['palm_gap_m']:.1f} cm", flush=True)
+        finally:
+            env.close()
+        # The executed actions (the labels unless DART): what the generator's filter replays.
+        demos = [{"seed": e.seed, "actions": e.executed} for e in episodes if e.success]
+        rows = demo_robustness(task, repeat, demos, noise, args.replays)
+        print_robustness(rows, noise, args.replays, args.robust_k, label=f"{name}: successful demos replayed open loop")
+        passed = sum(r["by_std"][std_max]["successes"] >= args.robust_k for r in rows)
+        summary.append((name, sum(e.success for e in episodes), len(episodes),
+                        float(np.median([g["gap_rms"] for g in gaps])), float(np.median([g["palm_gap_m"] for g in gaps])),
+                        {std: (sum(r["by_std"][std]["successes"] for r in rows), args.replays * len(rows)) for std in noise},
+                        passed, len(rows)))
+    print(f"\n{'lever':<18} {'success':>7} {'gap rms':>7} {'palm gap':>8} "
+          + " ".join(f"{'std ' + format(std, 'g'):>9}" for std in noise) + f"  pass {args.robust_k}/{args.replays} @ {std_max:g}")
+    for name, ok, n, gap, palm, shares, passed, total in summary:
+        print(f"{name:<18} {ok:>3}/{n:<3} {gap:>7.3f} {100 * palm:>6.1f}cm "
+              + " ".join(f"{s:>5}/{t:<3}" for s, t in shares.values()) + f"  {passed}/{total}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", default="door,hammer,pen")
@@ -246,11 +443,37 @@ def main() -> None:
     parser.add_argument("--candidate-factor", type=int, default=5)
     parser.add_argument("--retries", type=int, default=2, help="expert_retries assumed in the build-time estimate")
     parser.add_argument("--fk", action="store_true", help="only time the vectorized FK against the per-body loop")
+    parser.add_argument("--robustness", metavar="DATASET", help="replay a dataset's demos open loop under action noise")
+    parser.add_argument("--regenerate", action="store_true",
+                        help="--robustness on a meta-only dataset: rerun the expert from its meta")
+    parser.add_argument("--levers", action="store_true", help="issue 44's levers, each alone, on --seeds")
+    parser.add_argument("--lever-names", default="", help="subset of baseline,action_repeat,gap_cost,dart_noise")
+    parser.add_argument("--noise", default="0,0.02,0.05", help="action-noise stds of the replays")
+    parser.add_argument("--replays", type=int, default=5, help="m, noisy replays per demo and std")
+    parser.add_argument("--robust-k", type=int, default=3, help="k, successes of m the generator's filter needs")
+    parser.add_argument("--seeds", default="0,1", help="--levers: layout seeds")
+    parser.add_argument("--gap-cost", type=float, default=1.0, help="--levers: mppi.gap_cost of the gap lever")
+    parser.add_argument("--dart-noise", type=float, default=0.05, help="--levers: dart_noise of the DART lever")
+    parser.add_argument("--mppi-samples", type=int, default=32, help="--levers: mppi.num_samples")
+    parser.add_argument("--mppi-horizon", type=int, default=16, help="--levers: mppi.horizon")
     args = parser.parse_args()
     torch.set_num_threads(1)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    args.noise_list = [float(v) for v in args.noise.split(",") if v.strip()]
     if args.fk:
         bench_fk_against_loop(tasks)
+        return
+    if args.robustness:
+        task, action_repeat, demos = load_dataset_demos(args.robustness, args.regenerate)
+        print(f"== {task}: {len(demos)} demos of {args.robustness} (action_repeat {action_repeat}), "
+              f"{args.replays} replays per std", flush=True)
+        rows = demo_robustness(task, action_repeat, demos, args.noise_list, args.replays)
+        print_robustness(rows, args.noise_list, args.replays, args.robust_k)
+        return
+    if args.levers:
+        for task in tasks:
+            print(f"== {task}: levers on seeds {args.seeds}", flush=True)
+            bench_levers(task, [int(v) for v in args.seeds.split(",") if v.strip()], args)
         return
 
     rows = {}

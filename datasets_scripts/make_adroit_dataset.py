@@ -19,6 +19,15 @@ sizes differ, so each task is its own dataset: ``<output>/<task>``, repo id ``--
     # upload with LeRobot's push_to_hub (dataset card included), one repo per task:
     ... --resume=true --push_to_hub=true --repo_id='ORG/adroit_pc_{task}'
 
+Demos a policy can imitate (issue 44; each off by default, flags of ``AdroitSettings``;
+``docs/benchmarks.md`` "Adroit demos a policy can imitate")::
+
+    ... --action_repeat=2            # each action held 2 env steps (then evaluate with --env.action_repeat=2)
+    ... --mppi.gap_cost=0.3          # MPPI cost on the commanded-target / joint gap
+    ... --dart_noise=0.05            # DART: executed = action + N(0, 0.05^2), label = the clean action
+    ... --require_noise_robust=0.05  # keep successes whose open-loop replay with 0.05 noise succeeds
+                                     # 3 of 5 times (--noise_robust_successes / --noise_robust_replays)
+
 Then train with ``lerobot-train --policy.type=geodiff --dataset.repo_id=local/adroit_pc_door
 --dataset.root=data/adroit/door --env.type=adroit_pc --env.task=door``.
 

@@ -39,6 +39,8 @@ from lerobot_geodiff.data.adroit_expert import (
     MPPIConfig,
     MPPIPlanner,
     low_pass,
+    replay_open_loop,
+    replay_robustness,
     run_expert_episode,
 )
 from lerobot_geodiff.data.generator import DatasetGenerationError, load_geodiff_meta
@@ -147,6 +149,15 @@ def test_mppi_door_expert_succeeds():
         episode = run_expert_episode(env, seed=1, max_steps=150)  # measured: success at step 53, ~13 s
         assert episode.success and episode.successes[episode.first_success_step]
         assert episode.num_steps == episode.first_success_step + 1
+        # Open-loop replay without noise is the demo itself: success at the same step.
+        replay = replay_open_loop(env, 1, episode.actions, 0.0)
+        assert replay == {"success": True, "first_success_step": episode.first_success_step,
+                          "steps": episode.num_steps}
+        report = replay_robustness(env, 1, episode.actions, 0.0, 3)
+        assert report["successes"] == 3 and report["first_success_steps"] == [episode.first_success_step] * 3
+        # Noisy replays are seeded: the same report twice.
+        noisy = [replay_robustness(env, 1, episode.actions, 0.05, 2) for _ in range(2)]
+        assert noisy[0] == noisy[1] and noisy[0]["replays"] == 2
     finally:
         env.close()
 
@@ -418,3 +429,168 @@ def test_depth_recording_gives_the_env_cloud_from_recorded_depth(tmp_path):
     assert len(frames) == 5
     for cloud, frame in zip(clouds, frames, strict=True):
         np.testing.assert_array_equal(cloud.numpy(), frame["observation.pointcloud"].numpy())
+
+
+# ---------------------------------------------------------------------------- issue 44: the levers
+
+LEVER_MPPI = MPPIConfig(horizon=8, num_samples=8, num_knots=3)
+
+
+def test_gap_cost_adds_exactly_its_term_and_zero_skips_it(monkeypatch):
+    """``mppi.gap_cost``: the rollout cost gains gap_cost x sum_t RMS(a_exec[t] - hold(q[t])), q[t]
+    the joints before step t; at 0 (the default) the term is never computed (today's planner bit
+    for bit, checked against the code before the option)."""
+    env = AdroitPointCloudEnv("door", num_points=32, depth_height=16, depth_width=16)
+    try:
+        env.reset(seed=2)
+        state = env.get_physics_state()
+        plain = MPPIPlanner(env, LEVER_MPPI, seed=0)
+        weighted = MPPIPlanner(env, dataclasses.replace(LEVER_MPPI, gap_cost=0.7), seed=0)
+        for planner in (plain, weighted):
+            planner.reset()
+        candidates = np.clip(plain.plan[None] + plain._sample_noise(), -1, 1)
+        base, _ = plain.rollout_costs(state, candidates)
+        costs, _ = weighted.rollout_costs(state, candidates)
+        # The gap by hand: roll out the filtered actions, read the joints before every step.
+        executed = np.clip(low_pass(candidates, plain.last_executed, LEVER_MPPI.filter_alpha), -1, 1)
+        sim = env.unwrapped_adroit
+        gaps = np.empty(candidates.shape[:2])
+        for k in range(len(candidates)):
+            env.set_physics_state(state)
+            for t in range(LEVER_MPPI.horizon):
+                hold = np.clip((env.data.qpos[:28] - sim.act_mean) / sim.act_rng, -1, 1)
+                gaps[k, t] = np.sqrt(np.mean((executed[k, t] - hold) ** 2))
+                sim.step(executed[k, t])
+        np.testing.assert_allclose(costs - base, 0.7 * gaps.sum(axis=1), rtol=1e-9, atol=1e-9)
+        for planner in (plain, weighted):
+            planner.close()
+
+        def never(*args, **kwargs):
+            raise AssertionError("gap term computed with gap_cost=0")
+
+        monkeypatch.setattr(MPPIPlanner, "target_joint_gap", never)
+        env.reset(seed=2)
+        planner = MPPIPlanner(env, MPPIConfig(horizon=8, num_samples=8, gap_cost=0.0), seed=0)
+        planner.act()
+        planner.close()
+    finally:
+        env.close()
+    assert "gap_cost" not in MPPIConfig().signature() and MPPIConfig(gap_cost=1.0).signature()["gap_cost"] == 1.0
+    with pytest.raises(ValueError, match="gap_cost"):
+        MPPIConfig(gap_cost=-1.0)
+
+
+def test_action_repeat_and_dart_noise_in_the_expert():
+    """``action_repeat=2``: states[t + 1] is two env steps of executed[t] (the planner's rollouts
+    hold its actions as long). ``dart_noise``: the simulator gets clip(label + N(0, sigma)), the
+    label is the clean planner action (a fresh planner fed the recorded states gives them again)."""
+    from lerobot_geodiff.data.adroit_expert import DART_SEED_SALT
+
+    env = AdroitPointCloudEnv("door", num_points=32, depth_height=16, depth_width=16)
+    try:
+        episode = run_expert_episode(env, 4, LEVER_MPPI, max_steps=5, action_repeat=2, dart_noise=0.1)
+        assert episode.num_steps == 5 and episode.action_repeat == 2
+        noise = np.random.default_rng([4, DART_SEED_SALT]).normal(0.0, 0.1, size=(5, 28))
+        np.testing.assert_array_equal(episode.executed, np.clip(episode.actions + noise, -1, 1).astype(np.float32))
+        assert np.abs(episode.executed - episode.actions).max() > 0.05
+        sim = env.unwrapped_adroit
+        for t in range(4):
+            env.set_physics_state(episode.states[t])
+            for _ in range(2):
+                sim.step(episode.executed[t])
+            np.testing.assert_array_equal(env.get_physics_state()[1:], episode.states[t + 1][1:])
+        # The labels: what the planner chose from those states, without noise.
+        env.reset(seed=4)
+        planner = MPPIPlanner(env, LEVER_MPPI, seed=4, action_repeat=2)
+        assert planner.substeps == 2 * sim.frame_skip
+        planner.reset()
+        for t in range(5):
+            env.set_physics_state(episode.states[t])
+            action, _ = planner.act()
+            np.testing.assert_array_equal(action, episode.actions[t])
+        planner.close()
+        # No noise, no repeat: no executed_actions, and the same planner samples.
+        clean = run_expert_episode(env, 4, LEVER_MPPI, max_steps=3)
+        assert clean.executed_actions is None and clean.action_repeat == 1
+        np.testing.assert_array_equal(clean.executed, clean.actions)
+    finally:
+        env.close()
+
+
+def test_levers_reach_the_dataset(tmp_path):
+    """A tiny real generation with action_repeat=2, dart_noise and gap_cost: frames are decisions
+    (max_steps env steps // 2), fps 50, the labels are the clean actions (the candidate file keeps
+    the executed ones, which the recorder's determinism check replays for 2 env steps each), and
+    the meta / generation signature name every lever."""
+    from lerobot_geodiff.envs.adroit_pc import check_env_action_repeat
+
+    root = tmp_path / "door"
+    config = tiny_config(root, episodes_per_task=1, candidate_factor=1, max_steps=20, mppi=dataclasses.replace(
+        LEVER_MPPI, gap_cost=0.5), action_repeat=2, dart_noise=0.05, keep_work_dir=True)
+    generate_adroit_dataset(config)
+    dataset = LeRobotDataset("local/adroit_tiny_door", root=root)
+    assert dataset.meta.total_frames == 10 and dataset.fps == 50
+    meta = load_geodiff_meta(root)
+    assert meta["fps"] == 50 and meta["env"]["action_repeat"] == 2
+    check_env_action_repeat(meta["env"], 2)
+    assert meta["expert"]["action_repeat"] == 2 and meta["expert"]["dart_noise"] == 0.05
+    signature = meta["generation_signature"]
+    assert signature["action_repeat"] == 2 and signature["dart_noise"] == 0.05 and signature["mppi"]["gap_cost"] == 0.5
+    with np.load(Path(str(root) + ".geodiff-work") / "episodes" / "door" / "candidates" / "seed-000000.npz") as saved:
+        labels, executed = saved["actions"], saved["executed_actions"]
+    table = dataset.hf_dataset.with_format("numpy")[:]
+    np.testing.assert_array_equal(np.asarray(table["action"]), labels)
+    assert np.abs(executed - labels).max() > 0.02
+
+
+def test_default_levers_leave_the_generation_signature_unchanged():
+    """With every issue-44 lever at its default the signature is the one recorded before them
+    (the door dataset of benchmarks/results/adroit; geometry params aside, which evolve on their own)."""
+    recorded_path = (Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "adroit" / "records" / "datasets"
+                     / "adroit-door-n10-c5-p512-m200-xd39cb7" / "door" / "meta" / "geodiff.json")
+    if not recorded_path.is_file():
+        pytest.skip("no recorded door meta")
+    recorded = json.loads(recorded_path.read_text())["generation_signature"]
+    config = AdroitDemoConfig(task="door", output=Path("/nonexistent/door"), with_image=True,
+                              mppi=MPPIConfig(nthread=2), geometry_preset="table")
+    signature = config.resume_signature()
+    signature.pop("geometry_params"), recorded.pop("geometry_params")
+    assert signature == recorded
+    assert "action_repeat" not in config.env_kwargs()
+
+
+def test_noise_robust_filter_replays_with_the_given_noise(tmp_path, monkeypatch):
+    """``require_noise_robust=S``: each success is replayed open loop m times with action noise S
+    (replay i seeded [layout seed, i, 1e6 S]); it qualifies with >= k successes, else it is
+    retried like a failure, and selection keeps qualifying candidates only."""
+    from lerobot_geodiff.data import adroit_expert
+    from lerobot_geodiff.data.adroit_expert import replay_seed
+
+    calls: list = []
+
+    def fake_replay(env, seed, actions, noise_std, rng, *, action_repeat, extra_steps):
+        calls.append((seed, noise_std, rng.random(), action_repeat))
+        # Seed 1 is fragile (1 of 4 replays succeeds), the others robust.
+        return {"success": seed != 1 or len([c for c in calls if c[0] == 1]) % 4 == 1,
+                "first_success_step": 3, "steps": 4}
+
+    monkeypatch.setattr(adroit_expert, "replay_open_loop", fake_replay)
+    attempts: list = []
+    config = tiny_config(tmp_path / "door", require_success=True, expert_retries=1, require_noise_robust=0.05,
+                         noise_robust_replays=4, noise_robust_successes=3,
+                         expert=fake_expert({0, 1, 2, 3}, calls=attempts))
+    generate_adroit_dataset(config)
+    assert {c[1] for c in calls} == {0.05} and {c[3] for c in calls} == {1}
+    # Seeds 0, 2, 3 once, seed 1 twice (its first attempt failed the filter): 4 replays each.
+    assert len(calls) == 4 * 5 and sorted(attempts) == [(0, 0), (1, 0), (1, 1), (2, 0), (3, 0)]
+    expected = [np.random.default_rng(replay_seed(0, i, 0.05)).random() for i in range(4)]
+    assert [c[2] for c in calls if c[0] == 0] == expected
+    meta = load_geodiff_meta(config.output)
+    assert 1 not in meta["tasks"]["door"]["kept_seeds"] and len(meta["tasks"]["door"]["kept_seeds"]) == 2
+    assert meta["tasks"]["door"]["noise_robust_passed"] == 3
+    assert all(e["noise_robust"]["passed"] and e["noise_robust"]["successes"] == 4 for e in meta["episodes"])
+    assert meta["selection"]["noise_robust"]["noise_std"] == 0.05
+    assert meta["generation_signature"]["require_noise_robust"] == 0.05
+    assert meta["generation_signature"]["noise_robust"] == {"replays": 4, "successes": 3, "extra_steps": 10}
+    with pytest.raises(ValueError, match="noise_robust_successes"):
+        tiny_config(tmp_path / "bad", require_noise_robust=0.05, noise_robust_replays=2, noise_robust_successes=3)

@@ -130,3 +130,55 @@ def test_episode_length_truncates_and_pixels_option():
         assert env.render().shape == (256, 256, 3)
     finally:
         env.close()
+
+
+def test_action_repeat_holds_each_action_for_k_env_steps():
+    """``action_repeat=2`` (issue 44, DP3's setting): one step = two env steps of the same action,
+    bit for bit; rewards add, success is any of them; ``episode_length`` still counts env steps;
+    ``--env.action_repeat=2`` reaches the env through the LeRobot config (fps 50)."""
+    from lerobot_geodiff.envs.adroit_pc import check_env_action_repeat
+
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(3, 28)).astype(np.float32)
+    plain = AdroitPointCloudEnv("door", num_points=32, depth_height=16, depth_width=16)
+    try:
+        plain.reset(seed=3)
+        expected_states, expected_rewards = [], []
+        for action in actions:
+            rewards = [plain.step(action)[1] for _ in range(2)]
+            expected_states.append(plain.get_physics_state())
+            expected_rewards.append(sum(rewards))
+    finally:
+        plain.close()
+
+    env = AdroitPointCloudEnv("door", action_repeat=2, episode_length=6, num_points=32, depth_height=16, depth_width=16)
+    try:
+        assert env._max_episode_steps == 3 and env.episode_env_steps == 6 and env.metadata["render_fps"] == 50
+        env.reset(seed=3)
+        for t, action in enumerate(actions):
+            _, reward, terminated, truncated, _ = env.step(action)
+            np.testing.assert_array_equal(env.get_physics_state(), expected_states[t])
+            assert reward == pytest.approx(expected_rewards[t], rel=0, abs=1e-12)
+        assert truncated and not terminated  # 3 actions x 2 = the 6 env steps of the episode
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="action_repeat"):
+        AdroitPointCloudEnv("door", action_repeat=0)
+    with pytest.raises(ValueError, match="episode_length"):
+        AdroitPointCloudEnv("door", action_repeat=4, episode_length=3)
+
+    cfg = make_env_config("adroit_pc", task="door", action_repeat=2)
+    assert cfg.fps == 50 and cfg.gym_kwargs["action_repeat"] == 2
+    assert make_env_config("adroit_pc", task="door").gym_kwargs["action_repeat"] == 1
+    with pytest.raises(ValueError, match="divide"):
+        make_env_config("adroit_pc", task="door", action_repeat=3)
+    vec_env = make_env(cfg, n_envs=1)["door"][0]
+    try:
+        assert vec_env.call("_max_episode_steps")[0] == 100  # 200 env steps, 2 a step
+    finally:
+        vec_env.close()
+    # A dataset's env meta (no action_repeat key: 1) against the eval env's.
+    check_env_action_repeat({"type": "adroit_pc", "task": "door"}, 1)
+    check_env_action_repeat({"action_repeat": 2}, 2)
+    with pytest.raises(ValueError, match="--env.action_repeat=2"):
+        check_env_action_repeat({"action_repeat": 2}, 1)

@@ -37,7 +37,28 @@ adroit_geometry_params(preset)).vector`` (eq. 2; presets documented there); opti
 action in [-1, 1] (names = actuator names); ``label.target_position`` float32 (3,) door handle /
 nail head / pen goal position from the simulator (diagnostics only); ``next.reward`` float32 (1,)
 gymnasium-robotics' dense reward; ``next.success`` bool (1,); ``next.done`` bool (1,); task text =
-:data:`lerobot_geodiff.envs.adroit_pc.TASK_DESCRIPTIONS`. fps = 100.
+:data:`lerobot_geodiff.envs.adroit_pc.TASK_DESCRIPTIONS`. fps = 100 / ``action_repeat``.
+
+Demos a policy can imitate (issue 44)
+-------------------------------------
+Plain MPPI demos replay open loop but not under small action noise, and part of each action
+comes from the planner's internal plan, which no observation shows. Four levers, each a field of
+:class:`AdroitSettings` (a flag of ``make_adroit_dataset.py``), all off by default (then the
+demos are today's bit for bit and the generation signature is unchanged):
+
+- ``--action_repeat=2``: each recorded action held for 2 env steps, planned at that period; the
+  eval env must repeat alike (``--env.action_repeat=2``, checked against
+  ``meta/geodiff.json["env"]["action_repeat"]`` by
+  :func:`lerobot_geodiff.envs.adroit_pc.check_env_action_repeat`).
+- ``--mppi.gap_cost=W``: an MPPI cost on the commanded-target / joint gap
+  (:attr:`~lerobot_geodiff.data.adroit_expert.MPPIConfig.gap_cost`).
+- ``--dart_noise=S``: DART, executed = planner action + N(0, S^2), label = the clean action
+  (the candidate file also holds ``executed_actions``; the determinism check replays those).
+- ``--require_noise_robust=S``: a success qualifies only if k of m open-loop replays with
+  N(0, S^2) action noise succeed (``--noise_robust_successes`` k = 3, ``--noise_robust_replays``
+  m = 5).
+
+``benchmarks/bench_adroit.py --robustness DATASET`` measures a dataset's demos under noise.
 
 Work directory, resume, overwrite, assembly: :class:`lerobot_geodiff.data.generator.DemoGenerator`
 (this module provides its Adroit hooks): ``<output>.geodiff-work/`` holds ``progress.json``, the
@@ -49,8 +70,9 @@ meta/geodiff.json
 The Meta-World schema (:mod:`lerobot_geodiff.data.metaworld_demos`) with these Adroit values::
 
     generator        "lerobot_geodiff.data.adroit_dataset"
-    env              {"type": "adroit_pc", "task": task, <AdroitPointCloudEnv kwargs>}
-    fps              100
+    env              {"type": "adroit_pc", "task": task, <AdroitPointCloudEnv kwargs>; "action_repeat"
+                     only when > 1}
+    fps              100 / action_repeat
     action_space     "joint" (normalized joint targets; positions by forward kinematics)
     action_scale     null
     kinematics       {"module", "class", "task", "site": "S_grasp", "action_to_joint_target"}
@@ -63,17 +85,21 @@ The Meta-World schema (:mod:`lerobot_geodiff.data.metaworld_demos`) with these A
                      (diagnostics), horizon, d_max, d_max_source, n_episodes)
     geometry_params  dataclasses.asdict(GeometryParams) used for observation.geometry
     state_names      names of observation.state entries
-    expert           {"type": "mppi", "config": MPPIConfig, "costs": cost class attributes}
-    selection        {"rule", "candidate_factor", "tie_tolerance", "max_steps", "require_success",
-                      "require_head_strike", "expert_retries"}
+    expert           {"type": "mppi", "config": MPPIConfig, "costs": cost class attributes,
+                      "action_repeat", "dart_noise"}
+    selection        {"rule", "candidate_factor", "tie_tolerance", "max_steps" (env steps), "require_success",
+                      "require_head_strike", "expert_retries", "noise_robust" (with require_noise_robust:
+                      {"noise_std", "replays", "successes", "extra_steps", "rule"})}
     seeds            {"base_seed", "candidate_seed_range", "expert_seed_rule", "note"}
     tasks            {task: {"description", "candidates", "successes", "first_try_successes",
                       "expert_success_rate", "first_try_success_rate", "attempts", "kept",
                       "kept_seeds", "kept_failures", "failed_seeds", "mean_length_kept",
-                      "head_strikes" (hammer), "mppi_s_per_step", "frames", "bytes_estimate",
+                      "head_strikes" (hammer), "noise_robust_passed" (require_noise_robust),
+                      "mppi_s_per_step", "frames", "bytes_estimate",
                       "candidate_rollout_s", "record_s", "coverage", "selection_order"}}
     episodes         [{"episode_index", "task", "seed", "length", "success", "first_success_step",
-                       "layout", "expert_seed", "hammer_strike"?}]
+                       "layout", "expert_seed", "hammer_strike"?, "noise_robust"? ({"noise_std",
+                       "replays", "successes", "first_success_steps", "passed"})}]
     dataset          {"total_episodes", "total_frames", "bytes_on_disk", "bytes_per_frame"}
 """
 
@@ -94,7 +120,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from lerobot_geodiff.data import adroit_expert
 from lerobot_geodiff.data.adroit_expert import (
+    REPLAY_EXTRA_STEPS,
     STATE_SPEC,
     TASK_COSTS,
     ExpertEpisode,
@@ -111,6 +139,7 @@ from lerobot_geodiff.envs.adroit_pc import (
     PALM_SITE,
     TASKS,
     AdroitPointCloudEnv,
+    check_action_repeat,
     normalize_task_name,
     resolve_task_groups,
     task_description,
@@ -209,6 +238,33 @@ class AdroitSettings(DemoConfig):
         require_success: keep successes only (may keep fewer than N); False: fill with the best
             failures (lets tiny test budgets produce a dataset).
         require_head_strike: hammer successes must be head strikes to count (hammer only).
+
+    Demos a policy can imitate (issue 44; the defaults reproduce the plain MPPI demos bit for
+    bit, and a lever at its default leaves the generation signature unchanged):
+
+    Attributes:
+        action_repeat: env steps each recorded action is held for (1; DP3's VRL3 expert: 2). The
+            planner decides at that period (its horizon counts decisions), frame t+1 is k env
+            steps after frame t, the dataset's fps is 100 / k (k must divide 100) and
+            ``meta/geodiff.json["env"]["action_repeat"]`` records k: evaluate with
+            ``lerobot-eval --env.action_repeat=k``. ``max_steps`` still counts env steps (100 Hz),
+            so an episode has at most ``max_steps // k`` frames (the same 2 s).
+        dart_noise: DART noise std (normalized action units; 0 = off): while recording, the
+            simulator gets the planner's action plus N(0, dart_noise^2) noise (clipped), the
+            recorded label is the clean action, so demos show the planner's recoveries from
+            perturbed states. Observations are those of the perturbed run.
+        require_noise_robust: None (off) or an action-noise std sigma: a successful attempt
+            qualifies only if its executed actions (the recorded ones unless ``dart_noise``),
+            replayed open loop on its layout with
+            N(0, sigma^2) noise added to each action (then the last action held for
+            ``adroit_expert.REPLAY_EXTRA_STEPS`` more decisions), succeed on at least
+            ``noise_robust_successes`` (k) of ``noise_robust_replays`` (m) replays
+            (:func:`~lerobot_geodiff.data.adroit_expert.replay_robustness`, replay i seeded
+            ``[layout seed, i, round(1e6 sigma)]``). A failing attempt is retried like a failure
+            (``expert_retries``); selection keeps only qualifying candidates under
+            ``require_success``.
+        noise_robust_replays: m, noisy replays per attempt (5).
+        noise_robust_successes: k, successes needed of the m (3, a majority).
     """
 
     repo_id: str = "local/adroit_pc_{task}"
@@ -219,10 +275,38 @@ class AdroitSettings(DemoConfig):
     geometry_preset: str | None = None
     require_success: bool = True
     require_head_strike: bool = True
+    action_repeat: int = 1
+    dart_noise: float = 0.0
+    require_noise_robust: float | None = None
+    noise_robust_replays: int = 5
+    noise_robust_successes: int = 3
+
+    # The issue-44 levers: in the generation signature only when not at these defaults.
+    LEVER_DEFAULTS: ClassVar[dict[str, Any]] = {
+        "action_repeat": 1, "dart_noise": 0.0, "require_noise_robust": None,
+    }
 
     def _check_adroit(self) -> None:
         """The checks of :class:`AdroitSettings`' own fields (after ``repo_id`` is formatted)."""
         self._check_common()
+        self.action_repeat = check_action_repeat(self.action_repeat)
+        if ADROIT_FPS % self.action_repeat:
+            raise ValueError(f"action_repeat must divide {ADROIT_FPS} (the dataset's fps is {ADROIT_FPS} / "
+                             f"action_repeat), got {self.action_repeat}")
+        if self.max_steps // self.action_repeat < 2:
+            raise ValueError(f"max_steps ({self.max_steps} env steps) // action_repeat ({self.action_repeat}) "
+                             "must leave >= 2 decisions")
+        if not np.isfinite(self.dart_noise) or self.dart_noise < 0:
+            raise ValueError(f"dart_noise must be a finite number >= 0 (0 = off), got {self.dart_noise}")
+        if self.require_noise_robust is not None and (
+            not np.isfinite(self.require_noise_robust) or self.require_noise_robust < 0
+        ):
+            raise ValueError(f"require_noise_robust must be None or a noise std >= 0, got {self.require_noise_robust}")
+        if self.noise_robust_replays < 1 or not 1 <= self.noise_robust_successes <= self.noise_robust_replays:
+            raise ValueError(
+                f"noise_robust_successes (k={self.noise_robust_successes}) must be in 1..noise_robust_replays "
+                f"(m={self.noise_robust_replays}), m >= 1"
+            )
         if self.expert_retries < 0:
             raise ValueError(f"expert_retries must be >= 0, got {self.expert_retries}")
         if self.geometry_preset is not None and self.geometry_preset not in GEOMETRY_PRESETS:
@@ -262,11 +346,23 @@ class AdroitDemoConfig(AdroitSettings):
     def tasks(self) -> list[str]:
         return [self.task]
 
+    def env_kwargs(self) -> dict[str, Any]:
+        kwargs = super().env_kwargs()
+        if self.action_repeat != 1:  # only when on: older datasets' env meta stays the same
+            kwargs["action_repeat"] = self.action_repeat
+        return kwargs
+
     def resume_signature(self) -> dict[str, Any]:
         values = super().resume_signature()
         # Thread count does not change results (each rollout is sequential): not part of the signature.
-        values["mppi"] = {k: v for k, v in dataclasses.asdict(self.mppi).items() if k != "nthread"}
+        values["mppi"] = self.mppi.signature()
         values["expert"] = "mppi" if self.expert is None else "custom"
+        for name, default in self.LEVER_DEFAULTS.items():
+            if getattr(self, name) != default:
+                values[name] = getattr(self, name)
+        if self.require_noise_robust is not None:
+            values["noise_robust"] = {"replays": self.noise_robust_replays, "successes": self.noise_robust_successes,
+                                      "extra_steps": REPLAY_EXTRA_STEPS}
         return json.loads(json.dumps(values))
 
 
@@ -354,16 +450,19 @@ def fk_palm_path(task: str, actions: np.ndarray, fk=None) -> np.ndarray:
 
 def select_demos(
     candidates: Sequence[dict], num_keep: int, tie_tolerance: float, require_success: bool, task: str,
-    require_head_strike: bool = True,
+    require_head_strike: bool = True, require_noise_robust: bool = False,
 ) -> tuple[list[int], dict]:
     """Seeds to keep (selection order) and the coverage report (rule: :data:`SELECTION_RULE`).
 
     ``candidates`` are progress.json records (keys seed, success, first_success_step, length,
-    kappa, final_progress, layout, hammer_strike).
+    kappa, final_progress, layout, hammer_strike, noise_robust). ``require_noise_robust``: a
+    success counts only if its record's ``noise_robust["passed"]``.
     """
 
     def eligible(c: dict) -> bool:
         if not c["success"]:
+            return False
+        if require_noise_robust and not c.get("noise_robust", {}).get("passed", False):
             return False
         if task == "hammer" and require_head_strike:
             return bool(c.get("hammer_strike", {}).get("head_strike", False))
@@ -402,6 +501,10 @@ class AdroitDemoGenerator(DemoGenerator):
     ACTION_SCALE = None
     SELECTION_RULE = SELECTION_RULE
 
+    def __init__(self, config: AdroitDemoConfig):
+        super().__init__(config)
+        self.FPS = ADROIT_FPS // config.action_repeat  # one frame per decision
+
     def _features(self, task: str) -> dict[str, dict]:
         from lerobot_geodiff.adroit_kinematics import AdroitForwardKinematics
 
@@ -434,8 +537,9 @@ class AdroitDemoGenerator(DemoGenerator):
             "layout": record["layout"],
             "expert_seed": record["expert_seed"],
         }
-        if "hammer_strike" in record:
-            entry["hammer_strike"] = record["hammer_strike"]
+        for key in ("hammer_strike", "noise_robust"):
+            if key in record:
+                entry[key] = record[key]
         return entry
 
     def _env_meta(self, tasks: list[str]) -> dict[str, Any]:
@@ -444,8 +548,16 @@ class AdroitDemoGenerator(DemoGenerator):
 
     def _selection_meta(self) -> dict[str, Any]:
         config = self.config
-        return {**super()._selection_meta(), "require_success": config.require_success,
+        meta = {**super()._selection_meta(), "require_success": config.require_success,
                 "require_head_strike": config.require_head_strike, "expert_retries": config.expert_retries}
+        if config.require_noise_robust is not None:
+            meta["noise_robust"] = {
+                "noise_std": config.require_noise_robust, "replays": config.noise_robust_replays,
+                "successes": config.noise_robust_successes, "extra_steps": REPLAY_EXTRA_STEPS,
+                "rule": "a success qualifies if its actions, replayed open loop on its layout with N(0, noise_std^2) "
+                        "added to each, succeed on >= successes of replays noisy replays",
+            }
+        return meta
 
     def _seeds_meta(self) -> dict[str, Any]:
         return {**super()._seeds_meta(),
@@ -469,6 +581,8 @@ class AdroitDemoGenerator(DemoGenerator):
                 "module": "lerobot_geodiff.data.adroit_expert",
                 "config": dataclasses.asdict(config.mppi) if config.expert is None else "custom expert",
                 "cost": cost_cls.__name__,
+                "action_repeat": config.action_repeat,
+                "dart_noise": config.dart_noise,
                 "cost_weights": {
                     k: v for k, v in vars(cost_cls).items() if not k.startswith("_") and isinstance(v, (int, float))
                 },
@@ -479,15 +593,31 @@ class AdroitDemoGenerator(DemoGenerator):
         return self.episodes_dir / task / "candidates" / f"seed-{seed:06d}.npz"
 
     def _expert(self, env: AdroitPointCloudEnv, seed: int, attempt: int) -> ExpertEpisode:
-        if self.config.expert is not None:
-            return self.config.expert(env, seed, attempt)
+        config = self.config
+        if config.expert is not None:
+            return config.expert(env, seed, attempt)
         return run_expert_episode(
-            env, seed, self.config.mppi, expert_seed=seed + RETRY_SEED_STRIDE * attempt, max_steps=self.config.max_steps
+            env, seed, config.mppi, expert_seed=seed + RETRY_SEED_STRIDE * attempt,
+            max_steps=config.max_steps // config.action_repeat, action_repeat=config.action_repeat,
+            dart_noise=config.dart_noise,
         )
+
+    def _noise_robustness(self, env: AdroitPointCloudEnv, episode: ExpertEpisode) -> dict[str, Any]:
+        """The robustness filter's verdict on one successful attempt (``require_noise_robust``)."""
+        config = self.config
+        # The executed actions (the labels unless DART noise was injected): at noise 0 they
+        # reproduce the attempt's own states, so the filter measures the recorded run's margin.
+        report = adroit_expert.replay_robustness(
+            env, episode.seed, episode.executed, config.require_noise_robust, config.noise_robust_replays,
+            action_repeat=config.action_repeat,
+        )
+        report["passed"] = report["successes"] >= config.noise_robust_successes
+        return report
 
     def _run_candidate(self, task: str, env: AdroitPointCloudEnv, seed: int, fk) -> dict:
         config = self.config
         attempts: list[ExpertEpisode] = []
+        robust: dict[int, dict] = {}  # attempt index -> robustness report (successes only)
         for attempt in range(1 + config.expert_retries):
             episode = self._expert(env, seed, attempt)
             attempts.append(episode)
@@ -495,21 +625,30 @@ class AdroitDemoGenerator(DemoGenerator):
                 task != "hammer" or not config.require_head_strike
                 or episode.extra.get("hammer_strike", {}).get("head_strike", False)
             ):
-                break
-        best = max(attempts, key=lambda e: e.ranking_key())
+                if config.require_noise_robust is None:
+                    break
+                robust[attempt] = self._noise_robustness(env, episode)
+                if robust[attempt]["passed"]:
+                    break
+        # Without the filter every attempt ranks as robust: the plain ranking, as before.
+        best_index = max(range(len(attempts)), key=lambda i: (
+            config.require_noise_robust is None or robust.get(i, {}).get("passed", False), attempts[i].ranking_key()))
+        best = attempts[best_index]
         env.reset(seed=seed)
         layout, names = layout_vector(env)
         path = self._candidate_path(task, seed)
         path.parent.mkdir(parents=True, exist_ok=True)
         partial = path.with_name(path.stem + ".tmp.npz")
-        np.savez(
-            partial,
-            actions=best.actions,
-            states=best.states,
-            successes=best.successes,
-            progress=best.progress,
-            rewards=best.extra.get("rewards", np.zeros(best.num_steps, dtype=np.float32)),
-        )
+        arrays = {
+            "actions": best.actions,
+            "states": best.states,
+            "successes": best.successes,
+            "progress": best.progress,
+            "rewards": best.extra.get("rewards", np.zeros(best.num_steps, dtype=np.float32)),
+        }
+        if best.executed_actions is not None:  # DART: what the simulator got (the labels are clean)
+            arrays["executed_actions"] = best.executed_actions
+        np.savez(partial, **arrays)
         os.replace(partial, path)  # atomic: a candidate file is complete or absent
         record = {
             "seed": int(seed),
@@ -528,6 +667,11 @@ class AdroitDemoGenerator(DemoGenerator):
         }
         if "hammer_strike" in best.extra:
             record["hammer_strike"] = best.extra["hammer_strike"]
+        if best_index in robust:
+            record["noise_robust"] = robust[best_index]
+        if config.require_noise_robust is not None:
+            record["noise_robust_attempts"] = [robust[i]["successes"] if i in robust else None
+                                               for i in range(len(attempts))]
         return record
 
     def _record_episode(self, task: str, env: AdroitPointCloudEnv, candidate: dict) -> tuple[int, float]:
@@ -537,6 +681,7 @@ class AdroitDemoGenerator(DemoGenerator):
         with np.load(self._candidate_path(task, seed)) as saved:
             actions, states = saved["actions"], saved["states"]
             successes, rewards = saved["successes"], saved["rewards"]
+            executed = saved.get("executed_actions", actions)
         env.reset(seed=seed)  # the layout lives in the model
         depth_step = self._depth_step(env)
         features = dataset_features(config, env.model)
@@ -552,10 +697,11 @@ class AdroitDemoGenerator(DemoGenerator):
             columns[LABEL_TARGET_POSITION].append(env.target_position().astype(np.float32))
             generator.append_outcome(columns, rewards[t], successes[t], t == len(actions) - 1)
             if t + 1 < len(actions):
-                # Determinism check: the saved next state is what this action produces.
+                # Determinism check: the saved next state is what the executed action produces
+                # (held for action_repeat env steps).
                 mujoco.mj_setState(env.model, scratch, states[t], STATE_SPEC)
-                scratch.ctrl[:] = simulator.act_mean + np.clip(actions[t], -1.0, 1.0) * simulator.act_rng
-                mujoco.mj_step(env.model, scratch, nstep=simulator.frame_skip)
+                scratch.ctrl[:] = simulator.act_mean + np.clip(executed[t], -1.0, 1.0) * simulator.act_rng
+                mujoco.mj_step(env.model, scratch, nstep=simulator.frame_skip * config.action_repeat)
                 mujoco.mj_getState(env.model, scratch, next_state, STATE_SPEC)
                 worst_drift = max(worst_drift, float(np.abs(next_state[1:] - states[t + 1][1:]).max()))
         if worst_drift > 1e-6:
@@ -590,7 +736,7 @@ class AdroitDemoGenerator(DemoGenerator):
         bar.close()
         kept, coverage = select_demos(
             records, config.episodes_per_task, config.tie_tolerance, config.require_success, task,
-            config.require_head_strike,
+            config.require_head_strike, require_noise_robust=config.require_noise_robust is not None,
         )
         task_progress.update(kept_seeds=kept, selection_order=kept, coverage=coverage,
                              candidate_rollout_s=float(sum(r["wall_s"] for r in records)))
@@ -627,6 +773,8 @@ class AdroitDemoGenerator(DemoGenerator):
         }
         if task == "hammer":
             meta["head_strikes"] = sum(bool(r.get("hammer_strike", {}).get("head_strike")) for r in successes)
+        if self.config.require_noise_robust is not None:
+            meta["noise_robust_passed"] = sum(bool(r.get("noise_robust", {}).get("passed")) for r in successes)
         return meta
 
 

@@ -24,6 +24,19 @@ Per control step (100 Hz, one env step = 5 MuJoCo steps):
    path-integral update with a temperature relative to the cost spread); U <- U + sum_k w_k eps_k.
 5. The first filtered action is executed, U is shifted by one step.
 
+Options for demos a policy can imitate (issue 44; all off by default, which reproduces the
+planner bit for bit):
+
+- ``action_repeat`` k (:class:`MPPIPlanner`, :func:`run_expert_episode`): each decision is held
+  for k env steps (k x 5 MuJoCo steps), in the rollouts too, so the planner decides at 100 / k Hz
+  (DP3's VRL3 expert: k = 2); the horizon counts decisions.
+- :attr:`MPPIConfig.gap_cost`: a running cost on the gap between the commanded targets and the
+  joints they command, so targets stay near what an observation shows.
+- ``dart_noise`` (:func:`run_expert_episode`): DART, the executed action is the planner's action
+  plus N(0, sigma) noise, the recorded label the clean one; the demo then shows recoveries.
+- :func:`replay_open_loop`: a demo's actions replayed open loop with action noise (the
+  generator's robustness filter and ``benchmarks/bench_adroit.py --robustness``).
+
 The plan starts from the action that holds the current joint positions
 (``AdroitForwardKinematics.actions_for_joint_positions``): a zero action is every servo's
 *mid-range*, not "stay".
@@ -57,7 +70,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from lerobot_geodiff.envs.adroit_pc import PALM_SITE, AdroitPointCloudEnv, normalize_task_name
+from lerobot_geodiff.envs.adroit_pc import PALM_SITE, AdroitPointCloudEnv, check_action_repeat, normalize_task_name
 
 logger = logging.getLogger(__name__)
 
@@ -77,6 +90,13 @@ class MPPIConfig:
         filter_alpha: low-pass weight of a new command (1 = no filter).
         iterations: MPPI updates per control step (more = better plan, proportionally slower).
         nthread: threads for ``mujoco.rollout`` (None or 0 = run in the calling thread; >= 0).
+        gap_cost: weight of the target-joint gap term (0 = off, today's planner bit for bit): per
+            rollout step, ``gap_cost * sqrt(mean_i (a_exec[t, i] - hold(q[t])_i) ** 2)``, the RMS
+            over actuators of the executed (filtered) normalized action minus the normalized joint
+            positions it is issued at (``hold(q) = clip((q - act_mean) / act_rng, -1, 1)``, what
+            :meth:`MPPIPlanner.hold_action` gives; ``q[t]`` is the state before step t). In
+            normalized action units: gap 0.1 on every joint costs 0.1 a step, the cost of 5 cm of
+            door reach. Keeps the servo targets near the joints an observation shows.
     """
 
     horizon: int = 16
@@ -87,6 +107,7 @@ class MPPIConfig:
     filter_alpha: float = 0.5
     iterations: int = 1
     nthread: int | None = None
+    gap_cost: float = 0.0
 
     def __post_init__(self) -> None:
         if self.horizon < 2 or self.num_samples < 2 or self.num_knots < 2 or self.iterations < 1:
@@ -95,6 +116,17 @@ class MPPIConfig:
             raise ValueError(f"MPPIConfig: filter_alpha in (0, 1], noise_sigma >= 0, temperature > 0: {self}")
         if self.nthread is not None and self.nthread < 0:
             raise ValueError(f"MPPIConfig.nthread must be None or >= 0 (0 = the calling thread), got {self.nthread}")
+        if not np.isfinite(self.gap_cost) or self.gap_cost < 0:
+            raise ValueError(f"MPPIConfig.gap_cost must be a finite number >= 0 (0 = off), got {self.gap_cost}")
+
+    def signature(self) -> dict[str, Any]:
+        """The settings that change the planner's actions (a dataset's generation signature):
+        ``nthread`` is left out (each rollout is sequential), ``gap_cost`` when 0 (the signature of
+        datasets made before the option stays the same)."""
+        values = {k: v for k, v in dataclasses.asdict(self).items() if k != "nthread"}
+        if not self.gap_cost:
+            del values["gap_cost"]
+        return values
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -299,14 +331,21 @@ def low_pass(commands: np.ndarray, previous: np.ndarray, alpha: float) -> np.nda
 
 
 class MPPIPlanner:
-    """MPPI over normalized joint-target sequences for one :class:`AdroitPointCloudEnv` (module docstring)."""
+    """MPPI over normalized joint-target sequences for one :class:`AdroitPointCloudEnv` (module docstring).
 
-    def __init__(self, env: AdroitPointCloudEnv, config: MPPIConfig | None = None, seed: int = 0):
+    ``action_repeat`` k: every planned action is held for k env steps (rollouts included), so one
+    plan step is k x ``frame_skip`` MuJoCo steps.
+    """
+
+    def __init__(self, env: AdroitPointCloudEnv, config: MPPIConfig | None = None, seed: int = 0,
+                 action_repeat: int = 1):
         self.env = env
         self.config = config or MPPIConfig()
         self.model = env.model
         self.simulator = env.unwrapped_adroit
+        self.action_repeat = check_action_repeat(action_repeat)
         self.frame_skip = int(self.simulator.frame_skip)
+        self.substeps = self.frame_skip * self.action_repeat  # MuJoCo steps a plan step holds its action
         self.act_mean = np.asarray(self.simulator.act_mean, dtype=np.float64)
         self.act_rng = np.asarray(self.simulator.act_rng, dtype=np.float64)
         self.cost_fn = TASK_COSTS[normalize_task_name(env.task)](self.model)
@@ -324,7 +363,10 @@ class MPPIPlanner:
 
     def hold_action(self) -> np.ndarray:
         """(A,) normalized action whose servo targets equal the current joint positions."""
-        q = self.env.data.qpos[: self.model.nu]
+        return self.normalized_joints(self.env.data.qpos[: self.model.nu])
+
+    def normalized_joints(self, q: np.ndarray) -> np.ndarray:
+        """(..., A) joint positions -> the normalized actions whose targets they are (clipped to [-1, 1])."""
         return np.clip((q - self.act_mean) / self.act_rng, -1.0, 1.0)
 
     def reset(self) -> None:
@@ -351,13 +393,14 @@ class MPPIPlanner:
         """Simulate (K, H, A) command sequences from ``state``; returns (K,) total cost, (K, H, F) features."""
         cfg = self.config
         executed = low_pass(commands, self.last_executed, cfg.filter_alpha)
-        ctrl = self.act_mean + np.clip(executed, -1.0, 1.0) * self.act_rng
-        ctrl = np.repeat(ctrl, self.frame_skip, axis=1)  # zero-order hold over each env step's substeps
+        executed = np.clip(executed, -1.0, 1.0)
+        ctrl = self.act_mean + executed * self.act_rng
+        ctrl = np.repeat(ctrl, self.substeps, axis=1)  # zero-order hold over each plan step's substeps
         num_samples = commands.shape[0]
         states, _ = self._rollout.rollout(
             self.model, self._rollout_datas, np.tile(state, (num_samples, 1)), ctrl, skip_checks=False
         )
-        step_states = states[:, self.frame_skip - 1 :: self.frame_skip]  # (K, H, nstate) after each env step
+        step_states = states[:, self.substeps - 1 :: self.substeps]  # (K, H, nstate) after each plan step
         features = np.empty((num_samples, cfg.horizon, self.cost_fn.feature_dim))
         scratch = self._scratch
         for k in range(num_samples):
@@ -365,7 +408,19 @@ class MPPIPlanner:
                 mujoco.mj_setState(self.model, scratch, step_states[k, t], STATE_SPEC)
                 mujoco.mj_kinematics(self.model, scratch)
                 features[k, t] = self.cost_fn.measure(scratch)
-        return self.cost_fn.cost(features).sum(axis=1), features
+        costs = self.cost_fn.cost(features).sum(axis=1)
+        if cfg.gap_cost:
+            costs = costs + cfg.gap_cost * self.target_joint_gap(state, step_states, executed).sum(axis=1)
+        return costs, features
+
+    def target_joint_gap(self, state: np.ndarray, step_states: np.ndarray, executed: np.ndarray) -> np.ndarray:
+        """(K, H) RMS over actuators of executed[t] - hold(q[t]), q[t] the joints before plan step t
+        (``state``'s for t = 0, then those after each simulated step): :attr:`MPPIConfig.gap_cost`."""
+        nu = self.model.nu
+        # mjSTATE_FULLPHYSICS vectors: time, then qpos (the hand's joints first, actuator i -> qpos i).
+        after = step_states[:, :, 1 : 1 + nu]
+        before = np.concatenate([np.broadcast_to(state[1 : 1 + nu], after[:, :1].shape), after[:, :-1]], axis=1)
+        return np.sqrt(np.mean((executed - self.normalized_joints(before)) ** 2, axis=-1))
 
     def act(self) -> tuple[np.ndarray, dict[str, Any]]:
         """One MPPI update from the env's current state; returns the (A,) filtered action to execute."""
@@ -391,6 +446,20 @@ class MPPIPlanner:
 # ---------------------------------------------------------------------------------------------------
 # episodes
 
+# The DART noise generator's seed is [planner seed, DART_SEED_SALT] (independent of the planner's).
+DART_SEED_SALT = 44
+
+
+def simulate_action(env: AdroitPointCloudEnv, action: np.ndarray, action_repeat: int = 1) -> tuple[float, bool]:
+    """Apply ``action`` for ``action_repeat`` env steps of the simulator (no rendering):
+    (summed reward, success at any of them)."""
+    total, success = 0.0, False
+    for _ in range(action_repeat):
+        _, reward, _, _, info = env.unwrapped_adroit.step(action)
+        total += reward
+        success = success or bool(info.get("success", False))
+    return total, success
+
 
 @dataclasses.dataclass
 class ExpertEpisode:
@@ -405,7 +474,12 @@ class ExpertEpisode:
         success: any success; first_success_step: index of the first, or -1.
         wall_time_s: planning + simulation time.
         expert_seed: the planner's noise seed (retries reseed it).
-        extra: ``rewards`` (T,) gymnasium-robotics' dense reward; ``hammer_strike`` (hammer).
+        extra: ``rewards`` (T,) gymnasium-robotics' dense reward (summed over a repeated action's
+            env steps); ``hammer_strike`` (hammer).
+        executed_actions: (T, A) float32 what was applied when it differs from ``actions`` (DART
+            noise: ``actions`` are the planner's clean labels); None = ``actions``.
+        action_repeat: env steps each action was held for (``states[t + 1]`` is the state after
+            ``action_repeat`` env steps of ``executed[t]``).
     """
 
     task: str
@@ -419,10 +493,17 @@ class ExpertEpisode:
     wall_time_s: float
     expert_seed: int
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+    executed_actions: np.ndarray | None = None
+    action_repeat: int = 1
 
     @property
     def num_steps(self) -> int:
         return int(self.actions.shape[0])
+
+    @property
+    def executed(self) -> np.ndarray:
+        """(T, A) the actions the simulator received (``actions`` unless DART noise was injected)."""
+        return self.actions if self.executed_actions is None else self.executed_actions
 
     def ranking_key(self) -> tuple:
         """Higher is better: success, then earlier success, then final progress (Table I's "top N")."""
@@ -439,30 +520,48 @@ def run_expert_episode(
     max_steps: int | None = None,
     extra_steps_after_success: int = 0,
     step_callback: Callable[[int], None] | None = None,
+    action_repeat: int = 1,
+    dart_noise: float = 0.0,
 ) -> ExpertEpisode:
     """Run the MPPI expert on layout ``seed`` until success (+ ``extra_steps_after_success``) or ``max_steps``.
 
     Observations (clouds) are not rendered here: the dataset writer rebuilds them from the saved
     states of the episodes it keeps, which is far cheaper than rendering every candidate.
+
+    ``max_steps`` counts decisions (recorded actions); ``action_repeat`` k holds each for k env
+    steps (the planner plans at that period too; a step's reward is the sum, its success any).
+    ``dart_noise`` sigma > 0 (DART): the simulator gets ``clip(a + N(0, sigma^2 I), -1, 1)`` while
+    ``actions`` keep the planner's clean ``a`` (``executed_actions`` the noisy ones); the planner's
+    filter continues from its clean action. The noise has its own generator (seed
+    ``[expert_seed, DART_SEED_SALT]``): sigma = 0 draws nothing, the planner's samples are unchanged.
     """
     config = config or MPPIConfig()
+    action_repeat = check_action_repeat(action_repeat)
+    if not np.isfinite(dart_noise) or dart_noise < 0:
+        raise ValueError(f"dart_noise must be a finite number >= 0, got {dart_noise}")
     max_steps = int(max_steps or env._max_episode_steps)
     start = time.perf_counter()
+    planner_seed = int(seed if expert_seed is None else expert_seed)
     env.reset(seed=int(seed))
-    planner = MPPIPlanner(env, config, seed=int(seed if expert_seed is None else expert_seed))
+    planner = MPPIPlanner(env, config, seed=planner_seed, action_repeat=action_repeat)
     planner.reset()
-    actions, states, successes, progress, rewards = [], [], [], [], []
+    dart_rng = np.random.default_rng([planner_seed, DART_SEED_SALT])
+    actions, executed_actions, states, successes, progress, rewards = [], [], [], [], [], []
     first_success, remaining_after = -1, None
     cost_fn = planner.cost_fn
     try:
         for step in range(max_steps):
             states.append(env.get_physics_state())
             action, _ = planner.act()
+            executed = action
+            if dart_noise > 0:
+                noise = dart_rng.normal(0.0, dart_noise, size=action.shape)
+                executed = np.clip(action + noise, -1.0, 1.0).astype(np.float32)
             # The simulator directly (not env.step): no cloud rendering per candidate step.
-            _, reward, _, _, info = env.unwrapped_adroit.step(action)
-            success = bool(info.get("success", False))
+            reward, success = simulate_action(env, executed, action_repeat)
             rewards.append(reward)
             actions.append(action)
+            executed_actions.append(executed)
             successes.append(success)
             progress.append(cost_fn.progress(cost_fn.measure(env.data)))
             if step_callback is not None:
@@ -486,8 +585,10 @@ def run_expert_episode(
         success=first_success >= 0,
         first_success_step=first_success,
         wall_time_s=time.perf_counter() - start,
-        expert_seed=int(seed if expert_seed is None else expert_seed),
+        expert_seed=planner_seed,
         extra={"rewards": np.asarray(rewards, dtype=np.float32)},
+        executed_actions=np.asarray(executed_actions, dtype=np.float32) if dart_noise > 0 else None,
+        action_repeat=action_repeat,
     )
     if env.task == "hammer":
         episode.extra["hammer_strike"] = hammer_strike_report(env, episode)
@@ -528,10 +629,10 @@ def hammer_strike_report(env: AdroitPointCloudEnv, episode: ExpertEpisode) -> di
     credit: dict[str, float] = {}
     last_touch: tuple[str, ...] = ()
     travel_total = 0.0
-    for state, action in zip(episode.states, episode.actions, strict=True):
+    for state, action in zip(episode.states, episode.executed, strict=True):
         mujoco.mj_setState(model, data, state, STATE_SPEC)
         data.ctrl[:] = simulator.act_mean + np.clip(action, -1, 1) * simulator.act_rng
-        for _ in range(simulator.frame_skip):
+        for _ in range(simulator.frame_skip * episode.action_repeat):
             before = data.qpos[nail_qpos]
             mujoco.mj_step(model, data)
             touching = set()
@@ -559,4 +660,81 @@ def hammer_strike_report(env: AdroitPointCloudEnv, episode: ExpertEpisode) -> di
         "hand_fraction": hand / travel_total if travel_total > 0 else 0.0,
         "credit_m": {k: round(v, 5) for k, v in sorted(credit.items())},
         "head_strike": bool(travel_total > 0.01 and head / travel_total > 0.9),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------
+# robustness
+
+
+# Extra env steps a replay holds the last action for after a demo's actions run out: a demo ends
+# at its first success, so noise that delays the success by a few steps still counts.
+REPLAY_EXTRA_STEPS = 10
+
+
+def replay_seed(layout_seed: int, replay: int, noise_std: float) -> list[int]:
+    """The noise generator's seed of one noisy replay (``np.random.default_rng`` entropy)."""
+    return [int(layout_seed), int(replay), round(float(noise_std) * 1e6)]
+
+
+def replay_open_loop(
+    env: AdroitPointCloudEnv,
+    seed: int,
+    actions: np.ndarray,
+    noise_std: float = 0.0,
+    rng: np.random.Generator | None = None,
+    *,
+    action_repeat: int = 1,
+    extra_steps: int = REPLAY_EXTRA_STEPS,
+) -> dict[str, Any]:
+    """Replay a demo's (T, A) actions open loop on layout ``seed``, each plus N(0, noise_std^2)
+    noise (clipped to [-1, 1]), then hold the last action (with fresh noise) for ``extra_steps``
+    more; every action is held ``action_repeat`` env steps. Simulator only (one reset render).
+
+    Returns ``{"success", "first_success_step" (decision index, -1 if none), "steps"}``.
+    ``noise_std`` 0 replays the demo exactly (a deterministic simulation reaches its states).
+    """
+    action_repeat = check_action_repeat(action_repeat)
+    actions = np.asarray(actions, dtype=np.float32)
+    if noise_std < 0:
+        raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+    if noise_std > 0 and rng is None:
+        raise ValueError("replay_open_loop: a noisy replay needs its rng (replay_seed gives the benchmarks' seeds)")
+    env.reset(seed=int(seed))
+    schedule = list(actions) + [actions[-1]] * int(extra_steps) if len(actions) else []
+    for step, action in enumerate(schedule):
+        if noise_std > 0:
+            action = np.clip(action + rng.normal(0.0, noise_std, size=action.shape), -1.0, 1.0).astype(np.float32)
+        _, success = simulate_action(env, action, action_repeat)
+        if success:
+            return {"success": True, "first_success_step": step, "steps": step + 1}
+    return {"success": False, "first_success_step": -1, "steps": len(schedule)}
+
+
+def replay_robustness(
+    env: AdroitPointCloudEnv,
+    seed: int,
+    actions: np.ndarray,
+    noise_std: float,
+    replays: int,
+    *,
+    action_repeat: int = 1,
+    extra_steps: int = REPLAY_EXTRA_STEPS,
+) -> dict[str, Any]:
+    """``replays`` noisy open-loop replays of one demo (:func:`replay_open_loop`, seeds
+    :func:`replay_seed`): ``{"noise_std", "replays", "successes", "first_success_steps"}``.
+    Noise 0 is deterministic: one replay stands for all ``replays``."""
+    runs = 1 if noise_std == 0 else int(replays)
+    results = [
+        replay_open_loop(env, seed, actions, noise_std, np.random.default_rng(replay_seed(seed, i, noise_std)),
+                  action_repeat=action_repeat, extra_steps=extra_steps)
+        for i in range(runs)
+    ]
+    if noise_std == 0:
+        results = results * int(replays)
+    return {
+        "noise_std": float(noise_std),
+        "replays": int(replays),
+        "successes": int(sum(r["success"] for r in results)),
+        "first_success_steps": [int(r["first_success_step"]) for r in results],
     }

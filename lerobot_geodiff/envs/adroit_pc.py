@@ -37,7 +37,12 @@ Observations (a gymnasium ``Dict``)
 hammer: nail within 1 cm of its goal; pen: within 7.5 cm of the goal position with orientation
 cosine > 0.95). An episode terminates at the first success (``terminate_on_success``, like
 ``metaworld_pc``) and is truncated after ``episode_length`` steps (default 200, the gymnasium-robotics
-``max_episode_steps``). Actions are (A,) in [-1, 1]: gymnasium-robotics maps them to position-servo
+``max_episode_steps``). ``action_repeat`` k (default 1; DP3's Adroit setting is 2) holds each
+action for k env steps: the policy acts at 100 / k Hz, a step's reward is the sum of the k, its
+success any of them, and ``episode_length`` still counts 100 Hz env steps (the policy gets
+``episode_length // k`` actions, the same 2 s); a dataset recorded with k says so in
+``meta/geodiff.json["env"]["action_repeat"]`` (absent: 1), and the env it is evaluated in must
+repeat alike (``--env.action_repeat=k``; :func:`check_env_action_repeat`). Actions are (A,) in [-1, 1]: gymnasium-robotics maps them to position-servo
 targets ``act_mean + a * act_rng`` (the actuator ``ctrlrange`` mid-point and half-range), see
 :mod:`lerobot_geodiff.adroit_kinematics`. Control runs at 100 Hz (``frame_skip`` 5 x 2 ms).
 
@@ -239,14 +244,25 @@ class AdroitPointCloudEnv(MujocoPointCloudEnv):
         "episode_length": ADROIT_MAX_EPISODE_STEPS,
     }
 
-    def __init__(self, task: str, **kwargs):
-        """``task`` (module docstring) and the shared keyword arguments of
+    def __init__(self, task: str, action_repeat: int = 1, **kwargs):
+        """``task`` (module docstring), ``action_repeat`` (env steps an action is held for, >= 1;
+        ``episode_length`` counts env steps, so an episode has ``episode_length // action_repeat``
+        actions) and the shared keyword arguments of
         :class:`~lerobot_geodiff.envs.base.MujocoPointCloudEnv` (defaults: ``DEFAULTS``)."""
         self.task = normalize_task_name(task)
         self.spec_task = TASKS[self.task]
         self.task_description = self.spec_task.description
+        self.action_repeat = check_action_repeat(action_repeat)
         action_dim = self.spec_task.action_dim
         super().__init__(action_dim=action_dim, state_dim=3 + action_dim, **{**self.DEFAULTS, **kwargs})
+        self.episode_env_steps = self._max_episode_steps
+        if self.episode_env_steps < self.action_repeat:
+            raise ValueError(f"episode_length ({self.episode_env_steps} env steps) must be >= action_repeat "
+                             f"({self.action_repeat})")
+        # lerobot-eval bounds its loop by _max_episode_steps: the policy's steps.
+        self._max_episode_steps = self.episode_env_steps // self.action_repeat
+        if self.action_repeat > 1:
+            self.metadata = {**self.metadata, "render_fps": ADROIT_FPS / self.action_repeat}
         self._elapsed_steps = 0
 
     # -- simulator -------------------------------------------------------------------------------
@@ -316,7 +332,14 @@ class AdroitPointCloudEnv(MujocoPointCloudEnv):
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         self._ensure_env()
-        raw_obs, reward, _, _, adroit_info = self._env.step(self._check_action(action))
+        action = self._check_action(action)
+        reward, success = 0.0, False
+        for _ in range(self.action_repeat):  # one env step unless action_repeat > 1
+            raw_obs, step_reward, _, _, adroit_info = self._env.step(action)
+            reward += step_reward
+            success = success or bool(adroit_info.get("success", False))
+        if self.action_repeat > 1:
+            adroit_info = {**adroit_info, "success": success}
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
         self._elapsed_steps += 1
         terminated, truncated, info = self._step_info(adroit_info, self._elapsed_steps)
@@ -328,6 +351,24 @@ class AdroitPointCloudEnv(MujocoPointCloudEnv):
         # no state (``qacc_warmstart`` is set by ``mj_step`` only): the next step is unchanged.
         mujoco.mj_forward(self.model, self.data)
         return self.observation(), float(reward), terminated, truncated, info
+
+
+def check_action_repeat(action_repeat: int) -> int:
+    """``action_repeat`` as an int >= 1 (ValueError otherwise)."""
+    if isinstance(action_repeat, bool) or int(action_repeat) != action_repeat or action_repeat < 1:
+        raise ValueError(f"action_repeat must be an integer >= 1, got {action_repeat!r}")
+    return int(action_repeat)
+
+
+def check_env_action_repeat(dataset_env: dict[str, Any], action_repeat: int) -> None:
+    """ValueError unless an env's ``action_repeat`` is the one a dataset was recorded with
+    (``meta/geodiff.json["env"]``, where an absent ``action_repeat`` means 1)."""
+    recorded = int(dataset_env.get("action_repeat", 1))
+    if int(action_repeat) != recorded:
+        raise ValueError(
+            f"The dataset's actions were each held for {recorded} env step(s) (meta/geodiff.json env.action_repeat), "
+            f"the env holds them for {action_repeat}: evaluate with --env.action_repeat={recorded}."
+        )
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -344,8 +385,12 @@ class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
     Attributes:
         task: ``door``, ``hammer``, ``pen``, ``all`` or a comma-separated list (one action size per
             run: features are sized from the first task).
-        fps: control rate (100 Hz).
-        episode_length: steps before truncation (200).
+        fps: the policy's control rate: 100 Hz / ``action_repeat`` (set from it when left at 100).
+        episode_length: env steps (100 Hz) before truncation (200); the policy acts
+            ``episode_length // action_repeat`` times.
+        action_repeat: env steps each action is held for (1; DP3's Adroit setting 2; must divide
+            100). A dataset's ``meta/geodiff.json["env"]["action_repeat"]`` (absent: 1) says what
+            its demos used; evaluate with the same.
         table_margin: above the table top at z = 0.
     """
 
@@ -355,6 +400,7 @@ class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
     camera_names: str = "fixed"
     workspace_low: tuple[float, float, float] = (-0.5, -0.5, -0.1)
     workspace_high: tuple[float, float, float] = (0.5, 0.6, 0.9)
+    action_repeat: int = 1
 
     env_class = AdroitPointCloudEnv
     resolve_task_groups = staticmethod(resolve_task_groups)
@@ -362,6 +408,11 @@ class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
     robot_type = "adroit_hand"
 
     def __post_init__(self):
+        self.action_repeat = check_action_repeat(self.action_repeat)
+        if ADROIT_FPS % self.action_repeat:
+            raise ValueError(f"action_repeat must divide {ADROIT_FPS} (the env's rate, Hz), got {self.action_repeat}")
+        if self.fps == ADROIT_FPS:
+            self.fps = ADROIT_FPS // self.action_repeat
         groups = resolve_task_groups(self.task)  # fail at config time on an unknown task name
         action_dims = {TASKS[name].action_dim for names in groups.values() for name in names}
         if len(action_dims) > 1:
