@@ -155,6 +155,8 @@ class DatasetInfo:
                 kwargs[key] = env[key]
         if env.get("goal_observable"):  # a goal recording: the policy reads observation.goal
             kwargs["goal_observable"] = True
+        if int(env.get("action_repeat", 1)) != 1:  # Adroit demos recorded with action repeat (DP3's 2)
+            kwargs["action_repeat"] = int(env["action_repeat"])
         return kwargs
 
     def summary(self) -> dict[str, Any]:
