@@ -845,10 +845,10 @@ def test_recipe_levers_train_with_their_one_change_ema_and_goal_recordings(tmp_p
 
 
 @pytest.mark.parametrize("study, least", [("recipe", 10), ("table4", 4), ("spread", 2), ("spread_long", 1),
-                                         ("table4_t3", 1)])
+                                         ("table4_t3", 1), ("table3_v2", 4)])
 def test_committed_records_are_found_by_todays_methods(tmp_path, study, least):
     """Every committed run of a closed study (``recipe``: target rule 1; ``table4``, ``spread`` and
-    ``spread_long``: rule 2; ``table4_t3``: rule 3) is planned again under its method name with its recorded key (configs, overrides,
+    ``spread_long``: rule 2; ``table4_t3``: rule 3; ``table3_v2``, in parts over sessions: today's) is planned again under its method name with its recorded key (configs, overrides,
     recordings and the pinned rule unchanged), so its records keep rendering and are never retrained.
     (``table4``'s records also hold its 20-episode part at rule 1, which 8620493's harness renders.)"""
     from benchmarks.harness.methods import METHODS
