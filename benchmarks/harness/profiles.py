@@ -795,6 +795,10 @@ pick-place's 518 frames, 5354 on pick-out-of-hole's 1142), one checkpoint (the f
   runs, 161,400 + ~24,000 steps, ~10 h paired in all: one or two tasks a session.
 - evaluation at the final checkpoint: 25 held-out layouts (seeds from 100000) and the 10 demo
   layouts per run, Meta-World's 500 steps, two jobs in parallel (~6-10 s an episode).
+- measured 2026-12-25 (5ff1c78), the pick-place part: 102 min in all (GeoDiff pair 62 min, DP3-style
+  pair 28 min, 8 evaluations of 35 episodes 10 min); helper sessions' tests shared the cores, so
+  steps took 0.7-2.7 s instead of 0.35-0.4 s: alone, plan ~45 min. Checkpoints do not outlive a
+  session: ``table4_v2``'s part of a task runs in the session that trained it.
 Parts (R = ``--output results/table3_v2 --import-records benchmarks/results/table3_v2/records
 --export-records benchmarks/results/table3_v2/records``), each inside one session::
 
