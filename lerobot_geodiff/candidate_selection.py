@@ -6,7 +6,8 @@ The model samples; this module decides what it executes:
 - :class:`Scene`: the current scene in metres (target, end-effector, obstacle SDF, phase goal);
 - :func:`score_candidates`: J = alpha*S + beta*G, or 0 on collision (eq. 6), for N candidates;
 - :func:`select_candidates`: N candidates in one batched pass, scored, the rows whose N all collide
-  re-sampled, the best executed (eq. 11);
+  re-sampled (``resample_goal_offset``: conditioned on goals moved along :func:`goal_ring`), the
+  best executed (eq. 11);
 - :func:`guidance_cost` / :func:`guided_output`: the collision and goal gradient on the predicted
   clean trajectory at a DDIM step (``GeodiffConfig.guidance_scale``).
 
@@ -104,7 +105,8 @@ def select_candidates(
     Every collision-free candidate outranks every colliding one (``physics.select_best``); rows
     whose N candidates all collide are re-sampled up to ``max_resamples`` times (one host read per
     round: whether any row needs it), then the candidate with the largest clearance is executed
-    (counted as a fallback).
+    (counted as a fallback). With ``resample_goal_offset`` round k conditions its candidates on
+    the goal moved k * offset along :func:`goal_ring`.
     """
     cfg = model.config
     n = cfg.num_candidates
@@ -112,13 +114,19 @@ def select_candidates(
     candidates = model.sample_candidates(global_cond, n, noise=noise, scene=scene)  # (B, N, H, A)
     report = score_candidates(model, candidates, scene)
     resamples = torch.zeros(bsize, dtype=torch.long, device=global_cond.device)
-    for _ in range(cfg.max_resamples):
+    for round_index in range(cfg.max_resamples):
         all_invalid = report["collides"].all(dim=1)  # (B,)
         if not all_invalid.any():
             break
         rows = all_invalid.nonzero().squeeze(1)
-        fresh = model.sample_candidates(global_cond[rows], n, scene=scene.rows(rows))
-        fresh_report = score_candidates(model, fresh, scene.rows(rows))
+        row_scene = scene.rows(rows)
+        offsets = None
+        if cfg.resample_goal_offset > 0:
+            radius = cfg.resample_goal_offset * (round_index + 1)
+            grasp = row_scene.ee_position + row_scene.grasp_offset
+            offsets = goal_ring(model.conditioning_goal(global_cond[rows]), grasp, n, radius)
+        fresh = model.sample_candidates(global_cond[rows], n, scene=row_scene, goal_offsets=offsets)
+        fresh_report = score_candidates(model, fresh, row_scene)
         candidates[rows] = fresh
         for key, value in fresh_report.items():
             report[key][rows] = value
@@ -128,6 +136,25 @@ def select_candidates(
     actions = candidates[torch.arange(bsize, device=candidates.device), chosen]
     report.update(chosen=chosen, resamples=resamples, fallback=all_invalid, candidates=candidates)
     return actions, report
+
+
+def goal_ring(goal: Tensor, grasp_point: Tensor, num: int, radius: float) -> Tensor:
+    """(B, 3) goal, (B, 3) grasp point -> (B, num, 3) offsets of length ``radius`` (m), evenly spread
+    on the circle perpendicular to u = goal - grasp point: offset j = radius * (cos(2 pi j / num) e1 +
+    sin(2 pi j / num) e2), e1 = z x u normalized (horizontal, sideways; x where u is vertical),
+    e2 = u x e1 normalized (its z component >= 0: up where u is horizontal)."""
+    u = goal - grasp_point
+    up = torch.zeros_like(u)
+    up[:, 2] = 1.0
+    e1 = torch.linalg.cross(up, u)
+    vertical = e1.norm(dim=-1, keepdim=True) < 1e-9 * u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    e1 = torch.where(vertical, torch.tensor([1.0, 0.0, 0.0], dtype=u.dtype, device=u.device), e1)
+    e1 = e1 / e1.norm(dim=-1, keepdim=True)
+    e2 = torch.linalg.cross(u, e1)
+    e2 = torch.where(e2.norm(dim=-1, keepdim=True) > 0, e2, up)
+    e2 = e2 / e2.norm(dim=-1, keepdim=True)
+    angle = torch.arange(num, dtype=u.dtype, device=u.device) * (2 * torch.pi / num)
+    return radius * (angle.cos()[None, :, None] * e1[:, None] + angle.sin()[None, :, None] * e2[:, None])
 
 
 def score_candidates(model: GeodiffModel, candidates: Tensor, scene: Scene) -> dict[str, Tensor]:

@@ -170,6 +170,13 @@ class GeodiffConfig(DiffusionConfig):
         max_resamples: extra batched passes when every candidate collides (J = 0); after them
             the candidate with the largest minimum signed distance is executed (documented
             fallback, counted in ``policy.selection_stats``).
+        resample_goal_offset: beyond the paper: the resampling rounds' candidates differ by design.
+            Round k (1..``max_resamples``) conditions its N candidates on the given goal
+            (``goal_key``) moved k * ``resample_goal_offset`` metres along N directions evenly
+            spread on the circle perpendicular to the grasp point -> goal direction (the first
+            sideways, ``candidate_selection.goal_ring``); S, G and C still score against the real
+            goal. 0 = the paper's resampling (same conditioning, fresh noise: a clean-sample model
+            returns the same chunk). Needs a goal input (a goal-given policy).
         sdf_point_radius: radius of the sphere around each obstacle point in the point-cloud SDF.
         gripper_exclusion_radius: fallback robot model of the obstacle field when a batch has no
             ``observation.pointcloud_robot_mask`` (the env's self-filter): cloud points this close to
@@ -321,6 +328,7 @@ class GeodiffConfig(DiffusionConfig):
     sigma_s: float | None = None
     d_max: float | None = None
     max_resamples: int = 2
+    resample_goal_offset: float = 0.0
     sdf_point_radius: float = 0.01
     gripper_exclusion_radius: float = 0.08
     target_exclusion_margin: float = 0.02
@@ -378,7 +386,8 @@ class GeodiffConfig(DiffusionConfig):
             positive(name, allow_none=True)
         for name in ("alpha", "beta", "collision_margin", "max_resamples", "ee_exclusion_radius",
                      "max_clusters", "gripper_exclusion_radius", "target_exclusion_margin",
-                     "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision", "guidance_scale"):
+                     "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision", "guidance_scale",
+                     "resample_goal_offset"):
             non_negative(name)
         if self.guidance_final_step and self.guidance_scale <= 0:
             raise ValueError("`guidance_final_step` needs `guidance_scale` > 0 (there is no guidance to extend).")

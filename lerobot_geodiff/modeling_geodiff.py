@@ -89,6 +89,12 @@ class GeodiffModel(DiffusionModel):
         self.uses_goal = config.goal_feature is not None
         if self.uses_goal:
             global_cond_dim += 3
+        elif config.resample_goal_offset > 0:
+            raise ValueError(
+                "`resample_goal_offset` > 0 moves the given goal of the resampled candidates, but this policy "
+                f"has no goal input (`{config.goal_key}` is not among its input features): train it goal-given "
+                "(the dataset recorded with --goal_observable=true) or set resample_goal_offset=0."
+            )
 
         self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=global_cond_dim)
         if config.compile_model:
@@ -277,9 +283,15 @@ class GeodiffModel(DiffusionModel):
             cond = torch.cat([cond, encoded.flatten(start_dim=1)], dim=-1)
         if cfg.use_task_label:
             cond = torch.cat([cond, self.task_embedding(_task_texts(batch, cond.shape[0]))], dim=-1)
-        if self.uses_goal:
+        if self.uses_goal:  # last: conditioning_goal / sample_candidates' goal_offsets read it there
             cond = torch.cat([cond, self.normalize_positions(self._current(batch, cfg.goal_key))], dim=-1)
         return cond, valid
+
+    def conditioning_goal(self, global_cond: Tensor) -> Tensor:
+        """(B, C) conditioning -> (B, 3) the given goal it holds, metres (its last 3 entries)."""
+        if not self.uses_goal:
+            raise ValueError("This policy has no goal input: its conditioning holds no goal.")
+        return (global_cond[:, -3:] + 1) / 2 * (self.pointcloud_high - self.pointcloud_low) + self.pointcloud_low
 
     # ---- physics in metres -------------------------------------------------------------------
 
@@ -576,11 +588,22 @@ class GeodiffModel(DiffusionModel):
         return sample
 
     def sample_candidates(
-        self, global_cond: Tensor, num_candidates: int, noise: Tensor | None = None, scene: Scene | None = None
+        self, global_cond: Tensor, num_candidates: int, noise: Tensor | None = None, scene: Scene | None = None,
+        goal_offsets: Tensor | None = None,
     ) -> Tensor:
-        """N candidates per observation in ONE batched denoising pass: (B, C) -> (B, N, H, A)."""
+        """N candidates per observation in ONE batched denoising pass: (B, C) -> (B, N, H, A).
+
+        ``goal_offsets`` (B, N, 3), metres: candidate j is conditioned on the given goal moved by
+        ``goal_offsets[:, j]`` (``resample_goal_offset``; a goal-given policy only)."""
         bsize = global_cond.shape[0]
         cond = global_cond.repeat_interleave(num_candidates, dim=0)
+        if goal_offsets is not None:
+            if not self.uses_goal:
+                raise ValueError("goal_offsets need a goal input: this policy's conditioning holds no goal.")
+            if tuple(goal_offsets.shape) != (bsize, num_candidates, 3):
+                raise ValueError(f"goal_offsets must have shape {(bsize, num_candidates, 3)}, got {tuple(goal_offsets.shape)}")
+            goal = self.conditioning_goal(cond) + goal_offsets.reshape(-1, 3).to(cond.dtype)
+            cond = torch.cat([cond[:, :-3], self.normalize_positions(goal)], dim=-1)
         if noise is not None:
             noise = noise.reshape(bsize * num_candidates, *noise.shape[-2:])
         guide = scene.repeat_interleave(num_candidates) if scene is not None else None

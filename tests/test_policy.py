@@ -680,3 +680,45 @@ def test_a_goal_trained_policy_names_the_missing_goal(rng):
     observation["observation.goal"] = torch.tensor([[0.1, 0.8, 0.2]])
     assert torch.isfinite(policy.select_action(observation)).all()
     assert "observation.goal" not in pre.steps[-1].features  # metres: not normalized by the preprocessor
+
+
+def test_goal_ring_is_perpendicular_sideways_first_then_up():
+    """u = goal - grasp along +y: e1 = z x u = -x, e2 = u x e1 = +z; radius 0.1, 4 directions."""
+    goal = torch.tensor([[0.0, 0.9, 0.2], [0.1, 0.6, 0.5]])
+    grasp = torch.tensor([[0.0, 0.6, 0.2], [0.1, 0.6, 0.1]])  # row 1: the goal straight above
+    ring = candidate_selection.goal_ring(goal, grasp, 4, 0.1)
+    expected = torch.tensor([[-0.1, 0.0, 0.0], [0.0, 0.0, 0.1], [0.1, 0.0, 0.0], [0.0, 0.0, -0.1]])
+    torch.testing.assert_close(ring[0], expected, atol=1e-7, rtol=0)
+    # Vertical u: e1 = x, e2 = u x x = +y (every offset horizontal, still perpendicular to u).
+    torch.testing.assert_close(ring[1], torch.tensor([[0.1, 0, 0], [0, 0.1, 0], [-0.1, 0, 0], [0, -0.1, 0]]),
+                               atol=1e-7, rtol=0)
+
+
+def test_resampled_candidates_are_conditioned_on_goals_moved_along_the_ring(rng, monkeypatch):
+    """resample_goal_offset: round k's candidates see the given goal moved k * offset along
+    goal_ring (the first pass sees the goal itself); every candidate colliding forces both rounds."""
+    cfg = _goal_config(num_candidates=3, max_resamples=2, collision_margin=10.0, resample_goal_offset=0.05)
+    policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+    policy.eval()
+    model = policy.diffusion
+    seen = []
+    original = model.conditional_sample
+    monkeypatch.setattr(model, "conditional_sample",
+                        lambda batch_size, **kw: seen.append(model.conditioning_goal(kw["global_cond"])) or original(batch_size, **kw))
+    goal = torch.tensor([0.1, 0.85, 0.2])
+    batch = {**_batch(cfg, rng, batch_size=1, with_action=False), "observation.goal": goal.expand(1, cfg.n_obs_steps, 3)}
+    policy.predict_action_chunk(batch)
+    assert len(seen) == 3 and policy.last_selection["resamples"].tolist() == [2]
+    torch.testing.assert_close(seen[0], goal.expand(3, 3), atol=1e-5, rtol=0)
+    grasp = batch["observation.state"][:, -1, :3] + torch.tensor(cfg.grasp_offset)
+    for k in (1, 2):
+        ring = candidate_selection.goal_ring(goal[None], grasp, 3, 0.05 * k)[0]
+        torch.testing.assert_close(seen[k], goal + ring, atol=1e-5, rtol=0)
+        assert torch.allclose((seen[k] - goal).norm(dim=-1), torch.full((3,), 0.05 * k), atol=1e-5)
+
+
+def test_resample_goal_offset_needs_a_goal_input():
+    with pytest.raises(ValueError, match="no goal input"):
+        GeodiffPolicy(make_config(resample_goal_offset=0.1), dataset_stats=make_stats())
+    with pytest.raises(ValueError, match="resample_goal_offset"):
+        make_config(resample_goal_offset=-0.1)
