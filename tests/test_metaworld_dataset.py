@@ -314,3 +314,21 @@ def test_goal_observable_records_the_goal_the_env_reports(tmp_path, tiny_dataset
     assert load_geodiff_meta(root)["env"]["goal_observable"] is True
     assert "observation.goal" not in LeRobotDataset(REPO_ID, root=tiny_dataset).meta.features
     assert "goal_observable" not in load_geodiff_meta(tiny_dataset)["env"]
+
+
+def test_a_distractor_dataset_has_the_same_demos_with_the_box_in_the_clouds(tmp_path, tiny_dataset):
+    """--distractor=bar: the same kept seeds and actions (the ghost box is never touched), other
+    clouds (the box's points), the option in the env meta and the signature; off by default."""
+    root = tmp_path / "distractor"
+    generate_metaworld_dataset(tiny_config(root, distractor="bar", distractor_prob=1.0))
+    meta, plain_meta = load_geodiff_meta(root), load_geodiff_meta(tiny_dataset)
+    assert meta["tasks"][TASK]["kept_seeds"] == plain_meta["tasks"][TASK]["kept_seeds"]
+    table = LeRobotDataset(REPO_ID, root=root).hf_dataset.with_format("numpy")[:]
+    plain = LeRobotDataset(REPO_ID, root=tiny_dataset).hf_dataset.with_format("numpy")[:]
+    np.testing.assert_array_equal(table["action"], plain["action"])
+    assert (np.abs(table["observation.pointcloud"] - plain["observation.pointcloud"]).max(axis=(1, 2)) > 0).all()
+    assert meta["env"]["obstacle"] == "bar" and meta["env"]["obstacle_ghost"] is True
+    assert meta["generation_signature"]["distractor"] == "bar"
+    assert "distractor" not in plain_meta["generation_signature"] and "obstacle" not in plain_meta["env"]
+    with pytest.raises(ValueError, match="distractor must be one of"):
+        tiny_config(root, distractor="wall")

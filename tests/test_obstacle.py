@@ -191,3 +191,51 @@ def test_evaluation_reads_the_column():
     assert summary["obstacle_contact_bodies"] == {f"rightpad>{OBSTACLE_BODY}": 2}
     # Episodes of an env without an obstacle leave it empty, never 0.
     assert summarize([{"success": True, "collided": False, "steps": 5}])["obstacle_contact_collision_rate"] is None
+
+
+# ---- distractors (training data): rendered, never touched, placed at random near the path ------
+
+
+def test_a_ghost_distractor_is_rendered_never_touched_and_drawn_per_seed():
+    env = MetaworldPointCloudEnv("pick-place-v3", obstacle="post", obstacle_ghost=True,
+                                 obstacle_placement="random", table_z=0.0)
+    try:
+        poses = {}
+        for seed in (SEED, SEED + 1, SEED):
+            observation, _ = env.reset(seed=seed)
+            pose = env.obstacle_pose()
+            assert pose["ghost"]
+            if seed in poses:  # the same seed: the same draw
+                np.testing.assert_array_equal(poses[seed]["centre"], pose["centre"])
+                np.testing.assert_array_equal(poses[seed]["along"], pose["along"])
+            poses[seed] = pose
+            assert _inside_obstacle(env, observation["pointcloud"]).sum() >= 10  # in the cloud
+        assert np.linalg.norm(poses[SEED]["centre"] - poses[SEED + 1]["centre"]) > 0.005
+        # Not the path's midpoint: moved along the segment and sideways, and turned.
+        obj, goal = env.object_position(), env.goal_position()
+        env.reset(seed=SEED)
+        assert np.linalg.norm(env.obstacle_pose()["centre"][:2] - (obj[:2] + goal[:2]) / 2) > 1e-3
+        # Driven through the ghost post: no contact of any kind.
+        centre = env.obstacle_pose()["centre"]
+        infos = _drive(env, np.array([centre[0], centre[1], 0.12]), 40)
+        assert np.linalg.norm(env.raw_observation[:2] - centre[:2]) < 0.02  # the hand went in
+        assert not any(info["obstacle_collision"] for info in infos)
+    finally:
+        env.close()
+
+
+def test_a_distractor_present_with_probability_zero_stays_out_of_the_cloud():
+    env = MetaworldPointCloudEnv("pick-place-v3", obstacle="bar", obstacle_ghost=True, obstacle_prob=0.0, table_z=0.0)
+    plain = MetaworldPointCloudEnv("pick-place-v3", table_z=0.0)
+    try:
+        observation, _ = env.reset(seed=SEED)
+        assert env.obstacle_pose() is None
+        np.testing.assert_array_equal(observation["pointcloud"], plain.reset(seed=SEED)[0]["pointcloud"])
+    finally:
+        env.close(), plain.close()
+    with pytest.raises(ValueError, match="need an obstacle kind"):
+        MetaworldPointCloudEnv("pick-place-v3", obstacle_ghost=True)
+    with pytest.raises(ValueError, match="obstacle_placement"):
+        MetaworldPointCloudEnv("pick-place-v3", obstacle="bar", obstacle_placement="anywhere")
+    with pytest.raises(ValueError, match="obstacle_prob"):
+        MetaworldPointCloudEnv("pick-place-v3", obstacle="bar", obstacle_prob=1.5)

@@ -105,6 +105,7 @@ from lerobot_geodiff.envs.metaworld_pc import (
     METAWORLD_ACTION_SCALE,
     METAWORLD_FPS,
     METAWORLD_MAX_PATH_LENGTH,
+    OBSTACLE_KINDS,
     TASK_POLICY_MAPPING,
     MetaworldPointCloudEnv,
     resolve_task_groups,
@@ -130,14 +131,23 @@ class DemoGenerationConfig(DemoConfig):
             ``--tasks='[pick-place-v3,push-v3]'``); a list after ``__post_init__``.
         max_steps: episode cap (Meta-World's horizon is 500); rollouts stop at success.
         geometry_params: ``GeometryParams()`` when None.
+        distractor: None, or an obstacle kind ("post", "bar"): record the demos with that box as
+            a distractor (``envs.metaworld_pc``, "Distractors": rendered in the cloud, never
+            touched, placed at random near the path per layout seed). The expert, its rollouts and
+            the kept seeds are the same as without; only the clouds and ``observation.geometry``
+            show the box.
+        distractor_prob: the share of layouts (resets) that have the distractor, in [0, 1].
     """
 
     tasks: list[str] | str
     repo_id: str = "local/metaworld_pc"
     max_steps: int = METAWORLD_MAX_PATH_LENGTH
     camera_names: str = "corner2"
+    distractor: str | None = None
+    distractor_prob: float = 0.5
 
-    RESUME_SENSITIVE: ClassVar[tuple[str, ...]] = DemoConfig.RESUME_SENSITIVE + ("geometry_params",)
+    RESUME_SENSITIVE: ClassVar[tuple[str, ...]] = DemoConfig.RESUME_SENSITIVE + (
+        "geometry_params", "distractor", "distractor_prob")
 
     def __post_init__(self):
         self._check_common()
@@ -159,6 +169,23 @@ class DemoGenerationConfig(DemoConfig):
                 )
         if self.geometry_params is None:
             self.geometry_params = GeometryParams()
+        if self.distractor is not None and self.distractor not in OBSTACLE_KINDS:
+            raise ValueError(f"distractor must be one of {', '.join(OBSTACLE_KINDS)} (or null), got {self.distractor!r}")
+        if not 0.0 <= self.distractor_prob <= 1.0:
+            raise ValueError(f"distractor_prob must be in [0, 1], got {self.distractor_prob!r}")
+
+    def env_kwargs(self) -> dict[str, Any]:
+        kwargs = super().env_kwargs()
+        if self.distractor is not None:
+            kwargs.update(obstacle=self.distractor, obstacle_ghost=True, obstacle_placement="random",
+                          obstacle_prob=self.distractor_prob)
+        return kwargs
+
+    def resume_signature(self) -> dict[str, Any]:
+        values = super().resume_signature()
+        if self.distractor is None:  # the signature of datasets recorded before the option
+            values.pop("distractor", None), values.pop("distractor_prob", None)
+        return values
 
 
 def dataset_features(config: DemoGenerationConfig) -> dict[str, dict]:

@@ -88,15 +88,26 @@ the object's position (``obs[4:7]``) and the goal (``_target_pos``) by the task'
 cloud), so a seed fixes it. During the reset itself it is parked 2 m below the table.
 
 - ``post``: a vertical box standing on the table top at the midpoint of the object -> goal segment
-  (xy), taller than the carrying path (pick-place: 2 cm along the path, 4 cm across, 25 cm tall);
+  (xy), taller than the carrying path (pick-place: 2 cm along the path, 4 cm across, 25 cm tall;
+  policies touch it while grasping: table4_v2's pick-place uses the bar);
 - ``bar``: a horizontal bar across that segment (30 cm long, 2 x 2 cm) at carrying height (the
-  segment's height at that point; shelf-place: the shelf's height, 14 cm in front of the goal, in
-  front of the shelf).
+  segment's height at that point; pick-place: 70 % of the way to the goal; shelf-place: the
+  shelf's height, 14 cm in front of the goal, in front of the shelf).
 
 The box's axes are (along the path, across it, up); ``obstacle_size`` overrides its half-extents
 (m). Defaults are per task (:data:`OBSTACLE_LAYOUTS`: pick-place, shelf-place; any other task uses
 the generic layout of the kind) and sized so that the expert's own path hits the box on >= 80 %
 of layouts while a scripted detour around it succeeds: ``benchmarks/bench_obstacle.py``.
+
+Distractors (``obstacle_ghost``, training data only): the same box rendered but never touched
+(contype = conaffinity = 0: the expert's path passes through it, so the recorded actions are the
+expert's own), placed with ``obstacle_placement="random"`` anywhere near the path (per reset, from
+the layout seed: a point of the object -> goal segment at a fraction drawn in
+:data:`RANDOM_PLACEMENT` ``fraction``, moved up to ``across`` metres sideways, the box turned by up
+to ``yaw`` radians) and present at a reset with probability ``obstacle_prob`` (else it stays parked,
+out of the cloud). A dataset recorded so (``make_metaworld_dataset.py --distractor=bar``) teaches
+a policy's conditioning that an unknown box does not change the task; keeping clear of one is
+left to selection and guidance.
 
 Contacts: a step's ``info["obstacle_collision"]`` is True when any geom (the robot's or a
 manipulated object's) touched the obstacle at any substep of the step (``obstacle_collision_bodies``:
@@ -166,6 +177,9 @@ OBSTACLE_RGBA = (0.85, 0.35, 0.1, 1.0)
 OBSTACLE_PARKED = (0.0, 0.0, -2.0)
 # Meta-World's table top (the surface of every task with a plain table).
 TABLE_TOP_Z = 0.0
+OBSTACLE_PLACEMENTS = ("path", "random")
+# obstacle_placement="random" (distractors, module docstring): the ranges each reset draws from.
+RANDOM_PLACEMENT = {"fraction": (0.2, 1.0), "across": 0.15, "yaw": np.pi / 4}
 
 
 @dataclass(frozen=True)
@@ -221,7 +235,9 @@ OBSTACLE_LAYOUTS: dict[tuple[str, str], ObstacleLayout] = {
     # post is 2 cm along the path (4 cm across): the hand body reaches ~5.5 cm ahead of the hand
     # position, and a 4 cm post was touched at the grasp on 5 of 25 layouts.
     ("pick-place-v3", "post"): ObstacleLayout(half_size=(0.01, 0.02, 0.125), z="table"),
-    ("pick-place-v3", "bar"): ObstacleLayout(half_size=(0.01, 0.15, 0.01), z="segment"),
+    # The bar sits 70 % of the way to the goal: at the midpoint the gripper base (5.4 cm ahead of the
+    # hand position) touched it while the policies were still grasping the puck.
+    ("pick-place-v3", "bar"): ObstacleLayout(half_size=(0.01, 0.15, 0.01), z="segment", fraction=0.7),
     # The expert lifts the block to the shelf's height (z 0.3) and carries it along +y into the
     # shelf, whose front is ~11 cm before the goal: the bar lies across that path 3 cm before it
     # (and >= 6 cm ahead of the hand's start, y 0.6).
@@ -243,8 +259,9 @@ def obstacle_layout(task: str, kind: str, half_size: tuple[float, float, float] 
 
 
 @functools.cache
-def _with_obstacle(task_class: type, half_size: tuple[float, float, float]) -> type:
-    """``task_class`` whose model has the obstacle body appended (through ``mujoco.MjSpec``)."""
+def _with_obstacle(task_class: type, half_size: tuple[float, float, float], ghost: bool = False) -> type:
+    """``task_class`` whose model has the obstacle body appended (through ``mujoco.MjSpec``); a
+    ``ghost`` one is rendered and never collides."""
 
     def _initialize_simulation(self):
         spec = mujoco.MjSpec.from_file(self.fullpath)
@@ -253,7 +270,7 @@ def _with_obstacle(task_class: type, half_size: tuple[float, float, float]) -> t
         stat = spec.compile().stat
         body = spec.worldbody.add_body(name=OBSTACLE_BODY, pos=list(OBSTACLE_PARKED))
         body.add_geom(name=OBSTACLE_BODY, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half_size),
-                      rgba=list(OBSTACLE_RGBA), group=0, contype=1, conaffinity=1)
+                      rgba=list(OBSTACLE_RGBA), group=0, contype=int(not ghost), conaffinity=int(not ghost))
         model = spec.compile()
         for name in ("meaninertia", "meanmass", "meansize", "extent", "center"):
             setattr(model.stat, name, getattr(stat, name))
@@ -320,16 +337,28 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
     }
 
     def __init__(self, task: str, *, lerobot_corner2_pose: bool = True, hide_table_walls: bool = True,
-                 obstacle: str | None = None, obstacle_size: tuple[float, float, float] | None = None, **kwargs):
+                 obstacle: str | None = None, obstacle_size: tuple[float, float, float] | None = None,
+                 obstacle_ghost: bool = False, obstacle_placement: str = "path", obstacle_prob: float = 1.0,
+                 **kwargs):
         """``task`` (module docstring), Meta-World's camera options, the obstacle (``obstacle``:
         None, "post" or "bar"; ``obstacle_size``: its half-extents, m, None = the task's default;
-        module docstring, "Obstacle") and the shared keyword arguments of
+        module docstring, "Obstacle"), the distractor options (``obstacle_ghost``,
+        ``obstacle_placement`` "path" or "random", ``obstacle_prob``: module docstring,
+        "Distractors") and the shared keyword arguments of
         :class:`~lerobot_geodiff.envs.base.MujocoPointCloudEnv` (defaults: ``DEFAULTS``)."""
         self.task = normalize_task_name(task)
         self.task_description = TASK_DESCRIPTIONS[self.task]
-        if obstacle is None and obstacle_size is not None:
-            raise ValueError("obstacle_size needs an obstacle kind (obstacle='post' or 'bar').")
+        if obstacle is None and (obstacle_size is not None or obstacle_ghost or obstacle_placement != "path"
+                                 or obstacle_prob != 1.0):
+            raise ValueError("obstacle_size / obstacle_ghost / obstacle_placement / obstacle_prob need an obstacle "
+                             "kind (obstacle='post' or 'bar').")
+        if obstacle_placement not in OBSTACLE_PLACEMENTS:
+            raise ValueError(f"obstacle_placement must be one of {OBSTACLE_PLACEMENTS}, got {obstacle_placement!r}")
+        if not 0.0 <= obstacle_prob <= 1.0:
+            raise ValueError(f"obstacle_prob must be in [0, 1], got {obstacle_prob!r}")
         self.obstacle = obstacle
+        self.obstacle_ghost, self.obstacle_placement, self.obstacle_prob = bool(obstacle_ghost), obstacle_placement, obstacle_prob
+        self._obstacle_rng = np.random.default_rng()
         self.obstacle_layout = None if obstacle is None else obstacle_layout(self.task, obstacle, obstacle_size)
         super().__init__(action_dim=ACTION_DIM, state_dim=AGENT_POS_DIM, **{**self.DEFAULTS, **kwargs})
         self.lerobot_corner2_pose = lerobot_corner2_pose
@@ -344,7 +373,7 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
         benchmark = metaworld.MT1(self.task, seed=MT1_BENCHMARK_SEED)
         task_class = benchmark.train_classes[self.task]
         if self.obstacle_layout is not None:
-            task_class = _with_obstacle(task_class, tuple(self.obstacle_layout.half_size))
+            task_class = _with_obstacle(task_class, tuple(self.obstacle_layout.half_size), self.obstacle_ghost)
         env = task_class()
         env.set_task(benchmark.train_tasks[0])
         # set_task freezes the layout; unfreeze and draw it from the seeded RNG so reset(seed=s) picks it.
@@ -474,18 +503,36 @@ class MetaworldPointCloudEnv(MujocoPointCloudEnv):
             self._place_obstacle(np.asarray(OBSTACLE_PARKED))  # out of the way of Meta-World's reset
         raw_obs, _ = self._env.reset()
         self._raw_obs = np.asarray(raw_obs, dtype=np.float64)
-        if self.obstacle_layout is not None:
+        self._obstacle_pose = None
+        if seed is not None:
+            self._obstacle_rng = np.random.default_rng([int(seed), 45])  # its own stream: the layout's is Meta-World's
+        if self.obstacle_layout is not None and self._obstacle_rng.random() < self.obstacle_prob:
             # Placed from the layout (simulator state: the object and the goal), then mj_forward, so
             # the first cloud and the contact monitor's reset see it.
-            centre, along = self.obstacle_layout.pose(self._raw_obs[4:7], self._env._target_pos)
+            centre, along = self._obstacle_placement_pose()
             self._place_obstacle(centre, along)
             self._obstacle_pose = {
-                "kind": self.obstacle, "centre": centre, "along": np.array([along[0], along[1], 0.0]),
+                "kind": self.obstacle, "ghost": self.obstacle_ghost, "centre": centre, "along": np.array([along[0], along[1], 0.0]),
                 "across": np.array([-along[1], along[0], 0.0]),
                 "half_size": np.asarray(self.obstacle_layout.half_size, dtype=np.float64),
             }
         self._reset_info = self._after_reset()
         return self._raw_obs
+
+    def _obstacle_placement_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centre (3,), unit xy along (2,)) of this reset's obstacle: the layout's on the path, or
+        with ``obstacle_placement="random"`` a draw from :data:`RANDOM_PLACEMENT` (module docstring)."""
+        obj, goal = self._raw_obs[4:7], np.asarray(self._env._target_pos, dtype=np.float64)
+        if self.obstacle_placement == "path":
+            return self.obstacle_layout.pose(obj, goal)
+        rng, ranges = self._obstacle_rng, RANDOM_PLACEMENT
+        layout = dataclasses.replace(self.obstacle_layout, fraction=float(rng.uniform(*ranges["fraction"])))
+        centre, along = layout.pose(obj, goal)
+        across = np.array([-along[1], along[0]])
+        centre[:2] += rng.uniform(-ranges["across"], ranges["across"]) * across
+        yaw = rng.uniform(-ranges["yaw"], ranges["yaw"])
+        along = np.array([np.cos(yaw) * along[0] - np.sin(yaw) * along[1], np.sin(yaw) * along[0] + np.cos(yaw) * along[1]])
+        return centre, along
 
     def simulate_step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """:meth:`step` without rendering: (raw (39,) obs, reward, terminated, truncated, info)."""
