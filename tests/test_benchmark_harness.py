@@ -964,10 +964,11 @@ def test_table4_v2_reuses_table3_v2s_runs_and_evaluates_them_with_the_obstacle(t
 
     v3, v4 = PROFILES["table3_v2"], PROFILES["table4_v2"]
     assert v4.methods == OBSTACLE_METHODS and v4.tasks == ("pick-place-v3", "shelf-place-v3")
-    assert [m.key for m in trained_methods(get_methods(v4.methods))] == ["geodiff", "dp3", "geodiff_epsilon"]
+    assert [m.key for m in trained_methods(get_methods(v4.methods))] == [
+        "geodiff", "dp3", "geodiff_epsilon", "geodiff_distractor", "dp3_distractor"]
     assert all(v4.seeds_for(t, m) == (0,) for t in v4.tasks for m in v4.methods)
     assert (v4.eval_episodes, v4.demo_episodes, v4.eval_seed) == (25, 0, v3.eval_seed)
-    assert v4.obstacles == {"pick-place-v3": "post", "shelf-place-v3": "bar"} and v3.obstacles == {}
+    assert v4.obstacles == {"pick-place-v3": "bar", "shelf-place-v3": "bar"} and v3.obstacles == {}
     datasets = {"pick-place-v3": _crafted_dataset(tmp_path, "pick-place-v3", 518, goal=True),
                 "shelf-place-v3": _crafted_dataset(tmp_path, "shelf-place-v3", 893)}
     for task, dataset in datasets.items():
@@ -997,6 +998,21 @@ def test_table4_v2_reuses_table3_v2s_runs_and_evaluates_them_with_the_obstacle(t
 
     with pytest.raises(ValueError, match="fix"):
         Profile(name="x", label="x", tasks=("pick-place-v3",), steps=1, eval_env_kwargs={"pick-place-v3": {"task": "reach-v3"}})
+    # The distractor-trained pair: the same demos recorded with the box (goal given on both tasks).
+    from benchmarks.harness.runner import dataset_name, parse_recording
+    from benchmarks.harness.suites import suite_for_task
+
+    for key in ("geodiff_distractor", "distractor_ring_guided", "dp3_distractor"):
+        assert METHODS[key].recording_for("shelf-place-v3") == "cloud-goal-dbar"
+    assert parse_recording("cloud-goal-dbar") == ("cloud", True, "bar") and parse_recording("cloud") == ("cloud", False, None)
+    with pytest.raises(ValueError, match="unknown recording"):
+        parse_recording("cloud-dbar-extra")
+    assert dataset_name(v4, "pick-place-v3", "cloud-goal-dbar").endswith("-t4-cloud-goal-dbar")
+    command = suite_for_task("pick-place-v3").dataset_command(
+        "pick-place-v3", tmp_path, "local/x", demos=10, candidate_factor=5, max_steps=500, num_points=512,
+        extra={"distractor": "bar"}, goal_observable=True)
+    assert "--distractor=bar" in command and "--goal_observable=true" in command
+    assert v4.method_tasks == {"geodiff_ring": ("pick-place-v3",)} and not v4.runs_on("geodiff_ring", "shelf-place-v3")
     guided_alone = get_methods(["guided_final_wo_selection"])
     assert guided_alone[0].guides_without_selection and not any(
         m.guides_without_selection for m in get_methods([k for k in OBSTACLE_METHODS if k != "guided_final_wo_selection"]))

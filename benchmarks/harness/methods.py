@@ -51,6 +51,18 @@ epsilon_wo_selection        geodiff_epsilon's checkpoints with use_physics_selec
 epsilon_margin2             geodiff_epsilon's checkpoints selecting at collision_margin=SELECTION_MARGIN
                             (2 cm, which catches 92 % of shelf-place's first contacts, docs/benchmarks.md);
                             the evaluator's model-based verdict keeps the default margin.
+geodiff_ring                geodiff's checkpoints with resample_goal_offset=RING_OFFSET: a decision whose N
+                            candidates all collide resamples them conditioned on goals moved k * 0.1 m
+                            along a ring perpendicular to the way to the goal (candidates that differ by
+                            design; Table IV v2). Needs the goal input (goal-given tasks).
+geodiff_distractor          GeoDiff trained on the demos recorded with a DISTRACTOR box in their clouds
+                            (rendered, never touched, at random near the path on half the layouts; the
+                            same expert actions), the goal given on every task; Table IV v2's policies
+                            whose conditioning has seen a box that does not change the task.
+distractor_ring             geodiff_distractor's checkpoints + the goal ring (selection, no guidance).
+distractor_ring_guided      ... + the goal ring + guidance (GUIDANCE_SCALE, the last DDIM step too).
+distractor_wo_selection     ... with use_physics_selection=false (one candidate, no guidance).
+dp3_distractor              DP3-style trained on the same distractor demos, the goal given.
 geodiff_goal_blind          GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind              the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe           GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -82,6 +94,10 @@ CONFIG_DIR = REPO_ROOT / "configs" / "policy"
 # Step of the sampling-time guidance (GeodiffConfig.guidance_scale) the geodiff_guided variant uses.
 GUIDANCE_SCALE = 0.1
 SELECTION_MARGIN = 0.02  # metres: epsilon_margin2's eq. 10 margin at evaluation
+# resample_goal_offset of the goal-ring variants (metres: resampling round k moves the goal k * 0.1 m).
+RING_OFFSET = 0.1
+# Table IV v2's distractor (issue 45): the obstacle kind its distractor-trained methods saw in their clouds.
+DISTRACTOR = "bar"
 
 
 @dataclass(frozen=True)
@@ -111,6 +127,9 @@ class Method:
             power 0.75, max decay 0.9999) of its training, None for none. With EMA every
             evaluation rolls out the averaged weights (``checkpoints/<step>/pretrained_model_ema``),
             as Diffusion Policy and DP3 do; a method ``trained_as`` another uses that one's.
+        distractor: None, or an obstacle kind: trains on the demos recorded with that box as a
+            distractor in their clouds (``make_metaworld_dataset.py --distractor``: rendered, never
+            touched, at random near the path on half the layouts); the same expert actions.
     """
 
     key: str
@@ -125,6 +144,7 @@ class Method:
     train_overrides: dict[str, Any] = field(default_factory=dict)
     ema: str | None = None
     goal_observable: bool | str = False
+    distractor: str | None = None
 
     @property
     def records_selection(self) -> bool:
@@ -143,8 +163,9 @@ class Method:
 
     def recording_for(self, task: str) -> str:
         """Which recording of ``task``'s demos it trains on: ``geometry_obs``, plus ``-goal`` when it
-        reads the goal position there (``runner.split_recording``)."""
-        return self.geometry_obs + ("-goal" if self.goal_given(task) else "")
+        reads the goal position there, plus ``-d<kind>`` with a distractor (``runner.parse_recording``)."""
+        return (self.geometry_obs + ("-goal" if self.goal_given(task) else "")
+                + (f"-d{self.distractor}" if self.distractor else ""))
 
     @property
     def guides_without_selection(self) -> bool:
@@ -209,6 +230,24 @@ RECIPE_LEVERS = (
              goal_observable="hidden", eval_overrides={"num_inference_steps": k}) for k in (4, 2)),
 )
 
+def _distractor_methods() -> tuple[Method, ...]:
+    """GeoDiff and DP3-style trained on the demos recorded with the ``DISTRACTOR`` box in their clouds
+    (goal given on every task: the goal ring needs it), and GeoDiff's inference variants on them."""
+    ring = {"resample_goal_offset": RING_OFFSET}
+    guided = {**ring, "guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True}
+    common = {"goal_observable": True, "distractor": DISTRACTOR}
+    return (
+        Method("geodiff_distractor", "GeoDiff (distractor demos)", "geodiff.json", **common),
+        Method("distractor_ring", "GeoDiff (distractor demos) + goal ring", "geodiff.json",
+               trained_as="geodiff_distractor", eval_overrides=ring, **common),
+        Method("distractor_ring_guided", "GeoDiff (distractor demos) + goal ring + guidance", "geodiff.json",
+               trained_as="geodiff_distractor", eval_overrides=guided, **common),
+        Method("distractor_wo_selection", "GeoDiff (distractor demos) w/o selection", "geodiff.json",
+               trained_as="geodiff_distractor", eval_overrides={"use_physics_selection": False}, **common),
+        Method("dp3_distractor", "DP3-style (distractor demos)", "dp3_style.json", **common),
+    )
+
+
 METHODS: dict[str, Method] = {
     m.key: m
     for m in (
@@ -267,6 +306,10 @@ METHODS: dict[str, Method] = {
                trained_as="geodiff_epsilon", goal_observable="hidden",
                eval_overrides={"collision_margin": SELECTION_MARGIN}),
         Method("geodiff_depth", "GeoDiff (depth data)", "geodiff.json", geometry_obs="depth"),
+        # Table IV v2 (issue 45): candidates that differ by design, and policies whose conditioning saw boxes.
+        Method("geodiff_ring", "GeoDiff + goal-ring resampling", "geodiff.json", trained_as="geodiff",
+               goal_observable="hidden", eval_overrides={"resample_goal_offset": RING_OFFSET}),
+        *_distractor_methods(),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
         *RECIPE_LEVERS,
     )
@@ -278,7 +321,8 @@ PHYSICS_METHODS = ("geodiff", "wo_physics_selection", "wo_physics_loss", "geodif
 # Table IV v2 (issue 45, --profile table4_v2): selection x guidance on the same weights, DP3-style, and
 # the epsilon recipe whose candidates spread, on layouts with an obstacle.
 OBSTACLE_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodiff", "wo_physics_selection", "dp3",
-                    "geodiff_epsilon")
+                    "geodiff_epsilon", "geodiff_ring", "distractor_ring_guided", "distractor_ring", "geodiff_distractor",
+                    "distractor_wo_selection", "dp3_distractor")
 
 
 def get_methods(keys) -> list[Method]:

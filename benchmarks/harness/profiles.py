@@ -39,6 +39,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from benchmarks.harness.methods import OBSTACLE_METHODS
 from lerobot_geodiff.envs.metaworld_pc import HIDDEN_GOAL_TASKS
 
 TABLE_III_METAWORLD_TASKS = (
@@ -870,9 +871,9 @@ Parts, once ``table3_v2``'s pick-place and shelf-place runs (GeoDiff, DP3-style,
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --stages report
 """
 
-# Issue 45 items 2-3: table3_v2's training (same keys), its seed 0 on two tasks, evaluated with an obstacle.
-_TABLE4_V2_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodiff", "wo_physics_selection", "dp3",
-                      "geodiff_epsilon")
+# Issue 45 items 2-3: table3_v2's training (same keys), its seed 0 on two tasks, evaluated with an
+# obstacle; the distractor-trained pair trains here.
+_TABLE4_V2_METHODS = OBSTACLE_METHODS
 
 TABLE4_V2 = TABLE3_V2.replace(
     name="table4_v2",
@@ -884,13 +885,13 @@ TABLE4_V2 = TABLE3_V2.replace(
     tasks=("pick-place-v3", "shelf-place-v3"),
     methods=_TABLE4_V2_METHODS,
     train_seeds=(0,),
-    method_tasks={},
     method_seeds={},
     eval_episodes=25,
     demo_episodes=0,
     convergence_episodes=0,
-    eval_env_kwargs={"pick-place-v3": {"obstacle": "post"}, "shelf-place-v3": {"obstacle": "bar"}},
-    record_selection=("geodiff_guided_final",),
+    method_tasks={"geodiff_ring": ("pick-place-v3",)},  # the goal ring needs a goal input
+    eval_env_kwargs={"pick-place-v3": {"obstacle": "bar"}, "shelf-place-v3": {"obstacle": "bar"}},
+    record_selection=("geodiff_guided_final", "geodiff_ring", "geodiff_distractor", "distractor_ring", "distractor_ring_guided"),
     sizing=TABLE4_V2_SIZING,
 )
 

@@ -189,12 +189,21 @@ def dataset_name(profile: Profile, task: str, recording: str = "cloud") -> str:
     return name + ("" if recording == "cloud" else f"-{recording}")
 
 
+def parse_recording(recording: str) -> tuple[str, bool, str | None]:
+    """``methods.Method.recording_for`` -> (geometry_obs, goal_observable, distractor kind or None):
+    "cloud-goal-dbar" -> ("cloud", True, "bar")."""
+    geometry_obs, *rest = recording.split("-")
+    goal = rest[:1] == ["goal"]
+    rest = rest[1:] if goal else rest
+    distractor = rest[0][1:] if len(rest) == 1 and rest[0].startswith("d") and len(rest[0]) > 1 else None
+    if len(rest) > (distractor is not None):
+        raise ValueError(f"unknown recording {recording!r} (expected <geometry_obs>[-goal][-d<distractor kind>])")
+    return geometry_obs, goal, distractor
+
+
 def split_recording(recording: str) -> tuple[str, bool]:
-    """``methods.Method.recording_for`` -> (geometry_obs, goal_observable): "cloud-goal" -> ("cloud", True)."""
-    geometry_obs, _, goal = recording.partition("-")
-    if goal not in ("", "goal"):
-        raise ValueError(f"unknown recording {recording!r} (expected <geometry_obs>[-goal])")
-    return geometry_obs, goal == "goal"
+    """(geometry_obs, goal_observable) of a recording (:func:`parse_recording`): "cloud-goal" -> ("cloud", True)."""
+    return parse_recording(recording)[:2]
 
 
 def dataset_dir(output: Path, task: str, name: str) -> Path:
@@ -212,10 +221,11 @@ def load_dataset_info(task: str, name: str, root: Path) -> DatasetInfo | None:
 def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str], None],
                    recording: str = "cloud") -> tuple[DatasetInfo, dict]:
     """The task's demos (the suite's generator with ``--image``; cached, resumable); another
-    ``recording`` (``methods.Method.recording_for``: "depth", "cloud-goal", ...) records the same demos
-    (same seeds and expert) as depth frames and / or with the goal position."""
+    ``recording`` (``methods.Method.recording_for``: "depth", "cloud-goal", "cloud-goal-dbar", ...)
+    records the same demos (same seeds and expert) as depth frames, with the goal position and / or
+    with a distractor box in the clouds (``make_metaworld_dataset.py --distractor``)."""
     suite = suite_for_task(task)
-    geometry_obs, goal_observable = split_recording(recording)
+    geometry_obs, goal_observable, distractor = parse_recording(recording)
     name = dataset_name(profile, task, recording)
     directory = output / "datasets" / name
     root = dataset_dir(output, task, name)
@@ -238,7 +248,9 @@ def ensure_dataset(profile: Profile, task: str, output: Path, log: Callable[[str
     work = root.parent / (root.name + WORK_SUFFIX)
     cmd = suite.dataset_command(task, directory, f"local/geodiff_bench_{name.replace('-', '_')}", demos=profile.demos,
                                 candidate_factor=profile.candidate_factor, max_steps=profile.demo_max_steps,
-                                num_points=profile.num_points, extra=profile.dataset_args.get(suite.name, {}),
+                                num_points=profile.num_points,
+                                extra={**profile.dataset_args.get(suite.name, {}),
+                                       **({"distractor": distractor} if distractor else {})},
                                 geometry_obs=geometry_obs, goal_observable=goal_observable)
     if root.exists() or work.exists():
         cmd.append("--resume=true")
