@@ -98,6 +98,7 @@ the first 11 slots and leaves the rest at MuJoCo's defaults.
 from __future__ import annotations
 
 import copy
+import importlib
 import importlib.metadata
 import logging
 import math
@@ -352,24 +353,34 @@ _VALIDATE_CHECKPOINT_MODULES = ("lerobot.envs.utils", "lerobot.envs", "lerobot.s
                                 "lerobot.rollout.context")
 
 
+def _patch_target(module_name: str, attr: str, warn_key: str, what: str):
+    """(module, its ``attr``) for a LeRobot patch to wrap, or None when the LeRobot patches are off
+    (``GEODIFF_NO_LEROBOT_PATCHES``), this LeRobot's version is not the one patched, or the module
+    or the attribute is missing (warned once under ``warn_key``, naming ``what`` is not applied)."""
+    if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES") or not _lerobot_version_supported(what):
+        return None
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError:
+        _warn_once(warn_key, f"lerobot_geodiff: no {module_name}; {what} is not applied.")
+        return None
+    original = getattr(module, attr, None)
+    if original is None:
+        _warn_once(warn_key, f"lerobot_geodiff: no {module_name}.{attr}; {what} is not applied.")
+        return None
+    return module, original
+
+
 def patch_checkpoint_validation() -> bool:
     """Wrap LeRobot 0.7's ``validate_checkpoint`` so a GeoDiff checkpoint is admitted on the
     features its own preprocessor derives (module docstring). Idempotent; False when disabled or
     not applicable."""
     import sys
 
-    if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES") or not _lerobot_version_supported("the checkpoint-validation patch"):
+    target = _patch_target("lerobot.envs.utils", "validate_checkpoint", "validate", "the checkpoint-validation patch")
+    if target is None:
         return False
-    try:
-        import lerobot.envs.utils as envs_utils
-    except ImportError:
-        _warn_once("validate", "lerobot_geodiff: no lerobot.envs.utils; the checkpoint-validation patch is not applied.")
-        return False
-    original = getattr(envs_utils, "validate_checkpoint", None)
-    if original is None:
-        _warn_once("validate", "lerobot_geodiff: no lerobot.envs.utils.validate_checkpoint; the checkpoint-validation "
-                   "patch is not applied.")
-        return False
+    original = target[1]
     if not getattr(original, _PATCHED_ATTR, False):
 
         def validate_checkpoint(descriptor, config, rename_map, *, env_preprocessor=None, env_postprocessor=None):
@@ -406,18 +417,10 @@ def patch_model_card() -> bool:
     """Wrap LeRobot 0.7's ``train_utils.generate_model_card`` so a GeoDiff card gets
     :func:`lerobot_geodiff.model_card.add_geodiff_sections` (module docstring). Idempotent; False
     when disabled or not applicable."""
-    if os.environ.get("GEODIFF_NO_LEROBOT_PATCHES") or not _lerobot_version_supported("the model-card patch"):
+    target = _patch_target("lerobot.common.train_utils", "generate_model_card", "model_card", "the model-card patch")
+    if target is None:
         return False
-    try:
-        from lerobot.common import train_utils
-    except ImportError:
-        _warn_once("model_card", "lerobot_geodiff: no lerobot.common.train_utils; the model-card patch is not applied.")
-        return False
-    original = getattr(train_utils, "generate_model_card", None)
-    if original is None:
-        _warn_once("model_card", "lerobot_geodiff: no lerobot.common.train_utils.generate_model_card; the "
-                   "model-card patch is not applied.")
-        return False
+    train_utils, original = target
     if getattr(original, _PATCHED_ATTR, False):
         return True
 
