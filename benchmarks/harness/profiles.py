@@ -842,32 +842,34 @@ TABLE3_V2 = Profile(
 
 TABLE4_V2_SIZING = """Sizing of ``table4_v2`` (issue 45: Table IV again, on layouts with an obstacle no demo had).
 
-Evaluation env: ``--env.obstacle=post`` on pick-place and ``--env.obstacle=bar`` on shelf-place
-(``metaworld_pc``'s obstacle, placed per layout on the expert's path: the expert touches it on 100 /
-84 % of 25 held-out layouts, a scripted detour on none, ``benchmarks/bench_obstacle.py``). The two
-Table IV tasks with an obstacle layout of their own (``OBSTACLE_LAYOUTS``; push-wall has none, and
-its wall is already in every demo). Training: ``table3_v2``'s, seed 0 (10 demos, 300 epochs at batch
-64, one checkpoint): GeoDiff and DP3-style plan ``table3_v2``'s keys, so ``--reuse-runs`` links its
-runs (same weights); only the epsilon-prediction GeoDiff trains here (2429 steps on pick-place, ~4190
-on shelf-place's ~893 frames: side by side at ~0.4 s a step, ~28 min, ``SESSION_SIZING``).
-Variants on those weights (``methods.py``): selection + guidance (``geodiff_guided_final``: today's
-default guidance_scale is 0, and only a guided last step moves a clean-sample model's chunk),
-guidance without selection (``guided_final_wo_selection``: skipped until ``GeodiffModel`` guides its
-lone candidate), selection without guidance (``geodiff``), neither (``wo_physics_selection``),
-DP3-style (``dp3``) and ``geodiff_epsilon`` (selection, no guidance; its candidates spread).
+Evaluation env: ``--env.obstacle=bar`` on both tasks (``metaworld_pc``'s obstacle, placed per layout
+on the expert's path: pick-place 70 % of the way to the goal, shelf-place in front of the shelf; the
+expert touches it on 100 / 84 % of 25 held-out layouts, a scripted detour on none,
+``benchmarks/bench_obstacle.py``). Pick-place's post (part 1, 2026-12-25, records kept) stood where
+the policies grasp. The two Table IV tasks with an obstacle layout of their own
+(``OBSTACLE_LAYOUTS``; push-wall has none, and its wall is already in every demo).
+Training, seed 0 (10 demos, 300 epochs at batch 64, one checkpoint):
+- ``table3_v2``'s GeoDiff and DP3-style (same keys: ``--reuse-runs`` links its runs, same weights),
+  and the epsilon-prediction GeoDiff;
+- GeoDiff and DP3-style on the distractor demos (``geodiff_distractor``, ``dp3_distractor``: the same
+  demos recorded with a ghost bar in their clouds, the goal given on both tasks);
+  2429 steps on pick-place, ~4190 on shelf-place's ~893 frames: a pair side by side at ~0.4 s a
+  step alone, ~16 / ~28 min (``SESSION_SIZING``).
+Variants (``methods.py``): on table3_v2's weights GeoDiff (selection), + guidance (last step too),
+w/o selection, DP3-style, the goal ring (pick-place: it needs the goal input), epsilon; on the
+distractor weights the goal ring + guidance, the goal ring, plain selection, w/o selection and
+DP3-style (``guided_final_wo_selection`` is skipped until ``GeodiffModel`` guides a lone candidate).
 Evaluation: 25 held-out layouts (seeds 100000-100024, ``table3_v2``'s) of <= 500 steps, no demo
 layouts; the first held-out episode of every variant with selection records its candidates (the
-spread column). ~6-10 s an episode, the guided ones ~2.2x a decision (docs/benchmarks.md,
-shelf-place guidance), two jobs in parallel: ~4 min per (variant, task), ~8 for the guided ones,
-~30 min for the 10 that run now; data ~3 min (the demos again, same names and keys).
-Parts, once ``table3_v2``'s pick-place and shelf-place runs (GeoDiff, DP3-style, seed 0) are in
+spread column). ~6-10 s an episode, the guided ones ~2.2x a decision, two jobs in parallel: ~4 min
+per (variant, task), ~8 for the guided ones; data ~3 min a recording.
+Parts, each in the session that has ``table3_v2``'s runs of its task (GeoDiff, DP3-style, seed 0) in
 ``results/table3_v2`` (R = ``--output results/table4_v2 --reuse-runs results/table3_v2
---export-records benchmarks/results/table4_v2/records``; after the first part add
-``--import-records benchmarks/results/table4_v2/records``)::
+--import-records benchmarks/results/table4_v2/records --export-records benchmarks/results/table4_v2/records``)::
 
-    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods geodiff,geodiff_guided_final,wo_physics_selection,dp3 --eval-jobs 2
-    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods geodiff_epsilon --train-jobs 2 --eval-jobs 2
-    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods guided_final_wo_selection --eval-jobs 2  # needs the model change
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods geodiff,wo_physics_selection,dp3,geodiff_ring,geodiff_distractor,distractor_ring,distractor_ring_guided,distractor_wo_selection,dp3_distractor --train-jobs 2 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks shelf-place-v3 --methods geodiff,wo_physics_selection,dp3,geodiff_distractor,distractor_ring,distractor_ring_guided,distractor_wo_selection,dp3_distractor --train-jobs 2 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods geodiff_guided_final,geodiff_epsilon --train-jobs 2 --eval-jobs 2
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --stages report
 """
 
@@ -878,9 +880,10 @@ _TABLE4_V2_METHODS = OBSTACLE_METHODS
 TABLE4_V2 = TABLE3_V2.replace(
     name="table4_v2",
     label=(
-        "table4_v2 (issue 45: Table IV on layouts with an obstacle no demo had, pick-place with a post and shelf-place "
-        "with a bar; GeoDiff with / without selection and guidance, DP3-style and GeoDiff predicting epsilon; "
-        "table3_v2's training, seed 0 (10 demos, 300 epochs at batch 64); 25 held-out episodes of 500 steps) -- CPU scale"
+        "table4_v2 (issue 45: Table IV on layouts with an obstacle no demo had, a bar on pick-place and shelf-place; "
+        "GeoDiff with / without selection, guidance and the goal ring, DP3-style and GeoDiff predicting epsilon, on "
+        "table3_v2's training and on distractor demos, seed 0 (10 demos, 300 epochs at batch 64); 25 held-out episodes "
+        "of 500 steps) -- CPU scale"
     ),
     tasks=("pick-place-v3", "shelf-place-v3"),
     methods=_TABLE4_V2_METHODS,
