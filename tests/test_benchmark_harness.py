@@ -1097,3 +1097,24 @@ def test_report_renders_the_obstacle_columns_with_wilson_intervals(tmp_path):
     res["profile"]["eval_env_kwargs"] = {}
     assert "Table IV v2 layout" not in render_markdown(res) and "Table IV layout)" in render_markdown(res)
     assert obstacle_columns([{"success": True, "obstacle_contact_collided": None}]) is None
+
+
+def test_fig4_v2_plans_the_convergence_curve_every_hundred_epochs(tmp_path):
+    """``fig4_v2`` (issue 43 item 2): pick-place to 1000 epochs (8094 steps on 518 frames at batch 64),
+    ten checkpoints ~100 epochs apart, 20 held-out layouts at each and the 10 demo layouts at the final."""
+    from benchmarks.harness.methods import METHODS
+    from benchmarks.harness.profiles import PROFILES
+    from benchmarks.harness.runner import plan_evals, plan_train_run
+
+    profile, v3 = PROFILES["fig4_v2"], PROFILES["table3_v2"]
+    dataset = _crafted_dataset(tmp_path, "pick-place-v3", 518, goal=True)
+    dataset.meta["tasks"]["pick-place-v3"]["kept_seeds"] = list(range(10))
+    for key in ("geodiff", "dp3"):
+        run = plan_train_run(profile, METHODS[key], dataset, 0, tmp_path)
+        assert run.steps == 8094 and run.key != plan_train_run(v3, METHODS[key], dataset, 0, tmp_path).key
+        steps = profile.checkpoint_steps(run.steps)
+        assert steps == [810 * k for k in range(1, 10)] + [8094]
+        items = plan_evals(profile, METHODS[key], run, {"checkpoints": steps, "steps": run.steps}, dataset)
+        held = {i.step: i.seeds for i in items if i.split == "heldout"}
+        assert sorted(held) == steps and all(seeds == list(range(100_000, 100_020)) for seeds in held.values())
+        assert [(i.step, len(i.seeds)) for i in items if i.split == "demo"] == [(8094, 10)]

@@ -17,6 +17,7 @@
 ``spread`` issue 26's screen of candidate spread: the recipe with epsilon prediction on pick-place.
 ``table3_v2`` issue 43's Table III under the recipe at 300 epochs (ten tasks, seeds 0 / 1).
 ``table4_v2`` issue 45's Table IV on layouts with an obstacle (``eval_env_kwargs``), table3_v2's runs.
+``fig4_v2``   issue 43's convergence curve: pick-place to 1000 epochs, held-out success every ~100.
 ``adroit`` GeoDiff vs DP3-style on Adroit door, hammer and pen with the recipe (issue 27).
 ``paper``  the paper's settings for a GPU machine: the ten Meta-World and three Adroit tasks of
            Table III, 10 demos (best 10 of 50), 1000 epochs at batch 128, the 512-1024-2048
@@ -898,8 +899,42 @@ TABLE4_V2 = TABLE3_V2.replace(
     sizing=TABLE4_V2_SIZING,
 )
 
+FIG4_V2_SIZING = """Sizing of ``fig4_v2`` (issue 43 item 2: the paper's Fig. 4 under the recipe).
+
+Pick-place, GeoDiff and DP3-style, training seed 0, ``table3_v2``'s recipe and demos (10 of 50,
+the goal given), trained to 1000 epochs at batch 64 (8094 steps on 518 frames) with ten evenly
+spaced checkpoints (every ~100 epochs; one run each, so the 300-epoch checkpoint is not
+``table3_v2``'s 300-epoch run, whose cosine schedule ends there). Held-out success on the first 20
+held-out layouts at every checkpoint, and at the final one also the 10 demo layouts.
+- training: the pair side by side at ~0.4 s a step (``SESSION_SIZING``): ~54 min;
+- evaluation: 9 x 2 x 20 + 2 x 30 = 420 episodes of <= 500 steps, two jobs: ~30 min;
+- in all ~90 min: one session, training and evaluations together (checkpoints do not outlive it)::
+
+    nice -n 10 python benchmarks/run_benchmark.py --profile fig4_v2 --output results/fig4_v2 --import-records benchmarks/results/fig4_v2/records --export-records benchmarks/results/fig4_v2/records
+"""
+
+FIG4_V2 = TABLE3_V2.replace(
+    name="fig4_v2",
+    label=(
+        "fig4_v2 (issue 43: the convergence curve, pick-place, GeoDiff vs DP3-style under the recipe, the goal given; "
+        "10 demos, 1000 epochs at batch 64, seed 0; 20 held-out episodes of 500 steps at every ~100 epochs, + 10 demo "
+        "layouts at the final checkpoint) -- CPU scale"
+    ),
+    tasks=("pick-place-v3",),
+    methods=("geodiff", "dp3"),
+    train_seeds=(0,),
+    method_tasks={},
+    method_seeds={},
+    epochs=1000,
+    checkpoints=10,
+    eval_episodes=20,
+    demo_episodes=10,
+    convergence_episodes=20,
+    sizing=FIG4_V2_SIZING,
+)
+
 PROFILES: dict[str, Profile] = {
-    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE4_T3, SPREAD, SPREAD_LONG, TABLE3, TABLE3_V2, TABLE4_V2,
+    p.name: p for p in (TINY, TINY_ADROIT, SMOKE, QUICK, TABLE4, TABLE4_T3, SPREAD, SPREAD_LONG, TABLE3, TABLE3_V2, TABLE4_V2, FIG4_V2,
                          DEPTH, PAPER, RECIPE, ADROIT)
 }
 
