@@ -46,6 +46,10 @@ from lerobot_geodiff.patches import patch_dataset_reads
 from lerobot_geodiff.input_checks import GeodiffInputError, check_finite_actions, check_policy_observation
 from lerobot_geodiff.features import OBS_POINTCLOUD_ROBOT_MASK
 
+# The model guides a lone candidate too (selection off, guidance_scale > 0): the benchmark harness
+# evaluates its "guidance w/o selection" variants only on a checkout that says so.
+GUIDES_WITHOUT_SELECTION = True
+
 logger = logging.getLogger(__name__)
 
 
@@ -614,7 +618,8 @@ class GeodiffModel(DiffusionModel):
         """Sample, score (eq. 6) and select (eq. 11): returns (B, n_action_steps, A) and a report.
 
         With selection (``physics_selection_active``) :func:`candidate_selection.select_candidates`
-        picks the executed chunk out of N; else the one candidate sampled is executed.
+        picks the executed chunk out of N; else the one candidate sampled is executed, guided
+        (``guidance_scale > 0`` with a point cloud) like a selection's candidates.
         """
         cfg = self.config
         global_cond, valid = self._conditioning(batch)
@@ -624,7 +629,9 @@ class GeodiffModel(DiffusionModel):
             inputs["non_finite_points"] = (~valid).flatten(1).any(dim=1)
             inputs["empty_cloud"] = (~valid.any(dim=-1)).any(dim=-1)
         if not cfg.physics_selection_active:
-            actions = self.sample_candidates(global_cond, 1, noise=noise)[:, 0]
+            # Guidance needs the scene, not the selection: a lone guided candidate (GUIDES_WITHOUT_SELECTION).
+            scene = self.scene_physics(batch) if cfg.guidance_scale > 0 and cfg.use_pointcloud else None
+            actions = self.sample_candidates(global_cond, 1, noise=noise, scene=scene)[:, 0]
             return self._executed_part(actions), inputs
 
         actions, report = candidate_selection.select_candidates(self, global_cond, self.scene_physics(batch), noise)

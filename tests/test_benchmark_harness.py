@@ -1015,7 +1015,8 @@ def test_table4_v2_reuses_table3_v2s_runs_and_evaluates_them_with_the_obstacle(t
     assert v4.method_tasks == {"geodiff_ring": ("pick-place-v3",)} and not v4.runs_on("geodiff_ring", "shelf-place-v3")
     guided_alone = get_methods(["guided_final_wo_selection"])
     assert guided_alone[0].guides_without_selection and not any(
-        m.guides_without_selection for m in get_methods([k for k in OBSTACLE_METHODS if k != "guided_final_wo_selection"]))
+        m.guides_without_selection
+        for m in get_methods([k for k in OBSTACLE_METHODS if k not in ("guided_final_wo_selection", "distractor_guided_only")]))
     import lerobot_geodiff.modeling_geodiff as modeling
 
     monkeypatch.delattr(modeling, "GUIDES_WITHOUT_SELECTION", raising=False)

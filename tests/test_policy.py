@@ -722,3 +722,22 @@ def test_resample_goal_offset_needs_a_goal_input():
         GeodiffPolicy(make_config(resample_goal_offset=0.1), dataset_stats=make_stats())
     with pytest.raises(ValueError, match="resample_goal_offset"):
         make_config(resample_goal_offset=-0.1)
+
+
+def test_a_lone_candidate_is_guided_without_selection(rng, monkeypatch):
+    """use_physics_selection=false with guidance_scale > 0: the one candidate is sampled with the
+    scene and guided at every DDIM step but the last (modeling_geodiff.GUIDES_WITHOUT_SELECTION)."""
+    from lerobot_geodiff import modeling_geodiff
+
+    calls = []
+    original = candidate_selection.guided_output
+    monkeypatch.setattr(candidate_selection, "guided_output",
+                        lambda model, out, sample, t, scene: calls.append(out.shape[0]) or original(model, out, sample, t, scene))
+    for scale, expected in ((0.1, [2] * 9), (0.0, [])):
+        calls.clear()
+        cfg = make_config(use_physics_selection=False, guidance_scale=scale)
+        policy = GeodiffPolicy(cfg, dataset_stats=make_stats())
+        policy.eval()
+        policy.predict_action_chunk(_batch(cfg, rng, batch_size=2, with_action=False))
+        assert calls == expected and cfg.num_inference_steps == 10
+    assert modeling_geodiff.GUIDES_WITHOUT_SELECTION

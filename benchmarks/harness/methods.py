@@ -38,10 +38,9 @@ geodiff_guided_final        geodiff_guided with the last DDIM step guided too (g
                             steps' shifts, so only the last one can move what is executed.
 guided_final_wo_selection   geodiff_guided_final without physics-aware selection (one candidate, guided at
                             every DDIM step, the last included): Table IV v2's "without selection" (issue 45).
-                            Today's GeodiffModel guides only inside the selection (a lone candidate is
-                            sampled without a scene), so it would evaluate as wo_physics_selection: the runner
-                            skips it (and says so) until lerobot_geodiff.modeling_geodiff says
-                            GUIDES_WITHOUT_SELECTION.
+                            The runner evaluates it only on a checkout whose GeodiffModel guides a lone
+                            candidate (lerobot_geodiff.modeling_geodiff.GUIDES_WITHOUT_SELECTION; before,
+                            it was sampled without a scene and would have evaluated as w/o selection).
 geodiff_sampler_ddim4       geodiff's checkpoints sampled with 4 (5) DDIM steps instead of 10 (issue
 geodiff_sampler_ddim5       42's decision-time target; evaluated beside geodiff on the same weights).
 geodiff_epsilon             The recipe predicting the noise (epsilon) instead of the clean sample
@@ -62,6 +61,7 @@ geodiff_distractor          GeoDiff trained on the demos recorded with a DISTRAC
 distractor_ring             geodiff_distractor's checkpoints + the goal ring (selection, no guidance).
 distractor_ring_guided      ... + the goal ring + guidance (GUIDANCE_SCALE, the last DDIM step too).
 distractor_wo_selection     ... with use_physics_selection=false (one candidate, no guidance).
+distractor_guided_only      ... one candidate, guided (GUIDANCE_SCALE, the last step too).
 dp3_distractor              DP3-style trained on the same distractor demos, the goal given.
 geodiff_goal_blind          GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind              the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
@@ -244,6 +244,9 @@ def _distractor_methods() -> tuple[Method, ...]:
                trained_as="geodiff_distractor", eval_overrides=guided, **common),
         Method("distractor_wo_selection", "GeoDiff (distractor demos) w/o selection", "geodiff.json",
                trained_as="geodiff_distractor", eval_overrides={"use_physics_selection": False}, **common),
+        Method("distractor_guided_only", "GeoDiff (distractor demos) + guidance, w/o selection", "geodiff.json",
+               trained_as="geodiff_distractor", eval_overrides={"use_physics_selection": False, "guidance_scale": GUIDANCE_SCALE,
+                                                                "guidance_final_step": True}, **common),
         Method("dp3_distractor", "DP3-style (distractor demos)", "dp3_style.json", **common),
     )
 
@@ -322,7 +325,7 @@ PHYSICS_METHODS = ("geodiff", "wo_physics_selection", "wo_physics_loss", "geodif
 # the epsilon recipe whose candidates spread, on layouts with an obstacle.
 OBSTACLE_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodiff", "wo_physics_selection", "dp3",
                     "geodiff_epsilon", "geodiff_ring", "distractor_ring_guided", "distractor_ring", "geodiff_distractor",
-                    "distractor_wo_selection", "dp3_distractor")
+                    "distractor_wo_selection", "distractor_guided_only", "dp3_distractor")
 
 
 def get_methods(keys) -> list[Method]:

@@ -857,9 +857,9 @@ Training, seed 0 (10 demos, 300 epochs at batch 64, one checkpoint):
   2429 steps on pick-place, ~4190 on shelf-place's ~893 frames: a pair side by side at ~0.4 s a
   step alone, ~16 / ~28 min (``SESSION_SIZING``).
 Variants (``methods.py``): on table3_v2's weights GeoDiff (selection), + guidance (last step too),
-w/o selection, DP3-style, the goal ring (pick-place: it needs the goal input), epsilon; on the
-distractor weights the goal ring + guidance, the goal ring, plain selection, w/o selection and
-DP3-style (``guided_final_wo_selection`` is skipped until ``GeodiffModel`` guides a lone candidate).
+guidance w/o selection, w/o either, DP3-style, the goal ring (pick-place: it needs the goal input),
+epsilon; on the distractor weights the goal ring + guidance, the goal ring, plain selection,
+guidance alone, w/o either and DP3-style.
 Evaluation: 25 held-out layouts (seeds 100000-100024, ``table3_v2``'s) of <= 500 steps, no demo
 layouts; the first held-out episode of every variant with selection records its candidates (the
 spread column). ~6-10 s an episode, the guided ones ~2.2x a decision, two jobs in parallel: ~4 min
@@ -868,8 +868,8 @@ Parts, each in the session that has ``table3_v2``'s runs of its task (GeoDiff, D
 ``results/table3_v2`` (R = ``--output results/table4_v2 --reuse-runs results/table3_v2
 --import-records benchmarks/results/table4_v2/records --export-records benchmarks/results/table4_v2/records``)::
 
-    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods geodiff,wo_physics_selection,dp3,geodiff_ring,geodiff_distractor,distractor_ring,distractor_ring_guided,distractor_wo_selection,dp3_distractor --train-jobs 2 --eval-jobs 2
-    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks shelf-place-v3 --methods geodiff,wo_physics_selection,dp3,geodiff_distractor,distractor_ring,distractor_ring_guided,distractor_wo_selection,dp3_distractor --train-jobs 2 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods geodiff,wo_physics_selection,dp3,geodiff_ring,geodiff_distractor,distractor_ring,distractor_ring_guided,distractor_wo_selection,distractor_guided_only,dp3_distractor --train-jobs 2 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks shelf-place-v3 --methods geodiff,wo_physics_selection,dp3,geodiff_distractor,distractor_ring,distractor_ring_guided,distractor_wo_selection,distractor_guided_only,dp3_distractor --train-jobs 2 --eval-jobs 2
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods geodiff_guided_final,geodiff_epsilon --train-jobs 2 --eval-jobs 2
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --stages report
 """
