@@ -465,7 +465,8 @@ def _obstacle_table(res: dict[str, Any], tasks: list[str], obstacles: dict[str, 
     results = res["results"]
     lines = ["## On layouts with an obstacle no demo had (Table IV v2 layout)", "",
              "Evaluated with " + ", ".join(f"{_short_task(t)}: `--env.obstacle={k}`" for t, k in obstacles.items())
-             + " (held-out layouts only; training never saw the obstacle).", "",
+             + " (held-out layouts only; no demo went around it; the distractor-trained variants' demos had a "
+             "ghost box, never touched, in half their clouds).", "",
              "| Task | Variant | n | held-out SR | CR % obstacle | CR % other robot contact | CR % carried object, not the obstacle "
              "| CR % model | candidate spread cm (median / p90) | decisions with mixed verdicts % | ms/decision |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
