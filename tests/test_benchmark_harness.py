@@ -1085,9 +1085,9 @@ def test_report_renders_the_obstacle_columns_with_wilson_intervals(tmp_path):
     assert (pooled["success"]["count"], pooled["success"]["n"], pooled["obstacle"]["count"]) == (10, 50, 34)
     md = render_markdown(res)
     assert "## On layouts with an obstacle no demo had (Table IV v2 layout)" in md and "CR % obstacle" in md
-    assert "pick-place: `--env.obstacle=post`, shelf-place: `--env.obstacle=bar`" in md
+    assert "pick-place: `--env.obstacle=bar`, shelf-place: `--env.obstacle=bar`" in md
     lo, hi = (round(100 * x) for x in wilson_interval(9, 25))
-    row = next(line for line in md.splitlines() if line.startswith("| pick-place (post) | GeoDiff + guidance, last step too |"))
+    row = next(line for line in md.splitlines() if line.startswith("| pick-place (bar) | GeoDiff + guidance, last step too |"))
     assert "| 25 | 40 [" in row and f"| 36 [{lo}-{hi}] | 20 [" in row and "| 0 [0-13] |" in row and "| 1.00 / " in row
     alone = next(line for line in md.splitlines() if line.startswith("|  | w/o physics selection |"))
     assert "| - | - |" in alone  # one candidate: no spread
