@@ -801,6 +801,9 @@ pick-place's 518 frames, 5354 on pick-out-of-hole's 1142), one checkpoint (the f
   pair 28 min, 8 evaluations of 35 episodes 10 min); helper sessions' tests shared the cores, so
   steps took 0.7-2.7 s instead of 0.35-0.4 s: alone, plan ~45 min. Checkpoints do not outlive a
   session: ``table4_v2``'s part of a task runs in the session that trained it.
+- measured 2026-12-25 (4ba9576), shelf-place's GeoDiff pair: 101 min beside table4_v2's pick-place
+  part (two more trainings, then its evaluations; 1.1-1.7 s a step). Its DP3-style pair did not fit
+  the session and runs with the next part (``--methods dp3``: ~28 min alone).
 Parts (R = ``--output results/table3_v2 --import-records benchmarks/results/table3_v2/records
 --export-records benchmarks/results/table3_v2/records``), each inside one session::
 
