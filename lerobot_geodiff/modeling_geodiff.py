@@ -212,16 +212,17 @@ class GeodiffModel(DiffusionModel):
             zero, one = unnormalizer._apply_transform(probe, OBS_STATE, FeatureType.STATE, inverse=True).to(torch.float32)
         self.state_offset.copy_(zero)
         self.state_scale.copy_(one - zero)
+        self._refresh_state_stats_set()
+
+    def _refresh_state_stats_set(self) -> None:
+        """Whether the state buffers are usable (finite), read once when they change, not per decision."""
         self._state_stats_set = bool(torch.isfinite(self.state_offset).all() and torch.isfinite(self.state_scale).all())
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # Whether the loaded (or, for a checkpoint without them, the unset) state buffers are usable:
-        # read once here, not per decision.
+        # The loaded (or, for a checkpoint without them, the unset) state buffers.
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         if self.joint_kinematics is not None:
-            self._state_stats_set = bool(
-                torch.isfinite(self.state_offset).all() and torch.isfinite(self.state_scale).all()
-            )
+            self._refresh_state_stats_set()
 
     def observed_joints(self, batch: dict[str, Any]) -> Tensor | None:
         """(B, A) raw joint positions of the current observation, ``observation.state[3:3 + A]``
@@ -243,6 +244,10 @@ class GeodiffModel(DiffusionModel):
     def normalize_positions(self, xyz: Tensor) -> Tensor:
         """(..., 3) metres -> [-1, 1] per channel using the cloud bounds."""
         return (xyz - self.pointcloud_low) / (self.pointcloud_high - self.pointcloud_low) * 2 - 1
+
+    def unnormalize_positions(self, normalized: Tensor) -> Tensor:
+        """The inverse of :meth:`normalize_positions`: (..., 3) [-1, 1] -> metres."""
+        return (normalized + 1) / 2 * (self.pointcloud_high - self.pointcloud_low) + self.pointcloud_low
 
     def unnormalize_actions(self, actions: Tensor) -> Tensor:
         return actions * self.action_scale + self.action_offset
@@ -295,7 +300,7 @@ class GeodiffModel(DiffusionModel):
         """(B, C) conditioning -> (B, 3) the given goal it holds, metres (its last 3 entries)."""
         if not self.uses_goal:
             raise ValueError("This policy has no goal input: its conditioning holds no goal.")
-        return (global_cond[:, -3:] + 1) / 2 * (self.pointcloud_high - self.pointcloud_low) + self.pointcloud_low
+        return self.unnormalize_positions(global_cond[:, -3:])
 
     # ---- physics in metres -------------------------------------------------------------------
 
