@@ -144,6 +144,12 @@ class GeodiffConfig(DiffusionConfig):
         cluster_eps, cluster_min_samples: DBSCAN parameters (metres, points).
         ee_exclusion_radius: points this close to the end-effector are removed before clustering.
         max_clusters: K, the number of non-target centroids kept in the feature vector.
+        condition_on_other_clusters: beyond eq. 2, F holds the K non-target centroids, radii and
+            slot mask (nearest to T_r first). ``False`` reads every slot as empty in F, which is
+            eq. 2 as printed (c_target, s_r, d, P, l): an object no demo showed then enters F only
+            through the cloud encoder, not as a filled slot that shifts the others (issue 45's
+            obstacle fills slot 0 on 97 % of pick-place frames, where every demo frame has all four
+            empty; docs/method.md). Selection and guidance read the cloud itself either way.
         max_target_radius, arm_contact_margin, arm_height_margin, target_region_low,
         target_region_high, grasp_offset, use_robot_mask, support_plane_max_z, fixture_part_radius,
         gripper_state_index, held_opening, hold_distance: target-selection knobs, same names and meaning as in
@@ -307,6 +313,7 @@ class GeodiffConfig(DiffusionConfig):
     cluster_min_samples: int = _GEOMETRY_DEFAULTS.min_samples
     ee_exclusion_radius: float = _GEOMETRY_DEFAULTS.ee_exclusion_radius
     max_clusters: int = _GEOMETRY_DEFAULTS.max_clusters
+    condition_on_other_clusters: bool = True
     max_target_radius: float = _GEOMETRY_DEFAULTS.max_target_radius
     arm_contact_margin: float = _GEOMETRY_DEFAULTS.arm_contact_margin
     arm_height_margin: float = _GEOMETRY_DEFAULTS.arm_height_margin

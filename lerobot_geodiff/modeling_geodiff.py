@@ -255,10 +255,13 @@ class GeodiffModel(DiffusionModel):
     # ---- conditioning F (eq. 2) --------------------------------------------------------------
 
     def _geometry_condition(self, geometry_vec: Tensor) -> Tensor:
-        """(B, S, D) raw geometric features -> (B, S, geometry_condition_dim) normalized."""
+        """(B, S, D) raw geometric features -> (B, S, geometry_condition_dim) normalized; the K
+        other-cluster slots read as empty unless ``condition_on_other_clusters``."""
         parts = geometry.split_geometric_features(geometry_vec, self.config.max_clusters)
         extent = (self.pointcloud_high - self.pointcloud_low).norm()
         mask = parts["mask"].to(geometry_vec.dtype)
+        if not self.config.condition_on_other_clusters:
+            mask = torch.zeros_like(mask)
         centroids = self.normalize_positions(parts["centroids"]) * mask.unsqueeze(-1)
         return torch.cat(
             [

@@ -1012,11 +1012,18 @@ def test_table4_v2_reuses_table3_v2s_runs_and_evaluates_them_with_the_obstacle(t
         "pick-place-v3", tmp_path, "local/x", demos=10, candidate_factor=5, max_steps=500, num_points=512,
         extra={"distractor": "bar"}, goal_observable=True)
     assert "--distractor=bar" in command and "--goal_observable=true" in command
-    assert v4.method_tasks == {"geodiff_ring": ("pick-place-v3",)} and not v4.runs_on("geodiff_ring", "shelf-place-v3")
+    pick_place_only = ("geodiff_ring", "slotfree", "slotfree_ring", "slotfree_ring_guided", "slotfree_wo_selection",
+                       "slotfree_guided_only")
+    assert v4.method_tasks == {key: ("pick-place-v3",) for key in pick_place_only}
+    assert not any(v4.runs_on(key, "shelf-place-v3") for key in pick_place_only)
+    # The slot-free variants evaluate geodiff's weights with the slots out of F.
+    assert all(METHODS[key].train_key == "geodiff" and METHODS[key].eval_overrides["condition_on_other_clusters"] is False
+               for key in pick_place_only[1:])
     guided_alone = get_methods(["guided_final_wo_selection"])
     assert guided_alone[0].guides_without_selection and not any(
         m.guides_without_selection
-        for m in get_methods([k for k in OBSTACLE_METHODS if k not in ("guided_final_wo_selection", "distractor_guided_only")]))
+        for m in get_methods([k for k in OBSTACLE_METHODS
+                             if k not in ("guided_final_wo_selection", "distractor_guided_only", "slotfree_guided_only")]))
     import lerobot_geodiff.modeling_geodiff as modeling
 
     monkeypatch.delattr(modeling, "GUIDES_WITHOUT_SELECTION", raising=False)

@@ -244,6 +244,25 @@ def test_ablation_switches(switches, active_terms, rng):
     assert model._prepare_global_conditioning(_batch(cfg, rng)).shape[-1] == expected
 
 
+def test_other_cluster_slots_leave_the_conditioning_when_switched_off(rng):
+    """condition_on_other_clusters=False: F is the same whether the K slots hold a cluster (an
+    obstacle no demo had) or are empty; the target entries still enter, and True keeps the slots."""
+    for switch in (True, False):
+        policy = GeodiffPolicy(make_config(condition_on_other_clusters=switch), dataset_stats=make_stats())
+        batch = _batch(policy.config, rng, batch_size=1, with_action=False)
+        k = policy.config.max_clusters
+        geo = batch["observation.geometry"]
+        assert geo[..., 9 + 4 * k].min() == 1.0  # the wall fills slot 0 of the synthetic scene
+        empty = {**batch, "observation.geometry": geo.clone()}
+        empty["observation.geometry"][..., 9:] = 0.0
+        moved = {**batch, "observation.geometry": geo.clone()}
+        moved["observation.geometry"][..., 0] += 0.05  # c_target x
+        model = policy.diffusion
+        cond, cond_empty, cond_moved = (model._prepare_global_conditioning(b) for b in (batch, empty, moved))
+        assert torch.equal(cond, cond_empty) != switch
+        assert not torch.equal(cond, cond_moved)
+
+
 def test_proprio_only_runs_without_a_pointcloud(rng):
     cfg = make_config(use_pointcloud=False, use_clusters=False)
     del cfg.input_features["observation.pointcloud"]

@@ -63,6 +63,13 @@ distractor_ring_guided      ... + the goal ring + guidance (GUIDANCE_SCALE, the 
 distractor_wo_selection     ... with use_physics_selection=false (one candidate, no guidance).
 distractor_guided_only      ... one candidate, guided (GUIDANCE_SCALE, the last step too).
 dp3_distractor              DP3-style trained on the same distractor demos, the goal given.
+slotfree_*                  geodiff's checkpoints with condition_on_other_clusters=false (F as eq. 2
+                            prints it: no other-cluster slots; an obstacle no demo had fills slot 0 of a
+                            pick-place frame, whose demo frames all have four empty slots, so on
+                            pick-place these weights see the same F they trained on). slotfree:
+                            selection; _ring: + the goal ring; _ring_guided: + guidance (GUIDANCE_SCALE,
+                            the last step too); _wo_selection: one candidate; _guided_only: one guided
+                            candidate. Table IV v2 (issue 45), pick-place (method_tasks).
 geodiff_goal_blind          GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind              the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe           GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -251,6 +258,24 @@ def _distractor_methods() -> tuple[Method, ...]:
     )
 
 
+def _slot_free_methods() -> tuple[Method, ...]:
+    """geodiff's weights with the other-cluster slots out of F (``condition_on_other_clusters=false``)
+    and selection, the goal ring and guidance on or off (module docstring, ``slotfree_*``)."""
+    free = {"condition_on_other_clusters": False}
+    ring = {**free, "resample_goal_offset": RING_OFFSET}
+    guidance = {"guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True}
+    one = {**free, "use_physics_selection": False}
+    variants = (
+        ("slotfree", "GeoDiff, F without other-cluster slots", free),
+        ("slotfree_ring", "GeoDiff, F without slots + goal ring", ring),
+        ("slotfree_ring_guided", "GeoDiff, F without slots + goal ring + guidance", {**ring, **guidance}),
+        ("slotfree_wo_selection", "GeoDiff, F without slots, w/o selection", one),
+        ("slotfree_guided_only", "GeoDiff, F without slots + guidance, w/o selection", {**one, **guidance}),
+    )
+    return tuple(Method(key, label, "geodiff.json", trained_as="geodiff", goal_observable="hidden", eval_overrides=overrides)
+                 for key, label, overrides in variants)
+
+
 METHODS: dict[str, Method] = {
     m.key: m
     for m in (
@@ -313,6 +338,7 @@ METHODS: dict[str, Method] = {
         Method("geodiff_ring", "GeoDiff + goal-ring resampling", "geodiff.json", trained_as="geodiff",
                goal_observable="hidden", eval_overrides={"resample_goal_offset": RING_OFFSET}),
         *_distractor_methods(),
+        *_slot_free_methods(),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
         *RECIPE_LEVERS,
     )
@@ -325,7 +351,8 @@ PHYSICS_METHODS = ("geodiff", "wo_physics_selection", "wo_physics_loss", "geodif
 # the epsilon recipe whose candidates spread, on layouts with an obstacle.
 OBSTACLE_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodiff", "wo_physics_selection", "dp3",
                     "geodiff_epsilon", "geodiff_ring", "distractor_ring_guided", "distractor_ring", "geodiff_distractor",
-                    "distractor_wo_selection", "distractor_guided_only", "dp3_distractor")
+                    "distractor_wo_selection", "distractor_guided_only", "dp3_distractor", "slotfree_ring_guided",
+                    "slotfree_ring", "slotfree", "slotfree_wo_selection", "slotfree_guided_only")
 
 
 def get_methods(keys) -> list[Method]:

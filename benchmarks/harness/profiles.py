@@ -896,9 +896,13 @@ TABLE4_V2 = TABLE3_V2.replace(
     eval_episodes=25,
     demo_episodes=0,
     convergence_episodes=0,
-    method_tasks={"geodiff_ring": ("pick-place-v3",)},  # the goal ring needs a goal input
+    # the goal ring needs a goal input; the slot-free F equals training's only where no demo frame
+    # filled a slot (pick-place; shelf-place's shelf fills slot 0 of every frame)
+    method_tasks={key: ("pick-place-v3",) for key in ("geodiff_ring", "slotfree", "slotfree_ring", "slotfree_ring_guided",
+                                                      "slotfree_wo_selection", "slotfree_guided_only")},
     eval_env_kwargs={"pick-place-v3": {"obstacle": "bar"}, "shelf-place-v3": {"obstacle": "bar"}},
-    record_selection=("geodiff_guided_final", "geodiff_ring", "geodiff_distractor", "distractor_ring", "distractor_ring_guided"),
+    record_selection=("geodiff_guided_final", "geodiff_ring", "geodiff_distractor", "distractor_ring", "distractor_ring_guided",
+                      "slotfree", "slotfree_ring", "slotfree_ring_guided"),
     sizing=TABLE4_V2_SIZING,
 )
 
