@@ -43,7 +43,8 @@ Demos a policy can imitate (issue 44; ``docs/benchmarks.md`` "Adroit demos under
   generator's filter (k = ``--robust-k`` of m). Replay i of a demo is seeded
   ``[layout seed, i, round(1e6 std)]`` (the generator's filter uses the same seeds).
 - ``--levers``: the MPPI expert (no rendering) on layout seeds ``--seeds`` with each lever alone
-  (baseline; ``action_repeat=2``; ``mppi.gap_cost=--gap-cost``; ``dart_noise=--dart-noise``),
+  (baseline; ``action_repeat=2``; ``mppi.gap_cost=--gap-cost``; ``dart_noise=--dart-noise``; and
+  ``combined``, the three together),
   per episode: success, length, s per decision, the commanded-target gap (median over frames of
   the RMS normalized action minus normalized joints, and of the commanded palm's distance from
   the palm, FK of the action vs the observed palm), and the same noisy replays of each success's
@@ -384,7 +385,8 @@ def commanded_gap(task: str, env, episode) -> dict:
 
 
 def bench_levers(task: str, seeds: list[int], args) -> None:
-    """``--levers``: the expert with each issue-44 lever alone, its demos' gap and robustness."""
+    """``--levers``: the expert with each issue-44 lever alone (and ``combined``: all three), its demos'
+    gap and robustness."""
     from lerobot_geodiff.data.adroit_expert import MPPIConfig, run_expert_episode
     from lerobot_geodiff.envs.adroit_pc import AdroitPointCloudEnv
 
@@ -394,6 +396,9 @@ def bench_levers(task: str, seeds: list[int], args) -> None:
         "action_repeat": ("action_repeat=2", {}, {"action_repeat": 2}),
         "gap_cost": (f"gap_cost={args.gap_cost:g}", {"gap_cost": args.gap_cost}, {}),
         "dart_noise": (f"dart_noise={args.dart_noise:g}", {}, {"dart_noise": args.dart_noise}),
+        # The three together (DP3's action repeat, targets near the joints, recoveries in the demos).
+        "combined": (f"repeat 2 + gap {args.gap_cost:g} + dart {args.dart_noise:g}", {"gap_cost": args.gap_cost},
+                     {"action_repeat": 2, "dart_noise": args.dart_noise}),
     }
     wanted = [name.strip() for name in args.lever_names.split(",") if name.strip()] or list(levers)
     unknown = sorted(set(wanted) - set(levers))
@@ -447,7 +452,7 @@ def main() -> None:
     parser.add_argument("--regenerate", action="store_true",
                         help="--robustness on a meta-only dataset: rerun the expert from its meta")
     parser.add_argument("--levers", action="store_true", help="issue 44's levers, each alone, on --seeds")
-    parser.add_argument("--lever-names", default="", help="subset of baseline,action_repeat,gap_cost,dart_noise")
+    parser.add_argument("--lever-names", default="", help="subset of baseline,action_repeat,gap_cost,dart_noise,combined")
     parser.add_argument("--noise", default="0,0.02,0.05", help="action-noise stds of the replays")
     parser.add_argument("--replays", type=int, default=5, help="m, noisy replays per demo and std")
     parser.add_argument("--robust-k", type=int, default=3, help="k, successes of m the generator's filter needs")
