@@ -144,6 +144,12 @@ class GeodiffConfig(DiffusionConfig):
         cluster_eps, cluster_min_samples: DBSCAN parameters (metres, points).
         ee_exclusion_radius: points this close to the end-effector are removed before clustering.
         max_clusters: K, the number of non-target centroids kept in the feature vector.
+        augment_distractor_prob: beyond the paper, training only: the share of samples whose
+            encoded clouds get a random box drawn in (``cloud_augmentation``: on the way from the
+            end-effector to the goal, the demo actions unchanged, the physics loss on the recorded
+            cloud), so that an object no demo had does not derail the point encoder (issue 45).
+            0 = off. Pair it with ``condition_on_other_clusters=false``: F's slots come from the
+            recorded cloud and never see the box.
         condition_on_other_clusters: beyond eq. 2, F holds the K non-target centroids, radii and
             slot mask (nearest to T_r first). ``False`` reads every slot as empty in F, which is
             eq. 2 as printed (c_target, s_r, d, P, l): an object no demo showed then enters F only
@@ -314,6 +320,7 @@ class GeodiffConfig(DiffusionConfig):
     ee_exclusion_radius: float = _GEOMETRY_DEFAULTS.ee_exclusion_radius
     max_clusters: int = _GEOMETRY_DEFAULTS.max_clusters
     condition_on_other_clusters: bool = True
+    augment_distractor_prob: float = 0.0
     max_target_radius: float = _GEOMETRY_DEFAULTS.max_target_radius
     arm_contact_margin: float = _GEOMETRY_DEFAULTS.arm_contact_margin
     arm_height_margin: float = _GEOMETRY_DEFAULTS.arm_height_margin
@@ -396,6 +403,10 @@ class GeodiffConfig(DiffusionConfig):
                      "lambda_phys", "lambda_smooth", "lambda_goal", "lambda_collision", "guidance_scale",
                      "resample_goal_offset"):
             non_negative(name)
+        if not 0.0 <= self.augment_distractor_prob <= 1.0:
+            raise ValueError(f"`augment_distractor_prob` must be in [0, 1], got {self.augment_distractor_prob!r}.")
+        if self.augment_distractor_prob > 0 and not self.use_pointcloud:
+            raise ValueError("`augment_distractor_prob` > 0 draws boxes into the encoded clouds: it needs `use_pointcloud=True`.")
         if self.guidance_final_step and self.guidance_scale <= 0:
             raise ValueError("`guidance_final_step` needs `guidance_scale` > 0 (there is no guidance to extend).")
         if self.collision_body not in COLLISION_BODIES:

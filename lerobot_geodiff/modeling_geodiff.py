@@ -37,7 +37,7 @@ from lerobot.policies.diffusion.modeling_diffusion import (
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_geodiff import candidate_selection, geometry, gripper_model, physics
+from lerobot_geodiff import candidate_selection, cloud_augmentation, geometry, gripper_model, physics
 from lerobot_geodiff.candidate_selection import Scene
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.dataset_config import detect_depth_inputs, resolve_depth_inputs, resolve_physics_constants
@@ -299,6 +299,24 @@ class GeodiffModel(DiffusionModel):
             cond = torch.cat([cond, self.normalize_positions(self._current(batch, cfg.goal_key))], dim=-1)
         return cond, valid
 
+    def distractor_view(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """The batch the conditioning encodes while training: with ``augment_distractor_prob`` > 0
+        a shallow copy whose clouds (B, S, P, 3) hold a random box in that share of the samples
+        (:func:`cloud_augmentation.insert_distractor_boxes`); else (and in eval mode) ``batch``."""
+        cfg = self.config
+        if not self.training or cfg.augment_distractor_prob <= 0:
+            return batch
+        if cfg.geometry_key not in batch:
+            raise ValueError(f"`augment_distractor_prob` > 0 places its boxes from `{cfg.geometry_key}` (the end-effector "
+                             "and c_target), which this batch lacks.")
+        parts = geometry.split_geometric_features(self._current(batch, cfg.geometry_key), cfg.max_clusters)
+        anchor = self._current(batch, cfg.goal_key) if self.uses_goal else parts["target"]
+        robot_mask = self._current(batch, OBS_POINTCLOUD_ROBOT_MASK) if OBS_POINTCLOUD_ROBOT_MASK in batch else None
+        clouds = cloud_augmentation.insert_distractor_boxes(
+            batch[cfg.pointcloud_key], parts["ee_position"], anchor, parts["target"], cfg.augment_distractor_prob, robot_mask
+        )
+        return {**batch, cfg.pointcloud_key: clouds}
+
     def conditioning_goal(self, global_cond: Tensor) -> Tensor:
         """(B, C) conditioning -> (B, 3) the given goal it holds, metres (its last 3 entries)."""
         if not self.uses_goal:
@@ -453,7 +471,7 @@ class GeodiffModel(DiffusionModel):
         sample and the timesteps."""
         cfg = self.config
         trajectory = batch[ACTION]  # (B, H, A)
-        global_cond = self._prepare_global_conditioning(batch)
+        global_cond = self._prepare_global_conditioning(self.distractor_view(batch))
 
         eps, timesteps = self.training_noise(trajectory)
         noisy = self.noise_scheduler.add_noise(trajectory, eps, timesteps)  # eq. 4

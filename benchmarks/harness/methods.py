@@ -70,6 +70,11 @@ slotfree_*                  geodiff's checkpoints with condition_on_other_cluste
                             selection; _ring: + the goal ring; _ring_guided: + guidance (GUIDANCE_SCALE,
                             the last step too); _wo_selection: one candidate; _guided_only: one guided
                             candidate. Table IV v2 (issue 45), pick-place (method_tasks).
+geodiff_boxaug              GeoDiff trained with a random box drawn into the encoded clouds of half the
+                            samples (augment_distractor_prob=0.5, cloud_augmentation) and F without the
+                            other-cluster slots, the goal given (Table IV v2, issue 45); boxaug_ring,
+                            boxaug_ring_guided, boxaug_wo_selection, boxaug_guided_only: its weights
+                            with the slotfree_* variants' inference settings.
 geodiff_goal_blind          GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind              the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe           GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -237,43 +242,52 @@ RECIPE_LEVERS = (
              goal_observable="hidden", eval_overrides={"num_inference_steps": k}) for k in (4, 2)),
 )
 
+
+def _inference_variants(prefix: str, label: str, trained_as: str, base: dict[str, Any], **common) -> tuple[Method, ...]:
+    """``trained_as``'s weights with selection, the goal ring and guidance on or off (Table IV v2)."""
+    ring = {**base, "resample_goal_offset": RING_OFFSET}
+    guidance = {"guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True}
+    one = {**base, "use_physics_selection": False}
+    variants = (
+        (f"{prefix}_ring", " + goal ring", ring),
+        (f"{prefix}_ring_guided", " + goal ring + guidance", {**ring, **guidance}),
+        (f"{prefix}_wo_selection", ", w/o selection", one),
+        (f"{prefix}_guided_only", " + guidance, w/o selection", {**one, **guidance}),
+    )
+    return tuple(Method(key, label + suffix, "geodiff.json", trained_as=trained_as, eval_overrides=overrides, **common)
+                 for key, suffix, overrides in variants)
+
+
 def _distractor_methods() -> tuple[Method, ...]:
     """GeoDiff and DP3-style trained on the demos recorded with the ``DISTRACTOR`` box in their clouds
     (goal given on every task: the goal ring needs it), and GeoDiff's inference variants on them."""
-    ring = {"resample_goal_offset": RING_OFFSET}
-    guided = {**ring, "guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True}
     common = {"goal_observable": True, "distractor": DISTRACTOR}
+    label = "GeoDiff (distractor demos)"
     return (
-        Method("geodiff_distractor", "GeoDiff (distractor demos)", "geodiff.json", **common),
-        Method("distractor_ring", "GeoDiff (distractor demos) + goal ring", "geodiff.json",
-               trained_as="geodiff_distractor", eval_overrides=ring, **common),
-        Method("distractor_ring_guided", "GeoDiff (distractor demos) + goal ring + guidance", "geodiff.json",
-               trained_as="geodiff_distractor", eval_overrides=guided, **common),
-        Method("distractor_wo_selection", "GeoDiff (distractor demos) w/o selection", "geodiff.json",
-               trained_as="geodiff_distractor", eval_overrides={"use_physics_selection": False}, **common),
-        Method("distractor_guided_only", "GeoDiff (distractor demos) + guidance, w/o selection", "geodiff.json",
-               trained_as="geodiff_distractor", eval_overrides={"use_physics_selection": False, "guidance_scale": GUIDANCE_SCALE,
-                                                                "guidance_final_step": True}, **common),
+        Method("geodiff_distractor", label, "geodiff.json", **common),
+        *_inference_variants("distractor", label, "geodiff_distractor", {}, **common),
         Method("dp3_distractor", "DP3-style (distractor demos)", "dp3_style.json", **common),
     )
+
+
+BOX_AUGMENTATION = {"augment_distractor_prob": 0.5, "condition_on_other_clusters": False}
+
+
+def _box_augmentation_methods() -> tuple[Method, ...]:
+    """GeoDiff trained on clouds with random boxes drawn in (module docstring, ``geodiff_boxaug``)."""
+    common = {"goal_observable": True}
+    label = "GeoDiff (box-augmented clouds)"
+    return (Method("geodiff_boxaug", label, "geodiff.json", train_overrides=BOX_AUGMENTATION, **common),
+            *_inference_variants("boxaug", label, "geodiff_boxaug", {}, **common))
 
 
 def _slot_free_methods() -> tuple[Method, ...]:
     """geodiff's weights with the other-cluster slots out of F (``condition_on_other_clusters=false``)
     and selection, the goal ring and guidance on or off (module docstring, ``slotfree_*``)."""
     free = {"condition_on_other_clusters": False}
-    ring = {**free, "resample_goal_offset": RING_OFFSET}
-    guidance = {"guidance_scale": GUIDANCE_SCALE, "guidance_final_step": True}
-    one = {**free, "use_physics_selection": False}
-    variants = (
-        ("slotfree", "GeoDiff, F without other-cluster slots", free),
-        ("slotfree_ring", "GeoDiff, F without slots + goal ring", ring),
-        ("slotfree_ring_guided", "GeoDiff, F without slots + goal ring + guidance", {**ring, **guidance}),
-        ("slotfree_wo_selection", "GeoDiff, F without slots, w/o selection", one),
-        ("slotfree_guided_only", "GeoDiff, F without slots + guidance, w/o selection", {**one, **guidance}),
-    )
-    return tuple(Method(key, label, "geodiff.json", trained_as="geodiff", goal_observable="hidden", eval_overrides=overrides)
-                 for key, label, overrides in variants)
+    label = "GeoDiff, F without other-cluster slots"
+    return (Method("slotfree", label, "geodiff.json", trained_as="geodiff", goal_observable="hidden", eval_overrides=free),
+            *_inference_variants("slotfree", label, "geodiff", free, goal_observable="hidden"))
 
 
 METHODS: dict[str, Method] = {
@@ -339,6 +353,7 @@ METHODS: dict[str, Method] = {
                goal_observable="hidden", eval_overrides={"resample_goal_offset": RING_OFFSET}),
         *_distractor_methods(),
         *_slot_free_methods(),
+        *_box_augmentation_methods(),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
         *RECIPE_LEVERS,
     )
@@ -352,7 +367,8 @@ PHYSICS_METHODS = ("geodiff", "wo_physics_selection", "wo_physics_loss", "geodif
 OBSTACLE_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodiff", "wo_physics_selection", "dp3",
                     "geodiff_epsilon", "geodiff_ring", "distractor_ring_guided", "distractor_ring", "geodiff_distractor",
                     "distractor_wo_selection", "distractor_guided_only", "dp3_distractor", "slotfree_ring_guided",
-                    "slotfree_ring", "slotfree", "slotfree_wo_selection", "slotfree_guided_only")
+                    "slotfree_ring", "slotfree", "slotfree_wo_selection", "slotfree_guided_only", "boxaug_ring_guided",
+                    "boxaug_ring", "geodiff_boxaug", "boxaug_wo_selection", "boxaug_guided_only")
 
 
 def get_methods(keys) -> list[Method]:

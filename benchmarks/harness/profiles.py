@@ -902,7 +902,8 @@ TABLE4_V2 = TABLE3_V2.replace(
                                                       "slotfree_wo_selection", "slotfree_guided_only")},
     eval_env_kwargs={"pick-place-v3": {"obstacle": "bar"}, "shelf-place-v3": {"obstacle": "bar"}},
     record_selection=("geodiff_guided_final", "geodiff_ring", "geodiff_distractor", "distractor_ring", "distractor_ring_guided",
-                      "slotfree", "slotfree_ring", "slotfree_ring_guided"),
+                      "slotfree", "slotfree_ring", "slotfree_ring_guided", "geodiff_boxaug", "boxaug_ring",
+                      "boxaug_ring_guided"),
     sizing=TABLE4_V2_SIZING,
 )
 
