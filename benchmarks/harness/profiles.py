@@ -858,11 +858,14 @@ Training, seed 0 (10 demos, 300 epochs at batch 64, one checkpoint):
 - GeoDiff and DP3-style on the distractor demos (``geodiff_distractor``, ``dp3_distractor``: the same
   demos recorded with a ghost bar in their clouds, the goal given on both tasks);
   2429 steps on pick-place, ~4190 on shelf-place's ~893 frames: a pair side by side at ~0.4 s a
-  step alone, ~16 / ~28 min (``SESSION_SIZING``).
+  step alone, ~16 / ~28 min (``SESSION_SIZING``);
+- GeoDiff on box-augmented clouds (``geodiff_boxaug``: ``cloud_augmentation``, F without the
+  other-cluster slots, the goal given).
 Variants (``methods.py``): on table3_v2's weights GeoDiff (selection), + guidance (last step too),
 guidance w/o selection, w/o either, DP3-style, the goal ring (pick-place: it needs the goal input),
-epsilon; on the distractor weights the goal ring + guidance, the goal ring, plain selection,
-guidance alone, w/o either and DP3-style.
+epsilon, and on pick-place the same with F's other-cluster slots off (``slotfree_*``); on the
+distractor weights and on the box-augmented ones the goal ring + guidance, the goal ring, plain
+selection, guidance alone, w/o either (and DP3-style on the distractor demos).
 Evaluation: 25 held-out layouts (seeds 100000-100024, ``table3_v2``'s) of <= 500 steps, no demo
 layouts; the first held-out episode of every variant with selection records its candidates (the
 spread column). ~6-10 s an episode, the guided ones ~2.2x a decision, two jobs in parallel: ~4 min
@@ -874,6 +877,10 @@ Parts, each in the session that has ``table3_v2``'s runs of its task (GeoDiff, D
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods geodiff,wo_physics_selection,dp3,geodiff_ring,geodiff_distractor,distractor_ring,distractor_ring_guided,distractor_wo_selection,distractor_guided_only,dp3_distractor --train-jobs 2 --eval-jobs 2
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks shelf-place-v3 --methods geodiff,wo_physics_selection,dp3,geodiff_distractor,distractor_ring,distractor_ring_guided,distractor_wo_selection,distractor_guided_only,dp3_distractor --train-jobs 2 --eval-jobs 2
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --methods geodiff_guided_final,geodiff_epsilon --train-jobs 2 --eval-jobs 2
+    # part 3 (2026-12-25): F without the other-cluster slots on table3_v2's weights (~22 min), then
+    # GeoDiff trained on box-augmented clouds (one run at 2 threads, 0.29 s a step: ~12 min, then ~20 min of evaluations)
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods slotfree_ring_guided,slotfree_wo_selection,slotfree_ring,slotfree_guided_only,slotfree --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods geodiff_boxaug,boxaug_ring_guided,boxaug_wo_selection,boxaug_ring,boxaug_guided_only --train-jobs 1 --eval-jobs 2
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --stages report
 """
 
