@@ -1,7 +1,7 @@
 """Which part of a policy fails on an obstacle no demo had (issue 45)? A diagnostic, not a policy.
 
     python benchmarks/bench_obstacle_policy.py CHECKPOINT [--task pick-place-v3] [--obstacle bar]
-        [--seeds 100000,100001,100002] [--view full|hidden|conditioning] [--set resample_goal_offset=0.1 ...]
+        [--seeds 100000,100001,100002] [--view full|hidden|conditioning|encoder|features] [--set resample_goal_offset=0.1 ...]
 
 Evaluates a trained checkpoint (``.../pretrained_model``) with ``lerobot_geodiff.evaluation``'s
 lerobot-eval rollout on layouts with ``--env.obstacle``, the goal given when the checkpoint reads
@@ -11,7 +11,10 @@ it, and the obstacle seen three ways (``--view``):
 - ``hidden``: the box's points replaced in every cloud (by copies of other points), so neither the
   conditioning nor the physics (selection's SDF, guidance) sees it;
 - ``conditioning``: hidden from the conditioning only, the box's points given back to the physics
-  (the SDF of :meth:`GeodiffModel.scene_physics`).
+  (the SDF of :meth:`GeodiffModel.scene_physics`);
+- ``encoder``: hidden from the point encoder only (F and the physics see the box);
+- ``features``: hidden from F (c_target, d, the cluster slots) only (the encoder and the physics
+  see it).
 
 The box's points are found from ``env.obstacle_pose()`` (simulator state): the views are a
 diagnostic that tells a derailed conditioning (``full`` fails where ``hidden`` succeeds) from a
@@ -40,26 +43,52 @@ from lerobot_geodiff import candidate_selection, modeling_geodiff  # noqa: E402
 from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnv  # noqa: E402
 from lerobot_geodiff.evaluation import CollisionCriterion, evaluate_checkpoint, wilson_interval  # noqa: E402
 
-VIEWS = ("full", "hidden", "conditioning")
+VIEWS = ("full", "hidden", "conditioning", "encoder", "features")
 # Points within this distance of the box's faces are its own (the cloud's depth noise is < 2 mm).
 ON_BOX = 0.006
 
 
 def box_points(env: MetaworldPointCloudEnv, points: np.ndarray) -> np.ndarray:
     """(P,) bool: the cloud points on the env's obstacle (simulator state: diagnostics only)."""
-    pose = env.obstacle_pose()
+    return on_pose(env.obstacle_pose(), points)
+
+
+def on_pose(pose: dict | None, points: np.ndarray) -> np.ndarray:
+    """(..., P) bool: which of (..., P, 3) points lie on the box of ``obstacle_pose()``."""
     if pose is None:
-        return np.zeros(len(points), dtype=bool)
-    rel = points[:, :3] - pose["centre"]
-    local = np.stack([rel @ pose["along"], rel @ pose["across"], rel[:, 2]], axis=1)
-    return (np.abs(local) <= pose["half_size"] + ON_BOX).all(axis=1)
+        return np.zeros(points.shape[:-1], dtype=bool)
+    rel = points[..., :3] - pose["centre"]
+    local = np.stack([rel @ pose["along"], rel @ pose["across"], rel[..., 2]], axis=-1)
+    return (np.abs(local) <= pose["half_size"] + ON_BOX).all(axis=-1)
+
+
+def _replace(points: np.ndarray, on: np.ndarray) -> np.ndarray:
+    """(P, 3) points with the ``on`` ones replaced by copies of the others (a copy)."""
+    if not on.any():
+        return points
+    keep = np.flatnonzero(~on)
+    points = points.copy()
+    points[on] = points[keep[np.arange(on.sum()) % len(keep)]]
+    return points
+
+
+def _without_box(clouds: torch.Tensor, pose: dict | None) -> torch.Tensor:
+    """(..., P, 3) metres -> the same with the box's points replaced, row by row."""
+    flat = clouds.detach().cpu().numpy().reshape(-1, *clouds.shape[-2:])
+    rows = [_replace(row, on_pose(pose, row)) for row in flat]
+    return torch.as_tensor(np.stack(rows).reshape(clouds.shape), dtype=clouds.dtype, device=clouds.device)
 
 
 @contextlib.contextmanager
 def obstacle_view(view: str):
-    """Patch the env's cloud (and, for ``conditioning``, GeoDiff's scene) for the duration."""
+    """Patch the env's cloud (and, for ``conditioning``, GeoDiff's scene; for ``encoder`` /
+    ``features`` the clouds GeoDiff encodes / computes F from) for the duration."""
     if view == "full":
         yield
+        return
+    if view in ("encoder", "features"):
+        with _split_view(view):
+            yield
         return
     hidden: list[np.ndarray] = []
     cloud, scene_physics = MetaworldPointCloudEnv.point_cloud, modeling_geodiff.GeodiffModel.scene_physics
@@ -68,11 +97,7 @@ def obstacle_view(view: str):
         points = cloud(self)
         on = box_points(self, points)
         hidden[:] = [points[on, :3].copy()]
-        if on.any():
-            keep = np.flatnonzero(~on)
-            points = points.copy()
-            points[on] = points[keep[np.arange(on.sum()) % len(keep)]]
-        return points
+        return _replace(points, on)
 
     def scene_with_box(self, batch):
         scene = scene_physics(self, batch)
@@ -94,6 +119,41 @@ def obstacle_view(view: str):
     finally:
         MetaworldPointCloudEnv.point_cloud = cloud
         modeling_geodiff.GeodiffModel.scene_physics = scene_physics
+
+
+@contextlib.contextmanager
+def _split_view(view: str):
+    """``encoder``: the clouds GeoDiff's point encoder reads lose the box's points, F (computed by
+    the preprocessor from the cloud) keeps them; ``features``: the other way round. The physics
+    (selection's SDF, guidance) sees the box in both."""
+    from lerobot_geodiff import processor_geodiff
+
+    poses: list[dict | None] = [None]
+    cloud, conditioning = MetaworldPointCloudEnv.point_cloud, modeling_geodiff.GeodiffModel._conditioning
+    features_batch = processor_geodiff.geometry.geometric_features_batch
+
+    def point_cloud(self):
+        poses[0] = self.obstacle_pose()
+        return cloud(self)
+
+    def encode_without_box(self, batch):
+        key = self.config.pointcloud_key
+        return conditioning(self, {**batch, key: _without_box(batch[key], poses[0])})
+
+    def features_without_box(points, *args, **kwargs):
+        return features_batch(_without_box(points, poses[0]), *args, **kwargs)
+
+    MetaworldPointCloudEnv.point_cloud = point_cloud
+    if view == "encoder":
+        modeling_geodiff.GeodiffModel._conditioning = encode_without_box
+    else:
+        processor_geodiff.geometry.geometric_features_batch = features_without_box
+    try:
+        yield
+    finally:
+        MetaworldPointCloudEnv.point_cloud = cloud
+        modeling_geodiff.GeodiffModel._conditioning = conditioning
+        processor_geodiff.geometry.geometric_features_batch = features_batch
 
 
 def _value(text: str):

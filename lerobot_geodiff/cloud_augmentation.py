@@ -21,6 +21,13 @@ Per sample, with probability ``prob``:
   robot's (``observation.pointcloud_robot_mask``) and lie farther than ``TARGET_CLEARANCE`` from
   c_target. The box on pick-place's path takes ~30 of 512 points in the env's clouds.
 
+``kind="clutter"`` draws thin shapes and puts them where a demo's path runs, as clutter on a
+table would be: two thirds are a bar or a post (one half-extent ``U(LONG_RANGE)`` along a random
+local axis, the other two ``U(THIN_RANGE)``), one third a block (``U(BLOCK_RANGE)`` each); the way
+starts at the end-effector or (half the samples) at c_target; no points on the bottom face, which
+the cameras above the table never see; and the box takes ``CLUTTER_DENSITY`` points per m^2 of
+its other faces (the env's clouds: a 30 x 2 x 2 cm bar takes ~30 of 512), within ``POINTS_RANGE``.
+
 Randomness comes from torch's global RNG (the training loop seeds it). Shapes: B samples, S
 observation steps, P points, M = ``POINTS_RANGE[1]``.
 """
@@ -33,18 +40,34 @@ import torch
 from torch import Tensor
 
 HALF_SIZE_RANGE = (0.01, 0.15)  # m, each half-extent
-POINTS_RANGE = (8, 48)  # cloud points a box takes, inclusive
+POINTS_RANGE = (8, 48)  # cloud points a box takes, inclusive (kind="clutter": the bounds of its density rule)
 FRACTION_RANGE = (0.2, 0.9)  # where along end-effector -> goal the centre lies
 JITTER = 0.05  # m, std of the centre's offset per axis
 TARGET_CLEARANCE = 0.04  # m
+KINDS = ("boxes", "clutter")
+# kind="clutter" (module docstring): half-extents (m) and points per m^2 of the visible faces.
+LONG_RANGE = (0.02, 0.15)
+THIN_RANGE = (0.005, 0.03)
+BLOCK_RANGE = (0.01, 0.05)
+CLUTTER_DENSITY = 1600.0
 
 
-def box_surface_points(centre: Tensor, half: Tensor, yaw: Tensor, count: int) -> Tensor:
-    """(B, 3) centres, (B, 3) half-extents, (B,) yaw (rad) -> (B, count, 3) points drawn uniformly
-    on each box's surface (a face by its area, then uniform on it)."""
-    b = centre.shape[0]
+def face_areas(half: Tensor, bottom: bool = True) -> Tensor:
+    """(B, 3) half-extents -> (B, 6) areas of the faces -x +x -y +y -z +z (m^2); the bottom one
+    (-z) 0 unless ``bottom``."""
     hx, hy, hz = half.unbind(-1)
-    areas = torch.stack([hy * hz, hy * hz, hx * hz, hx * hz, hx * hy, hx * hy], dim=-1)  # faces -x +x -y +y -z +z
+    areas = 4 * torch.stack([hy * hz, hy * hz, hx * hz, hx * hz, hx * hy, hx * hy], dim=-1)
+    if not bottom:
+        areas[:, 4] = 0
+    return areas
+
+
+def box_surface_points(centre: Tensor, half: Tensor, yaw: Tensor, count: int, bottom: bool = True) -> Tensor:
+    """(B, 3) centres, (B, 3) half-extents, (B,) yaw (rad) -> (B, count, 3) points drawn uniformly
+    on each box's surface (a face by its area, then uniform on it; the bottom face only if
+    ``bottom``)."""
+    b = centre.shape[0]
+    areas = face_areas(half, bottom)
     face = torch.multinomial(areas, count, replacement=True)  # (B, count)
     local = (torch.rand(b, count, 3, device=centre.device, dtype=centre.dtype) * 2 - 1) * half.unsqueeze(1)
     axis = face // 2
@@ -65,30 +88,53 @@ def box_holds(point: Tensor, centre: Tensor, half: Tensor, yaw: Tensor, margin: 
     return (local.abs() <= half + margin).all(dim=-1)
 
 
+def _uniform(low_high: tuple[float, float], *shape, like: Tensor) -> Tensor:
+    low, high = low_high
+    return low + (high - low) * torch.rand(*shape, device=like.device, dtype=like.dtype)
+
+
+def _clutter_half_extents(b: int, like: Tensor) -> Tensor:
+    """(B, 3) half-extents of kind="clutter": a bar / post (one long axis) or a block."""
+    thin = torch.cat([_uniform(LONG_RANGE, b, 1, like=like), _uniform(THIN_RANGE, b, 2, like=like)], dim=-1)
+    order = torch.rand(b, 3, device=like.device).argsort(dim=-1)  # the long axis at a random place
+    thin = thin.gather(1, order)
+    block = _uniform(BLOCK_RANGE, b, 3, like=like)
+    return torch.where((torch.rand(b, 1, device=like.device) < 2 / 3), thin, block)
+
+
 def insert_distractor_boxes(
     clouds: Tensor, ee: Tensor, anchor: Tensor, target: Tensor, prob: float, robot_mask: Tensor | None = None,
+    kind: str = "boxes",
 ) -> Tensor:
     """(B, S, P, 3) clouds (m) -> a copy with a distractor box drawn into the clouds of a ``prob``
-    share of the samples (module docstring). ``ee`` / ``anchor`` / ``target`` (B, 3): the
-    end-effector, the point the way leads to (the given goal, else c_target) and c_target;
-    ``robot_mask`` (B, P), 1 on the robot's points (the current step's; the robot moves little
-    between two observations). The input is never written."""
+    share of the samples (module docstring; ``kind`` "boxes" or "clutter"). ``ee`` / ``anchor`` /
+    ``target`` (B, 3): the end-effector, the point the way leads to (the given goal, else
+    c_target) and c_target; ``robot_mask`` (B, P), 1 on the robot's points (the current step's;
+    the robot moves little between two observations). The input is never written."""
     if clouds.ndim != 4 or clouds.shape[-1] != 3:
         raise ValueError(f"clouds must have shape (B, S, P, 3), got {tuple(clouds.shape)}")
     if not 0.0 <= prob <= 1.0:
         raise ValueError(f"prob must be in [0, 1], got {prob!r}")
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     b, s, p, _ = clouds.shape
     device, dtype = clouds.device, clouds.dtype
     ee, anchor, target = (t.to(dtype) for t in (ee, anchor, target))
-    low, high = HALF_SIZE_RANGE
-    half = low + (high - low) * torch.rand(b, 3, device=device, dtype=dtype)
+    low = HALF_SIZE_RANGE[0]
+    clutter = kind == "clutter"
+    half = _clutter_half_extents(b, clouds) if clutter else _uniform(HALF_SIZE_RANGE, b, 3, like=clouds)
     yaw = (torch.rand(b, device=device, dtype=dtype) * 2 - 1) * math.pi
-    u = FRACTION_RANGE[0] + (FRACTION_RANGE[1] - FRACTION_RANGE[0]) * torch.rand(b, 1, device=device, dtype=dtype)
-    centre = ee + u * (anchor - ee) + JITTER * torch.randn(b, 3, device=device, dtype=dtype)
+    u = _uniform(FRACTION_RANGE, b, 1, like=clouds)
+    start = torch.where(torch.rand(b, 1, device=device) < 0.5, target, ee) if clutter else ee
+    centre = start + u * (anchor - start) + JITTER * torch.randn(b, 3, device=device, dtype=dtype)
     floor = torch.nan_to_num(clouds[..., 2], nan=torch.inf, posinf=torch.inf).amin(dim=(1, 2))
     centre[:, 2] = torch.maximum(centre[:, 2], torch.where(torch.isfinite(floor), floor, centre[:, 2]) + low)
     drawn = (torch.rand(b, device=device) < prob) & ~box_holds(target, centre, half, yaw, TARGET_CLEARANCE)
-    count = torch.randint(POINTS_RANGE[0], POINTS_RANGE[1] + 1, (b,), device=device)
+    if clutter:
+        area = face_areas(half, bottom=False).sum(dim=-1)
+        count = (CLUTTER_DENSITY * area).round().long().clamp(POINTS_RANGE[0], POINTS_RANGE[1])
+    else:
+        count = torch.randint(POINTS_RANGE[0], POINTS_RANGE[1] + 1, (b,), device=device)
 
     # The points a box may take: finite, not the robot's, away from the target; a random M of them.
     current = clouds[:, -1]
@@ -103,7 +149,7 @@ def insert_distractor_boxes(
 
     out = clouds.clone()
     points = box_surface_points(centre.repeat_interleave(s, 0), half.repeat_interleave(s, 0),
-                                yaw.repeat_interleave(s, 0), index.shape[1]).view(b, s, -1, 3)
+                                yaw.repeat_interleave(s, 0), index.shape[1], bottom=not clutter).view(b, s, -1, 3)
     gather = index.unsqueeze(1).unsqueeze(-1).expand(b, s, -1, 3)
     old = out.gather(2, gather)
     out.scatter_(2, gather, torch.where(take.unsqueeze(1).unsqueeze(-1), points, old))

@@ -150,6 +150,10 @@ class GeodiffConfig(DiffusionConfig):
             cloud), so that an object no demo had does not derail the point encoder (issue 45).
             0 = off. Pair it with ``condition_on_other_clusters=false``: F's slots come from the
             recorded cloud and never see the box.
+        augment_distractor_kind: ``"boxes"`` (boxes of 1-15 cm half-extents on the way from the
+            end-effector, every face) or ``"clutter"`` (bars, posts and blocks on the way from the
+            end-effector or the object, the faces a camera above sees, as many points as the
+            env's clouds give such a box): ``cloud_augmentation``'s module docstring.
         condition_on_other_clusters: beyond eq. 2, F holds the K non-target centroids, radii and
             slot mask (nearest to T_r first). ``False`` reads every slot as empty in F, which is
             eq. 2 as printed (c_target, s_r, d, P, l): an object no demo showed then enters F only
@@ -321,6 +325,7 @@ class GeodiffConfig(DiffusionConfig):
     max_clusters: int = _GEOMETRY_DEFAULTS.max_clusters
     condition_on_other_clusters: bool = True
     augment_distractor_prob: float = 0.0
+    augment_distractor_kind: str = "boxes"
     max_target_radius: float = _GEOMETRY_DEFAULTS.max_target_radius
     arm_contact_margin: float = _GEOMETRY_DEFAULTS.arm_contact_margin
     arm_height_margin: float = _GEOMETRY_DEFAULTS.arm_height_margin
@@ -405,6 +410,8 @@ class GeodiffConfig(DiffusionConfig):
             non_negative(name)
         if not 0.0 <= self.augment_distractor_prob <= 1.0:
             raise ValueError(f"`augment_distractor_prob` must be in [0, 1], got {self.augment_distractor_prob!r}.")
+        if self.augment_distractor_kind not in ("boxes", "clutter"):
+            raise ValueError(f"`augment_distractor_kind` must be 'boxes' or 'clutter', got {self.augment_distractor_kind!r}.")
         if self.augment_distractor_prob > 0 and not self.use_pointcloud:
             raise ValueError("`augment_distractor_prob` > 0 draws boxes into the encoded clouds: it needs `use_pointcloud=True`.")
         if self.guidance_final_step and self.guidance_scale <= 0:

@@ -313,7 +313,8 @@ class GeodiffModel(DiffusionModel):
         anchor = self._current(batch, cfg.goal_key) if self.uses_goal else parts["target"]
         robot_mask = self._current(batch, OBS_POINTCLOUD_ROBOT_MASK) if OBS_POINTCLOUD_ROBOT_MASK in batch else None
         clouds = cloud_augmentation.insert_distractor_boxes(
-            batch[cfg.pointcloud_key], parts["ee_position"], anchor, parts["target"], cfg.augment_distractor_prob, robot_mask
+            batch[cfg.pointcloud_key], parts["ee_position"], anchor, parts["target"], cfg.augment_distractor_prob, robot_mask,
+            kind=cfg.augment_distractor_kind,
         )
         return {**batch, cfg.pointcloud_key: clouds}
 

@@ -965,7 +965,7 @@ def test_table4_v2_reuses_table3_v2s_runs_and_evaluates_them_with_the_obstacle(t
     v3, v4 = PROFILES["table3_v2"], PROFILES["table4_v2"]
     assert v4.methods == OBSTACLE_METHODS and v4.tasks == ("pick-place-v3", "shelf-place-v3")
     assert [m.key for m in trained_methods(get_methods(v4.methods))] == [
-        "geodiff", "dp3", "geodiff_epsilon", "geodiff_distractor", "dp3_distractor", "geodiff_boxaug"]
+        "geodiff", "dp3", "geodiff_epsilon", "geodiff_distractor", "dp3_distractor", "geodiff_boxaug", "geodiff_clutteraug"]
     assert all(v4.seeds_for(t, m) == (0,) for t in v4.tasks for m in v4.methods)
     assert (v4.eval_episodes, v4.demo_episodes, v4.eval_seed) == (25, 0, v3.eval_seed)
     assert v4.obstacles == {"pick-place-v3": "bar", "shelf-place-v3": "bar"} and v3.obstacles == {}

@@ -89,3 +89,31 @@ def test_training_encodes_the_boxed_clouds_and_the_physics_reads_the_recorded_on
 def test_augmentation_settings_are_checked(kwargs, match):
     with pytest.raises(ValueError, match=match):
         make_config(**kwargs)
+
+
+def test_clutter_boxes_are_thin_or_small_and_take_the_envs_point_density():
+    torch.manual_seed(3)
+    b = 2000
+    half = aug._clutter_half_extents(b, torch.zeros(1))
+    longest, thinnest = half.amax(-1), half.amin(-1)
+    bars = longest > aug.BLOCK_RANGE[1]
+    assert (thinnest <= max(aug.THIN_RANGE[1], aug.BLOCK_RANGE[1])).all() and (longest <= aug.LONG_RANGE[1]).all()
+    assert 0.4 < bars.float().mean() < 0.67  # 2/3 bars or posts, some of them shorter than a block's top
+    # The 30 x 2 x 2 cm bar on pick-place's path: 0.0188 m^2 without its bottom face -> 30 points.
+    bar = torch.tensor([[0.01, 0.15, 0.01]])
+    assert aug.face_areas(bar, bottom=False).sum().item() == pytest.approx(0.0188)
+    assert round(aug.CLUTTER_DENSITY * 0.0188) == 30
+    # No point on the bottom face (z = -0.01) without it; about a third of them there with it.
+    on_bottom = [((aug.box_surface_points(torch.zeros(1, 3), bar, torch.zeros(1), 600, bottom=flag)[0][:, 2] + 0.01).abs()
+                  < 1e-7).float().mean().item() for flag in (False, True)]
+    assert on_bottom[0] == 0.0 and on_bottom[1] == pytest.approx(0.006 / 0.0248, abs=0.06)
+
+
+def test_clutter_kind_runs_through_training(rng):
+    policy = GeodiffPolicy(make_config(augment_distractor_prob=1.0, augment_distractor_kind="clutter"),
+                           dataset_stats=make_stats())
+    policy.diffusion.train()
+    batch = _batch(policy.config, rng)
+    assert not torch.equal(policy.diffusion.distractor_view(batch)["observation.pointcloud"], batch["observation.pointcloud"])
+    with pytest.raises(ValueError, match="augment_distractor_kind"):
+        make_config(augment_distractor_kind="spheres")

@@ -74,7 +74,9 @@ geodiff_boxaug              GeoDiff trained with a random box drawn into the enc
                             samples (augment_distractor_prob=0.5, cloud_augmentation) and F without the
                             other-cluster slots, the goal given (Table IV v2, issue 45); boxaug_ring,
                             boxaug_ring_guided, boxaug_wo_selection, boxaug_guided_only: its weights
-                            with the slotfree_* variants' inference settings.
+                            with the slotfree_* variants' inference settings. geodiff_clutteraug and
+                            clutteraug_*: the same with augment_distractor_kind="clutter" (bars, posts
+                            and blocks where the path runs, the visible faces, the env's point density).
 geodiff_goal_blind          GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind              the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe           GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -274,11 +276,16 @@ BOX_AUGMENTATION = {"augment_distractor_prob": 0.5, "condition_on_other_clusters
 
 
 def _box_augmentation_methods() -> tuple[Method, ...]:
-    """GeoDiff trained on clouds with random boxes drawn in (module docstring, ``geodiff_boxaug``)."""
+    """GeoDiff trained on clouds with random boxes drawn in (module docstring, ``geodiff_boxaug``),
+    and with clutter-like ones (``geodiff_clutteraug``)."""
     common = {"goal_observable": True}
     label = "GeoDiff (box-augmented clouds)"
+    clutter = {**BOX_AUGMENTATION, "augment_distractor_kind": "clutter"}
+    clutter_label = "GeoDiff (clutter-augmented clouds)"
     return (Method("geodiff_boxaug", label, "geodiff.json", train_overrides=BOX_AUGMENTATION, **common),
-            *_inference_variants("boxaug", label, "geodiff_boxaug", {}, **common))
+            *_inference_variants("boxaug", label, "geodiff_boxaug", {}, **common),
+            Method("geodiff_clutteraug", clutter_label, "geodiff.json", train_overrides=clutter, **common),
+            *_inference_variants("clutteraug", clutter_label, "geodiff_clutteraug", {}, **common))
 
 
 def _slot_free_methods() -> tuple[Method, ...]:
@@ -368,7 +375,8 @@ OBSTACLE_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodif
                     "geodiff_epsilon", "geodiff_ring", "distractor_ring_guided", "distractor_ring", "geodiff_distractor",
                     "distractor_wo_selection", "distractor_guided_only", "dp3_distractor", "slotfree_ring_guided",
                     "slotfree_ring", "slotfree", "slotfree_wo_selection", "slotfree_guided_only", "boxaug_ring_guided",
-                    "boxaug_ring", "geodiff_boxaug", "boxaug_wo_selection", "boxaug_guided_only")
+                    "boxaug_ring", "geodiff_boxaug", "boxaug_wo_selection", "boxaug_guided_only", "clutteraug_ring_guided",
+                    "clutteraug_ring", "geodiff_clutteraug", "clutteraug_wo_selection", "clutteraug_guided_only")
 
 
 def get_methods(keys) -> list[Method]:

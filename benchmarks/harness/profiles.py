@@ -910,7 +910,7 @@ TABLE4_V2 = TABLE3_V2.replace(
     eval_env_kwargs={"pick-place-v3": {"obstacle": "bar"}, "shelf-place-v3": {"obstacle": "bar"}},
     record_selection=("geodiff_guided_final", "geodiff_ring", "geodiff_distractor", "distractor_ring", "distractor_ring_guided",
                       "slotfree", "slotfree_ring", "slotfree_ring_guided", "geodiff_boxaug", "boxaug_ring",
-                      "boxaug_ring_guided"),
+                      "boxaug_ring_guided", "geodiff_clutteraug", "clutteraug_ring", "clutteraug_ring_guided"),
     sizing=TABLE4_V2_SIZING,
 )
 
