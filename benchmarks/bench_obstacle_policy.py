@@ -31,6 +31,7 @@ import contextlib
 import json
 import os
 from pathlib import Path
+from unittest import mock
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -111,14 +112,10 @@ def obstacle_view(view: str):
             torch.cat([scene.obstacle_mask, mask], 1), scene.sdf_radius, scene.grasp_offset, scene.goal,
             scene.goal_active, scene.collision_body, scene.joints)
 
-    MetaworldPointCloudEnv.point_cloud = point_cloud
-    if view == "conditioning":
-        modeling_geodiff.GeodiffModel.scene_physics = scene_with_box
-    try:
+    with mock.patch.object(MetaworldPointCloudEnv, "point_cloud", point_cloud), contextlib.ExitStack() as stack:
+        if view == "conditioning":
+            stack.enter_context(mock.patch.object(modeling_geodiff.GeodiffModel, "scene_physics", scene_with_box))
         yield
-    finally:
-        MetaworldPointCloudEnv.point_cloud = cloud
-        modeling_geodiff.GeodiffModel.scene_physics = scene_physics
 
 
 @contextlib.contextmanager
@@ -143,17 +140,10 @@ def _split_view(view: str):
     def features_without_box(points, *args, **kwargs):
         return features_batch(_without_box(points, poses[0]), *args, **kwargs)
 
-    MetaworldPointCloudEnv.point_cloud = point_cloud
-    if view == "encoder":
-        modeling_geodiff.GeodiffModel._conditioning = encode_without_box
-    else:
-        processor_geodiff.geometry.geometric_features_batch = features_without_box
-    try:
+    target = ((modeling_geodiff.GeodiffModel, "_conditioning", encode_without_box) if view == "encoder"
+              else (processor_geodiff.geometry, "geometric_features_batch", features_without_box))
+    with mock.patch.object(MetaworldPointCloudEnv, "point_cloud", point_cloud), mock.patch.object(*target):
         yield
-    finally:
-        MetaworldPointCloudEnv.point_cloud = cloud
-        modeling_geodiff.GeodiffModel._conditioning = conditioning
-        processor_geodiff.geometry.geometric_features_batch = features_batch
 
 
 def _value(text: str):
