@@ -804,6 +804,8 @@ pick-place's 518 frames, 5354 on pick-out-of-hole's 1142), one checkpoint (the f
 - measured 2026-12-25 (4ba9576), shelf-place's GeoDiff pair: 101 min beside table4_v2's pick-place
   part (two more trainings, then its evaluations; 1.1-1.7 s a step). Its DP3-style pair did not fit
   the session and runs with the next part (``--methods dp3``: ~28 min alone).
+- measured 2026-12-25 (41a93ea), shelf-place's DP3-style pair alone: 32 min training (0.35-0.6 s a
+  step), 7 min for its two runs' 35 episodes each.
 Parts (R = ``--output results/table3_v2 --import-records benchmarks/results/table3_v2/records
 --export-records benchmarks/results/table3_v2/records``), each inside one session::
 
