@@ -26,20 +26,24 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from lerobot_geodiff import geometry  # noqa: E402
 from lerobot_geodiff.geometry import GeometryParams  # noqa: E402
 
-from bench_obstacle_policy import box_points  # noqa: E402
+from bench_obstacle_policy import box_points, replace_points  # noqa: E402
 
 DEFAULT_ROWS = "pick-place-v3:bar,shelf-place-v3:bar"
-# Index of the K slots' blocks in observation.geometry (geometry module docstring).
-_SLOTS = 9
+
+
+def slot_parts(vectors: np.ndarray, k: int) -> dict:
+    """(F, D) geometry vectors -> ``geometry.split_geometric_features``'s named parts, numpy."""
+    return {name: part.numpy() for name, part in geometry.split_geometric_features(torch.from_numpy(vectors), k).items()}
 
 
 def slot_fill(vectors: np.ndarray, k: int) -> np.ndarray:
     """(F, D) geometry vectors -> (K,) share of frames whose slot i is filled (mask entry)."""
-    return (vectors[:, _SLOTS + 4 * k : _SLOTS + 5 * k] > 0.5).mean(axis=0)
+    return slot_parts(vectors, k)["mask"].mean(axis=0)
 
 
 def feature_pairs(task: str, kind: str, seeds, every: int, max_steps: int, params: GeometryParams):
@@ -58,10 +62,7 @@ def feature_pairs(task: str, kind: str, seeds, every: int, max_steps: int, param
                 points, agent = observation["pointcloud"][:, :3], observation["agent_pos"]
                 kwargs = dict(robot_mask=observation["pointcloud_robot_mask"],
                               gripper_opening=float(agent[params.gripper_state_index]))
-                on = box_points(env, points)
-                keep = np.flatnonzero(~on)
-                cleared = points.copy()
-                cleared[on] = points[keep[np.arange(on.sum()) % len(keep)]]
+                cleared = replace_points(points, box_points(env, points))
                 seen.append(geometry.geometric_feature_vector(points, agent[:3], params, **kwargs).vector)
                 hidden.append(geometry.geometric_feature_vector(cleared, agent[:3], params, **kwargs).vector)
             observation, _, terminated, truncated, _ = env.step(expert.get_action(env.raw_observation))
@@ -100,9 +101,9 @@ def main(argv=None) -> None:
     for row in filter(None, args.tasks.split(",")):
         task, kind = row.split(":")
         seen, hidden = feature_pairs(task, kind, seeds, args.every, args.max_steps, params)
-        moved = np.linalg.norm(seen[:, :3] - hidden[:, :3], axis=1)
-        slots = lambda v: v[:, _SLOTS : _SLOTS + 3 * k].reshape(len(v), k, 3)  # noqa: E731
-        slot_moved = (np.linalg.norm(slots(seen) - slots(hidden), axis=2) > 0.01).mean(axis=0)
+        seen_parts, hidden_parts = slot_parts(seen, k), slot_parts(hidden, k)
+        moved = np.linalg.norm(seen_parts["target"] - hidden_parts["target"], axis=1)
+        slot_moved = (np.linalg.norm(seen_parts["centroids"] - hidden_parts["centroids"], axis=2) > 0.01).mean(axis=0)
         print(f"{task} + {kind} (ghost), {len(seen)} expert frames of {args.episodes} layouts:")
         print(f"  c_target moved > 1 cm: {100 * (moved > 0.01).mean():.0f} %, > 3 cm: {100 * (moved > 0.03).mean():.0f} %")
         print(f"  slots filled, box seen: {np.round(slot_fill(seen, k), 3).tolist()}; "

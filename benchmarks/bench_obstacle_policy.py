@@ -63,7 +63,7 @@ def on_pose(pose: dict | None, points: np.ndarray) -> np.ndarray:
     return (np.abs(local) <= pose["half_size"] + ON_BOX).all(axis=-1)
 
 
-def _replace(points: np.ndarray, on: np.ndarray) -> np.ndarray:
+def replace_points(points: np.ndarray, on: np.ndarray) -> np.ndarray:
     """(P, 3) points with the ``on`` ones replaced by copies of the others (a copy)."""
     if not on.any():
         return points
@@ -76,7 +76,7 @@ def _replace(points: np.ndarray, on: np.ndarray) -> np.ndarray:
 def _without_box(clouds: torch.Tensor, pose: dict | None) -> torch.Tensor:
     """(..., P, 3) metres -> the same with the box's points replaced, row by row."""
     flat = clouds.detach().cpu().numpy().reshape(-1, *clouds.shape[-2:])
-    rows = [_replace(row, on_pose(pose, row)) for row in flat]
+    rows = [replace_points(row, on_pose(pose, row)) for row in flat]
     return torch.as_tensor(np.stack(rows).reshape(clouds.shape), dtype=clouds.dtype, device=clouds.device)
 
 
@@ -98,7 +98,7 @@ def obstacle_view(view: str):
         points = cloud(self)
         on = box_points(self, points)
         hidden[:] = [points[on, :3].copy()]
-        return _replace(points, on)
+        return replace_points(points, on)
 
     def scene_with_box(self, batch):
         scene = scene_physics(self, batch)

@@ -18,6 +18,7 @@ from typing import Any
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
+from lerobot_geodiff.cloud_augmentation import KINDS as DISTRACTOR_KINDS
 from lerobot_geodiff.features import OBS_GEOMETRY, OBS_GOAL, OBS_POINTCLOUD
 from lerobot_geodiff.geometry import GeometryParams
 from lerobot_geodiff.physics import ACTION_SPACES, METAWORLD_ACTION_SCALE
@@ -410,8 +411,8 @@ class GeodiffConfig(DiffusionConfig):
             non_negative(name)
         if not 0.0 <= self.augment_distractor_prob <= 1.0:
             raise ValueError(f"`augment_distractor_prob` must be in [0, 1], got {self.augment_distractor_prob!r}.")
-        if self.augment_distractor_kind not in ("boxes", "clutter"):
-            raise ValueError(f"`augment_distractor_kind` must be 'boxes' or 'clutter', got {self.augment_distractor_kind!r}.")
+        if self.augment_distractor_kind not in DISTRACTOR_KINDS:
+            raise ValueError(f"`augment_distractor_kind` must be one of {DISTRACTOR_KINDS}, got {self.augment_distractor_kind!r}.")
         if self.augment_distractor_prob > 0 and not self.use_pointcloud:
             raise ValueError("`augment_distractor_prob` > 0 draws boxes into the encoded clouds: it needs `use_pointcloud=True`.")
         if self.guidance_final_step and self.guidance_scale <= 0:
