@@ -1,7 +1,8 @@
 """How an obstacle no demo had changes GeoDiff's geometric features F (issue 45). A diagnostic.
 
     python benchmarks/bench_obstacle_features.py [--tasks pick-place-v3:bar,shelf-place-v3:bar]
-        [--episodes 5] [--seed 100000] [--every 4] [--max-steps 200] [--dataset DATASET_ROOT ...]
+        [--episodes 5] [--seed 100000] [--every 4] [--max-steps 200] [--crop-radius 0.05,0.1]
+        [--dataset DATASET_ROOT ...]
 
 For every task:kind, Meta-World's scripted expert runs on held-out layouts with the obstacle as a
 ghost (``obstacle_ghost``: rendered, never touched, so the expert's path is the demos' own), and at
@@ -10,6 +11,10 @@ gives it, and with the box's points replaced by copies of other points (found fr
 ``env.obstacle_pose()``, simulator state: why this is a diagnostic). It prints the share of frames
 where c_target moves by more than 1 / 3 cm, and the share of frames where each of the K
 other-cluster slots is filled and where its centroid moves by more than 1 cm.
+
+``--crop-radius`` (metres, comma-separated) prints, per radius r, the share of frames where some
+box point lies within r of the end-effector or of c_target (as seen): what the point encoder
+sees of the box under ``encoder_crop_radius=r``, and the mean count of the other points it keeps.
 
 ``--dataset`` prints, for LeRobotDatasets on disk, the share of frames where each slot is filled:
 what the policy's conditioning saw of those slots in training (``condition_on_other_clusters``,
@@ -47,14 +52,16 @@ def slot_fill(vectors: np.ndarray, k: int) -> np.ndarray:
 
 
 def feature_pairs(task: str, kind: str, seeds, every: int, max_steps: int, params: GeometryParams):
-    """(as seen, box hidden) geometry vectors of the expert's frames: two (F, D) arrays."""
+    """(as seen, box hidden) geometry vectors of the expert's frames, two (F, D) arrays, and each
+    frame's distances from its box points and from its other points to the nearest of the
+    end-effector and c_target (as seen): two lists of F (n,) arrays."""
     from lerobot.sim.integrations.metaworld import TASK_POLICY_MAPPING
 
     from lerobot_geodiff.envs.metaworld_pc import MetaworldPointCloudEnv
 
     env = MetaworldPointCloudEnv(task, episode_length=max_steps, obstacle=kind, obstacle_ghost=True)
     expert = TASK_POLICY_MAPPING[task]()
-    seen, hidden = [], []
+    seen, hidden, box_reach, rest_reach = [], [], [], []
     for seed in seeds:
         observation, _ = env.reset(seed=seed)
         for step in range(max_steps):
@@ -62,14 +69,19 @@ def feature_pairs(task: str, kind: str, seeds, every: int, max_steps: int, param
                 points, agent = observation["pointcloud"][:, :3], observation["agent_pos"]
                 kwargs = dict(robot_mask=observation["pointcloud_robot_mask"],
                               gripper_opening=float(agent[params.gripper_state_index]))
-                cleared = replace_points(points, box_points(env, points))
+                on_box = box_points(env, points)
+                cleared = replace_points(points, on_box)
                 seen.append(geometry.geometric_feature_vector(points, agent[:3], params, **kwargs).vector)
                 hidden.append(geometry.geometric_feature_vector(cleared, agent[:3], params, **kwargs).vector)
+                centres = np.stack([agent[:3], slot_parts(seen[-1][None], params.max_clusters)["target"][0]])
+                reach = np.linalg.norm(points[:, None] - centres[None], axis=-1).min(axis=1)  # (P,)
+                box_reach.append(reach[on_box])
+                rest_reach.append(reach[~on_box])
             observation, _, terminated, truncated, _ = env.step(expert.get_action(env.raw_observation))
             if terminated or truncated:
                 break
     env.close()
-    return np.stack(seen), np.stack(hidden)
+    return np.stack(seen), np.stack(hidden), box_reach, rest_reach
 
 
 def dataset_geometry(root: Path) -> np.ndarray:
@@ -90,6 +102,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=100_000)
     parser.add_argument("--every", type=int, default=4)
     parser.add_argument("--max-steps", type=int, default=200)
+    parser.add_argument("--crop-radius", default="", help="comma-separated radii in metres (encoder_crop_radius)")
     parser.add_argument("--dataset", type=Path, action="append", default=[], help="LeRobotDataset root (repeatable)")
     args = parser.parse_args(argv)
     params = GeometryParams()
@@ -100,7 +113,7 @@ def main(argv=None) -> None:
     seeds = range(args.seed, args.seed + args.episodes)
     for row in filter(None, args.tasks.split(",")):
         task, kind = row.split(":")
-        seen, hidden = feature_pairs(task, kind, seeds, args.every, args.max_steps, params)
+        seen, hidden, box_reach, rest_reach = feature_pairs(task, kind, seeds, args.every, args.max_steps, params)
         seen_parts, hidden_parts = slot_parts(seen, k), slot_parts(hidden, k)
         moved = np.linalg.norm(seen_parts["target"] - hidden_parts["target"], axis=1)
         slot_moved = (np.linalg.norm(seen_parts["centroids"] - hidden_parts["centroids"], axis=2) > 0.01).mean(axis=0)
@@ -109,6 +122,11 @@ def main(argv=None) -> None:
         print(f"  slots filled, box seen: {np.round(slot_fill(seen, k), 3).tolist()}; "
               f"box hidden: {np.round(slot_fill(hidden, k), 3).tolist()}")
         print(f"  slot centroid moved > 1 cm: {np.round(slot_moved, 3).tolist()}")
+        for radius in (float(r) for r in filter(None, args.crop_radius.split(","))):
+            box_seen = np.mean([bool((reach <= radius).any()) for reach in box_reach])
+            kept = np.mean([int((reach <= radius).sum()) for reach in rest_reach])
+            print(f"  encoder crop {radius:.3f} m: box points in view on {100 * box_seen:.0f} % of frames; "
+                  f"{kept:.0f} other points kept a frame")
 
 
 if __name__ == "__main__":

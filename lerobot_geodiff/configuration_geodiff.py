@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -155,6 +156,14 @@ class GeodiffConfig(DiffusionConfig):
             end-effector, every face) or ``"clutter"`` (bars, posts and blocks on the way from the
             end-effector or the object, the faces a camera above sees, as many points as the
             env's clouds give such a box): ``cloud_augmentation``'s module docstring.
+        encoder_crop_radius: beyond the paper: the point encoder (P of eq. 2) pools only the
+            points within this many metres of the end-effector or c_target (each encoded
+            observation's own, from ``observation.geometry``); the others are masked as non-finite
+            points are. 0 = the whole cloud (the paper). An object no demo had derails the encoder
+            from across the workspace (issue 45: hidden from the encoder alone, pick-place + bar
+            succeeds); cropped, it enters P only near the hand or the target. F's clusters,
+            selection and guidance read the whole cloud either way. The goal is no centre: pass it
+            as an input (``observation.goal``) where the encoder would need to see it.
         condition_on_other_clusters: beyond eq. 2, F holds the K non-target centroids, radii and
             slot mask (nearest to T_r first). ``False`` reads every slot as empty in F, which is
             eq. 2 as printed (c_target, s_r, d, P, l): an object no demo showed then enters F only
@@ -325,6 +334,7 @@ class GeodiffConfig(DiffusionConfig):
     ee_exclusion_radius: float = _GEOMETRY_DEFAULTS.ee_exclusion_radius
     max_clusters: int = _GEOMETRY_DEFAULTS.max_clusters
     condition_on_other_clusters: bool = True
+    encoder_crop_radius: float = 0.0
     augment_distractor_prob: float = 0.0
     augment_distractor_kind: str = "boxes"
     max_target_radius: float = _GEOMETRY_DEFAULTS.max_target_radius
@@ -413,6 +423,11 @@ class GeodiffConfig(DiffusionConfig):
             raise ValueError(f"`augment_distractor_prob` must be in [0, 1], got {self.augment_distractor_prob!r}.")
         if self.augment_distractor_kind not in DISTRACTOR_KINDS:
             raise ValueError(f"`augment_distractor_kind` must be one of {DISTRACTOR_KINDS}, got {self.augment_distractor_kind!r}.")
+        if self.encoder_crop_radius < 0 or not math.isfinite(self.encoder_crop_radius):
+            raise ValueError(f"`encoder_crop_radius` must be a finite distance >= 0 (metres; 0 = off), got {self.encoder_crop_radius!r}.")
+        if self.encoder_crop_radius > 0 and not self.use_clusters:
+            raise ValueError("`encoder_crop_radius` > 0 crops the encoded clouds around the end-effector and c_target of "
+                             "`observation.geometry`: it needs `use_clusters=True` (and `use_pointcloud=True`).")
         if self.augment_distractor_prob > 0 and not self.use_pointcloud:
             raise ValueError("`augment_distractor_prob` > 0 draws boxes into the encoded clouds: it needs `use_pointcloud=True`.")
         if self.guidance_final_step and self.guidance_scale <= 0:

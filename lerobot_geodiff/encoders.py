@@ -23,6 +23,15 @@ POINT_COORD_LIMIT = 1e3
 POINT_CHUNK = 4096
 
 
+def crop_to_spheres(points: Tensor, centres: Tensor, radius: float) -> Tensor:
+    """(..., P, 3) points, (..., C, 3) centres -> (..., P, 3): the points farther than ``radius``
+    from every centre set to NaN, which :class:`PointCloudEncoder` masks out of its max-pool (the
+    cloud's P stays fixed). A non-finite centre holds no point."""
+    squared = (points.unsqueeze(-2) - centres.unsqueeze(-3)).square().sum(dim=-1)  # (..., P, C); NaN compares False
+    inside = (squared <= radius * radius).any(dim=-1, keepdim=True)  # (..., P, 1)
+    return torch.where(inside, points, torch.full_like(points, float("nan")))
+
+
 class PointCloudEncoder(nn.Module):
     """DP3-style encoder: per-point MLP (Linear, LayerNorm, ReLU), max-pool over points, projection.
 

@@ -41,7 +41,7 @@ from lerobot_geodiff import candidate_selection, cloud_augmentation, geometry, g
 from lerobot_geodiff.candidate_selection import Scene
 from lerobot_geodiff.configuration_geodiff import GeodiffConfig
 from lerobot_geodiff.dataset_config import detect_depth_inputs, resolve_depth_inputs, resolve_physics_constants
-from lerobot_geodiff.encoders import HashedTextEmbedding, PointCloudEncoder
+from lerobot_geodiff.encoders import HashedTextEmbedding, PointCloudEncoder, crop_to_spheres
 from lerobot_geodiff.patches import patch_dataset_reads
 from lerobot_geodiff.input_checks import GeodiffInputError, check_finite_actions, check_policy_observation
 from lerobot_geodiff.features import OBS_POINTCLOUD_ROBOT_MASK
@@ -291,13 +291,27 @@ class GeodiffModel(DiffusionModel):
         valid = None
         if cfg.use_pointcloud:
             clouds = batch[cfg.pointcloud_key][:, -cfg.pointcloud_obs_steps :]  # (B, k, P, 3)
-            encoded, valid = self.pointcloud_encoder.encode(self.normalize_positions(clouds))  # (B, k, E)
+            cropped = clouds
+            if cfg.encoder_crop_radius > 0:
+                cropped = self.encoder_crop(clouds, batch[cfg.geometry_key][:, -cfg.pointcloud_obs_steps :])
+            encoded, valid = self.pointcloud_encoder.encode(self.normalize_positions(cropped))  # (B, k, E)
+            if cropped is not clouds:  # the report's mask: the cloud's own non-finite points, not the crop's
+                valid = torch.isfinite(clouds).all(dim=-1)
             cond = torch.cat([cond, encoded.flatten(start_dim=1)], dim=-1)
         if cfg.use_task_label:
             cond = torch.cat([cond, self.task_embedding(_task_texts(batch, cond.shape[0]))], dim=-1)
         if self.uses_goal:  # last: conditioning_goal / sample_candidates' goal_offsets read it there
             cond = torch.cat([cond, self.normalize_positions(self._current(batch, cfg.goal_key))], dim=-1)
         return cond, valid
+
+    def encoder_crop(self, clouds: Tensor, geometry_vec: Tensor) -> Tensor:
+        """(B, k, P, 3) clouds, (B, k, D) their raw geometric features -> the clouds with the points
+        farther than ``encoder_crop_radius`` from the end-effector and from c_target (where valid)
+        set to NaN, i.e. out of the encoder's max-pool (:func:`encoders.crop_to_spheres`)."""
+        parts = geometry.split_geometric_features(geometry_vec, self.config.max_clusters)
+        target = torch.where(parts["target_valid"].unsqueeze(-1) > 0.5, parts["target"], parts["ee_position"])
+        centres = torch.stack([parts["ee_position"], target], dim=-2)  # (B, k, 2, 3)
+        return crop_to_spheres(clouds, centres, self.config.encoder_crop_radius)
 
     def distractor_view(self, batch: dict[str, Any]) -> dict[str, Any]:
         """The batch the conditioning encodes while training: with ``augment_distractor_prob`` > 0

@@ -965,7 +965,8 @@ def test_table4_v2_reuses_table3_v2s_runs_and_evaluates_them_with_the_obstacle(t
     v3, v4 = PROFILES["table3_v2"], PROFILES["table4_v2"]
     assert v4.methods == OBSTACLE_METHODS and v4.tasks == ("pick-place-v3", "shelf-place-v3")
     assert [m.key for m in trained_methods(get_methods(v4.methods))] == [
-        "geodiff", "dp3", "geodiff_epsilon", "geodiff_distractor", "dp3_distractor", "geodiff_boxaug", "geodiff_clutteraug"]
+        "geodiff", "dp3", "geodiff_epsilon", "geodiff_distractor", "dp3_distractor", "geodiff_boxaug", "geodiff_clutteraug",
+        "geodiff_crop"]
     assert all(v4.seeds_for(t, m) == (0,) for t in v4.tasks for m in v4.methods)
     assert (v4.eval_episodes, v4.demo_episodes, v4.eval_seed) == (25, 0, v3.eval_seed)
     assert v4.obstacles == {"pick-place-v3": "bar", "shelf-place-v3": "bar"} and v3.obstacles == {}
@@ -975,6 +976,11 @@ def test_table4_v2_reuses_table3_v2s_runs_and_evaluates_them_with_the_obstacle(t
         for key in ("geodiff", "dp3"):
             a, b = (plan_train_run(p, METHODS[key], dataset, 0, tmp_path) for p in (v3, v4))
             assert (a.key, a.command, a.run_dir) == (b.key, b.command, b.run_dir), (task, key)
+        if task == "pick-place-v3":  # the encoder crop trains once, in table3_v2 (no bar there), and is linked
+            crop = [plan_train_run(p, METHODS["geodiff_crop"], dataset, 0, tmp_path) for p in (v3, v4)]
+            assert crop[0].key == crop[1].key != plan_train_run(v3, METHODS["geodiff"], dataset, 0, tmp_path).key
+            assert "--policy.encoder_crop_radius=0.08" in crop[0].command
+            assert v3.seeds_for(task, "geodiff_crop") == (0,) and not v3.runs_on("geodiff_crop", "shelf-place-v3")
         epsilon = plan_train_run(v4, METHODS["geodiff_epsilon"], dataset, 0, tmp_path)
         assert "--policy.prediction_type=epsilon" in epsilon.command
         assert epsilon.key != plan_train_run(v4, METHODS["geodiff"], dataset, 0, tmp_path).key

@@ -1,11 +1,12 @@
-"""The point-cloud encoder's exact max-pool subset (training) against the plain max-pool."""
+"""The point-cloud encoder's exact max-pool subset (training) against the plain max-pool, and the
+spheres crop that masks points out of it."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from lerobot_geodiff.encoders import POINT_COORD_LIMIT, HashedTextEmbedding, PointCloudEncoder
+from lerobot_geodiff.encoders import POINT_COORD_LIMIT, HashedTextEmbedding, PointCloudEncoder, crop_to_spheres
 
 
 def _pair(seed: int = 0, dims=(64, 128, 256)) -> tuple[PointCloudEncoder, PointCloudEncoder]:
@@ -146,3 +147,32 @@ def test_encoder_runs_on_the_meta_device():
     out, valid = encoder.encode(torch.empty(2, 2, 30, 3, device="meta"))
     assert out.device.type == "meta" and out.shape == (2, 2, 4) and valid.shape == (2, 2, 30)
     out.sum().backward()  # the training branch, no host read
+
+
+def test_crop_keeps_the_points_within_the_radius_of_any_centre():
+    """Analytic: points on the x axis, centres at x = 0 and x = 1 (one cloud's second centre NaN)."""
+    xs = torch.tensor([-0.2, 0.05, 0.09, 0.5, 0.95, 1.3, float("nan")])
+    points = torch.stack([xs, torch.zeros(7), torch.zeros(7)], dim=-1).expand(2, 7, 3).clone()
+    centres = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], [[0.0, 0.0, 0.0], [float("nan")] * 3]])
+    kept = torch.isfinite(crop_to_spheres(points, centres, 0.1)).all(dim=-1)
+    assert kept.tolist() == [[False, True, True, False, True, False, False],
+                             [False, True, True, False, False, False, False]]
+    assert torch.equal(crop_to_spheres(points, centres, 0.1)[kept], points[kept])
+
+
+def test_a_cropped_cloud_encodes_as_the_kept_points_alone():
+    """The crop masks points out of the max-pool: the embedding equals the encoder's on the subset,
+    and a point moved anywhere outside the spheres leaves it unchanged."""
+    torch.manual_seed(0)
+    encoder = PointCloudEncoder((16, 32), 8).double().eval()
+    cloud = torch.rand(1, 40, 3, dtype=torch.float64)
+    centres = torch.tensor([[[0.2, 0.2, 0.2], [0.8, 0.7, 0.5]]], dtype=torch.float64)
+    cropped = crop_to_spheres(cloud, centres, 0.3)
+    kept = torch.isfinite(cropped).all(dim=-1)[0]
+    assert 0 < int(kept.sum()) < 40
+    subset = encoder(cloud[:, kept])
+    assert torch.allclose(encoder(cropped), subset, atol=1e-12)
+    moved = cloud.clone()
+    moved[0, ~kept] += 5.0  # still outside every sphere
+    assert torch.allclose(encoder(crop_to_spheres(moved, centres, 0.3)), subset, atol=1e-12)
+    assert not torch.allclose(encoder(moved), encoder(cloud))

@@ -263,6 +263,31 @@ def test_other_cluster_slots_leave_the_conditioning_when_switched_off(rng):
         assert not torch.equal(cond, cond_moved)
 
 
+def test_encoder_crop_hides_far_points_from_the_conditioning_only(rng):
+    """encoder_crop_radius: a point moved far from the end-effector and c_target changes F only
+    without the crop; one moved near the end-effector changes it either way; the decision report's
+    mask still names the cloud's own non-finite points alone."""
+    for radius in (0.0, 0.15):
+        policy = GeodiffPolicy(make_config(encoder_crop_radius=radius), dataset_stats=make_stats())
+        model = policy.diffusion
+        batch = _batch(policy.config, rng, batch_size=1, with_action=False)
+        ee = torch.tensor([0.0, 0.6, 0.2])
+        far, near = (batch | {"observation.pointcloud": batch["observation.pointcloud"].clone()} for _ in range(2))
+        far["observation.pointcloud"][..., 0, :] = torch.tensor([0.5, 0.9, 0.6])  # > 0.5 m from the hand and the target
+        near["observation.pointcloud"][..., 0, :] = ee + torch.tensor([0.0, 0.0, 0.05])
+        cond, cond_far, cond_near = (model._prepare_global_conditioning(b) for b in (batch, far, near))
+        assert torch.equal(cond, cond_far) == (radius > 0)
+        assert not torch.equal(cond, cond_near)
+        assert not model._conditioning(batch)[1].logical_not().any()
+
+
+def test_encoder_crop_needs_the_geometry():
+    with pytest.raises(ValueError, match="encoder_crop_radius"):
+        GeodiffConfig(encoder_crop_radius=-0.1)
+    with pytest.raises(ValueError, match="use_clusters"):
+        GeodiffConfig(encoder_crop_radius=0.1, use_clusters=False)
+
+
 def test_proprio_only_runs_without_a_pointcloud(rng):
     cfg = make_config(use_pointcloud=False, use_clusters=False)
     del cfg.input_features["observation.pointcloud"]

@@ -77,6 +77,10 @@ geodiff_boxaug              GeoDiff trained with a random box drawn into the enc
                             with the slotfree_* variants' inference settings. geodiff_clutteraug and
                             clutteraug_*: the same with augment_distractor_kind="clutter" (bars, posts
                             and blocks where the path runs, the visible faces, the env's point density).
+geodiff_crop                GeoDiff whose point encoder sees only the points within ENCODER_CROP's radius
+                            (0.08 m = max_target_radius) of the end-effector or c_target, the goal given
+                            (Table IV v2, issue 45); crop_ring, crop_ring_guided, crop_wo_selection,
+                            crop_guided_only: its weights with the slotfree_* variants' inference settings.
 geodiff_goal_blind          GeoDiff never given the goal (DP3's protocol): differs from geodiff only on
 dp3_goal_blind              the tasks of HIDDEN_GOAL_TASKS; likewise DP3-style.
 geodiff_prerecipe           GeoDiff's recipe before issue 25 (``recipe_study/geodiff_prerecipe.json``:
@@ -288,6 +292,20 @@ def _box_augmentation_methods() -> tuple[Method, ...]:
             *_inference_variants("clutteraug", clutter_label, "geodiff_clutteraug", {}, **common))
 
 
+# The largest target cluster (GeometryParams.max_target_radius) and the gripper (ee_exclusion_radius
+# 0.07 m) fit; the bar of pick-place's expert path is in view on 23 % of its frames (seeds 300-304,
+# bench_obstacle_features.py --crop-radius; 33 % at 0.1 m, 100 % at 0.2 m).
+ENCODER_CROP = {"encoder_crop_radius": 0.08}
+
+
+def _encoder_crop_methods() -> tuple[Method, ...]:
+    """GeoDiff whose point encoder sees the cloud only around the hand and c_target (``geodiff_crop``)."""
+    common = {"goal_observable": True}
+    label = "GeoDiff (encoder crop 8 cm)"
+    return (Method("geodiff_crop", label, "geodiff.json", train_overrides=ENCODER_CROP, **common),
+            *_inference_variants("crop", label, "geodiff_crop", {}, **common))
+
+
 def _slot_free_methods() -> tuple[Method, ...]:
     """geodiff's weights with the other-cluster slots out of F (``condition_on_other_clusters=false``)
     and selection, the goal ring and guidance on or off (module docstring, ``slotfree_*``)."""
@@ -361,6 +379,7 @@ METHODS: dict[str, Method] = {
         *_distractor_methods(),
         *_slot_free_methods(),
         *_box_augmentation_methods(),
+        *_encoder_crop_methods(),
         # The recipe study (issue 25, --profile recipe): GeoDiff with one lever changed each.
         *RECIPE_LEVERS,
     )
@@ -376,7 +395,8 @@ OBSTACLE_METHODS = ("geodiff_guided_final", "guided_final_wo_selection", "geodif
                     "distractor_wo_selection", "distractor_guided_only", "dp3_distractor", "slotfree_ring_guided",
                     "slotfree_ring", "slotfree", "slotfree_wo_selection", "slotfree_guided_only", "boxaug_ring_guided",
                     "boxaug_ring", "geodiff_boxaug", "boxaug_wo_selection", "boxaug_guided_only", "clutteraug_ring_guided",
-                    "clutteraug_ring", "geodiff_clutteraug", "clutteraug_wo_selection", "clutteraug_guided_only")
+                    "clutteraug_ring", "geodiff_clutteraug", "clutteraug_wo_selection", "clutteraug_guided_only",
+                    "crop_ring_guided", "crop_ring", "geodiff_crop", "crop_wo_selection", "crop_guided_only")
 
 
 def get_methods(keys) -> list[Method]:

@@ -825,11 +825,12 @@ TABLE3_V2 = Profile(
         "25 held-out + 10 demo-layout episodes of 500 steps at the final checkpoint) -- CPU scale"
     ),
     tasks=TABLE_III_METAWORLD_TASKS,
-    methods=("geodiff", "dp3", *_TABLE3_V2_BLIND, *_TABLE3_V2_SAMPLERS),
+    methods=("geodiff", "dp3", *_TABLE3_V2_BLIND, *_TABLE3_V2_SAMPLERS, "geodiff_crop"),
     train_seeds=(0, 1),
     method_tasks={**{key: tuple(sorted(HIDDEN_GOAL_TASKS, key=TABLE_III_METAWORLD_TASKS.index)) for key in _TABLE3_V2_BLIND},
-                  **{key: ("pick-place-v3", "shelf-place-v3") for key in _TABLE3_V2_SAMPLERS}},
-    method_seeds={key: (0,) for key in _TABLE3_V2_BLIND},
+                  **{key: ("pick-place-v3", "shelf-place-v3") for key in _TABLE3_V2_SAMPLERS},
+                  "geodiff_crop": ("pick-place-v3",)},  # table4_v2's encoder crop, on layouts without the bar
+    method_seeds={**{key: (0,) for key in _TABLE3_V2_BLIND}, "geodiff_crop": (0,)},
     demos=10,
     batch_size=64,
     epochs=300,
@@ -883,6 +884,10 @@ Parts, each in the session that has ``table3_v2``'s runs of its task (GeoDiff, D
     # GeoDiff trained on box-augmented clouds (one run at 2 threads, 0.29 s a step: ~12 min, then ~20 min of evaluations)
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods slotfree_ring_guided,slotfree_wo_selection,slotfree_ring,slotfree_guided_only,slotfree --eval-jobs 2
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods geodiff_boxaug,boxaug_ring_guided,boxaug_wo_selection,boxaug_ring,boxaug_guided_only --train-jobs 1 --eval-jobs 2
+    # part 4: GeoDiff whose point encoder sees the cloud only within 8 cm of the hand and c_target
+    # (geodiff_crop): trained and evaluated without the bar in table3_v2 (one run at 2 threads), then here
+    nice -n 10 python benchmarks/run_benchmark.py --profile table3_v2 --output results/table3_v2 ... --tasks pick-place-v3 --methods geodiff_crop --train-jobs 1 --eval-jobs 2
+    nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --tasks pick-place-v3 --methods geodiff_crop,crop_ring_guided,crop_wo_selection,crop_ring,crop_guided_only --eval-jobs 2
     nice -n 10 python benchmarks/run_benchmark.py --profile table4_v2 R --stages report
 """
 
@@ -912,7 +917,8 @@ TABLE4_V2 = TABLE3_V2.replace(
     eval_env_kwargs={"pick-place-v3": {"obstacle": "bar"}, "shelf-place-v3": {"obstacle": "bar"}},
     record_selection=("geodiff_guided_final", "geodiff_ring", "geodiff_distractor", "distractor_ring", "distractor_ring_guided",
                       "slotfree", "slotfree_ring", "slotfree_ring_guided", "geodiff_boxaug", "boxaug_ring",
-                      "boxaug_ring_guided", "geodiff_clutteraug", "clutteraug_ring", "clutteraug_ring_guided"),
+                      "boxaug_ring_guided", "geodiff_clutteraug", "clutteraug_ring", "clutteraug_ring_guided",
+                      "geodiff_crop", "crop_ring", "crop_ring_guided"),
     sizing=TABLE4_V2_SIZING,
 )
 
