@@ -32,7 +32,7 @@ Measured, per task:
   (frames rendered from saved states). It is an extrapolation from ``--tries`` episodes, not a
   full build (say so when quoting it).
 
-Demos a policy can imitate (issue 44; ``docs/benchmarks.md`` "Adroit demos under action noise"):
+Demos a policy can imitate (issue 44; ``docs/benchmarks.md`` "Adroit demos a policy can imitate"):
 
 - ``--robustness DATASET``: every demo of a recorded Adroit dataset (its ``data/`` parquet
   actions; for a dataset of which only ``meta/`` is kept, ``--regenerate`` reruns the MPPI
