@@ -340,7 +340,7 @@ def plot_decision_pipeline(data: dict[str, np.ndarray], k: int, record: dict[str
 def plot_table_iii(res: dict[str, Any], path: Path) -> None:
     """Table III as bars: held-out success of each method of ``res`` with its Wilson 95 % interval,
     per task and, for a method evaluated on every task, the mean over tasks (interval of the pooled
-    episodes); a hollow marker is the GeoDiff paper's figure for the same method and task (its mean
+    episodes); a white-filled marker is the GeoDiff paper's figure for the same method and task (its mean
     over the same tasks). A method evaluated on fewer tasks has bars and markers on those only."""
     from benchmarks.harness.paper import TABLE_III
 
@@ -362,7 +362,8 @@ def plot_table_iii(res: dict[str, Any], path: Path) -> None:
                    yerr=[[100 * (mean - lo)], [100 * (hi - mean)]], capsize=2, error_kw={"lw": 0.8})
             xs.append(x)
             ys.append(float(np.mean(ys)))
-        ax.scatter(xs, ys, marker="o", s=22, facecolors="none", edgecolors=COLORS.get(method), linewidths=1.2,
+        # white-filled: a circle inside its own method's bar stays visible
+        ax.scatter(xs, ys, marker="o", s=24, facecolors="white", edgecolors=COLORS.get(method), linewidths=1.4,
                    label=f"{res['methods'][method]['label']}, GeoDiff paper" if xs else None, zorder=4)
     ax.set_xticks(range(len(tasks) + 1))
     ax.set_xticklabels([t.removesuffix("-v3") for t in tasks] + [f"mean ({len(tasks)} tasks)"], fontsize=8)
