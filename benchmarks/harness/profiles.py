@@ -806,6 +806,9 @@ pick-place's 518 frames, 5354 on pick-out-of-hole's 1142), one checkpoint (the f
   the session and runs with the next part (``--methods dp3``: ~28 min alone).
 - measured 2026-12-25 (41a93ea), shelf-place's DP3-style pair alone: 32 min training (0.35-0.6 s a
   step), 7 min for its two runs' 35 episodes each.
+- measured 2026-12-25 (6deb49d), sweep-into (2480 steps): 57 min alone; GeoDiff pair 35 min at
+  0.77-0.80 s a step (twice pick-place's), DP3-style pair 16 min at 0.36-0.38 s, evaluations 4 min
+  (short successful episodes). Size the other tasks' GeoDiff pairs at ~0.8 s a step until measured.
 Parts (R = ``--output results/table3_v2 --import-records benchmarks/results/table3_v2/records
 --export-records benchmarks/results/table3_v2/records``), each inside one session::
 
